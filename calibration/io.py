@@ -1,0 +1,237 @@
+"""Every file trajcal reads or writes: input contracts, validation and atomic writes.
+
+Each reader checks its input against the contract written in the README and raises
+an InputError naming the file, the column or row and what was expected. Each writer
+writes under a temporary name and renames, so a failed step leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from calibration._errors import InputError
+
+TRIP_SCHEMA = pa.schema([
+    ("trip_id", pa.string()),
+    ("date", pa.date32()),
+    ("depart_s", pa.float64()),
+    ("arrival_s", pa.float64()),
+    ("edges", pa.list_(pa.string())),
+])
+TRIP_OPTIONAL = pa.schema([
+    ("exit_times_s", pa.list_(pa.float64())),
+    ("origin_lon", pa.float64()),
+    ("origin_lat", pa.float64()),
+    ("destination_lon", pa.float64()),
+    ("destination_lat", pa.float64()),
+])
+COUNT_SCHEMA = pa.schema([
+    ("edge_id", pa.string()),
+    ("begin_s", pa.float64()),
+    ("end_s", pa.float64()),
+    ("count", pa.float64()),
+])
+COUNT_OPTIONAL = pa.schema([("weight", pa.float64())])
+
+
+# --- atomic writes -----------------------------------------------------------------------
+
+@contextlib.contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it to ``path`` only if the block succeeds."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        yield tmp
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_text(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+def write_json(path: Path, data: Mapping[str, Any]) -> Path:
+    """Write ``data`` as indented JSON atomically (numpy scalars become plain numbers)."""
+    return write_text(path, json.dumps(data, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    msg = f"cannot write {type(value).__name__} to JSON"
+    raise TypeError(msg)
+
+
+def write_table(path: Path, table: pd.DataFrame | pa.Table, schema: pa.Schema | None = None) -> Path:
+    """Write a DataFrame or Arrow table to Parquet atomically."""
+    if isinstance(table, pd.DataFrame):
+        table = pa.Table.from_pandas(table, schema=schema, preserve_index=False)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+    return Path(path)
+
+
+def write_trips(path: Path, trips: pd.DataFrame) -> Path:
+    """Write map-matched trips in the trip contract (required columns, then optional ones)."""
+    fields = list(TRIP_SCHEMA) + [f for f in TRIP_OPTIONAL if f.name in trips.columns]
+    return write_table(path, trips[[f.name for f in fields]], pa.schema(fields))
+
+
+def write_counts(path: Path, counts: pd.DataFrame) -> Path:
+    """Write link counts in the count contract."""
+    fields = list(COUNT_SCHEMA) + [f for f in COUNT_OPTIONAL if f.name in counts.columns]
+    return write_table(path, counts[[f.name for f in fields]], pa.schema(fields))
+
+
+# --- validated reads ---------------------------------------------------------------------
+
+def _read_parquet(path: Path, what: str) -> pa.Table:
+    path = Path(path)
+    if not path.exists():
+        msg = f"{what} file {path} does not exist."
+        raise InputError(msg)
+    try:
+        return pq.read_table(path)
+    except Exception as exc:  # pyarrow raises several types for a non-Parquet file
+        msg = f"{what} file {path} is not a readable Parquet file: {exc}"
+        raise InputError(msg) from exc
+
+
+def _check_schema(table: pa.Table, path: Path, required: pa.Schema, optional: pa.Schema) -> pa.Table:
+    """Return ``table`` cast to the contract types; raise on a missing or mistyped column."""
+    names = set(table.column_names)
+    missing = [f.name for f in required if f.name not in names]
+    if missing:
+        msg = (
+            f"{path}: missing column(s) {missing}. Expected columns: "
+            + ", ".join(f"{f.name} ({f.type})" for f in required)
+            + "; optional: " + ", ".join(f"{f.name} ({f.type})" for f in optional) + "."
+        )
+        raise InputError(msg)
+    columns = {}
+    for f in list(required) + [f for f in optional if f.name in names]:
+        column = table.column(f.name)
+        if not _compatible(column.type, f.type):
+            msg = f"{path}: column {f.name!r} has type {column.type}, expected {f.type}."
+            raise InputError(msg)
+        columns[f.name] = column.cast(f.type) if column.type != f.type else column
+    return pa.table(columns)
+
+
+def _compatible(actual: pa.DataType, expected: pa.DataType) -> bool:
+    """Whether ``actual`` can stand for ``expected`` without losing meaning."""
+    if actual == expected:
+        return True
+    if pa.types.is_floating(expected):
+        return pa.types.is_floating(actual) or pa.types.is_integer(actual)
+    if pa.types.is_string(expected):
+        return pa.types.is_string(actual) or pa.types.is_large_string(actual)
+    if pa.types.is_date(expected):
+        return pa.types.is_date(actual)
+    if pa.types.is_list(expected):
+        return (pa.types.is_list(actual) or pa.types.is_large_list(actual)) and _compatible(
+            actual.value_type, expected.value_type)
+    return False
+
+
+def _row_error(path: Path, df: pd.DataFrame, bad: pd.Series, what: str, id_column: str | None) -> None:
+    """Raise an InputError naming the first offending rows if ``bad`` has any True."""
+    if not bad.any():
+        return
+    rows = np.flatnonzero(bad.to_numpy())
+    shown = ", ".join(
+        f"row {i}" + (f" ({id_column}={df[id_column].iloc[i]!r})" if id_column else "") for i in rows[:5]
+    )
+    more = f" and {len(rows) - 5} more" if len(rows) > 5 else ""
+    msg = f"{path}: {what}: {shown}{more}."
+    raise InputError(msg)
+
+
+def read_trips(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
+    """Return the map-matched trips of ``path``, validated against the trip contract.
+
+    Raises InputError for a missing or mistyped column, an empty table, a duplicate or
+    empty trip id, a null value, arrival before departure, an empty route, an edge id
+    not in ``known_edges`` (when given), or ``exit_times_s`` of the wrong length.
+    """
+    path = Path(path)
+    table = _check_schema(_read_parquet(path, "trips"), path, TRIP_SCHEMA, TRIP_OPTIONAL)
+    if table.num_rows == 0:
+        msg = f"{path}: the trips table is empty; it needs at least one map-matched trip."
+        raise InputError(msg)
+    df = table.to_pandas()
+    for column in df.columns:
+        _row_error(path, df, df[column].isna(), f"column {column!r} has missing values", "trip_id")
+    _row_error(path, df, df["trip_id"].str.len() == 0, "empty trip_id", None)
+    _row_error(path, df, df["trip_id"].duplicated(keep="first"), "duplicate trip_id", "trip_id")
+    _row_error(path, df, df["arrival_s"] < df["depart_s"], "arrival_s before depart_s", "trip_id")
+    _row_error(path, df, (df["depart_s"] < 0) | (df["depart_s"] >= 86_400),
+               "depart_s outside [0, 86400) seconds since midnight", "trip_id")
+    n_edges = df["edges"].map(len)
+    _row_error(path, df, n_edges == 0, "empty 'edges' list", "trip_id")
+    if "exit_times_s" in df.columns:
+        _row_error(path, df, df["exit_times_s"].map(len) != n_edges,
+                   "'exit_times_s' must hold one time per edge", "trip_id")
+    if known_edges is not None:
+        unknown = df["edges"].map(lambda edges: next((e for e in edges if e not in known_edges), None))
+        bad = unknown.notna()
+        if bad.any():
+            i = int(np.flatnonzero(bad.to_numpy())[0])
+            msg = (
+                f"{path}: row {i} (trip_id={df['trip_id'].iloc[i]!r}) uses edge "
+                f"{unknown.iloc[i]!r}, which is not a drivable edge of the network "
+                f"({int(bad.sum())} trip(s) in all). Map-match the trips to this network, "
+                f"or give the network they were matched to."
+            )
+            raise InputError(msg)
+    df["edges"] = df["edges"].map(list)
+    if "exit_times_s" in df.columns:
+        df["exit_times_s"] = df["exit_times_s"].map(list)
+    return df
+
+
+def read_counts(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
+    """Return the link counts of ``path``, validated against the count contract."""
+    path = Path(path)
+    table = _check_schema(_read_parquet(path, "counts"), path, COUNT_SCHEMA, COUNT_OPTIONAL)
+    if table.num_rows == 0:
+        msg = f"{path}: the counts table is empty; give at least one counted link and window."
+        raise InputError(msg)
+    df = table.to_pandas()
+    for column in df.columns:
+        _row_error(path, df, df[column].isna(), f"column {column!r} has missing values", "edge_id")
+    _row_error(path, df, df["end_s"] <= df["begin_s"], "end_s not after begin_s", "edge_id")
+    _row_error(path, df, (df["begin_s"] < 0) | (df["end_s"] > 86_400),
+               "window outside the day [0, 86400] s", "edge_id")
+    _row_error(path, df, df["count"] < 0, "negative count", "edge_id")
+    if "weight" in df.columns:
+        _row_error(path, df, df["weight"] < 0, "negative weight", "edge_id")
+    else:
+        df["weight"] = 1.0
+    if known_edges is not None:
+        _row_error(path, df, ~df["edge_id"].isin(known_edges),
+                   "edge_id is not a drivable edge of the network", "edge_id")
+    return df

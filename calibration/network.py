@@ -1,0 +1,190 @@
+"""The road network: read a SUMO .net.xml into tables, build one from OSM, patch speed limits.
+
+The maths of later stages sees the network only as an edge table and a successor
+map; SUMO's XML stays here.
+"""
+
+from __future__ import annotations
+
+import gzip
+import subprocess
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from calibration._errors import InputError
+from calibration.simulation import sumo_binary, sumo_home
+
+VCLASS = "passenger"
+
+
+@dataclass(frozen=True)
+class Network:
+    """A drivable SUMO network as tables.
+
+    Attributes
+    ----------
+    net_file : the .net.xml it was read from.
+    edges : DataFrame indexed by ``edge_id``: ``from_node``, ``to_node``, ``length_m``,
+        ``speed_limit_mps``, ``lanes`` (passenger lanes), ``priority``, ``type``, ``name``,
+        ``lon``, ``lat`` (midpoint), ``shape_lonlat`` (list of (lon, lat)).
+    successors : edge id → set of edge ids a passenger car can turn into.
+    has_geo : whether the network is geo-referenced (lon/lat are real).
+    """
+
+    net_file: Path
+    edges: pd.DataFrame
+    successors: dict[str, set[str]]
+    has_geo: bool
+
+    @property
+    def edge_length_m(self) -> dict[str, float]:
+        return self.edges["length_m"].to_dict()
+
+
+def bundled_network() -> Path:
+    """Return the Berlin-Adlershof network that the eclipse-sumo wheel ships."""
+    return sumo_home() / "tools" / "game" / "DRT" / "osm.net.xml"
+
+
+def read_network(net_file: Path) -> Network:
+    """Return the drivable part of a SUMO network (gzipped or not) as a Network."""
+    import sumolib
+
+    net_file = Path(net_file)
+    if not net_file.exists():
+        msg = f"network file {net_file} does not exist."
+        raise InputError(msg)
+    try:
+        net = sumolib.net.readNet(str(net_file), withInternal=False)
+    except Exception as exc:  # sumolib raises bare SAX/Expat errors
+        msg = f"{net_file} is not a readable SUMO network: {exc}"
+        raise InputError(msg) from exc
+    has_geo = bool(net.hasGeoProj())
+    rows = []
+    successors: dict[str, set[str]] = {}
+    for edge in net.getEdges():
+        if edge.getFunction() == "internal" or not edge.allows(VCLASS):
+            continue
+        lanes = sum(1 for lane in edge.getLanes() if lane.allows(VCLASS))
+        shape = edge.getShape()
+        mid = _midpoint(shape)
+        if has_geo:
+            lonlat = [net.convertXY2LonLat(x, y) for x, y in shape]
+            lon, lat = net.convertXY2LonLat(*mid)
+        else:
+            lonlat = [(float(x), float(y)) for x, y in shape]
+            lon, lat = mid
+        rows.append({
+            "edge_id": edge.getID(),
+            "from_node": edge.getFromNode().getID(),
+            "to_node": edge.getToNode().getID(),
+            "length_m": float(edge.getLength()),
+            "speed_limit_mps": float(edge.getSpeed()),
+            "lanes": lanes,
+            "priority": int(edge.getPriority()),
+            "type": edge.getType(),
+            "name": edge.getName() or "",
+            "lon": float(lon),
+            "lat": float(lat),
+            "shape_lonlat": lonlat,
+        })
+        successors[edge.getID()] = {
+            to.getID() for to, conns in edge.getOutgoing().items()
+            if to.allows(VCLASS) and any(c.getFromLane().allows(VCLASS) for c in conns)
+        }
+    if not rows:
+        msg = f"{net_file} has no edge that a passenger car may use."
+        raise InputError(msg)
+    edges = pd.DataFrame(rows).set_index("edge_id")
+    known = set(edges.index)
+    successors = {e: {s for s in succ if s in known} for e, succ in successors.items()}
+    return Network(net_file=net_file, edges=edges, successors=successors, has_geo=has_geo)
+
+
+def _midpoint(shape: list[tuple[float, float]]) -> tuple[float, float]:
+    """Return the point halfway along a polyline."""
+    pts = np.asarray(shape, dtype=float)
+    if len(pts) == 1:
+        return float(pts[0, 0]), float(pts[0, 1])
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    half = seg.sum() / 2
+    i = int(np.searchsorted(np.cumsum(seg), half))
+    i = min(i, len(seg) - 1)
+    before = np.cumsum(seg)[i] - seg[i]
+    t = (half - before) / seg[i] if seg[i] > 0 else 0.0
+    p = pts[i] + t * (pts[i + 1] - pts[i])
+    return float(p[0]), float(p[1])
+
+
+def osm_to_network(osm_file: Path, net_file: Path, *, timeout_s: float = 1800.0) -> Path:
+    """Build a SUMO network from an OpenStreetMap extract with netconvert; return its path.
+
+    Roads a passenger car may use, signals where OSM marks them, geo-referenced (UTM),
+    with the settings SUMO's own OSM import (osmBuild.py / osmWebWizard) recommends:
+    ramps guessed, junction clusters joined, roundabouts guessed, geometry simplified.
+    Written under a temporary name and renamed, so a failed build leaves nothing.
+    """
+    osm_file = Path(osm_file)
+    if not osm_file.exists():
+        msg = f"OpenStreetMap file {osm_file} does not exist."
+        raise InputError(msg)
+    net_file = Path(net_file)
+    net_file.parent.mkdir(parents=True, exist_ok=True)
+    tmp = net_file.with_name(net_file.name + ".part.net.xml")
+    typemap = sumo_home() / "data" / "typemap" / "osmNetconvert.typ.xml"
+    command = [
+        sumo_binary("netconvert"),
+        "--osm-files", str(osm_file),
+        "--type-files", str(typemap),
+        "--output-file", str(tmp),
+        "--keep-edges.by-vclass", VCLASS,
+        "--remove-edges.isolated", "true",
+        "--geometry.remove", "true",
+        "--roundabouts.guess", "true",
+        "--ramps.guess", "true",
+        "--junctions.join", "true",
+        "--tls.guess-signals", "true",
+        "--tls.discard-simple", "true",
+        "--tls.join", "true",
+        "--tls.default-type", "actuated",
+        "--output.street-names", "true",
+        "--output.original-names", "true",
+        "--proj.utm", "true",
+        "--no-warnings", "true",
+    ]
+    out = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s, check=False)
+    if out.returncode != 0 or not tmp.exists():
+        tmp.unlink(missing_ok=True)
+        msg = f"netconvert could not build a network from {osm_file}:\n{out.stderr[-3000:]}"
+        raise InputError(msg)
+    tmp.replace(net_file)
+    return net_file
+
+
+def write_speed_patched_network(net_file: Path, new_speed_mps: dict[str, float], out_file: Path) -> Path:
+    """Write a copy of ``net_file`` whose named edges have new lane speed limits.
+
+    The XML is edited in place (lane ``speed`` attributes), so everything else —
+    signals, connections, geo-reference — stays as netconvert wrote it and the
+    file opens in sumo-gui and netedit. Written under a temporary name and renamed.
+    """
+    net_file, out_file = Path(net_file), Path(out_file)
+    opener = gzip.open if net_file.suffix == ".gz" else open
+    with opener(net_file, "rb") as fh:
+        tree = ET.parse(fh)
+    for edge in tree.getroot().iter("edge"):
+        speed = new_speed_mps.get(edge.get("id", ""))
+        if speed is None:
+            continue
+        for lane in edge.iter("lane"):
+            lane.set("speed", f"{speed:.2f}")
+    out_file.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_file.with_name(out_file.name + ".part")
+    with (gzip.open if out_file.suffix == ".gz" else open)(tmp, "wb") as fh:
+        tree.write(fh, encoding="utf-8", xml_declaration=True)
+    tmp.replace(out_file)
+    return out_file

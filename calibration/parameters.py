@@ -1,0 +1,189 @@
+"""The supply parameter space Θ: SUMO meso, insertion, vehicle-type and rerouting parameters.
+
+Each parameter has a default (SUMO's own where it has one), bounds and a kind that
+says where SUMO takes it: a command-line option or an attribute of the default
+vehicle type. SPSA works on the normalised vector u ∈ [0, 1]^p; `to_unit` and
+`from_unit` map between the two. Categorical parameters (junction control, depart
+lane and speed) are laid on [0, 1] in equal bins so that SPSA can move them too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibration._errors import ConfigError
+
+ParameterValue = float | int | str | bool
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One calibratable SUMO parameter.
+
+    Attributes
+    ----------
+    name : the name trajcal uses (and the configuration names).
+    sumo : the SUMO option (``--meso-tauff``) or vType attribute (``speedFactor``).
+    kind : ``"option"`` or ``"vtype"``.
+    default, lower, upper : default value and bounds (ignored for categorical).
+    choices : the values of a categorical parameter, in order.
+    integer : round to a whole number before handing to SUMO.
+    unit : for reports.
+    """
+
+    name: str
+    sumo: str
+    kind: str
+    default: ParameterValue
+    lower: float = 0.0
+    upper: float = 1.0
+    choices: tuple[ParameterValue, ...] = ()
+    integer: bool = False
+    unit: str = ""
+    description: str = ""
+
+    @property
+    def categorical(self) -> bool:
+        return bool(self.choices)
+
+    def to_unit(self, value: ParameterValue) -> float:
+        """Return the value's position in [0, 1] (a categorical sits mid-bin)."""
+        if self.categorical:
+            index = self.choices.index(value)
+            return (index + 0.5) / len(self.choices)
+        return (float(value) - self.lower) / (self.upper - self.lower)
+
+    def from_unit(self, u: float) -> ParameterValue:
+        """Return the physical value at position ``u`` in [0, 1] (clipped)."""
+        u = float(np.clip(u, 0.0, 1.0))
+        if self.categorical:
+            index = min(int(u * len(self.choices)), len(self.choices) - 1)
+            return self.choices[index]
+        value = self.lower + u * (self.upper - self.lower)
+        return int(round(value)) if self.integer else value
+
+
+def _option(name, sumo, default, lower, upper, unit="", description="", integer=False):
+    return ParameterSpec(name, sumo, "option", default, lower, upper, (), integer, unit, description)
+
+
+def _vtype(name, sumo, default, lower, upper, unit="", description=""):
+    return ParameterSpec(name, sumo, "vtype", default, lower, upper, (), False, unit, description)
+
+
+def _choice(name, sumo, default, choices, kind="option", description=""):
+    return ParameterSpec(name, sumo, kind, default, 0.0, 1.0, tuple(choices), False, "", description)
+
+
+# Defaults are SUMO 1.28's; bounds are what a meso model of an urban network can
+# plausibly take (narrow enough that no corner of Θ gridlocks a city for hours).
+PARAMETER_SPACE: dict[str, ParameterSpec] = {
+    spec.name: spec
+    for spec in [
+        _option("meso_tauff", "--meso-tauff", 1.13, 0.8, 2.5, "s", "headway factor free→free"),
+        _option("meso_taufj", "--meso-taufj", 1.13, 0.8, 2.5, "s", "headway factor free→jam"),
+        _option("meso_taujf", "--meso-taujf", 1.73, 1.0, 3.5, "s", "headway factor jam→free"),
+        _option("meso_taujj", "--meso-taujj", 1.4, 0.8, 3.0, "s", "headway factor jam→jam"),
+        _option(
+            "meso_jam_threshold", "--meso-jam-threshold", -1.0, -1.0, 0.9, "",
+            "occupancy share at which a segment counts as jammed (<0: speed-dependent)",
+        ),
+        _option("meso_tls_penalty", "--meso-tls-penalty", 0.0, 0.0, 2.0, "",
+                "scale of the travel-time penalty at signals (without junction control)"),
+        _option("meso_minor_penalty", "--meso-minor-penalty", 0.0, 0.0, 10.0, "s",
+                "fixed time penalty on a minor link"),
+        _choice("meso_junction_control", "--meso-junction-control", False, (False, True),
+                description="simulate signals and priorities explicitly"),
+        _option("max_depart_delay", "--max-depart-delay", -1.0, -1.0, 7200.0, "s",
+                "how long a vehicle waits to enter before it is dropped (<0: forever)"),
+        _choice("depart_lane", "--default.departlane", "best",
+                ("random", "free", "best", "first")),
+        _choice("depart_speed", "--default.departspeed", "0", ("0", "random", "avg", "max")),
+        _vtype("speed_factor", "speedFactor", 1.0, 0.7, 1.3, "", "mean ratio of speed to limit"),
+        _vtype("speed_dev", "speedDev", 0.1, 0.0, 0.3, "", "spread of the speed factor"),
+        _vtype("min_gap", "minGap", 2.5, 1.0, 5.0, "m", "gap to the leader at standstill"),
+        _vtype("length", "length", 5.0, 4.0, 7.5, "m", "vehicle length"),
+        _option("rerouting_probability", "--device.rerouting.probability", 0.0, 0.0, 1.0, "",
+                "share of vehicles that reroute en route"),
+        _option("rerouting_period", "--device.rerouting.period", 300.0, 60.0, 1800.0, "s",
+                "how often an equipped vehicle reroutes"),
+        _option("rerouting_adaptation_steps", "--device.rerouting.adaptation-steps", 180, 10, 360,
+                "", "steps of the moving average of edge speeds", integer=True),
+    ]
+}
+
+
+def check_names(names: Sequence[str]) -> None:
+    """Raise ConfigError if a name is not in the parameter space."""
+    unknown = [name for name in names if name not in PARAMETER_SPACE]
+    if unknown:
+        known = ", ".join(PARAMETER_SPACE)
+        msg = f"unknown supply parameter(s) {unknown}; known parameters are: {known}."
+        raise ConfigError(msg)
+
+
+def defaults(names: Sequence[str] | None = None) -> dict[str, ParameterValue]:
+    """Return the default value of each named parameter (all when ``names`` is None)."""
+    names = list(PARAMETER_SPACE) if names is None else list(names)
+    check_names(names)
+    return {name: PARAMETER_SPACE[name].default for name in names}
+
+
+def to_unit(values: Mapping[str, ParameterValue], names: Sequence[str]) -> np.ndarray:
+    """Return the normalised vector u ∈ [0, 1]^p of ``values`` in the order of ``names``."""
+    check_names(names)
+    return np.array([PARAMETER_SPACE[n].to_unit(values[n]) for n in names], dtype=float)
+
+
+def from_unit(u: np.ndarray, names: Sequence[str]) -> dict[str, ParameterValue]:
+    """Return the physical parameter values at the normalised point ``u``."""
+    check_names(names)
+    return {n: PARAMETER_SPACE[n].from_unit(float(x)) for n, x in zip(names, u, strict=True)}
+
+
+def check_values(values: Mapping[str, ParameterValue]) -> None:
+    """Raise ConfigError for an unknown name or a value outside its bounds."""
+    check_names(list(values))
+    for name, value in values.items():
+        spec = PARAMETER_SPACE[name]
+        if spec.categorical:
+            if value not in spec.choices:
+                msg = f"parameter {name}={value!r} is not one of {list(spec.choices)}."
+                raise ConfigError(msg)
+        elif not spec.lower <= float(value) <= spec.upper:
+            msg = (
+                f"parameter {name}={value!r} is outside its bounds "
+                f"[{spec.lower}, {spec.upper}] {spec.unit}."
+            )
+            raise ConfigError(msg)
+
+
+def sumo_options(values: Mapping[str, ParameterValue]) -> list[str]:
+    """Return the SUMO command-line options for the ``option`` parameters in ``values``."""
+    options: list[str] = []
+    for name, value in values.items():
+        spec = PARAMETER_SPACE[name]
+        if spec.kind != "option":
+            continue
+        if isinstance(value, bool):
+            text = "true" if value else "false"
+        elif spec.integer:
+            text = str(int(round(float(value))))
+        elif isinstance(value, float):
+            text = f"{value:.6g}"
+        else:
+            text = str(value)
+        options += [spec.sumo, text]
+    return options
+
+
+def vtype_attributes(values: Mapping[str, ParameterValue]) -> dict[str, str]:
+    """Return the vType attributes for the ``vtype`` parameters in ``values``."""
+    return {
+        PARAMETER_SPACE[name].sumo: f"{float(value):.6g}"
+        for name, value in values.items()
+        if PARAMETER_SPACE[name].kind == "vtype"
+    }

@@ -1,0 +1,325 @@
+"""The SUMO adapter: run a demand with a set of parameters in SUMO meso, give back trip results.
+
+Every run is a SUMO process of its own (the ``sumo`` binary of the eclipse-sumo
+wheel), so a crash or a hang costs that run only and two runs can go side by side.
+The default vehicle type is redefined in a generated additional file, so route files
+carry vehicles only and the vehicle-type parameters come from ``parameters``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import tempfile
+import threading
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from calibration import parameters as param_space
+from calibration._errors import SimulationError
+
+DAY_S = 86_400.0
+
+
+def sumo_binary(name: str = "sumo") -> str:
+    """Return the path of a SUMO binary, preferring the one of the installed eclipse-sumo wheel."""
+    try:
+        import sumo  # the eclipse-sumo wheel
+
+        candidate = Path(sumo.SUMO_HOME) / "bin" / name
+        if candidate.exists():
+            return str(candidate)
+    except ImportError:
+        pass
+    found = shutil.which(name)
+    if found is None:
+        msg = f"SUMO binary {name!r} not found: install the project (`make install`) or eclipse-sumo."
+        raise SimulationError(msg)
+    return found
+
+
+def sumo_home() -> Path:
+    """Return SUMO_HOME of the installed eclipse-sumo wheel (tools, data, bundled networks)."""
+    import sumo
+
+    return Path(sumo.SUMO_HOME)
+
+
+def sumo_version() -> str:
+    """Return the version line of the SUMO binary (part of every simulation cache key)."""
+    out = subprocess.run([sumo_binary(), "--version"], capture_output=True, text=True, check=False)
+    return out.stdout.splitlines()[0].strip() if out.stdout else "unknown"
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """What one SUMO run gives back.
+
+    Attributes
+    ----------
+    trips : one row per loaded vehicle: ``vehicle_id``, ``depart_s`` (actual, NaN if
+        never inserted), ``arrival_s`` (NaN if not arrived), ``travel_time_s``,
+        ``route_length_m``, ``time_loss_s``, ``depart_delay_s``, ``arrived``,
+        ``edges`` (list of edge ids driven) and ``exit_times_s`` when routes were recorded.
+    summary : loaded, inserted, arrived, running, waiting, teleports, mean figures and
+        ``wall_time_s``.
+    command : the SUMO command line, for a user who wants to re-run it.
+    """
+
+    trips: pd.DataFrame
+    summary: dict[str, float]
+    command: list[str] = field(default_factory=list)
+
+    @property
+    def throughput(self) -> float:
+        """Share of loaded vehicles that arrived."""
+        loaded = self.summary.get("loaded", 0)
+        return self.summary.get("arrived", 0) / loaded if loaded else float("nan")
+
+
+def write_vtype_file(path: Path, values: Mapping[str, param_space.ParameterValue]) -> Path:
+    """Write an additional file that redefines SUMO's default passenger vehicle type."""
+    attributes = {"id": "DEFAULT_VEHTYPE", "vClass": "passenger"}
+    attributes.update(param_space.vtype_attributes(values))
+    root = ET.Element("additional")
+    ET.SubElement(root, "vType", attributes)
+    ET.ElementTree(root).write(path, encoding="utf-8", xml_declaration=True)
+    return path
+
+
+def build_command(
+    net_file: Path,
+    route_files: Sequence[Path],
+    additional_files: Sequence[Path],
+    out_dir: Path,
+    *,
+    values: Mapping[str, param_space.ParameterValue],
+    begin_s: float,
+    end_s: float | None,
+    seed: int,
+    record_routes: bool,
+    time_to_teleport_s: float,
+    extra_options: Sequence[str],
+) -> list[str]:
+    """Return the SUMO command line of one meso run writing its outputs to ``out_dir``."""
+    command = [
+        sumo_binary(),
+        "--net-file", str(net_file),
+        "--route-files", ",".join(str(p) for p in route_files),
+        "--additional-files", ",".join(str(p) for p in additional_files),
+        "--mesosim", "true",
+        "--begin", f"{begin_s:g}",
+        "--seed", str(int(seed)),
+        "--time-to-teleport", f"{time_to_teleport_s:g}",
+        "--tripinfo-output", str(out_dir / "tripinfo.xml"),
+        "--tripinfo-output.write-unfinished", "true",
+        "--statistic-output", str(out_dir / "statistics.xml"),
+        "--duration-log.statistics", "true",
+        "--step-log.period", "600",
+        "--no-warnings", "true",
+        "--error-log", str(out_dir / "sumo.log"),
+    ]
+    if end_s is not None:
+        command += ["--end", f"{end_s:g}"]
+    if record_routes:
+        command += [
+            "--vehroute-output", str(out_dir / "vehroutes.xml"),
+            "--vehroute-output.exit-times", "true",
+            "--vehroute-output.last-route", "true",
+        ]
+    command += param_space.sumo_options(values)
+    command += list(extra_options)
+    return command
+
+
+def run_simulation(
+    net_file: Path,
+    route_files: Sequence[Path],
+    *,
+    parameters: Mapping[str, param_space.ParameterValue] | None = None,
+    additional_files: Sequence[Path] = (),
+    begin_s: float = 0.0,
+    end_s: float | None = None,
+    seed: int = 0,
+    timeout_s: float = 3600.0,
+    record_routes: bool = True,
+    time_to_teleport_s: float = 300.0,
+    extra_options: Sequence[str] = (),
+    work_dir: Path | None = None,
+    keep_outputs: bool = False,
+    progress: Callable[[float], None] | None = None,
+) -> SimulationResult:
+    """Return the trip results of one SUMO meso run of ``route_files`` on ``net_file``.
+
+    Parameters
+    ----------
+    parameters : supply parameters by trajcal name (see ``calibration.parameters``);
+        missing ones take SUMO's defaults.
+    end_s : stop the simulation here; None runs until every vehicle has left.
+    timeout_s : wall-clock limit; a SUMO still running then is killed and the run fails.
+    keep_outputs : keep SUMO's XML outputs in ``work_dir`` (else a temporary folder is removed).
+    progress : called with the simulated time in seconds as SUMO reports it.
+
+    Raises
+    ------
+    SimulationError
+        SUMO exited with an error, crashed, or ran past ``timeout_s``; the message
+        carries the end of SUMO's log and the command line.
+    """
+    values = dict(parameters or {})
+    param_space.check_values(values)
+    for path in [net_file, *route_files, *additional_files]:
+        if not Path(path).exists():
+            msg = f"SUMO input {path} does not exist."
+            raise SimulationError(msg)
+
+    owned = work_dir is None
+    out_dir = Path(tempfile.mkdtemp(prefix="trajcal-sumo-")) if owned else Path(work_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        vtype_file = write_vtype_file(out_dir / "vtype.add.xml", values)
+        command = build_command(
+            Path(net_file), [Path(p) for p in route_files],
+            [vtype_file, *[Path(p) for p in additional_files]], out_dir,
+            values=values, begin_s=begin_s, end_s=end_s, seed=seed,
+            record_routes=record_routes, time_to_teleport_s=time_to_teleport_s,
+            extra_options=extra_options,
+        )
+        wall_time_s = _run(command, out_dir, timeout_s=timeout_s, progress=progress)
+        trips = read_tripinfo(out_dir / "tripinfo.xml")
+        if record_routes:
+            trips = trips.merge(read_vehroutes(out_dir / "vehroutes.xml"), on="vehicle_id", how="left")
+        summary = read_statistics(out_dir / "statistics.xml")
+        # SUMO's own count may include unfinished trips; the trip table is the authority.
+        summary["arrived"] = float(trips["arrived"].sum())
+        summary["wall_time_s"] = wall_time_s
+        summary["total_travel_time_s"] = float(trips["travel_time_s"].sum())
+        return SimulationResult(trips=trips, summary=summary, command=command)
+    finally:
+        if owned and not keep_outputs:
+            shutil.rmtree(out_dir, ignore_errors=True)
+
+
+_STEP = re.compile(rb"Step #(\d+(?:\.\d+)?)")
+
+
+def _run(
+    command: list[str], out_dir: Path, *, timeout_s: float,
+    progress: Callable[[float], None] | None,
+) -> float:
+    """Run SUMO, return its wall time; raise SimulationError on failure or timeout."""
+    start = time.perf_counter()
+    # A session of its own, so that a timeout kills SUMO and nothing else.
+    proc = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+    )
+    tail: list[bytes] = []
+
+    def pump() -> None:
+        assert proc.stdout is not None
+        buffer = b""
+        for chunk in iter(lambda: proc.stdout.read1(4096), b""):
+            buffer = (buffer + chunk)[-8192:]
+            for line in re.split(rb"[\r\n]", chunk):
+                if progress is not None and (match := _STEP.search(line)):
+                    progress(float(match.group(1)))
+        tail.append(buffer)
+
+    reader = threading.Thread(target=pump, daemon=True)
+    reader.start()
+    try:
+        returncode = proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        reader.join(timeout=5)
+        msg = (
+            f"SUMO ran past its timeout of {timeout_s:g} s and was killed. Raise "
+            f"`simulation.timeout_s` in the configuration if the demand is meant to be this "
+            f"heavy, or check it for gridlock. Command: {' '.join(command)}"
+        )
+        raise SimulationError(msg) from None
+    reader.join(timeout=5)
+    if returncode != 0:
+        log = (out_dir / "sumo.log").read_text(errors="replace") if (out_dir / "sumo.log").exists() else ""
+        output = b"".join(tail).decode(errors="replace")
+        how = f"was killed by signal {-returncode}" if returncode < 0 else f"exited with code {returncode}"
+        msg = (
+            f"SUMO {how}.\n--- SUMO log (end) ---\n{(log or output)[-3000:]}\n"
+            f"--- command ---\n{' '.join(command)}"
+        )
+        raise SimulationError(msg)
+    return time.perf_counter() - start
+
+
+def _float(value: str | None) -> float:
+    return float(value) if value not in (None, "") else float("nan")
+
+
+def read_tripinfo(path: Path) -> pd.DataFrame:
+    """Return one row per vehicle from a SUMO tripinfo file (unfinished trips included)."""
+    rows = []
+    for _, elem in ET.iterparse(path, events=("end",)):
+        if elem.tag != "tripinfo":
+            continue
+        a = elem.attrib
+        depart = _float(a.get("depart"))
+        arrival = _float(a.get("arrival"))
+        arrived = arrival >= 0 and a.get("vaporized", "") == ""
+        rows.append((
+            a["id"],
+            depart if depart >= 0 else np.nan,
+            arrival if arrived else np.nan,
+            _float(a.get("duration")) if arrived else np.nan,
+            _float(a.get("routeLength")),
+            _float(a.get("timeLoss")),
+            _float(a.get("departDelay")),
+            arrived,
+        ))
+        elem.clear()
+    columns = ["vehicle_id", "depart_s", "arrival_s", "travel_time_s", "route_length_m",
+               "time_loss_s", "depart_delay_s", "arrived"]
+    return pd.DataFrame(rows, columns=columns)
+
+
+def read_vehroutes(path: Path) -> pd.DataFrame:
+    """Return ``vehicle_id``, ``edges`` and ``exit_times_s`` from a SUMO vehroute file."""
+    rows = []
+    for _, elem in ET.iterparse(path, events=("end",)):
+        if elem.tag != "vehicle":
+            continue
+        route = elem.find("route")
+        if route is not None:
+            edges = route.get("edges", "").split()
+            exits = [float(t) for t in route.get("exitTimes", "").split()]
+            rows.append((elem.get("id"), edges, exits))
+        elem.clear()
+    return pd.DataFrame(rows, columns=["vehicle_id", "edges", "exit_times_s"])
+
+
+def read_statistics(path: Path) -> dict[str, float]:
+    """Return SUMO's overall statistics (vehicles, teleports, trip means) as a flat dict."""
+    root = ET.parse(path).getroot()
+    summary: dict[str, float] = {}
+    vehicles = root.find("vehicles")
+    if vehicles is not None:
+        for key in ("loaded", "inserted", "running", "waiting"):
+            summary[key] = float(vehicles.get(key, 0))
+    teleports = root.find("teleports")
+    summary["teleports"] = float(teleports.get("total", 0)) if teleports is not None else 0.0
+    trips = root.find("vehicleTripStatistics")
+    if trips is not None:
+        summary["arrived"] = float(trips.get("count", 0))
+        for key, name in [("routeLength", "mean_route_length_m"), ("duration", "mean_travel_time_s"),
+                          ("timeLoss", "mean_time_loss_s"), ("departDelay", "mean_depart_delay_s")]:
+            summary[name] = float(trips.get(key, "nan"))
+    return summary
