@@ -47,6 +47,9 @@ COUNT_OPTIONAL = pa.schema([("weight", pa.float64())])
 
 # --- atomic writes -----------------------------------------------------------------------
 
+_UMASK = os.umask(0o022)  # read the process umask (os.umask can only read it by setting it)
+os.umask(_UMASK)
+
 @contextlib.contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it to ``path`` only if the block succeeds."""
@@ -55,6 +58,8 @@ def atomic_path(path: Path) -> Iterator[Path]:
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
     os.close(fd)
     tmp = Path(tmp_name)
+    # mkstemp makes the file owner-only (0600); give it the mode a plain open() would.
+    os.chmod(tmp, 0o666 & ~_UMASK)
     try:
         yield tmp
         tmp.replace(path)
@@ -178,10 +183,11 @@ def read_trips(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
     not in ``known_edges`` (when given), or ``exit_times_s`` of the wrong length.
     """
     path = Path(path)
-    table = _check_schema(_read_parquet(path, "trips"), path, TRIP_SCHEMA, TRIP_OPTIONAL)
+    table = _read_parquet(path, "trips")
     if table.num_rows == 0:
         msg = f"{path}: the trips table is empty; it needs at least one map-matched trip."
         raise InputError(msg)
+    table = _check_schema(table, path, TRIP_SCHEMA, TRIP_OPTIONAL)
     df = table.to_pandas()
     for column in df.columns:
         _row_error(path, df, df[column].isna(), f"column {column!r} has missing values", "trip_id")
@@ -192,9 +198,6 @@ def read_trips(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
                "depart_s outside [0, 86400) seconds since midnight", "trip_id")
     n_edges = df["edges"].map(len)
     _row_error(path, df, n_edges == 0, "empty 'edges' list", "trip_id")
-    if "exit_times_s" in df.columns:
-        _row_error(path, df, df["exit_times_s"].map(len) != n_edges,
-                   "'exit_times_s' must hold one time per edge", "trip_id")
     if known_edges is not None:
         unknown = df["edges"].map(lambda edges: next((e for e in edges if e not in known_edges), None))
         bad = unknown.notna()
@@ -207,6 +210,9 @@ def read_trips(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
                 f"or give the network they were matched to."
             )
             raise InputError(msg)
+    if "exit_times_s" in df.columns:
+        _row_error(path, df, df["exit_times_s"].map(len) != n_edges,
+                   "'exit_times_s' must hold one time per edge", "trip_id")
     df["edges"] = df["edges"].map(list)
     if "exit_times_s" in df.columns:
         df["exit_times_s"] = df["exit_times_s"].map(list)
@@ -216,10 +222,11 @@ def read_trips(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
 def read_counts(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
     """Return the link counts of ``path``, validated against the count contract."""
     path = Path(path)
-    table = _check_schema(_read_parquet(path, "counts"), path, COUNT_SCHEMA, COUNT_OPTIONAL)
+    table = _read_parquet(path, "counts")
     if table.num_rows == 0:
         msg = f"{path}: the counts table is empty; give at least one counted link and window."
         raise InputError(msg)
+    table = _check_schema(table, path, COUNT_SCHEMA, COUNT_OPTIONAL)
     df = table.to_pandas()
     for column in df.columns:
         _row_error(path, df, df[column].isna(), f"column {column!r} has missing values", "edge_id")

@@ -37,7 +37,7 @@ DEFAULT_GAMMA = 0.101
 DEFAULT_C = 0.1
 
 _MESSAGES = {
-    0: "Relative change in total travel time fell below `tol`.",
+    0: "Relative change in total travel time (or loss, without one) fell below `tol`.",
     1: "Maximum number of iterations reached.",
     2: "Stopped by `callback`.",
 }
@@ -173,7 +173,7 @@ def spsa_points(
     return points
 
 
-def spsa_minimize(  # noqa: PLR0913 - the gain sequences have this many knobs
+def spsa_minimize(
     evaluate_batch: Callable[[list[np.ndarray]], Sequence[Evaluation]],
     x0: np.ndarray,
     *,
@@ -182,12 +182,12 @@ def spsa_minimize(  # noqa: PLR0913 - the gain sequences have this many knobs
     upper: np.ndarray | None = None,
     a: float | None = None,
     c: float = DEFAULT_C,
-    A: float | None = None,  # noqa: N803 - Spall's name
+    A: float | None = None,  # Spall's name for the stability constant
     alpha: float = DEFAULT_ALPHA,
     gamma: float = DEFAULT_GAMMA,
     q: int = 1,
     max_iter: int = 25,
-    tol: float = 1e-3,
+    tol: float = 0.002,
     max_step: float | None = 0.2,
     initial_step: float = 0.1,
     seed: int = 0,
@@ -303,17 +303,17 @@ def _iterate(
 ) -> SPSAIteration:
     """Return iteration k's record: evaluate the perturbed points, estimate, step, project."""
     o = options
-    points = spsa_points(theta, k, c=o.c, gamma=o.gamma, q=o.q, seed=o.seed, lower=o.lower, upper=o.upper)
+    points = spsa_points(
+        theta, k, c=o.c, gamma=o.gamma, q=o.q, seed=o.seed, lower=o.lower, upper=o.upper
+    )
     evaluations = list(evaluate_batch([pt.copy() for pt in points]))
     _check_evaluations(evaluations, len(points), k)
     losses = np.array([ev.loss for ev in evaluations], dtype=float)
     plus, minus = points[0::2], points[1::2]
     # The actual difference of the projected points, not 2 c_k Δ: after projection the two
     # points may be closer than 2 c_k, and dividing by 2 c_k would understate the slope.
-    gradient = np.mean(
-        [(lp - lm) / (tp - tm) for lp, lm, tp, tm in zip(losses[0::2], losses[1::2], plus, minus, strict=True)],
-        axis=0,
-    )
+    pairs = zip(losses[0::2], losses[1::2], plus, minus, strict=True)
+    gradient = np.mean([(lp - lm) / (tp - tm) for lp, lm, tp, tm in pairs], axis=0)
     largest_gradient = float(np.max(np.abs(gradient)))
     if o.a is not None:
         a_k = o.a / (k + 1 + o.A) ** o.alpha
@@ -330,7 +330,8 @@ def _iterate(
     theta_next = np.clip(theta + step, o.lower, o.upper)
     travel_times = [ev.total_travel_time_s for ev in evaluations]
     return SPSAIteration(
-        k=k, theta=_frozen(theta), theta_plus=tuple(map(_frozen, plus)), theta_minus=tuple(map(_frozen, minus)),
+        k=k, theta=_frozen(theta),
+        theta_plus=tuple(map(_frozen, plus)), theta_minus=tuple(map(_frozen, minus)),
         loss_plus=tuple(losses[0::2].tolist()), loss_minus=tuple(losses[1::2].tolist()),
         gradient=_frozen(gradient), step=_frozen(theta_next - theta), theta_next=_frozen(theta_next),
         a_k=a_k, c_k=o.c / (k + 1) ** o.gamma, loss=float(losses.mean()),
@@ -364,7 +365,7 @@ def _bounds(lower: np.ndarray | None, upper: np.ndarray | None, p: int) -> tuple
     lower = np.zeros(p) if lower is None else _vector(np.atleast_1d(lower), "lower")
     upper = np.ones(p) if upper is None else _vector(np.atleast_1d(upper), "upper")
     if lower.size not in (1, p) or upper.size not in (1, p):
-        msg = f"`lower` and `upper` must be scalars or have {p} coordinates; got {lower.size} and {upper.size}."
+        msg = f"`lower` and `upper` must be scalars or {p} long; got {lower.size} and {upper.size}."
         raise InputError(msg)
     lower, upper = np.broadcast_to(lower, p), np.broadcast_to(upper, p)
     if not np.all(lower < upper):
@@ -398,7 +399,9 @@ def _check_options(**options: Any) -> None:
         raise InputError(msg)
 
 
-def _check_resume(previous: SPSAResult, options: SPSAOptions, x0: np.ndarray, names: tuple[str, ...]) -> None:
+def _check_resume(
+    previous: SPSAResult, options: SPSAOptions, x0: np.ndarray, names: tuple[str, ...]
+) -> None:
     """Raise unless ``previous`` was run from ``x0`` with the same settings."""
     mismatched = [
         f"{f.name}: {getattr(previous.options, f.name)!r} != {getattr(options, f.name)!r}"
@@ -417,7 +420,8 @@ def _check_resume(previous: SPSAResult, options: SPSAOptions, x0: np.ndarray, na
 def _check_evaluations(evaluations: list[Any], expected: int, k: int) -> None:
     """Raise unless ``evaluate_batch`` gave one `Evaluation` with a finite loss per point."""
     if len(evaluations) != expected or not all(isinstance(ev, Evaluation) for ev in evaluations):
-        msg = f"SPSA iteration {k}: `evaluate_batch` must return {expected} Evaluation objects; got {evaluations!r}."
+        msg = (f"SPSA iteration {k}: `evaluate_batch` must return {expected} Evaluation objects; "
+               f"got {evaluations!r}.")
         raise InputError(msg)
     bad = [i for i, ev in enumerate(evaluations) if not np.isfinite(ev.loss)]
     if bad:

@@ -1,0 +1,209 @@
+"""The run configuration: one validated pydantic model, read from YAML, passed down explicitly.
+
+The same model is the Prefect flow's parameter, so the Prefect UI shows it as a form.
+Relative paths in a YAML file are taken relative to that file's folder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from calibration import parameters as param_space
+from calibration._errors import ConfigError
+
+HOUR_S = 3600.0
+# The paper's six time-of-day intervals (hours): warm-up, AM peak, midday, PM peak, PM late, night.
+PAPER_INTERVALS_H: list[tuple[float, float]] = [(0, 7), (7, 10), (10, 15), (15, 19), (19, 22), (22, 24)]
+
+
+class _Section(BaseModel):
+    # A misspelt key is an error, never silently ignored.
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class CleaningConfig(_Section):
+    """Stage 2: abnormal-trip removal."""
+
+    min_speed_mph: float = Field(5.0, gt=0, description="drop trips slower than this on average")
+    max_speed_mph: float = Field(100.0, gt=0, description="drop trips faster than this on average")
+
+
+class NetworkUpdateConfig(_Section):
+    """Stage 1: speed limits from observed free-flow speeds."""
+
+    enabled: bool = True
+    percentile: float = Field(80.0, gt=0, le=100)
+    min_observations: int = Field(10, ge=1, description="edges seen less often keep their limit")
+
+
+class ZoningConfig(_Section):
+    """Stage 3: Gaussian-mixture zones (TAZ)."""
+
+    n_zones: int | None = Field(None, ge=1, description="fixed number of zones; None chooses by BIC")
+    n_zones_min: int = Field(4, ge=1)
+    n_zones_max: int = Field(60, ge=1)
+
+
+class PathsConfig(_Section):
+    """Stage 4: clustered path sets."""
+
+    linkage: str = Field("average", pattern="^(average|complete|single|weighted)$")
+    distance_threshold: float = Field(0.3, ge=0, le=1, description="cut at 1 − Jaccard similarity")
+
+
+class FlowConfig(_Section):
+    """Stage 7: the network-flow QP."""
+
+    gamma: float = Field(1.0, ge=0, description="weight of the assignment term ‖y − GΦy‖²")
+    rho: float = Field(1.0, ge=0, description="weight of the link-count term")
+    saturation_flow_vph_per_lane: float = Field(1800.0, gt=0)
+
+
+class SupplyConfig(_Section):
+    """Stage 9: SPSA over the supply parameters."""
+
+    parameters: list[str] = Field(
+        default_factory=lambda: ["meso_tauff", "meso_taufj", "meso_taujf", "meso_taujj",
+                                 "meso_tls_penalty", "speed_factor", "min_gap"],
+        description="names from calibration.parameters.PARAMETER_SPACE to calibrate",
+    )
+    initial: dict[str, float | str | bool] = Field(
+        default_factory=dict, description="starting values; missing ones start at SUMO's defaults")
+    max_iter: int = Field(25, ge=1)
+    replications: int = Field(1, ge=1, description="q gradient replications per iteration")
+    c: float = Field(0.1, gt=0, le=0.5, description="perturbation size in normalised units")
+    a: float | None = Field(None, gt=0, description="step gain; None sizes the first step")
+    tol: float = Field(0.002, ge=0, description="stop when total travel time changes less (relative)")
+
+    @field_validator("parameters")
+    @classmethod
+    def _known(cls, names: list[str]) -> list[str]:
+        param_space.check_names(names)
+        return names
+
+
+class SimulationConfig(_Section):
+    """SUMO settings shared by every run."""
+
+    timeout_s: float = Field(1800.0, gt=0, description="wall-clock limit of one SUMO run")
+    time_to_teleport_s: float = Field(300.0, description="SUMO --time-to-teleport")
+    workers: int = Field(2, ge=1, description="SUMO runs side by side")
+
+
+class RunConfig(_Section):
+    """Everything one calibration run needs. Paths may be relative to the YAML file."""
+
+    trips: Path = Field(description="map-matched trips (Parquet, see README)")
+    counts: Path = Field(description="link counts (Parquet, see README)")
+    network: Path = Field(description="SUMO .net.xml(.gz) or OpenStreetMap .osm(.gz)")
+    output_dir: Path = Field(Path("runs/latest"), description="where this run's outputs go")
+    result_storage: Path | None = Field(
+        None, description="Prefect result/cache folder; default <output_dir>/../.trajcal-cache")
+    city: str = Field("city", pattern=r"^[A-Za-z0-9_.-]+$", description="name used for runs and folders")
+    penetration_rate: float | list[float] = Field(
+        0.075, description="share of all trips the probes are: one number, or one per interval")
+    intervals_h: list[tuple[float, float]] = Field(
+        default_factory=lambda: list(PAPER_INTERVALS_H),
+        description="time-of-day intervals in hours; first is warm-up, last cool-down")
+    seed: int = 0
+    cleaning: CleaningConfig = CleaningConfig()
+    network_update: NetworkUpdateConfig = NetworkUpdateConfig()
+    zoning: ZoningConfig = ZoningConfig()
+    paths: PathsConfig = PathsConfig()
+    flow: FlowConfig = FlowConfig()
+    supply: SupplyConfig = SupplyConfig()
+    simulation: SimulationConfig = SimulationConfig()
+
+    @field_validator("penetration_rate")
+    @classmethod
+    def _rate(cls, value: float | list[float]) -> float | list[float]:
+        rates = value if isinstance(value, list) else [value]
+        if not rates or any(not 0 < r <= 1 for r in rates):
+            msg = "penetration_rate must lie in (0, 1] (e.g. 0.075 for 7.5% of trips)"
+            raise ValueError(msg)
+        return value
+
+    @field_validator("intervals_h")
+    @classmethod
+    def _intervals(cls, intervals: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        if len(intervals) < 3:
+            msg = "intervals_h needs at least three intervals: warm-up, one main interval, cool-down"
+            raise ValueError(msg)
+        previous_end = 0.0
+        for i, (begin, end) in enumerate(intervals):
+            if begin != previous_end or end <= begin:
+                msg = (f"intervals_h[{i}] = ({begin}, {end}): intervals must be contiguous, "
+                       f"start at 0 and grow (expected to start at {previous_end})")
+                raise ValueError(msg)
+            previous_end = end
+        if previous_end != 24:
+            msg = f"intervals_h must end at 24 (the last ends at {previous_end})"
+            raise ValueError(msg)
+        return intervals
+
+    @model_validator(mode="after")
+    def _rates_per_interval(self) -> RunConfig:
+        if isinstance(self.penetration_rate, list) and len(self.penetration_rate) != len(self.intervals_h):
+            msg = (f"penetration_rate has {len(self.penetration_rate)} values but there are "
+                   f"{len(self.intervals_h)} intervals: give one number or one per interval")
+            raise ValueError(msg)
+        return self
+
+    @property
+    def intervals_s(self) -> list[tuple[float, float]]:
+        return [(b * HOUR_S, e * HOUR_S) for b, e in self.intervals_h]
+
+    def penetration_rates(self) -> list[float]:
+        """Return one penetration rate per interval."""
+        rates = self.penetration_rate
+        return list(rates) if isinstance(rates, list) else [rates] * len(self.intervals_h)
+
+    @property
+    def cache_dir(self) -> Path:
+        return self.result_storage or self.output_dir.parent / ".trajcal-cache"
+
+
+def load_config(path: Path, overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Return the validated RunConfig of a YAML file; relative paths resolve against its folder."""
+    path = Path(path)
+    if not path.exists():
+        msg = f"configuration file {path} does not exist."
+        raise ConfigError(msg)
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        msg = f"{path} is not valid YAML: {exc}"
+        raise ConfigError(msg) from exc
+    if not isinstance(raw, dict):
+        msg = f"{path}: the configuration must be a mapping of keys to values."
+        raise ConfigError(msg)
+    raw.update(overrides or {})
+    for key in ("trips", "counts", "network", "output_dir", "result_storage"):
+        if isinstance(raw.get(key), str) and not Path(raw[key]).is_absolute():
+            raw[key] = str((path.parent / raw[key]).resolve())
+    return validate_config(raw, source=str(path))
+
+
+def validate_config(raw: dict[str, Any], *, source: str = "configuration") -> RunConfig:
+    """Return a RunConfig, turning pydantic's errors into one ConfigError naming each key."""
+    try:
+        return RunConfig.model_validate(raw)
+    except ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            key = ".".join(str(p) for p in err["loc"]) or "(top level)"
+            if err["type"] == "extra_forbidden":
+                lines.append(f"  {key}: unknown key (check its spelling; see README for the keys)")
+            else:
+                lines.append(f"  {key}: {err['msg']}")
+        msg = f"{source} is not a valid trajcal configuration:\n" + "\n".join(lines)
+        raise ConfigError(msg) from None
+
+
+def dump_config(config: RunConfig) -> str:
+    """Return the configuration as YAML (what a run records beside its outputs)."""
+    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)

@@ -1,0 +1,1 @@
+"""Prefect flows that compose the tasks, and the ``trajcal`` command line that runs them."""

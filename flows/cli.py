@@ -1,0 +1,116 @@
+"""The ``trajcal`` command line: build a twin city, validate inputs, run the calibration flow."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from calibration._errors import TrajcalError
+
+
+def _twin(args: argparse.Namespace) -> int:
+    from calibration import twin
+    from calibration.config import RunConfig, dump_config
+    from calibration.io import write_text
+
+    spec = twin.TwinSpec.small() if args.preset == "small" else twin.TwinSpec.demo()
+    overrides = {k: v for k, v in {"trips_per_day": args.trips_per_day, "n_days": args.days,
+                                   "seed": args.seed}.items() if v is not None}
+    spec = spec.replace(**overrides) if overrides else spec
+    out = Path(args.out)
+    start = time.perf_counter()
+    result = twin.build_twin(spec, out, progress=lambda msg: print(f"  [twin] {msg}", flush=True))
+    # A ready-to-run configuration beside the inputs, with paths relative to it.
+    config = RunConfig(
+        trips=Path("input/trips.parquet"), counts=Path("input/counts.parquet"),
+        network=Path("input/network.net.xml"), output_dir=Path("run"),
+        result_storage=Path(".trajcal-cache"), city=args.city,
+        penetration_rate=spec.penetration_rate, seed=spec.seed,
+    )
+    write_text(out / "config.yaml", dump_config(config))
+    print(f"twin city written to {out} in {time.perf_counter() - start:.0f} s")
+    print(f"  inputs: {out / 'input'}   truth: {out / 'truth'}   config: {out / 'config.yaml'}")
+    if hasattr(result, "summary"):
+        print(result.summary())
+    return 0
+
+
+def _load(args: argparse.Namespace):
+    from calibration.config import load_config
+
+    overrides = {"output_dir": str(Path(args.output).resolve())} if getattr(args, "output", None) else {}
+    return load_config(Path(args.config), overrides)
+
+
+def _validate(args: argparse.Namespace) -> int:
+    from calibration import io, network
+
+    config = _load(args)
+    net = network.read_network(config.network) if not str(config.network).endswith(
+        (".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")) else None
+    known = set(net.edges.index) if net is not None else None
+    trips = io.read_trips(config.trips, known_edges=known)
+    counts = io.read_counts(config.counts, known_edges=known)
+    print(f"configuration {args.config}: valid")
+    print(f"  trips:  {len(trips)} on {trips['date'].nunique()} days ({config.trips})")
+    print(f"  counts: {len(counts)} rows on {counts['edge_id'].nunique()} links ({config.counts})")
+    if net is not None:
+        print(f"  network: {len(net.edges)} drivable edges ({config.network})")
+    return 0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from flows.calibrate import calibrate
+
+    config = _load(args)
+    start = time.perf_counter()
+    result = calibrate(config)
+    print(f"\ncalibration finished in {time.perf_counter() - start:.0f} s; outputs in {config.output_dir}")
+    report = result.get("report") if isinstance(result, dict) else None
+    if report:
+        print(f"report: {report}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser of the ``trajcal`` command."""
+    parser = argparse.ArgumentParser(
+        prog="trajcal",
+        description="Calibrate a SUMO mesoscopic model from probe-vehicle trajectories and link counts.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    twin = sub.add_parser("twin", help="build a twin city with known truth on the bundled Adlershof network")
+    twin.add_argument("--out", required=True, help="folder to write input/, truth/ and config.yaml into")
+    twin.add_argument("--preset", choices=["small", "demo"], default="demo")
+    twin.add_argument("--trips-per-day", type=int, help="full-scale trips on an average weekday")
+    twin.add_argument("--days", type=int, help="weekdays to simulate")
+    twin.add_argument("--seed", type=int)
+    twin.add_argument("--city", default="adlershof-twin")
+    twin.set_defaults(func=_twin)
+
+    validate = sub.add_parser("validate", help="check a configuration and its input files")
+    validate.add_argument("--config", required=True)
+    validate.set_defaults(func=_validate)
+
+    cal = sub.add_parser("calibrate", help="run the calibration flow on a configuration")
+    cal.add_argument("--config", required=True, help="YAML run configuration")
+    cal.add_argument("--output", help="override the configuration's output_dir")
+    cal.set_defaults(func=_calibrate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the ``trajcal`` command; errors trajcal raises on purpose print without a traceback."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except TrajcalError as exc:
+        print(f"trajcal: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,57 @@
+"""Tasks that read and validate a city's inputs: network, trips, counts."""
+
+from __future__ import annotations
+
+import gzip
+from pathlib import Path
+
+import pandas as pd
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from calibration import io, network
+from tasks.caching import CONTENT_INPUTS
+
+OSM_SUFFIXES = (".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+def build_network(network_file: Path) -> bytes:
+    """Return the SUMO network as gzipped XML; an OSM extract is converted with netconvert first."""
+    network_file = Path(network_file)
+    if network_file.name.endswith(OSM_SUFFIXES):
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            net = network.osm_to_network(network_file, Path(tmp) / "network.net.xml")
+            return gzip.compress(net.read_bytes())
+    data = network_file.read_bytes()
+    return data if data[:2] == b"\x1f\x8b" else gzip.compress(data)
+
+
+@task(cache_policy=NO_CACHE)
+def write_network(net_gz: bytes, out_file: Path) -> Path:
+    """Write the network into the run folder (plain XML, so netedit and sumo-gui open it)."""
+    with io.atomic_path(out_file) as tmp:
+        tmp.write_bytes(gzip.decompress(net_gz))
+    return Path(out_file)
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+def load_network(net_file: Path) -> network.Network:
+    """Return the drivable network as tables."""
+    return network.read_network(net_file)
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+def load_trips(trips_file: Path, net_file: Path) -> pd.DataFrame:
+    """Return the validated map-matched trips."""
+    known = set(network.read_network(net_file).edges.index)
+    return io.read_trips(trips_file, known_edges=known)
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+def load_counts(counts_file: Path, net_file: Path) -> pd.DataFrame:
+    """Return the validated link counts."""
+    known = set(network.read_network(net_file).edges.index)
+    return io.read_counts(counts_file, known_edges=known)

@@ -1,0 +1,331 @@
+"""Known-answer tests for SPSA on cheap analytic losses: convergence, bounds, determinism, resume."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from calibration._errors import EstimationError, InputError
+from calibration.spsa import Evaluation, SPSAIteration, SPSAResult, spsa_minimize, spsa_points
+
+MINIMUM = np.array([0.3, 0.7, 0.45, 0.6])
+WEIGHTS = np.array([1.0, 2.0, 0.5, 1.5])
+X0 = np.full(4, 0.9)
+
+Batch = Callable[[list[np.ndarray]], list[Evaluation]]
+
+
+def noisy_quadratic(
+    *, noise_sd: float = 0.01, noise_seed: int = 100, minimum: np.ndarray = MINIMUM
+) -> Batch:
+    """Return a batch evaluator of a weighted quadratic plus Gaussian noise, minimum at ``minimum``."""
+    rng = np.random.default_rng(noise_seed)
+
+    def evaluate(points: list[np.ndarray]) -> list[Evaluation]:
+        return [
+            Evaluation(loss=float(WEIGHTS @ (point - minimum) ** 2 + rng.normal(0.0, noise_sd)))
+            for point in points
+        ]
+
+    return evaluate
+
+
+def recording(evaluate: Batch) -> tuple[Batch, list[list[np.ndarray]]]:
+    """Return ``evaluate`` wrapped to keep every batch it is handed, and that list of batches."""
+    batches: list[list[np.ndarray]] = []
+
+    def wrapped(points: list[np.ndarray]) -> list[Evaluation]:
+        batches.append([point.copy() for point in points])
+        return evaluate(points)
+
+    return wrapped, batches
+
+
+def assert_same_history(first: SPSAResult, second: SPSAResult) -> None:
+    """Assert two results went through bit-identical iterations."""
+    assert first.nit == second.nit
+    for one, other in zip(first.history, second.history, strict=True):
+        for f in dataclasses.fields(SPSAIteration):
+            left, right = getattr(one, f.name), getattr(other, f.name)
+            if f.name == "relative_change":
+                np.testing.assert_equal(left, right)  # NaN == NaN for the first iteration
+            elif f.name in {"theta_plus", "theta_minus"}:
+                assert all(np.array_equal(a, b) for a, b in zip(left, right, strict=True))
+            elif isinstance(left, np.ndarray):
+                assert np.array_equal(left, right), f.name
+            else:
+                assert left == right, f.name
+    assert np.array_equal(first.x, second.x)
+
+
+# --- convergence -------------------------------------------------------------------------------
+
+
+def test_converges_to_known_minimum_with_fixed_seed() -> None:
+    result = spsa_minimize(noisy_quadratic(), X0, max_iter=200, tol=0, seed=0)
+
+    assert result.nit == 200
+    assert np.max(np.abs(result.x - MINIMUM)) < 0.03
+    assert np.max(np.abs(result.x_best - MINIMUM)) < 0.05
+    assert result.fun < 0.01  # started at a loss of about 0.7
+
+
+def test_converges_on_average_over_seeds() -> None:
+    finals = [
+        spsa_minimize(noisy_quadratic(noise_seed=100 + s), X0, max_iter=200, tol=0, seed=s).x
+        for s in range(10)
+    ]
+    errors = [np.max(np.abs(x - MINIMUM)) for x in finals]
+
+    assert np.mean(errors) < 0.03
+    assert max(errors) < 0.06
+
+
+def test_replications_converge_and_cost_2q_evaluations_each() -> None:
+    evaluate, batches = recording(noisy_quadratic())
+    result = spsa_minimize(evaluate, X0, q=2, max_iter=150, tol=0, seed=1)
+
+    assert np.max(np.abs(result.x - MINIMUM)) < 0.03
+    assert result.nfev == 2 * 2 * result.nit == sum(len(batch) for batch in batches)
+    assert all(len(record.loss_plus) == len(record.theta_minus) == 2 for record in result.history)
+
+
+# --- bounds ------------------------------------------------------------------------------------
+
+
+def test_minimum_outside_box_converges_to_boundary_and_never_leaves_it() -> None:
+    outside = np.array([1.3, -0.2, 0.5, 1.5])
+    evaluate, batches = recording(noisy_quadratic(minimum=outside))
+    result = spsa_minimize(evaluate, np.full(4, 0.5), max_iter=300, tol=0, seed=3)
+
+    points = np.array([point for batch in batches for point in batch])
+    iterates = np.array([record.theta_next for record in result.history])
+    for array in (points, iterates):
+        assert np.all(array >= 0.0)
+        assert np.all(array <= 1.0)
+    # The gradient does not vanish at a boundary optimum, so each coordinate's estimate keeps
+    # the others' cross-terms as noise: iterates hover near the bound, closing in as a_k decays.
+    np.testing.assert_allclose(result.x[[0, 1, 3]], [1.0, 0.0, 1.0], atol=0.05)
+    assert abs(result.x[2] - 0.5) < 0.15  # interior coordinate, slowed by that same noise
+
+
+def test_general_bounds_are_respected_and_gradient_uses_projected_difference() -> None:
+    lower, upper = np.array([0.0, -1.0]), np.array([2.0, 0.0])
+    evaluate, batches = recording(
+        lambda pts: [Evaluation(loss=float(np.sum((p - 5.0) ** 2))) for p in pts]
+    )
+    result = spsa_minimize(
+        evaluate, np.array([1.0, -0.5]), lower=lower, upper=upper, max_iter=200, tol=0
+    )
+
+    points = np.array([point for batch in batches for point in batch])
+    assert np.all(points >= lower)
+    assert np.all(points <= upper)
+    np.testing.assert_allclose(result.x, upper, atol=0.05)
+
+
+def test_gradient_divides_by_the_projected_difference() -> None:
+    # In one dimension a linear loss has an exact difference quotient. At the bound one point
+    # is clipped, so the points are c_k apart: dividing by 2 c_k would halve the slope.
+    def linear(points: list[np.ndarray]) -> list[Evaluation]:
+        return [Evaluation(loss=3.0 * point[0]) for point in points]
+
+    result = spsa_minimize(linear, np.array([1.0]), max_iter=3, tol=0)
+
+    first = result.history[0]
+    np.testing.assert_allclose(abs(first.theta_plus[0][0] - first.theta_minus[0][0]), first.c_k)
+    np.testing.assert_allclose([record.gradient[0] for record in result.history], 3.0)
+
+
+def test_x0_on_the_boundary_still_gets_a_gradient() -> None:
+    [plus, minus] = spsa_points(np.array([0.0, 1.0, 0.5]), 0)
+
+    assert np.all(np.abs(plus - minus) > 0)
+    assert np.all((plus >= 0) & (plus <= 1) & (minus >= 0) & (minus <= 1))
+
+
+# --- determinism and resume --------------------------------------------------------------------
+
+
+def test_same_seed_gives_identical_history_and_other_seed_does_not() -> None:
+    first = spsa_minimize(noisy_quadratic(), X0, max_iter=30, tol=0, seed=7)
+    second = spsa_minimize(noisy_quadratic(), X0, max_iter=30, tol=0, seed=7)
+    other = spsa_minimize(noisy_quadratic(), X0, max_iter=30, tol=0, seed=8)
+
+    assert_same_history(first, second)
+    assert not np.array_equal(first.x, other.x)
+
+
+def test_spsa_points_reproduce_every_recorded_iteration() -> None:
+    result = spsa_minimize(noisy_quadratic(), X0, q=2, max_iter=10, tol=0, seed=4, c=0.05)
+
+    for record in result.history:
+        points = spsa_points(record.theta, record.k, c=0.05, q=2, seed=4)
+        assert all(np.array_equal(a, b) for a, b in zip(points[0::2], record.theta_plus, strict=True))
+        assert all(np.array_equal(a, b) for a, b in zip(points[1::2], record.theta_minus, strict=True))
+
+
+def test_resume_after_interruption_matches_uninterrupted_run() -> None:
+    options = {"max_iter": 30, "tol": 0, "seed": 5, "q": 2}
+    uninterrupted = spsa_minimize(noisy_quadratic(noise_sd=0.0), X0, **options)
+    interrupted = spsa_minimize(
+        noisy_quadratic(noise_sd=0.0), X0, callback=lambda rec: rec.k == 9, **options
+    )
+    resumed = spsa_minimize(noisy_quadratic(noise_sd=0.0), X0, resume_from=interrupted, **options)
+
+    assert interrupted.nit == 10
+    assert interrupted.status == 2
+    assert not interrupted.success
+    assert resumed.nit == 30
+    assert resumed.nfev == 2 * 2 * 30
+    assert_same_history(uninterrupted, resumed)
+
+
+def test_extending_a_run_reuses_its_gains() -> None:
+    # A defaults to 10% of max_iter; an extension inherits the first run's A (and calibrated a),
+    # so it equals an uninterrupted run with that A.
+    short = spsa_minimize(noisy_quadratic(noise_sd=0.0), X0, max_iter=10, tol=0)
+    extended = spsa_minimize(noisy_quadratic(noise_sd=0.0), X0, max_iter=25, tol=0, resume_from=short)
+    uninterrupted = spsa_minimize(noisy_quadratic(noise_sd=0.0), X0, max_iter=25, tol=0, A=1.0)
+
+    assert extended.options.A == short.options.A == 1.0
+    assert extended.options.a == short.options.a
+    assert_same_history(uninterrupted, extended)
+
+
+def test_resume_with_other_settings_is_refused() -> None:
+    first = spsa_minimize(noisy_quadratic(), X0, max_iter=5, tol=0, seed=0)
+
+    with pytest.raises(InputError, match="seed"):
+        spsa_minimize(noisy_quadratic(), X0, max_iter=10, tol=0, seed=1, resume_from=first)
+    with pytest.raises(InputError, match="x0"):
+        spsa_minimize(noisy_quadratic(), np.full(4, 0.2), max_iter=10, tol=0, resume_from=first)
+
+
+def test_resuming_a_finished_run_evaluates_nothing() -> None:
+    def flat(points: list[np.ndarray]) -> list[Evaluation]:
+        return [Evaluation(loss=float(np.sum(p)), total_travel_time_s=1000.0) for p in points]
+
+    def forbidden(points: list[np.ndarray]) -> list[Evaluation]:
+        raise AssertionError("a converged run must not be evaluated again")
+
+    converged = spsa_minimize(flat, X0, max_iter=10)
+    again = spsa_minimize(forbidden, X0, max_iter=10, resume_from=converged)
+    capped = spsa_minimize(flat, X0, max_iter=3, tol=0)
+
+    assert converged.status == again.status == 0
+    assert again.nit == converged.nit == 2
+    assert spsa_minimize(forbidden, X0, max_iter=3, tol=0, resume_from=capped).status == 1
+
+
+# --- stopping, counting, interface -------------------------------------------------------------
+
+
+def test_stops_when_total_travel_time_stops_changing() -> None:
+    calls = []
+
+    def evaluate(points: list[np.ndarray]) -> list[Evaluation]:
+        calls.append(None)
+        # Travel time settles geometrically, while the loss keeps moving: the travel time rules.
+        travel_time_s = 1000.0 * (1.0 + 0.5 ** len(calls))
+        return [Evaluation(loss=float(len(calls)), total_travel_time_s=travel_time_s) for _ in points]
+
+    result = spsa_minimize(evaluate, X0, max_iter=50, tol=0.01)
+
+    # relative change at iteration k is 0.5**(k+1) / (1 + 0.5**k): 0.0152 at k=5, 0.0077 at k=6
+    assert result.success
+    assert result.status == 0
+    assert result.nit == 7
+    assert result.history[-1].relative_change < 0.01 <= result.history[-2].relative_change
+    assert result.message.startswith("Relative change in total travel time")
+
+
+def test_stopping_falls_back_to_loss_without_travel_time() -> None:
+    result = spsa_minimize(lambda pts: [Evaluation(loss=3.0) for _ in pts], X0, max_iter=50, tol=1e-6)
+
+    assert result.success
+    assert result.nit == 2
+    assert result.history[-1].total_travel_time_s is None
+
+
+def test_max_iter_is_respected_and_nfev_counts_every_point() -> None:
+    evaluate, batches = recording(noisy_quadratic())
+    result = spsa_minimize(evaluate, X0, q=3, max_iter=12, tol=0)
+
+    assert result.nit == 12
+    assert result.status == 1
+    assert not result.success
+    assert result.nfev == 2 * 3 * result.nit
+    assert [len(batch) for batch in batches] == [6] * 12
+
+
+def test_callback_sees_every_iteration() -> None:
+    seen: list[int] = []
+    spsa_minimize(noisy_quadratic(), X0, max_iter=8, tol=0, callback=lambda rec: seen.append(rec.k))
+
+    assert seen == list(range(8))
+
+
+def test_first_step_is_calibrated_to_initial_step_and_steps_are_capped() -> None:
+    calibrated = spsa_minimize(noisy_quadratic(), X0, max_iter=5, tol=0, initial_step=0.05)
+    first = calibrated.history[0]
+    np.testing.assert_allclose(np.max(np.abs(first.step)), 0.05)
+    np.testing.assert_allclose(calibrated.options.a, first.a_k * (1 + calibrated.options.A) ** 0.602)
+
+    given = spsa_minimize(noisy_quadratic(), X0, max_iter=20, tol=0, a=50.0, A=2.0, max_step=0.1)
+    np.testing.assert_allclose(given.history[3].a_k, 50.0 / (3 + 1 + 2.0) ** 0.602)
+    assert all(np.max(np.abs(record.step)) <= 0.1 + 1e-12 for record in given.history)
+
+
+def test_history_frame_has_one_row_per_iteration_with_named_columns() -> None:
+    names = ["meso_tauff", "meso_taufj", "speed_factor", "min_gap_m"]
+    result = spsa_minimize(noisy_quadratic(), X0, names=names, max_iter=6, tol=0)
+    frame = result.history_frame()
+
+    assert len(frame) == 6
+    assert list(frame["k"]) == list(range(6))
+    assert set(names) | {f"gradient_{n}" for n in names} | {"loss", "a_k", "c_k"} <= set(frame.columns)
+    np.testing.assert_allclose(frame[names].to_numpy(), [record.theta for record in result.history])
+
+
+def test_records_are_read_only() -> None:
+    result = spsa_minimize(noisy_quadratic(), X0, max_iter=2, tol=0)
+
+    with pytest.raises(ValueError, match="read-only"):
+        result.x[0] = 0.0
+
+
+# --- bad input ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"x0": np.array([0.5, 1.2, 0.5, 0.5])},
+        {"x0": np.array([0.5, np.nan, 0.5, 0.5])},
+        {"q": 0},
+        {"max_iter": 0},
+        {"seed": -1},
+        {"c": 0.0},
+        {"tol": -1.0},
+        {"lower": np.ones(4)},
+        {"upper": np.ones(3)},
+        {"names": ["a", "a", "b", "c"]},
+    ],
+)
+def test_bad_arguments_raise_value_error(changes: dict) -> None:
+    arguments = {"x0": X0} | changes
+    x0 = arguments.pop("x0")
+
+    with pytest.raises(ValueError):  # noqa: PT011 - the type is the contract; messages vary
+        spsa_minimize(noisy_quadratic(), x0, **arguments)
+
+
+def test_bad_batch_results_raise() -> None:
+    with pytest.raises(InputError, match="2 Evaluation"):
+        spsa_minimize(lambda pts: [Evaluation(loss=1.0)], X0)
+    with pytest.raises(EstimationError, match="non-finite"):
+        spsa_minimize(lambda pts: [Evaluation(loss=float("nan")) for _ in pts], X0)
