@@ -1,0 +1,148 @@
+"""Stage 9: the supply calibration problem — the loss L(θ) and one SUMO evaluation of θ.
+
+L(θ) = (1/K) Σ_k (S_k(θ) − O_k)² over the tagged probe trips k that depart in the main
+intervals (7:00-22:00 by default: the first interval warms the network up, the last
+cools it down). S_k is the simulated travel time of the vehicle that replays trip k
+inside the full-scale demand, O_k its observed travel time.
+
+SPSA (``calibration.spsa``) sees only a function of the normalised vector u ∈ [0, 1]^p;
+``SupplyProblem`` maps u to SUMO parameters and back.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from calibration import parameters as param_space
+from calibration._errors import InputError
+from calibration.simulation import SimulationResult, run_simulation
+from calibration.spsa import Evaluation
+
+MAIN_WINDOW_S = (7 * 3600.0, 22 * 3600.0)
+
+
+@dataclass(frozen=True)
+class SupplyProblem:
+    """Which parameters are calibrated, where they start, and the fixed values of the rest."""
+
+    names: tuple[str, ...]
+    initial: Mapping[str, param_space.ParameterValue] = field(default_factory=dict)
+    fixed: Mapping[str, param_space.ParameterValue] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        param_space.check_names(list(self.names))
+        param_space.check_values({**self.initial, **self.fixed})
+        overlap = set(self.names) & set(self.fixed)
+        if overlap:
+            msg = f"parameters {sorted(overlap)} are both calibrated and fixed; choose one."
+            raise InputError(msg)
+
+    @property
+    def x0(self) -> np.ndarray:
+        """Return the normalised starting point: ``initial`` values, else SUMO's defaults."""
+        start = {**param_space.defaults(self.names), **{k: v for k, v in self.initial.items() if k in self.names}}
+        return param_space.to_unit(start, self.names)
+
+    def values(self, u: np.ndarray) -> dict[str, param_space.ParameterValue]:
+        """Return every SUMO parameter value at normalised point ``u`` (fixed ones included)."""
+        return {**self.fixed, **param_space.from_unit(np.asarray(u), self.names)}
+
+
+def observed_travel_times(probe_trips: pd.DataFrame, *, vehicle_id_column: str = "vehicle_id") -> pd.DataFrame:
+    """Return ``vehicle_id``, ``depart_s``, ``observed_s`` (O_k) of the tagged probe trips."""
+    missing = {vehicle_id_column, "depart_s", "arrival_s"} - set(probe_trips.columns)
+    if missing:
+        msg = f"probe trips lack column(s) {sorted(missing)} needed for the travel-time loss."
+        raise InputError(msg)
+    out = pd.DataFrame({
+        "vehicle_id": probe_trips[vehicle_id_column].astype(str).to_numpy(),
+        "depart_s": probe_trips["depart_s"].to_numpy(float),
+        "observed_s": (probe_trips["arrival_s"] - probe_trips["depart_s"]).to_numpy(float),
+    })
+    return out
+
+
+@dataclass(frozen=True)
+class LossBreakdown:
+    """L(θ) and what stands behind it."""
+
+    mse_s2: float
+    n_trips: int
+    n_unfinished: int
+    n_missing: int
+    throughput: float
+    teleports: float
+    total_travel_time_s: float
+    mean_simulated_s: float
+    mean_observed_s: float
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self.__dict__)
+
+
+def travel_time_loss(
+    sim: SimulationResult,
+    observed: pd.DataFrame,
+    *,
+    window_s: tuple[float, float] = MAIN_WINDOW_S,
+) -> LossBreakdown:
+    """Return the travel-time MSE of the tagged trips departing in ``window_s``.
+
+    A tagged vehicle that never arrives is charged the time from its (intended)
+    departure to the last arrival of the run: a lower bound of its travel time, so
+    that parameters which jam the network can never look good by losing trips.
+    """
+    obs = observed[(observed["depart_s"] >= window_s[0]) & (observed["depart_s"] < window_s[1])]
+    if obs.empty:
+        msg = (f"no tagged probe trip departs in the main window {window_s[0]:.0f}-{window_s[1]:.0f} s; "
+               "the loss cannot be computed. Check the route file's tagged vehicles.")
+        raise InputError(msg)
+    trips = sim.trips.set_index("vehicle_id")
+    sim_tt = trips["travel_time_s"].reindex(obs["vehicle_id"]).to_numpy(float)
+    present = trips.index.intersection(obs["vehicle_id"])
+    n_missing = len(obs) - len(present)
+    if n_missing == len(obs):
+        msg = "none of the tagged probe vehicles is in the simulation's output: are they in the route file?"
+        raise InputError(msg)
+    end_s = float(np.nanmax(trips["arrival_s"].to_numpy(float))) if trips["arrived"].any() else window_s[1]
+    unfinished = np.isnan(sim_tt)
+    censored = np.maximum(end_s - obs["depart_s"].to_numpy(float), 0.0)
+    sim_tt = np.where(unfinished, censored, sim_tt)
+    errors = sim_tt - obs["observed_s"].to_numpy(float)
+    return LossBreakdown(
+        mse_s2=float(np.mean(errors**2)),
+        n_trips=len(obs),
+        n_unfinished=int(unfinished.sum()) - n_missing,
+        n_missing=n_missing,
+        throughput=sim.throughput,
+        teleports=float(sim.summary.get("teleports", 0.0)),
+        total_travel_time_s=float(sim.summary.get("total_travel_time_s", np.nan)),
+        mean_simulated_s=float(sim_tt.mean()),
+        mean_observed_s=float(obs["observed_s"].mean()),
+    )
+
+
+def evaluate_parameters(
+    values: Mapping[str, param_space.ParameterValue],
+    *,
+    net_file: Path,
+    route_files: Sequence[Path],
+    observed: pd.DataFrame,
+    seed: int = 0,
+    timeout_s: float = 1800.0,
+    time_to_teleport_s: float = 300.0,
+    window_s: tuple[float, float] = MAIN_WINDOW_S,
+) -> Evaluation:
+    """Return L(θ) of one full-weekday SUMO meso run with parameters ``values``."""
+    sim = run_simulation(
+        net_file, route_files, parameters=values, seed=seed, timeout_s=timeout_s,
+        time_to_teleport_s=time_to_teleport_s, record_routes=False,
+    )
+    loss = travel_time_loss(sim, observed, window_s=window_s)
+    info = {**loss.as_dict(), "wall_time_s": sim.summary["wall_time_s"]}
+    return Evaluation(loss=loss.mse_s2, total_travel_time_s=loss.total_travel_time_s, info=info)

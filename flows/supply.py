@@ -1,0 +1,33 @@
+"""The supply flow: SPSA over SUMO meso parameters, its ± evaluations side by side."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from prefect import flow
+from prefect.task_runners import ThreadPoolTaskRunner
+
+from calibration.config import SimulationConfig, SupplyConfig
+from calibration.spsa import SPSAResult, spsa_minimize
+from calibration.supply import SupplyProblem
+from tasks import supply
+
+
+# Threads, each starting a SUMO process: a crashed SUMO fails its own task only
+# (a process pool turns one crash into a broken pool for every later task).
+@flow(name="trajcal-supply", log_prints=True, task_runner=ThreadPoolTaskRunner(max_workers=2))
+def calibrate_supply(
+    net_file: Path, route_files: list[Path], observed_file: Path,
+    config: SupplyConfig = SupplyConfig(), simulation: SimulationConfig = SimulationConfig(),
+    seed: int = 0, fixed: dict | None = None, resume_from: SPSAResult | None = None,
+) -> SPSAResult:
+    """Return the SPSA result of calibrating ``config.parameters`` against observed trip times."""
+    problem = SupplyProblem(tuple(config.parameters), initial=config.initial, fixed=fixed or {})
+    evaluate_batch = supply.batch_evaluator(
+        problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
+        seed=seed, simulation=simulation)
+    return spsa_minimize(
+        evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
+        max_iter=config.max_iter, tol=config.tol, seed=seed, resume_from=resume_from,
+        callback=supply.progress_reporter(config.max_iter, problem.names),
+    )

@@ -1,0 +1,84 @@
+"""Tasks of the supply stage: one SUMO evaluation of θ, fanned out 2q at a time."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from prefect import get_run_logger, task
+from prefect.artifacts import create_progress_artifact, update_progress_artifact
+
+from calibration import io, supply
+from calibration.config import SimulationConfig
+from calibration.simulation import sumo_version
+from calibration.spsa import Evaluation, SPSAIteration
+from tasks.caching import CONTENT_INPUTS
+
+
+@task(
+    cache_policy=CONTENT_INPUTS, persist_result=True, retries=2, retry_delay_seconds=2,
+    task_run_name="evaluate-{label}", tags=["sumo"],
+)
+def evaluate_theta(
+    values: dict, net_file: Path, route_files: list[Path], observed_file: Path, seed: int,
+    simulation: SimulationConfig, sumo: str, label: str = "theta",
+) -> Evaluation:
+    """Return L(θ) from one full-weekday SUMO meso run (cached under θ, inputs, seed, SUMO version)."""
+    observed = pd.read_parquet(observed_file)
+    return supply.evaluate_parameters(
+        values, net_file=net_file, route_files=route_files, observed=observed, seed=seed,
+        timeout_s=simulation.timeout_s, time_to_teleport_s=simulation.time_to_teleport_s,
+    )
+
+
+def write_observed(probe_trips: pd.DataFrame, out_file: Path) -> Path:
+    """Write the tagged probe trips' observed travel times (O_k) for the evaluations."""
+    return io.write_table(out_file, supply.observed_travel_times(probe_trips))
+
+
+def batch_evaluator(
+    problem: supply.SupplyProblem, *, net_file: Path, route_files: Sequence[Path],
+    observed_file: Path, seed: int, simulation: SimulationConfig,
+) -> Callable[[list[np.ndarray]], list[Evaluation]]:
+    """Return SPSA's batch function: submit all 2q points at once, wait for all of them.
+
+    The + and − runs use the same SUMO seed (common random numbers), so their
+    difference reflects θ rather than the noise of two different random streams.
+    """
+    version = sumo_version()
+    calls = {"k": 0}
+
+    def evaluate_batch(points: list[np.ndarray]) -> list[Evaluation]:
+        k = calls["k"]
+        calls["k"] += 1
+        futures = [
+            evaluate_theta.submit(
+                problem.values(u), Path(net_file), [Path(p) for p in route_files], Path(observed_file),
+                seed, simulation, version, label=f"k{k}-{'plus' if i % 2 == 0 else 'minus'}{i // 2}",
+            )
+            for i, u in enumerate(points)
+        ]
+        return [f.result() for f in futures]
+
+    return evaluate_batch
+
+
+def progress_reporter(max_iter: int, names: Sequence[str]) -> Callable[[SPSAIteration], None]:
+    """Return an SPSA callback that logs each iteration and moves a Prefect progress artifact."""
+    artifact_id = create_progress_artifact(progress=0.0, key="spsa-progress",
+                                           description="SPSA supply calibration")
+    logger = get_run_logger()
+
+    def report(record: SPSAIteration) -> None:
+        done = min(100.0, 100.0 * (record.k + 1) / max_iter)
+        update_progress_artifact(artifact_id, progress=done)
+        theta = ", ".join(f"{n}={v:.3f}" for n, v in zip(names, record.theta_next, strict=True))
+        logger.info(
+            "SPSA iteration %d/%d: L+ = %.0f s², L− = %.0f s², step %.3f → %s",
+            record.k + 1, max_iter, record.loss_plus[0], record.loss_minus[0],
+            float(np.max(np.abs(record.step))), theta,
+        )
+
+    return report
