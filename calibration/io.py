@@ -242,3 +242,25 @@ def read_counts(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame
         _row_error(path, df, ~df["edge_id"].isin(known_edges),
                    "edge_id is not a drivable edge of the network", "edge_id")
     return df
+
+
+# --- zones -------------------------------------------------------------------------------
+
+def write_taz_file(edge_zone: pd.Series, path: Path) -> Path:
+    """Write the zones as a SUMO TAZ additional file (one ``<taz>`` per zone, with its edges)."""
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<additional>"]
+    for zone, members in edge_zone.groupby(edge_zone):
+        edges = " ".join(sorted(map(str, members.index)))
+        lines.append(f'    <taz id="{zone}" edges="{edges}"/>')
+    lines.append("</additional>")
+    return write_text(path, "\n".join(lines) + "\n")
+
+
+def write_zone_polygons(zones, path: Path) -> Path:
+    """Write zone polygons (a GeoDataFrame in EPSG:4326) as GeoParquet or GeoJSON by suffix."""
+    with atomic_path(path) as tmp:
+        if Path(path).suffix == ".geojson":
+            zones.to_file(tmp, driver="GeoJSON")
+        else:
+            zones.to_parquet(tmp)
+    return Path(path)

@@ -188,3 +188,25 @@ def write_speed_patched_network(net_file: Path, new_speed_mps: dict[str, float],
         tree.write(fh, encoding="utf-8", xml_declaration=True)
     tmp.replace(out_file)
     return out_file
+
+
+def fill_trip_end_points(trips: pd.DataFrame, network: Network) -> pd.DataFrame:
+    """Return ``trips`` with origin/destination lon/lat, taken from the route where missing.
+
+    A trip without recorded end points starts at the start of its first edge and ends
+    at the end of its last edge.
+    """
+    columns = ["origin_lon", "origin_lat", "destination_lon", "destination_lat"]
+    trips = trips.copy()
+    if all(c in trips.columns for c in columns) and not trips[columns].isna().any().any():
+        return trips
+    shapes = network.edges["shape_lonlat"]
+    start = trips["edges"].map(lambda e: shapes.at[e[0]][0])
+    end = trips["edges"].map(lambda e: shapes.at[e[-1]][-1])
+    fill = {
+        "origin_lon": start.map(lambda p: p[0]), "origin_lat": start.map(lambda p: p[1]),
+        "destination_lon": end.map(lambda p: p[0]), "destination_lat": end.map(lambda p: p[1]),
+    }
+    for column, values in fill.items():
+        trips[column] = trips[column].fillna(values) if column in trips.columns else values.astype(float)
+    return trips

@@ -5,9 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from prefect import flow
+from prefect.task_runners import ThreadPoolTaskRunner
 
 from calibration.config import RunConfig
-from tasks import inputs, run_folder
+from flows.demand import demand_stages
+from flows.supply import calibrate_supply
+from tasks import inputs, run_folder, supply
 from tasks.caching import storage_from_setting
 
 
@@ -21,7 +24,7 @@ def calibrate(config: RunConfig) -> dict:
 
 @flow(name="trajcal-stages", log_prints=True)
 def calibration_stages(config: RunConfig) -> dict:
-    """Run every stage that exists so far and return the paths of what it wrote."""
+    """Run the demand stages, then SPSA on the supply parameters; return what was written."""
     out = Path(config.output_dir)
     run_folder.start_run(config)
     net_gz = inputs.build_network(config.network)
@@ -29,4 +32,14 @@ def calibration_stages(config: RunConfig) -> dict:
     network = inputs.load_network(net_file)
     trips = inputs.load_trips(config.trips, net_file)
     counts = inputs.load_counts(config.counts, net_file)
-    return run_folder.finish_run(config, network, trips, counts)
+    demand = demand_stages(config, net_file, network, trips, counts)
+    observed = supply.write_observed_task(demand["weekday"], demand["cleaned"].trips, out / "supply")
+    spsa = calibrate_supply.with_options(
+        result_storage=storage_from_setting(config.cache_dir),
+        task_runner=ThreadPoolTaskRunner(max_workers=config.simulation.workers),
+    )(demand["network"], [demand["demand"]["routes"]], observed, config.supply, config.simulation, config.seed)
+    supply_files = supply.write_supply(spsa, out / "supply")
+    return run_folder.finish_run(config, network, trips, counts, {
+        "network": demand["network"], "zones": demand["zones"], "demand": demand["demand"],
+        "supply": supply_files,
+    })

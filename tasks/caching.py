@@ -10,6 +10,7 @@ changed input or a changed algorithm misses it.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 from dataclasses import dataclass, field
@@ -17,10 +18,13 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import pandas as pd
 from prefect.cache_policies import CachePolicy
 from prefect.context import TaskRunContext
 from prefect.utilities.hashing import hash_objects
 from pydantic import BaseModel
+from scipy import sparse
 
 import calibration
 
@@ -61,18 +65,68 @@ def code_version() -> str:
     return h.hexdigest()
 
 
+def _digest_array(array: np.ndarray) -> str:
+    array = np.ascontiguousarray(array)
+    if array.dtype == object:
+        return _digest_series(pd.Series(array.ravel()))
+    return hashlib.sha256(str(array.dtype).encode() + str(array.shape).encode() + array.tobytes()).hexdigest()
+
+
+def _cell_text(value: Any) -> str:
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return "\x1f".join(map(str, value))
+    return repr(value)
+
+
+def _digest_series(series: pd.Series) -> str:
+    values = series.to_numpy()
+    if values.dtype == object:
+        values = pd.util.hash_pandas_object(series.map(_cell_text), index=False).to_numpy()
+    return _digest_array(np.asarray(values)) + str(series.dtype)
+
+
+def _digest_frame(frame: pd.DataFrame) -> str:
+    h = hashlib.sha256()
+    h.update(repr(list(frame.columns)).encode())
+    h.update(_digest_series(frame.index.to_series()).encode())
+    for column in frame.columns:
+        h.update(_digest_series(frame[column]).encode())
+    return h.hexdigest()
+
+
 def stable_value(value: Any) -> Any:
-    """Return ``value`` with every Path replaced by its content digest (recursively)."""
+    """Return ``value`` in a form whose hash depends on its contents only (recursively).
+
+    Paths become the digest of the file's contents; DataFrames, arrays, sparse matrices
+    and dataclasses (results of upstream tasks) become digests of their values, so that
+    a step fed an unchanged upstream result keys the same in every process.
+    """
     if isinstance(value, Path):
         if value.exists():
             return ("file", file_digest(value))
         return ("missing-file", str(value))
     if isinstance(value, BaseModel):
         return (type(value).__name__, stable_value(value.model_dump()))
+    if isinstance(value, pd.DataFrame):
+        return ("frame", _digest_frame(value))
+    if isinstance(value, pd.Series):
+        return ("series", _digest_series(value), _digest_series(value.index.to_series()))
+    if isinstance(value, np.ndarray):
+        return ("array", _digest_array(value))
+    if sparse.issparse(value):
+        m = value.tocsr()
+        return ("sparse", m.shape, _digest_array(m.data), _digest_array(m.indices), _digest_array(m.indptr))
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        fields = {f.name: stable_value(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        return (type(value).__name__, fields)
     if isinstance(value, dict):
         return {str(k): stable_value(v) for k, v in sorted(value.items(), key=lambda kv: str(kv[0]))}
     if isinstance(value, (list, tuple)):
         return [stable_value(v) for v in value]
+    if isinstance(value, (set, frozenset)):
+        return sorted(map(str, value))
+    if isinstance(value, np.generic):
+        return value.item()
     return value
 
 

@@ -25,7 +25,8 @@ def start_run(config: RunConfig) -> Path:
 
 
 @task(cache_policy=NO_CACHE)
-def finish_run(config: RunConfig, network: Network, trips: pd.DataFrame, counts: pd.DataFrame) -> dict:
+def finish_run(config: RunConfig, network: Network, trips: pd.DataFrame, counts: pd.DataFrame,
+               outputs: dict | None = None) -> dict:
     """Write the run manifest and return it."""
     manifest = {
         "city": config.city,
@@ -34,6 +35,7 @@ def finish_run(config: RunConfig, network: Network, trips: pd.DataFrame, counts:
         "network": {"edges": len(network.edges), "file": str(network.net_file)},
         "trips": {"observed": len(trips), "days": int(trips["date"].nunique())},
         "counts": {"rows": len(counts), "links": int(counts["edge_id"].nunique())},
+        "outputs": outputs or {},
     }
     io.write_json(Path(config.output_dir) / "manifest.json", manifest)
     return manifest

@@ -8,12 +8,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from prefect import get_run_logger, task
+from prefect.cache_policies import NO_CACHE
 from prefect.artifacts import create_progress_artifact, update_progress_artifact
 
 from calibration import io, supply
+from calibration import parameters as param_space
 from calibration.config import SimulationConfig
 from calibration.simulation import sumo_version
-from calibration.spsa import Evaluation, SPSAIteration
+from calibration.demand import Demand
+from calibration.spsa import Evaluation, SPSAIteration, SPSAResult
 from tasks.caching import CONTENT_INPUTS
 
 
@@ -82,3 +85,26 @@ def progress_reporter(max_iter: int, names: Sequence[str]) -> Callable[[SPSAIter
         )
 
     return report
+
+
+@task(cache_policy=NO_CACHE)
+def write_observed_task(weekday: Demand, trips: pd.DataFrame, out_dir: Path) -> Path:
+    """Write O_k of the tagged probe trips that replay in the demand (vehicle id → observed time)."""
+    tagged = weekday.vehicles[weekday.vehicles["is_probe"]][["vehicle_id", "trip_id"]]
+    probes = tagged.merge(trips[["trip_id", "depart_s", "arrival_s"]], on="trip_id")
+    return write_observed(probes, out_dir / "observed_travel_times.parquet")
+
+
+@task(cache_policy=NO_CACHE)
+def write_supply(result: SPSAResult, out_dir: Path) -> dict[str, Path]:
+    """Write the SPSA history table and the calibrated parameters."""
+    history = result.history_frame()
+    calibrated = param_space.from_unit(result.x, list(result.names))
+    return {
+        "history": io.write_table(out_dir / "spsa_history.parquet", history),
+        "history_csv": io.write_text(out_dir / "spsa_history.csv", history.to_csv(index=False)),
+        "parameters": io.write_json(out_dir / "calibrated_parameters.json", {
+            "parameters": calibrated, "iterations": result.nit, "evaluations": result.nfev,
+            "status": result.message, "best_loss_s2": result.fun,
+        }),
+    }

@@ -95,3 +95,25 @@ def test_unchanged_inputs_hit_the_cache_changed_file_misses(
     assert states3["load_trips"] == "Completed"
     assert states3["build_network"] == "Cached"
     assert third.result()["trips"]["observed"] == 20
+
+
+def test_upstream_results_are_keyed_by_value():
+    import dataclasses
+
+    import numpy as np
+    import pandas as pd
+    from scipy import sparse
+
+    @dataclasses.dataclass(frozen=True)
+    class Result:
+        table: pd.DataFrame
+        matrix: object
+
+    def make():
+        table = pd.DataFrame({"trip_id": ["a", "b"], "edges": [["e1", "e2"], ["e3"]], "x": [1.0, 2.0]})
+        return Result(table, sparse.csr_matrix(np.eye(2)))
+
+    assert stable_value(make()) == stable_value(make())
+    changed = make()
+    changed.table.loc[1, "edges"] = ["e3", "e4"]
+    assert stable_value(changed) != stable_value(make())

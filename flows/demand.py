@@ -1,0 +1,41 @@
+"""The demand flow (stages 1-8): probe trajectories to a full-scale weekday route file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from prefect import flow
+
+from calibration.config import RunConfig
+from calibration.network import Network
+from tasks import demand, inputs
+
+
+def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, counts) -> dict:
+    """Compose stages 1-8 inside the calling flow; return what they wrote."""
+    out = Path(config.output_dir)
+    cleaned = demand.clean_trips(trips, network, config.cleaning)
+    speeds = demand.update_speed_limits(cleaned.trips, network, config.network_update)
+    sim_net = demand.write_network_outputs(net_file, speeds, out / "network", config.network_update.enabled)
+    zones = demand.fit_zones(cleaned.trips, network, config.zoning, config.seed)
+    zone_files = demand.write_zones(zones, out / "zones")
+    path_set = demand.build_path_set(cleaned.trips, zones, network, config.paths)
+    systems = demand.build_interval_systems(cleaned.trips, path_set, counts, network, config.intervals_s,
+                                            config.penetration_rates(), config.flow)
+    estimates = [demand.estimate_flows(system, config.flow) for system in systems]
+    weekday = demand.build_demand(systems, estimates, path_set, cleaned.trips, config.intervals_s, config.seed)
+    demand_files = demand.write_demand(weekday, estimates, systems, out / "demand")
+    return {"network": sim_net, "zones": zone_files, "demand": demand_files, "cleaned": cleaned,
+            "path_set": path_set, "systems": systems, "estimates": estimates, "weekday": weekday}
+
+
+@flow(name="trajcal-demand", log_prints=True)
+def estimate_demand(config: RunConfig) -> dict:
+    """Estimate a city's full-scale weekday demand from its probe trips and link counts."""
+    net_file = inputs.write_network(inputs.build_network(config.network),
+                                    Path(config.output_dir) / "network" / "network.net.xml")
+    network = inputs.load_network(net_file)
+    trips = inputs.load_trips(config.trips, net_file)
+    counts = inputs.load_counts(config.counts, net_file)
+    outputs = demand_stages(config, net_file, network, trips, counts)
+    return {k: v for k, v in outputs.items() if k in ("network", "zones", "demand")}

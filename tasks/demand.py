@@ -1,0 +1,162 @@
+"""Tasks of the demand side (stages 1-8): cached computations, and uncached writers of their outputs.
+
+Writers are not cached on purpose: they are cheap, and a re-run (or a run into a new
+output folder) must find its files even when every computation came from the cache.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from prefect import get_run_logger, task
+from prefect.cache_policies import NO_CACHE
+
+from calibration import assignment, cleaning, demand, flow_estimation, io, network_update, paths, rounding, zoning
+from calibration.config import CleaningConfig, FlowConfig, NetworkUpdateConfig, PathsConfig, ZoningConfig
+from calibration.network import Network, fill_trip_end_points, write_speed_patched_network
+from tasks.caching import CONTENT_INPUTS
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+def clean_trips(trips: pd.DataFrame, network: Network, config: CleaningConfig) -> cleaning.CleaningResult:
+    """Return the trips kept and those dropped (too slow, too fast, disconnected)."""
+    result = cleaning.clean_trips(trips, network.edges, network.successors,
+                                  min_speed_mph=config.min_speed_mph, max_speed_mph=config.max_speed_mph)
+    summary = ", ".join(f"{n} {reason}" for reason, n in result.summary().items() if n) or "none"
+    get_run_logger().info("cleaning: kept %d of %d trips; dropped: %s", len(result.trips), len(trips), summary)
+    return result
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+def update_speed_limits(trips: pd.DataFrame, network: Network,
+                        config: NetworkUpdateConfig) -> network_update.SpeedUpdate:
+    """Return each covered edge's new limit: the percentile of its off-peak probe speeds."""
+    update = network_update.free_flow_speed_limits(
+        trips, network.edges, percentile=config.percentile, min_observations=config.min_observations)
+    get_run_logger().info("speed limits: %d of %d edges updated", int(update.speeds["updated"].sum()),
+                          len(update.speeds))
+    return update
+
+
+@task(cache_policy=NO_CACHE)
+def write_network_outputs(net_file: Path, update: network_update.SpeedUpdate, out_dir: Path,
+                          enabled: bool = True) -> Path:
+    """Write the speed-patched network and the table of speed changes; return the network to simulate."""
+    io.write_table(out_dir / "speed_limits.parquet", update.speeds)
+    if not enabled:
+        return Path(net_file)
+    return write_speed_patched_network(net_file, update.new_speed_mps, out_dir / "network.patched.net.xml")
+
+
+@dataclass(frozen=True)
+class Zones:
+    """The fitted zoning: edge → zone, trip → OD zones, the BIC curve, polygons."""
+
+    edge_zone: pd.Series
+    trip_zones: pd.DataFrame
+    n_zones: int
+    bic: dict
+    polygons: object  # geopandas.GeoDataFrame
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+def fit_zones(trips: pd.DataFrame, network: Network, config: ZoningConfig, seed: int) -> Zones:
+    """Return Gaussian-mixture zones over the trips' origins and destinations."""
+    trips = fill_trip_end_points(trips, network)
+    points = np.concatenate([trips[["origin_lon", "origin_lat"]].to_numpy(float),
+                             trips[["destination_lon", "destination_lat"]].to_numpy(float)])
+    model = zoning.ZoneModel(config.n_zones, n_zones_range=(config.n_zones_min, config.n_zones_max),
+                             random_state=seed).fit(points)
+    edge_zone = zoning.assign_edge_zones(network.edges, trips, model)
+    polygons = zoning.zone_polygons(network.edges, edge_zone)
+    get_run_logger().info("zones: %d (chosen %s)", model.n_zones_,
+                          "by BIC" if config.n_zones is None else "by configuration")
+    return Zones(edge_zone, zoning.trip_zones(trips, edge_zone), int(model.n_zones_),
+                 {int(k): float(v) for k, v in model.bic_.items()}, polygons)
+
+
+@task(cache_policy=NO_CACHE)
+def write_zones(zones: Zones, out_dir: Path) -> dict[str, Path]:
+    """Write the zones for SUMO (TAZ file) and for QGIS (GeoParquet and GeoJSON polygons)."""
+    return {
+        "taz": io.write_taz_file(zones.edge_zone, out_dir / "zones.taz.xml"),
+        "geoparquet": io.write_zone_polygons(zones.polygons, out_dir / "zones.parquet"),
+        "geojson": io.write_zone_polygons(zones.polygons, out_dir / "zones.geojson"),
+        "edges": io.write_table(out_dir / "edge_zones.parquet", zones.edge_zone.reset_index()),
+    }
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+def build_path_set(trips: pd.DataFrame, zones: Zones, network: Network, config: PathsConfig) -> paths.PathSet:
+    """Return the representative paths per OD pair and each trip's path."""
+    with_zones = trips.merge(zones.trip_zones, on="trip_id")
+    path_set = paths.build_path_set(with_zones, network.edges["length_m"], linkage=config.linkage,
+                                    distance_threshold=config.distance_threshold)
+    get_run_logger().info("path sets: %d OD pairs, %d representative paths from %d trips",
+                          len(path_set.od_pairs), len(path_set.paths), len(trips))
+    return path_set
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+def build_interval_systems(trips: pd.DataFrame, path_set: paths.PathSet, counts: pd.DataFrame,
+                           network: Network, intervals_s: list[tuple[float, float]],
+                           penetration_rates: list[float], config: FlowConfig) -> list[assignment.IntervalSystem]:
+    """Return G, Φ, Ω, x̃, z̃, W, α, β, C for every time-of-day interval."""
+    with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path))
+    systems = assignment.build_interval_systems(
+        with_paths, path_set.paths, path_set.od_pairs, counts, network.edges,
+        penetration_rate=penetration_rates, intervals=intervals_s,
+        saturation_flow_vph_per_lane=config.saturation_flow_vph_per_lane)
+    logger = get_run_logger()
+    for system in systems:
+        for note in system.notes:
+            logger.warning("%s", note)
+    return systems
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True, task_run_name="estimate-flows-interval-{system.interval}")
+def estimate_flows(system: assignment.IntervalSystem, config: FlowConfig) -> flow_estimation.FlowEstimate:
+    """Return the interval's OD, path and link flows from the QP (OSQP)."""
+    estimate = flow_estimation.estimate_flows(system, gamma=config.gamma, rho=config.rho)
+    get_run_logger().info(
+        "interval %d: %s in %.2f s, %.0f trips (x̃ = %.0f), %d capacity rows added",
+        system.interval + 1, estimate.status, estimate.solve_time_s, estimate.od_flow.sum(),
+        system.total_trips, estimate.capacity_rows_added)
+    return estimate
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_estimation.FlowEstimate],
+                 path_set: paths.PathSet, trips: pd.DataFrame, intervals_s: list[tuple[float, float]],
+                 seed: int) -> demand.Demand:
+    """Return the weekday's whole vehicles with departure times, plus the tagged probes."""
+    rows = []
+    for system, estimate in zip(systems, estimates, strict=True):
+        path_od = path_set.paths.set_index("path_id").loc[system.path_ids, "od_id"].to_numpy()
+        rounded = rounding.round_path_flows(estimate.path_flow, path_od)
+        rows.append(pd.DataFrame({"interval": system.interval, "path_id": system.path_ids,
+                                  "vehicles": rounded.vehicles}))
+    path_vehicles = pd.concat(rows, ignore_index=True)
+    with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path))
+    result = demand.build_demand(path_vehicles, path_set.paths, with_paths, intervals_s=intervals_s, seed=seed)
+    get_run_logger().info("demand: %d vehicles, %d of them tagged probe trips of %s",
+                          len(result.vehicles), int(result.vehicles["is_probe"].sum()), result.reference_date)
+    return result
+
+
+@task(cache_policy=NO_CACHE)
+def write_demand(result: demand.Demand, estimates: list[flow_estimation.FlowEstimate],
+                 systems: list[assignment.IntervalSystem], out_dir: Path) -> dict[str, Path]:
+    """Write the route file, the vehicle table and the flows per interval."""
+    flows = []
+    for system, estimate in zip(systems, estimates, strict=True):
+        flows.append(pd.DataFrame({"interval": system.interval, "path_id": system.path_ids,
+                                   "path_flow": estimate.path_flow}))
+    return {
+        "routes": demand.write_route_file(result, out_dir / "demand.rou.xml"),
+        "vehicles": io.write_table(out_dir / "vehicles.parquet", result.vehicles),
+        "path_flow": io.write_table(out_dir / "path_flow.parquet", pd.concat(flows, ignore_index=True)),
+    }
