@@ -88,3 +88,28 @@ def prefect_harness(tmp_path_factory):
     os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"  # no network here
     with prefect_test_harness(server_startup_timeout=120):
         yield
+
+
+@pytest.fixture(scope="session")
+def small_twin(tmp_path_factory) -> Path:
+    """The twin city at its small preset, built once per session with real SUMO."""
+    from calibration.twin import TwinSpec, build_twin
+
+    out = tmp_path_factory.mktemp("twin-small")
+    build_twin(TwinSpec.small(), out)
+    return out
+
+
+@pytest.fixture()
+def small_twin_config(small_twin, tmp_path):
+    """A RunConfig on the small twin with its own output and cache folders."""
+    import json
+
+    from calibration.config import RunConfig
+
+    spec = json.loads((small_twin / "truth" / "parameters.json").read_text())["spec"]
+    return RunConfig(
+        trips=small_twin / "input" / "trips.parquet", counts=small_twin / "input" / "counts.parquet",
+        network=small_twin / "input" / "network.net.xml", output_dir=tmp_path / "run",
+        result_storage=tmp_path / "cache", penetration_rate=spec["penetration_rate"], seed=spec["seed"],
+    )

@@ -18,6 +18,7 @@ from calibration.simulation import run_simulation
 pytestmark = pytest.mark.sumo
 
 TRUE = {"speed_factor": 0.8}
+REROUTE = {"rerouting_probability": 1.0, "rerouting_period": 60.0}
 
 
 @pytest.fixture()
@@ -53,3 +54,52 @@ def test_spsa_on_sumo_moves_speed_factor_toward_truth(prefect_harness, adlershof
     true_u = (0.8 - 0.7) / 0.6
     assert abs(result.x[0] - true_u) < abs(start_u - true_u) - 0.1, frame
     assert frame["loss"].iloc[-1] < frame["loss"].iloc[0]
+
+
+def _sumo_pids(route_file: Path) -> list[int]:
+    """Return the pids of the SUMO processes running this route file (and no one else's)."""
+    out = os.popen(f"pgrep -f 'bin/sumo .*{route_file}'").read().split()
+    return sorted(int(p) for p in out)
+
+
+def test_killed_sumo_fails_only_its_evaluation_and_the_retry_succeeds(
+        prefect_harness, adlershof_file, route_file_factory, supply_case, tmp_path):
+    from prefect import flow
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    from calibration.simulation import sumo_version
+    from tasks.supply import evaluate_theta
+
+    # a heavier demand with rerouting, so that both runs are still going when one is killed
+    routes = route_file_factory(20000, seed=9, horizon_s=9 * 3600, name="heavy")
+    _, obs_file = supply_case
+    killed: list[int] = []
+
+    def kill_one():
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            pids = _sumo_pids(routes)
+            if len(pids) == 2:
+                time.sleep(0.5)
+                os.kill(pids[0], 9)
+                killed.append(pids[0])
+                return
+            time.sleep(0.05)
+
+    @flow(task_runner=ThreadPoolTaskRunner(max_workers=2), result_storage=tmp_path / "cache")
+    def pair():
+        version = sumo_version()
+        futures = [evaluate_theta.submit({"speed_factor": v, **REROUTE}, adlershof_file, [routes], obs_file, 1,
+                                         SimulationConfig(), version, label=f"sf{v}") for v in (0.9, 1.1)]
+        return [f.state for f in futures] and [f.result() for f in futures]
+
+    threading.Thread(target=kill_one, daemon=True).start()
+    results = pair()
+    assert killed, "the test never saw two SUMO runs side by side"
+    assert len(results) == 2 and all(r.loss > 0 for r in results)
+    # the unaffected run and the retried one give what a clean run gives
+    from calibration.supply import evaluate_parameters
+
+    clean = evaluate_parameters({"speed_factor": 0.9, **REROUTE}, net_file=adlershof_file, route_files=[routes],
+                                observed=pd.read_parquet(obs_file), seed=1)
+    assert results[0].loss == clean.loss

@@ -1,0 +1,86 @@
+"""Known-answer tests for calibration.cleaning on a four-edge line network."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+
+from calibration._errors import InputError
+from calibration.cleaning import DROP_REASONS, MPS_PER_MPH, clean_trips
+
+
+@pytest.fixture
+def network() -> tuple[pd.DataFrame, dict[str, set[str]]]:
+    edges = pd.DataFrame(
+        {"length_m": [100.0, 100.0, 100.0, 100.0, 100.0]},
+        index=pd.Index(["a", "b", "c", "d", "x"], name="edge_id"),
+    )
+    successors = {"a": {"b"}, "b": {"c"}, "c": {"d"}, "d": set(), "x": set(), "ghost": {"a"}}
+    return edges, successors
+
+
+def make_trips(rows: list[tuple[str, list[str], float]]) -> pd.DataFrame:
+    """Trips departing at 8:00 with the given route and travel time in seconds."""
+    return pd.DataFrame({
+        "trip_id": [r[0] for r in rows],
+        "depart_s": [28_800.0] * len(rows),
+        "arrival_s": [28_800.0 + r[2] for r in rows],
+        "edges": [r[1] for r in rows],
+    })
+
+
+def test_each_reason_drops_the_right_trip(network):
+    edges, successors = network
+    trips = make_trips([
+        ("ok", ["a", "b", "c"], 30.0),           # 300 m in 30 s = 22.4 mph
+        ("single_edge", ["d"], 10.0),            # no pair to check, 22.4 mph
+        ("slow", ["a", "b"], 200.0),             # 1 m/s = 2.2 mph
+        ("fast", ["a", "b", "c", "d"], 8.0),     # 50 m/s = 111.8 mph
+        ("instant", ["a", "b"], 0.0),            # no finite speed
+        ("gap", ["a", "c"], 20.0),               # a -> c has no connection
+        ("unknown", ["a", "zz", "x"], 30.0),     # unknown wins over disconnected
+        ("empty", [], 30.0),
+        ("just_fast_enough", ["a", "b"], 200.0 / (5.01 * MPS_PER_MPH)),
+    ])
+    result = clean_trips(trips, edges, successors)
+
+    assert result.trips["trip_id"].tolist() == ["ok", "single_edge", "just_fast_enough"]
+    assert result.trips.index.tolist() == [0, 1, 8]
+    reasons = dict(zip(result.dropped["trip_id"], result.dropped["reason"], strict=True))
+    assert reasons == {
+        "slow": "too_slow", "fast": "too_fast", "instant": "too_fast",
+        "gap": "disconnected", "unknown": "unknown_edge", "empty": "empty_route",
+    }
+    details = dict(zip(result.dropped["trip_id"], result.dropped["detail"], strict=True))
+    assert "'zz' (position 1)" in details["unknown"]
+    assert "'a' to 'c'" in details["gap"]
+    assert "2.2 mph" in details["slow"]
+    assert result.summary().to_dict() == {
+        "empty_route": 1, "unknown_edge": 1, "disconnected": 1, "too_slow": 1, "too_fast": 2,
+    }
+
+
+def test_bounds_are_options(network):
+    edges, successors = network
+    trips = make_trips([("mid", ["a", "b"], 20.0)])  # 10 m/s = 22.4 mph
+    assert clean_trips(trips, edges, successors, max_speed_mph=20).dropped["reason"].tolist() == ["too_fast"]
+    assert clean_trips(trips, edges, successors, min_speed_mph=25).dropped["reason"].tolist() == ["too_slow"]
+
+
+def test_summary_lists_every_reason_when_nothing_is_dropped(network):
+    edges, successors = network
+    result = clean_trips(make_trips([("ok", ["a", "b"], 20.0)]), edges, successors)
+    assert result.dropped.empty
+    assert result.summary().index.tolist() == list(DROP_REASONS)
+    assert result.summary().sum() == 0
+
+
+def test_bad_input_is_reported(network):
+    edges, successors = network
+    trips = make_trips([("ok", ["a", "b"], 20.0)])
+    with pytest.raises(InputError, match="min_speed_mph < max_speed_mph"):
+        clean_trips(trips, edges, successors, min_speed_mph=50, max_speed_mph=10)
+    with pytest.raises(InputError, match="arrival_s"):
+        clean_trips(trips.drop(columns="arrival_s"), edges, successors)
+    with pytest.raises(InputError, match="trip_id \\['ok'\\]"):
+        clean_trips(trips.assign(depart_s=float("nan")), edges, successors)

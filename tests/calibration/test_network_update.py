@@ -1,0 +1,92 @@
+"""Known-answer tests for calibration.network_update on constructed traversals."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from calibration._errors import InputError
+from calibration.network_update import free_flow_speed_limits
+
+H = 3600.0
+
+
+@pytest.fixture
+def edges() -> pd.DataFrame:
+    return pd.DataFrame(
+        {"length_m": [100.0] * 5, "speed_limit_mps": [10.0] * 5},
+        index=pd.Index(["e0", "e1", "e2", "e3", "e4"], name="edge_id"),
+    )
+
+
+def trip(trip_id: str, enter_s: float, route: list[str], speeds_mps: list[float]) -> dict:
+    """A trip whose interior edges (all but first and last) are driven at ``speeds_mps``.
+
+    The first edge is left at ``enter_s``; the first and last edge take 10 s each.
+    """
+    exits = [enter_s]
+    for speed in speeds_mps:
+        exits.append(exits[-1] + 100.0 / speed)
+    exits.append(exits[-1] + 10.0)
+    return {"trip_id": trip_id, "depart_s": enter_s - 10.0, "arrival_s": exits[-1],
+            "edges": route, "exit_times_s": exits}
+
+
+def test_percentile_of_off_peak_interior_traversals(edges):
+    rows = [trip(f"night{i}", 23 * H, ["e0", "e1", "e4"], [v]) for i, v in enumerate(range(5, 15))]
+    rows += [trip(f"peak{i}", 8 * H, ["e0", "e1", "e4"], [2.0]) for i in range(20)]
+    rows += [trip(f"few{i}", 12 * H, ["e0", "e2", "e4"], [9.0]) for i in range(3)]
+    result = free_flow_speed_limits(pd.DataFrame(rows), edges)
+    table = result.speeds.set_index("edge_id")
+
+    # 80th percentile (linear) of 5, 6, ..., 14 m/s is 5 + 0.8 * 9.
+    assert table.loc["e1", "observations"] == 10
+    assert table.loc["e1", "new_speed_mps"] == pytest.approx(12.2)
+    assert table.loc["e1", "updated"]
+    # Too few observations: the limit stays.
+    assert table.loc["e2", "observations"] == 3
+    assert table.loc["e2", "free_flow_speed_mps"] == pytest.approx(9.0)
+    assert table.loc["e2", "new_speed_mps"] == 10.0
+    assert not table.loc["e2", "updated"]
+    # First and last edges are never observed; e3 is not driven at all.
+    assert table.loc[["e0", "e3", "e4"], "observations"].tolist() == [0, 0, 0]
+    assert np.isnan(table.loc["e3", "free_flow_speed_mps"])
+    assert table["old_speed_mps"].tolist() == [10.0] * 5
+    assert result.new_speed_mps == {"e1": pytest.approx(12.2)}
+    assert result.speeds["edge_id"].tolist() == ["e0", "e1", "e2", "e3", "e4"]
+
+
+def test_cap_and_min_observations(edges):
+    rows = [trip(f"t{i}", 2 * H, ["e0", "e1", "e2", "e4"], [20.0, 4.0]) for i in range(4)]
+    trips = pd.DataFrame(rows)
+    result = free_flow_speed_limits(trips, edges, min_observations=4)
+    new = result.speeds.set_index("edge_id")["new_speed_mps"]
+    assert new["e1"] == pytest.approx(13.0)  # 20 m/s capped at 1.3 x 10 m/s
+    assert new["e2"] == pytest.approx(4.0)   # lowered without a floor
+    uncapped = free_flow_speed_limits(trips, edges, min_observations=4, max_speed_ratio=None)
+    assert uncapped.new_speed_mps["e1"] == pytest.approx(20.0)
+
+
+def test_free_flow_windows_wrap_midnight_and_exclude_their_end(edges):
+    enter = [23 * H + 3590, 5 * H + 3590, 6 * H, 10 * H, 15 * H, 24 * H + 60]
+    rows = [trip(f"t{i}", t, ["e0", "e1", "e4"], [10.0]) for i, t in enumerate(enter)]
+    result = free_flow_speed_limits(pd.DataFrame(rows), edges, min_observations=1)
+    # 23:59:50, 05:59:50, 10:00 and 00:01 (next day) count; 06:00 and 15:00 do not.
+    assert result.speeds.set_index("edge_id").loc["e1", "observations"] == 4
+    custom = free_flow_speed_limits(pd.DataFrame(rows), edges, free_flow_intervals_s=[(6 * H, 7 * H)])
+    assert custom.speeds.set_index("edge_id").loc["e1", "observations"] == 1
+
+
+def test_bad_input_is_reported(edges):
+    bad = trip("short", 23 * H, ["e0", "e1", "e4"], [10.0])
+    bad["exit_times_s"] = bad["exit_times_s"][:-1]
+    with pytest.raises(InputError, match="'short'"):
+        free_flow_speed_limits(pd.DataFrame([bad]), edges)
+    unknown = trip("lost", 23 * H, ["e0", "zz", "e4"], [10.0])
+    with pytest.raises(InputError, match="'lost' uses edge 'zz'"):
+        free_flow_speed_limits(pd.DataFrame([unknown]), edges)
+    with pytest.raises(InputError, match="percentile"):
+        free_flow_speed_limits(pd.DataFrame([unknown]), edges, percentile=120)
+    with pytest.raises(InputError, match="window"):
+        free_flow_speed_limits(pd.DataFrame([unknown]), edges, free_flow_intervals_s=[(H, H)])

@@ -1,0 +1,206 @@
+"""The twin city at the small preset, with real SUMO: inputs follow the contracts, truth adds up."""
+
+from __future__ import annotations
+
+import subprocess
+import xml.etree.ElementTree as ET
+from collections import Counter
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from calibration import io
+from calibration.network import read_network
+from calibration.simulation import sumo_binary
+from calibration.twin import FAST_LIMIT_MPS, SLOW_LIMIT_MPS, TwinSpec, build_twin
+
+pytestmark = pytest.mark.sumo
+
+
+@pytest.fixture(scope="module")
+def spec() -> TwinSpec:
+    return TwinSpec.small()
+
+
+@pytest.fixture(scope="module")
+def twin(spec, tmp_path_factory):
+    messages: list[str] = []
+    result = build_twin(spec, tmp_path_factory.mktemp("twin"), progress=messages.append, workers=2)
+    return result, messages
+
+
+@pytest.fixture(scope="module")
+def network(twin):
+    return read_network(twin[0].network_file)
+
+
+@pytest.fixture(scope="module")
+def truth(twin) -> pd.DataFrame:
+    return pd.read_parquet(twin[0].truth_dir / "trips.parquet")
+
+
+def test_inputs_pass_the_contracts(twin, network):
+    result, _ = twin
+    known = set(network.edges.index)
+    trips = io.read_trips(result.trips_file, known_edges=known)
+    counts = io.read_counts(result.counts_file, known_edges=known)
+    assert len(trips) == result.n_probes > 0
+    assert trips["trip_id"].is_unique
+    assert sorted(trips["date"].unique()) == result.spec.dates()
+    assert {"origin_lon", "origin_lat", "destination_lon", "destination_lat"} <= set(trips.columns)
+    assert counts["edge_id"].nunique() == result.spec.n_count_links
+    assert (counts["weight"] == 1.0).all()
+    assert set(counts["end_s"] - counts["begin_s"]) == {3600.0}
+
+
+def test_probe_share_is_the_penetration_rate(twin, truth):
+    result, _ = twin
+    eligible = truth["arrived"] & (truth["depart_s"] < 86_400)
+    share = truth.loc[eligible, "is_probe"].mean()
+    n = int(eligible.sum())
+    rate = result.spec.penetration_rate
+    assert abs(share - rate) < 4 * np.sqrt(rate * (1 - rate) / n)
+    assert not truth.loc[~eligible, "is_probe"].any()
+
+
+def test_origins_lie_near_the_first_edge(twin, network):
+    trips = io.read_trips(twin[0].trips_file)
+    first = trips["edges"].map(lambda e: e[0])
+    shapes = network.edges["shape_lonlat"]
+    lon0 = np.array([np.mean([p[0] for p in shapes[e]]) for e in first])
+    lat0 = np.array([np.mean([p[1] for p in shapes[e]]) for e in first])
+    metres = np.hypot((trips["origin_lon"] - lon0) * 68_000, (trips["origin_lat"] - lat0) * 111_000)
+    assert np.quantile(metres, 0.95) < network.edges["length_m"].max()
+
+
+def test_abnormal_trips_are_beyond_the_limits(twin, truth, network):
+    result, _ = twin
+    trips = io.read_trips(result.trips_file).merge(
+        truth[["trip_id", "abnormal", "route_length_m"]], on="trip_id")
+    abnormal = trips[trips["abnormal"] != ""]
+    assert len(abnormal) == result.n_abnormal >= result.spec.min_abnormal
+    assert set(abnormal["abnormal"]) == {"slow", "fast"}
+    edge_sum = abnormal["edges"].map(lambda e: network.edges.loc[e, "length_m"].sum())
+    duration = abnormal["arrival_s"] - abnormal["depart_s"]
+    for length in (edge_sum, abnormal["route_length_m"]):
+        speed = length / duration
+        assert (speed[abnormal["abnormal"] == "slow"] < SLOW_LIMIT_MPS).all()
+        assert (speed[abnormal["abnormal"] == "fast"] > FAST_LIMIT_MPS).all()
+    # Exit times move with the trip: still increasing, the last one is the arrival.
+    assert abnormal["exit_times_s"].map(lambda t: bool(np.all(np.diff(t) >= 0))).all()
+    assert np.allclose(abnormal["exit_times_s"].map(lambda t: t[-1]), abnormal["arrival_s"])
+
+
+def test_counts_are_the_true_entry_counts(twin):
+    result, _ = twin
+    n_days = result.spec.n_days
+    counts = io.read_counts(result.counts_file)
+    link_flow = pd.read_parquet(result.truth_dir / "link_flow.parquet")
+    day_total = link_flow[link_flow["begin_s"] < 86_400].groupby(["edge_id", "begin_s"])["entries"].sum()
+    expected = day_total.reindex(pd.MultiIndex.from_frame(counts[["edge_id", "begin_s"]]), fill_value=0)
+    assert np.allclose(counts["count"].to_numpy(), expected.to_numpy() / n_days)
+    assert counts["count"].sum() > 0
+
+    # Every vehicle of the route files enters each edge of its route once (no rerouting).
+    in_routes: Counter[str] = Counter()
+    for day in range(n_days):
+        for route in ET.parse(result.truth_dir / "routes" / f"day{day}.rou.xml").iter("route"):
+            in_routes.update(route.get("edges").split())
+    all_hours = link_flow.groupby("edge_id")["entries"].sum()
+    for edge in counts["edge_id"].unique():
+        assert all_hours[edge] == in_routes[edge]
+
+    # The probes' own (unaltered) entries never exceed the true counts.
+    probes = io.read_trips(result.trips_file)
+    probes = probes[~probes["trip_id"].isin(
+        pd.read_parquet(result.truth_dir / "trips.parquet").query("abnormal != ''")["trip_id"])]
+    for edge, group in counts.groupby("edge_id"):
+        entries = []
+        for edges, exits, depart in zip(probes["edges"], probes["exit_times_s"], probes["depart_s"],
+                                        strict=True):
+            entry = [depart, *exits[:-1]]
+            entries += [entry[i] for i, e in enumerate(edges) if e == edge]
+        hours = np.bincount((np.asarray(entries) // 3600).astype(int), minlength=25)[:24]
+        assert (hours <= group["count"].to_numpy() * n_days + 1e-9).all()
+
+
+def test_path_flows_sum_to_od_flows(twin, spec):
+    truth_dir = twin[0].truth_dir
+    path_flow = pd.read_parquet(truth_dir / "path_flow.parquet")
+    od_flow = pd.read_parquet(truth_dir / "od_flow.parquet")
+    keys = ["interval", "origin_zone", "destination_zone"]
+    summed = path_flow.groupby(keys)[["trips", "trips_realised"]].sum()
+    joined = od_flow.set_index(keys)[["trips", "trips_realised"]].join(summed, rsuffix="_paths")
+    assert np.allclose(joined["trips"], joined["trips_paths"])
+    assert np.allclose(joined["trips_realised"], joined["trips_realised_paths"])
+    assert od_flow["trips"].sum() == pytest.approx(spec.trips_per_day)
+    assert (od_flow["origin_zone"] != od_flow["destination_zone"]).all()
+    # Realised trips per day are the truth trip table's, path by path.
+    truth = pd.read_parquet(truth_dir / "trips.parquet")
+    per_path = truth.groupby("path_id").size() / spec.n_days
+    realised = path_flow.groupby("path_id")["trips_realised"].sum()
+    assert np.allclose(realised.reindex(per_path.index), per_path)
+    # Each OD edge pair has 1-3 distinct routes whose shares within the pair add up.
+    pairs = path_flow.drop_duplicates("path_id").groupby(["origin_edge", "destination_edge"])
+    assert pairs.size().between(1, spec.max_routes_per_pair).all()
+    assert pairs["edges"].apply(lambda r: len({tuple(x) for x in r}) == len(r)).all()
+
+
+def test_truth_tables(twin, truth, spec):
+    result, messages = twin
+    assert len(truth) == result.n_vehicles
+    assert truth["arrived"].mean() >= 0.99
+    assert sorted(truth["date"].unique()) == spec.dates()
+    assert all(d.weekday() < 5 for d in spec.dates())
+    zones = pd.read_parquet(result.truth_dir / "zones.parquet")
+    assert zones["zone"].nunique() == spec.n_zones
+    assert zones["is_access"].sum() <= spec.n_zones * spec.access_edges_per_zone
+    congestion = result.congestion
+    assert [i["begin_h"] for i in congestion["intervals"]] == [0, 7, 10, 15, 19, 22]
+    assert congestion["ratio_am_peak_to_midday"] > 0
+    assert len(congestion["days"]) == spec.n_days
+    assert any("day 2/2" in m for m in messages)
+
+
+def test_route_files_load_in_sumo(twin):
+    result = twin[0]
+    route_file = result.truth_dir / "routes" / "day0.rou.xml"
+    vehicles = list(ET.parse(route_file).getroot().iter("vehicle"))
+    departs = [float(v.get("depart")) for v in vehicles]
+    assert departs == sorted(departs)
+    assert all(v.get("type") is None for v in vehicles)
+    out = subprocess.run(
+        [sumo_binary(), "--net-file", str(result.network_file), "--route-files", str(route_file),
+         "--mesosim", "true", "--end", "3600", "--no-step-log", "true", "--no-warnings", "true"],
+        capture_output=True, text=True, timeout=60, check=False,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "Error" not in out.stderr
+
+
+def test_same_seed_same_twin(twin, spec, tmp_path):
+    result, _ = twin
+    again = build_twin(spec, tmp_path)
+    for name in ["input/trips.parquet", "input/counts.parquet", "truth/trips.parquet",
+                 "truth/path_flow.parquet", "truth/link_flow.parquet"]:
+        pd.testing.assert_frame_equal(pd.read_parquet(result.out_dir / name),
+                                      pd.read_parquet(tmp_path / name))
+    for day in range(spec.n_days):
+        route = f"truth/routes/day{day}.rou.xml"
+        assert (result.out_dir / route).read_bytes() == (tmp_path / route).read_bytes()
+
+
+def test_spec_rejects_parameters_outside_their_bounds():
+    with pytest.raises(ValueError, match="outside its bounds"):
+        TwinSpec.small(true_parameters={"meso_tauff": 9.0})
+    with pytest.raises(ValueError):
+        TwinSpec.small(n_days=0)
+
+
+def test_dates_skip_weekends():
+    import datetime as dt
+
+    dates = TwinSpec.small(n_days=6, start_date=dt.date(2024, 3, 7)).dates()
+    assert [d.isoformat() for d in dates] == [
+        "2024-03-07", "2024-03-08", "2024-03-11", "2024-03-12", "2024-03-13", "2024-03-14"]
