@@ -62,9 +62,9 @@ def trip_table(rows: list[tuple[str, float, int]]) -> pd.DataFrame:
 def trips() -> pd.DataFrame:
     """Two days of probe trips.
 
-    Interval 0: OD 0 on day 1 three times on path 0, on day 2 once on path 1
+    First hour: OD 0 on day 1 three times on path 0, on day 2 once on path 1
     (pooled shares 3/4, 1/4; averaged daily shares would be 1/2, 1/2), and
-    OD 1 once. Interval 1: OD 1 twice, OD 2 once, OD 0 never. Interval 2:
+    OD 1 once. Second hour: OD 1 twice, OD 2 once, OD 0 never. Third hour:
     OD 0 four times on path 1, so OD 0's all-day shares are 3/8 and 5/8.
     """
     rows = [("d1", 600.0, 0), ("d1", 900.0, 0), ("d1", 1200.0, 0), ("d2", 1500.0, 1), ("d1", 3000.0, 2)]
@@ -100,7 +100,7 @@ def test_index_sets_and_incidence(trips, paths, od_pairs, edges):
 def test_assignment_pools_trips_over_days(trips, paths, od_pairs, edges):
     system = build(trips, paths, od_pairs, None, edges)[0]
 
-    # 3 of OD 0's 4 trips in interval 0 use path 0, pooled over both days.
+    # 3 of OD 0's 4 trips in the first hour use path 0, pooled over both days.
     np.testing.assert_allclose(
         dense(system.assignment_matrix), [[0.75, 0, 0], [0.25, 0, 0], [0, 1, 0], [0, 0, 1]]
     )
@@ -143,7 +143,7 @@ def test_n_days_overrides_distinct_dates(trips, paths, od_pairs, edges):
 def test_default_bounds(trips, paths, od_pairs, edges):
     system = build(trips, paths, od_pairs, None, edges)[0]
 
-    # α = 3 × max(observed, 1) / days / penetration; OD 2 is unseen in interval 0.
+    # α = 3 × max(observed, 1) / days / penetration; OD 2 is unseen in the first hour.
     np.testing.assert_allclose(system.od_upper, [3 * 4 / 2 / 0.1, 3 * 1 / 2 / 0.1, 3 * 1 / 2 / 0.1])
     assert np.isinf(system.path_upper).all()
     # C = lanes × 1800 veh/h × 1 h.
@@ -156,7 +156,8 @@ def test_path_bound_and_saturation_flow(trips, paths, od_pairs, edges):
         saturation_flow_vph_per_lane=1500.0,
     )[0]
 
-    np.testing.assert_allclose(system.path_upper, [2 * 3 / 2 / 0.1, 2 * 1 / 2 / 0.1, 2 * 1 / 2 / 0.1, 2 * 1 / 2 / 0.1])
+    # β = 2 × max(observed, 1) / 2 days / 0.1: paths 0-2 seen 3, 1, 1 times, path 3 never.
+    np.testing.assert_allclose(system.path_upper, [30.0, 10.0, 10.0, 10.0])
     assert np.isinf(system.od_upper).all()
     np.testing.assert_allclose(system.link_capacity, [1500, 3000, 1500, 1500, 4500])
 
@@ -174,14 +175,14 @@ def test_counts_split_pro_rata_by_overlap(trips, paths, od_pairs, edges):
 
     first, second, third = build(trips, paths, od_pairs, counts, edges)
 
-    # e2: 100 over two hours → 50 in each; e1: half of 40 in interval 0, the other
-    # half plus 10 in interval 1, weight averaged over the covered time.
+    # e2: 100 over two hours → 50 in each; e1: half of 40 in the first hour, the other
+    # half plus 10 in the second, weight averaged over the covered time.
     np.testing.assert_allclose(first.link_count, [20.0, 50.0, 0.0, 0.0, 30.0])
     np.testing.assert_allclose(first.link_weight, [1.0, 2.0, 0.0, 0.0, 1.0])
     np.testing.assert_allclose(second.link_count, [30.0, 50.0, 0.0, 0.0, 0.0])
     np.testing.assert_allclose(second.link_weight, [(1.0 * 1800 + 4.0 * 1800) / 3600, 2.0, 0.0, 0.0, 0.0])
     assert not third.counted.any()
-    # e1 is counted for only half of interval 0.
+    # e1 is counted for only half of the first hour.
     assert any("'e1'" in note and "0.50 h" in note for note in first.notes)
     assert not any("cover" in note for note in second.notes)
 
@@ -206,7 +207,7 @@ def test_overlapping_count_windows_raise(trips, paths, od_pairs, edges):
 
 
 def test_interval_without_probes_raises(trips, paths, od_pairs, edges):
-    with pytest.raises(InputError, match=r"interval 3 \(03:00-04:00\).*merge"):
+    with pytest.raises(InputError, match=r"interval 4 \(03:00-04:00\).*merge"):
         build(trips, paths, od_pairs, None, edges, intervals=[*INTERVALS, (3 * HOUR, 4 * HOUR)])
 
 

@@ -80,7 +80,7 @@ def test_lazy_capacity_row_is_added_and_binds():
     np.testing.assert_allclose(lazy.path_flow, expected, atol=1e-3)
     assert lazy.link_flow[2] <= 90.0 + 1e-3
     assert (lazy.rounds, lazy.capacity_rows_added) == (2, 1)
-    report = lazy.report()
+    report = lazy.history_frame()
     assert report["capacity_rows"].tolist() == [0, 1]
     assert report["max_capacity_excess_veh"].iloc[0] == pytest.approx(680 / 7 - 90, abs=1e-3)
     for options in ({"formulation": "naive"}, {"capacity_rows": "all"}):
@@ -112,19 +112,20 @@ def test_objective_terms_match_formula():
 def test_negative_bound_is_rejected_naming_the_od():
     system = dataclasses.replace(two_path_system(), od_upper=np.array([-5.0]))
 
-    with pytest.raises(InputError, match=r"interval 1 \(07:00-10:00\): α .* OD 0 is -5.0"):
+    with pytest.raises(InputError, match=r"interval 2 \(07:00-10:00\): α .* OD 0 is -5.0"):
         estimate_flows(system)
 
 
 def test_non_convergence_raises_naming_interval_and_fix():
-    with pytest.raises(EstimationError, match=r"interval 1 \(07:00-10:00\).*raise max_iter"):
+    with pytest.raises(EstimationError, match=r"interval 2 \(07:00-10:00\).*raise max_iter"):
         estimate_flows(two_path_system(), eps_abs=1e-12, eps_rel=1e-12, max_iter=3)
 
 
 def test_infeasible_status_names_bounds_to_relax():
     # Program 2 with bounds >= 0 is feasible at y = 0, so this branch is reached
     # only through solver trouble; check the message it gives.
-    with pytest.raises(EstimationError, match=r"interval 1 .*relax the OD bound α.*path bound β.*capacity C"):
+    expected = r"interval 2 .*relax the OD bound α.*path bound β.*capacity C"
+    with pytest.raises(EstimationError, match=expected):
         flow_estimation._raise_for_status(two_path_system(), "primal infeasible", object(), 100)
 
 
@@ -137,7 +138,7 @@ def test_inaccurate_solve_warns_and_reports(monkeypatch):
 
     monkeypatch.setattr(flow_estimation, "_solve", inaccurate)
 
-    with pytest.warns(RuntimeWarning, match=r"interval 1 \(07:00-10:00\).*solved inaccurate"):
+    with pytest.warns(RuntimeWarning, match=r"interval 2 \(07:00-10:00\).*solved inaccurate"):
         estimate = estimate_flows(two_path_system())
 
     assert not estimate.success
@@ -147,7 +148,13 @@ def test_inaccurate_solve_warns_and_reports(monkeypatch):
 
 @pytest.mark.parametrize(
     ("option", "value"),
-    [("gamma", -1.0), ("rho", float("nan")), ("formulation", "dense"), ("capacity_rows", "some"), ("max_iter", 0)],
+    [
+        ("gamma", -1.0),
+        ("rho", float("nan")),
+        ("formulation", "dense"),
+        ("capacity_rows", "some"),
+        ("max_iter", 0),
+    ],
 )
 def test_bad_options_raise(option, value):
     with pytest.raises(InputError, match=option):
@@ -240,7 +247,7 @@ def test_flows_are_aligned_and_consistent():
     assert estimate.path_flow.shape == (200,)
     np.testing.assert_allclose(estimate.od_flow, system.od_path_incidence @ estimate.path_flow)
     np.testing.assert_allclose(estimate.link_flow, system.link_path_incidence @ estimate.path_flow)
-    assert estimate.iterations == estimate.report()["iterations"].sum()
+    assert estimate.iterations == estimate.history_frame()["iterations"].sum()
 
 
 def test_from_probe_trips_to_whole_vehicles():

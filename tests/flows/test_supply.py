@@ -71,7 +71,7 @@ def test_killed_sumo_fails_only_its_evaluation_and_the_retry_succeeds(
     from tasks.supply import evaluate_theta
 
     # a heavier demand with rerouting, so that both runs are still going when one is killed
-    routes = route_file_factory(20000, seed=9, horizon_s=9 * 3600, name="heavy")
+    routes = route_file_factory(8000, seed=9, horizon_s=9 * 3600, name="heavy")
     _, obs_file = supply_case
     killed: list[int] = []
 

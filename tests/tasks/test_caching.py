@@ -7,6 +7,7 @@ import shutil
 import time
 from pathlib import Path
 
+import pandas as pd
 import pytest
 from prefect.client.orchestration import get_client
 from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterParentFlowRunId
@@ -36,7 +37,7 @@ def test_config_paths_inside_models_are_keyed_by_content(tmp_path):
     assert stable_value(config) != before
 
 
-def _task_states(parent_flow_run_id, timeout_s: float = 30.0) -> dict[str, str]:
+def _task_states(parent_flow_run_id, expect: int = 1, timeout_s: float = 30.0) -> dict[str, str]:
     """Return task name → state name of every task run in the flow run and its subflows.
 
     Task-run states reach the API through Prefect's event pipeline, a moment after the
@@ -57,44 +58,46 @@ def _task_states(parent_flow_run_id, timeout_s: float = 30.0) -> dict[str, str]:
     deadline = time.monotonic() + timeout_s
     while True:
         states = asyncio.run(read())
-        settled = states and all(s in ("Completed", "Cached", "Failed") for s in states.values())
+        settled = len(states) >= expect and all(s in ("Completed", "Cached", "Failed") for s in states.values())
         if settled or time.monotonic() > deadline:
             return states
         time.sleep(0.5)
 
 
 @pytest.mark.sumo
-def test_unchanged_inputs_hit_the_cache_changed_file_misses(
-        prefect_harness, tmp_path, adlershof_file, trips_frame, counts_frame):
-    from flows.calibrate import calibrate
+def test_unchanged_inputs_hit_the_cache_changed_file_misses(prefect_harness, tmp_path, small_twin_config):
+    """Three separate flow runs on the small twin: fresh, unchanged (all cached), one file changed."""
+    from flows.demand import estimate_demand
 
     inputs = tmp_path / "input"
-    shutil.copy(adlershof_file, tmp_path / "net.net.xml")
-    io.write_trips(inputs / "trips.parquet", trips_frame)
-    io.write_counts(inputs / "counts.parquet", counts_frame)
-    config = RunConfig(trips=inputs / "trips.parquet", counts=inputs / "counts.parquet",
-                       network=tmp_path / "net.net.xml", output_dir=tmp_path / "run1",
-                       result_storage=tmp_path / "cache")
+    trips = pd.read_parquet(small_twin_config.trips)
+    io.write_trips(inputs / "trips.parquet", trips)
+    config = small_twin_config.model_copy(update={"trips": inputs / "trips.parquet",
+                                                   "output_dir": tmp_path / "run1"})
+    flow = estimate_demand.with_options(result_storage=tmp_path / "cache")
 
-    first = calibrate(config, return_state=True)
+    first = flow(config, return_state=True)
     assert first.is_completed()
-    states1 = _task_states(first.state_details.flow_run_id)
-    assert states1["load_trips"] == "Completed"
+    states1 = _task_states(first.state_details.flow_run_id, expect=15)
+    assert states1["load_trips"] == "Completed" and states1["build_path_set"] == "Completed"
 
-    # A second, separate run with another output folder and the same inputs: every cached step hits.
-    second = calibrate(config.model_copy(update={"output_dir": tmp_path / "run2"}), return_state=True)
-    states2 = _task_states(second.state_details.flow_run_id)
-    for name in ("build_network", "load_network", "load_trips", "load_counts"):
-        assert states2[name] == "Cached", (name, states2)
-    assert (tmp_path / "run2" / "network" / "network.net.xml").exists()
+    # A second, separate run with another output folder and the same inputs: every cached step hits,
+    # and the uncached writers still fill the new folder.
+    second = flow(config.model_copy(update={"output_dir": tmp_path / "run2"}), return_state=True)
+    states2 = _task_states(second.state_details.flow_run_id, expect=len(states1))
+    cached = [name for name, state in states2.items() if state == "Cached"]
+    computed = sorted(name for name, state in states2.items() if state != "Cached")
+    assert computed == sorted(n for n in states2 if n.startswith("write_")), states2
+    assert {"build_network", "load_trips", "clean_trips", "fit_zones", "build_path_set",
+            "build_interval_systems", "build_demand"} <= set(cached)
+    assert (tmp_path / "run2" / "demand" / "demand.rou.xml").exists()
 
-    # The same path with new contents must miss; untouched inputs still hit.
-    io.write_trips(inputs / "trips.parquet", trips_frame.iloc[:20])
-    third = calibrate(config.model_copy(update={"output_dir": tmp_path / "run3"}), return_state=True)
-    states3 = _task_states(third.state_details.flow_run_id)
-    assert states3["load_trips"] == "Completed"
-    assert states3["build_network"] == "Cached"
-    assert third.result()["trips"]["observed"] == 20
+    # The same path with new contents must miss from there on; untouched inputs still hit.
+    io.write_trips(inputs / "trips.parquet", trips.iloc[: len(trips) - 40])
+    third = flow(config.model_copy(update={"output_dir": tmp_path / "run3"}), return_state=True)
+    states3 = _task_states(third.state_details.flow_run_id, expect=len(states1))
+    assert states3["load_trips"] == "Completed" and states3["build_path_set"] == "Completed"
+    assert states3["build_network"] == "Cached" and states3["load_counts"] == "Cached"
 
 
 def test_upstream_results_are_keyed_by_value():
