@@ -41,7 +41,7 @@ def model(points) -> ZoneModel:
 def test_bic_recovers_three_zones(model, points):
     assert model.n_zones_ == 3
     assert min(model.bic_, key=model.bic_.get) == 3
-    assert {2, 3, 20} <= set(model.bic_) and len(model.bic_) < 19  # coarse: not all 19
+    assert {2, 3, 20} <= set(model.bic_) and len(model.bic_) <= 12  # coarse: not all 19
     labels = {name: model.predict(p) for name, p in points.items()}
     assert all(len(np.unique(lab)) == 1 for lab in labels.values())
     assert len({lab[0] for lab in labels.values()}) == 3

@@ -1,0 +1,237 @@
+"""Drop abnormal trips: empty, unknown or disconnected routes and implausible average speeds.
+
+Stage 2 of the method. The paper removes trips whose average speed is below 5 mph
+(parking search, idling off-street) or above 100 mph (GPS drift). A trip must also
+be drivable on the network the later stages use: every edge known, every consecutive
+pair of edges joined by a junction connection.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from itertools import chain
+
+import numpy as np
+import pandas as pd
+
+from calibration._errors import InputError
+
+MPS_PER_MPH = 0.44704
+"""Metres per second in one mile per hour (exact)."""
+
+DROP_REASONS = ("empty_route", "unknown_edge", "disconnected", "too_slow", "too_fast")
+"""Why a trip is dropped, in the order the checks run; a trip gets the first that applies."""
+
+
+@dataclass(frozen=True)
+class CleaningResult:
+    """The trips kept by :func:`clean_trips` and the ones it dropped, with the reason.
+
+    Attributes
+    ----------
+    trips : the kept rows of the input, unchanged and with their original index.
+    dropped : one row per dropped trip, in input order: ``trip_id``, ``reason`` (one of
+        :data:`DROP_REASONS`) and ``detail`` (what was found, for a human).
+    """
+
+    trips: pd.DataFrame
+    dropped: pd.DataFrame
+
+    def summary(self) -> pd.Series:
+        """Return the number of dropped trips per reason (every reason, zeros included)."""
+        counts = self.dropped["reason"].value_counts()
+        return counts.reindex(list(DROP_REASONS), fill_value=0).rename("n_trips").rename_axis("reason")
+
+
+def clean_trips(
+    trips: pd.DataFrame,
+    edges: pd.DataFrame,
+    successors: Mapping[str, Iterable[str]],
+    *,
+    min_speed_mph: float = 5.0,
+    max_speed_mph: float = 100.0,
+) -> CleaningResult:
+    """Return the trips that are drivable on the network at a plausible average speed.
+
+    Checks run in this order and a trip is dropped for the first that fails:
+
+    1. ``empty_route``: the trip has no edges.
+    2. ``unknown_edge``: an edge is not in ``edges``.
+    3. ``disconnected``: some consecutive pair ``(e_i, e_i+1)`` has ``e_i+1`` not in
+       ``successors[e_i]``.
+    4. ``too_slow`` / ``too_fast``: the average speed is below ``min_speed_mph`` or
+       above ``max_speed_mph`` (the bounds themselves are kept). A trip whose
+       ``arrival_s`` is not after its ``depart_s`` has no finite speed and counts as
+       ``too_fast``.
+
+    The average speed is the route length over ``arrival_s - depart_s``, where the route
+    length is the sum of the full lengths of its edges. SUMO's own ``routeLength``
+    leaves out the part of the first edge before the departure position; probes do not
+    tell where on its first edge a trip started, so the full length is used here. On a
+    trip of a few edges this overstates the speed by up to one edge length over the
+    travel time.
+
+    Parameters
+    ----------
+    trips : validated trips with ``trip_id``, ``depart_s``, ``arrival_s`` and ``edges``
+        (SUMO edge ids in driving order).
+    edges : edge table indexed by ``edge_id`` with ``length_m``.
+    successors : edge id → the edge ids reachable from it through a junction connection.
+    min_speed_mph, max_speed_mph : plausible average speeds in miles per hour.
+
+    Returns
+    -------
+    CleaningResult
+        The kept trips and a table of the dropped ones with their reasons.
+
+    Raises
+    ------
+    InputError
+        If a required column is missing, ``depart_s`` or ``arrival_s`` is not finite,
+        or the speed bounds are not ``0 <= min_speed_mph < max_speed_mph``.
+    """
+    _require_columns(trips, ("trip_id", "depart_s", "arrival_s", "edges"), "trips")
+    _require_columns(edges, ("length_m",), "edges")
+    if not 0 <= min_speed_mph < max_speed_mph:
+        msg = (
+            f"speed bounds must satisfy 0 <= min_speed_mph < max_speed_mph, got "
+            f"min_speed_mph={min_speed_mph} and max_speed_mph={max_speed_mph}."
+        )
+        raise InputError(msg)
+    depart_s = trips["depart_s"].to_numpy(dtype=float)
+    arrival_s = trips["arrival_s"].to_numpy(dtype=float)
+    bad_time = ~(np.isfinite(depart_s) & np.isfinite(arrival_s))
+    if bad_time.any():
+        shown = trips["trip_id"].iloc[np.flatnonzero(bad_time)[:5]].tolist()
+        msg = (
+            f"{int(bad_time.sum())} trip(s) have a missing or infinite depart_s/arrival_s, "
+            f"e.g. trip_id {shown}; fill in the times or drop these trips before cleaning."
+        )
+        raise InputError(msg)
+
+    edge_ids = edges.index.astype(str)
+    routes = trips["edges"]
+    codes, offsets = _route_codes(routes, edge_ids)
+    n_trips = len(trips)
+    n_edges = np.diff(offsets)
+    trip_of = np.repeat(np.arange(n_trips), n_edges)
+    dropped: dict[int, tuple[str, str]] = {}  # trip row -> (reason, detail)
+
+    for trip in np.flatnonzero(n_edges == 0).tolist():
+        dropped[trip] = ("empty_route", "the route has no edges")
+
+    unknown_at = np.flatnonzero(codes < 0)
+    for trip, at in _first_per_trip(trip_of[unknown_at], unknown_at).items():
+        position = at - offsets[trip]
+        dropped[trip] = ("unknown_edge",
+                         f"edge {routes.iloc[trip][position]!r} (position {position}) is not in the network")
+
+    # A pair is (flat position i, i + 1) within one trip; encode it as from * N + to.
+    routable = np.ones(n_trips, dtype=bool)
+    routable[list(dropped)] = False
+    pair_at = np.flatnonzero((trip_of[:-1] == trip_of[1:]) & routable[trip_of[:-1]])
+    pair_key = codes[pair_at] * len(edge_ids) + codes[pair_at + 1]
+    broken_at = pair_at[~np.isin(pair_key, _successor_keys(successors, edge_ids))]
+    for trip, at in _first_per_trip(trip_of[broken_at], broken_at).items():
+        position = at - offsets[trip]
+        route = routes.iloc[trip]
+        dropped[trip] = ("disconnected",
+                         f"no junction connection from edge {route[position]!r} to "
+                         f"{route[position + 1]!r} (positions {position}-{position + 1})")
+        routable[trip] = False
+
+    lengths_m = edges["length_m"].to_numpy(dtype=float)
+    known = codes >= 0
+    route_length_m = np.bincount(trip_of[known], weights=lengths_m[codes[known]], minlength=n_trips)
+    duration_s = arrival_s - depart_s
+    with np.errstate(divide="ignore", invalid="ignore"):
+        speed_mph = np.where(duration_s > 0, route_length_m / duration_s, np.inf) / MPS_PER_MPH
+    implausible = routable & ((speed_mph < min_speed_mph) | (speed_mph > max_speed_mph))
+    for trip in np.flatnonzero(implausible).tolist():
+        if duration_s[trip] <= 0:
+            dropped[trip] = ("too_fast",
+                             f"arrival_s {arrival_s[trip]:g} is not after depart_s {depart_s[trip]:g}, "
+                             f"so the average speed is infinite")
+            continue
+        slow = speed_mph[trip] < min_speed_mph
+        dropped[trip] = ("too_slow" if slow else "too_fast",
+                         f"average speed {speed_mph[trip]:.1f} mph ({route_length_m[trip]:.0f} m in "
+                         f"{duration_s[trip]:.0f} s) is {'below' if slow else 'above'} "
+                         f"{min_speed_mph if slow else max_speed_mph:g} mph")
+
+    rows = sorted(dropped)
+    kept = np.ones(n_trips, dtype=bool)
+    kept[rows] = False
+    table = pd.DataFrame({
+        "trip_id": trips["trip_id"].to_numpy()[rows],
+        "reason": [dropped[r][0] for r in rows],
+        "detail": [dropped[r][1] for r in rows],
+    }, columns=["trip_id", "reason", "detail"])
+    return CleaningResult(trips=trips.loc[kept], dropped=table)
+
+
+def _successor_keys(successors: Mapping[str, Iterable[str]], edge_ids: pd.Index) -> np.ndarray:
+    """Return every connection ``from -> to`` between known edges as ``from * N + to``."""
+    frm = [edge for edge, targets in successors.items() for _ in targets]
+    to = [nxt for targets in successors.values() for nxt in targets]
+    frm_code, to_code = _index_codes(frm, edge_ids), _index_codes(to, edge_ids)
+    known = (frm_code >= 0) & (to_code >= 0)
+    return frm_code[known] * len(edge_ids) + to_code[known]
+
+
+def _first_per_trip(trip_of_hit: np.ndarray, flat_at: np.ndarray) -> dict[int, int]:
+    """Return trip → the first flat position among its hits (``flat_at`` is ascending)."""
+    trips, first = np.unique(trip_of_hit, return_index=True)
+    return dict(zip(trips.tolist(), flat_at[first].tolist(), strict=True))
+
+
+# --- route helpers shared by the stages that read edge lists -------------------------------
+
+def _require_columns(frame: pd.DataFrame, columns: Sequence[str], what: str) -> None:
+    """Raise an InputError naming the columns of ``columns`` that ``frame`` lacks."""
+    missing = [c for c in columns if c not in frame.columns]
+    if missing:
+        msg = (
+            f"{what} lacks column(s) {missing}; it has {list(frame.columns)}. "
+            f"Give a table with {list(columns)}."
+        )
+        raise InputError(msg)
+
+
+def _flat_values(lists: pd.Series) -> list:
+    """Return the items of a column of lists, concatenated in row order."""
+    return list(chain.from_iterable(v if _is_list(v) else () for v in lists))
+
+
+def _list_offsets(lists: pd.Series) -> np.ndarray:
+    """Return where each row's items start in the concatenation; row ``r`` is ``[o[r], o[r + 1])``.
+
+    A missing list counts as empty.
+    """
+    n_items = np.fromiter((len(v) if _is_list(v) else 0 for v in lists), dtype=np.int64,
+                          count=len(lists))
+    offsets = np.zeros(len(lists) + 1, dtype=np.int64)
+    np.cumsum(n_items, out=offsets[1:])
+    return offsets
+
+
+def _route_codes(routes: pd.Series, edge_ids: pd.Index) -> tuple[np.ndarray, np.ndarray]:
+    """Return the position of every route edge in ``edge_ids`` (-1 if unknown) and the offsets.
+
+    The edges of row ``r`` are ``codes[offsets[r]:offsets[r + 1]]``.
+    """
+    return _index_codes(_flat_values(routes), edge_ids), _list_offsets(routes)
+
+
+def _index_codes(values: Sequence[str], index: pd.Index) -> np.ndarray:
+    """Return the position of each value in ``index``, -1 where it is absent."""
+    # Factorising first looks up each distinct value once, not every occurrence.
+    local, distinct = pd.factorize(np.asarray(values, dtype=object))
+    if not len(local):
+        return np.empty(0, dtype=np.int64)
+    return index.get_indexer(distinct).astype(np.int64)[local]
+
+
+def _is_list(value: object) -> bool:
+    return isinstance(value, (list, tuple, np.ndarray))

@@ -1,0 +1,198 @@
+"""New speed limits from the free-flow speeds that probe vehicles drove on each edge.
+
+Stage 1 of the method: OpenStreetMap speed limits are often outdated or wrong, so each
+edge the probes cover well takes the 80th percentile of its observed free-flow speeds.
+Writing the patched network is :func:`calibration.network.write_speed_patched_network`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from calibration._errors import InputError
+from calibration.cleaning import _flat_values, _list_offsets, _require_columns, _route_codes
+
+DAY_S = 86_400.0
+
+FREE_FLOW_INTERVALS_S: tuple[tuple[float, float], ...] = (
+    (22 * 3600.0, 6 * 3600.0),
+    (10 * 3600.0, 15 * 3600.0),
+)
+"""Off-peak windows as (start_s, end_s) since midnight: night 22:00-06:00 and midday 10:00-15:00."""
+
+
+@dataclass(frozen=True)
+class SpeedUpdate:
+    """Free-flow speed limits per edge, from :func:`free_flow_speed_limits`.
+
+    Attributes
+    ----------
+    speeds : one row per edge of the edge table, in its order: ``edge_id``,
+        ``observations`` (off-peak traversals used), ``free_flow_speed_mps`` (the
+        percentile of those traversal speeds, NaN without any), ``old_speed_mps``,
+        ``new_speed_mps`` and ``updated`` (whether the edge had enough observations
+        to take a new limit).
+    percentile : the percentile of the off-peak speeds that was used.
+    min_observations : the fewest off-peak traversals an edge needed to be updated.
+    """
+
+    speeds: pd.DataFrame
+    percentile: float
+    min_observations: int
+
+    @property
+    def new_speed_mps(self) -> dict[str, float]:
+        """Return edge id → new speed limit in m/s, for the updated edges only."""
+        updated = self.speeds[self.speeds["updated"]]
+        return dict(zip(updated["edge_id"], updated["new_speed_mps"].astype(float), strict=True))
+
+
+def free_flow_speed_limits(
+    trips: pd.DataFrame,
+    edges: pd.DataFrame,
+    *,
+    percentile: float = 80.0,
+    min_observations: int = 10,
+    free_flow_intervals_s: Sequence[tuple[float, float]] = FREE_FLOW_INTERVALS_S,
+    max_speed_ratio: float | None = 1.3,
+) -> SpeedUpdate:
+    """Return each edge's speed limit replaced by a percentile of its off-peak probe speeds.
+
+    A traversal of edge ``i`` of a trip runs from the exit time of edge ``i - 1`` to
+    the exit time of edge ``i``; its speed is the edge length over that time. The first
+    and last edge of every trip are skipped, since the vehicle drives only part of them.
+    Traversals with a non-positive or missing duration are skipped too.
+
+    Free flow is taken as "off-peak": a traversal counts if it enters the edge inside
+    one of ``free_flow_intervals_s`` (by default night 22:00-06:00 and midday
+    10:00-15:00). Night alone is free flow for certain but too thin a sample at a
+    probe penetration of a few percent; midday adds most of the coverage at speeds
+    close to free flow, and taking a high percentile rather than the mean discounts the
+    traversals that still met some congestion or a red light.
+
+    An edge with at least ``min_observations`` such traversals gets the
+    ``percentile``-th percentile of their speeds (linear interpolation), capped at
+    ``max_speed_ratio`` times its current limit; every other edge keeps its limit. The
+    cap guards against timing noise on short edges (one second of error on a 20 m edge
+    is several m/s) and against map-matching errors; pass ``None`` to drop it where the
+    posted limits are known to be badly wrong. Limits are lowered without a floor, as in
+    the paper.
+
+    Parameters
+    ----------
+    trips : validated trips with ``edges`` and ``exit_times_s`` (one exit time per
+        edge, seconds since that day's midnight).
+    edges : edge table indexed by ``edge_id`` with ``length_m`` and ``speed_limit_mps``.
+    percentile : which percentile of the off-peak speeds becomes the limit, in [0, 100].
+    min_observations : fewest off-peak traversals an edge needs to be updated.
+    free_flow_intervals_s : ``(start_s, end_s)`` windows since midnight, start
+        inclusive and end exclusive; a window with ``start_s > end_s`` wraps midnight.
+        Entry times past midnight (``>= 86400``) are taken modulo one day.
+    max_speed_ratio : cap on the new limit as a multiple of the current one, or None.
+
+    Returns
+    -------
+    SpeedUpdate
+        The per-edge table of observations and old and new limits.
+
+    Raises
+    ------
+    InputError
+        If a column is missing, a trip's ``exit_times_s`` does not hold one time per
+        edge, a trip uses an edge not in ``edges``, or an option is out of range.
+    """
+    _require_columns(trips, ("trip_id", "edges", "exit_times_s"), "trips")
+    _require_columns(edges, ("length_m", "speed_limit_mps"), "edges")
+    _check_options(percentile, min_observations, free_flow_intervals_s, max_speed_ratio)
+
+    edge_ids = edges.index.astype(str)
+    codes, offsets = _route_codes(trips["edges"], edge_ids)
+    n_edges = np.diff(offsets)
+    mismatch = n_edges != np.diff(_list_offsets(trips["exit_times_s"]))
+    if mismatch.any():
+        shown = trips["trip_id"].iloc[np.flatnonzero(mismatch)[:5]].tolist()
+        msg = (
+            f"{int(mismatch.sum())} trip(s) have exit_times_s of another length than edges, "
+            f"e.g. trip_id {shown}; give one exit time per edge."
+        )
+        raise InputError(msg)
+    trip_of = np.repeat(np.arange(len(trips)), n_edges)
+    if (codes < 0).any():
+        at = int(np.flatnonzero(codes < 0)[0])
+        trip = int(trip_of[at])
+        msg = (
+            f"trip_id {trips['trip_id'].iloc[trip]!r} uses edge "
+            f"{trips['edges'].iloc[trip][at - offsets[trip]]!r}, which is not in the edge table; "
+            f"drop such trips with calibration.cleaning.clean_trips first."
+        )
+        raise InputError(msg)
+
+    exit_s = np.asarray(_flat_values(trips["exit_times_s"]), dtype=float)
+    position = np.arange(len(codes)) - offsets[trip_of]
+    interior = np.flatnonzero((position >= 1) & (position <= n_edges[trip_of] - 2))
+    entry_s = exit_s[interior - 1]
+    duration_s = exit_s[interior] - entry_s
+    timed = np.isfinite(duration_s) & (duration_s > 0)
+    off_peak = timed & _in_intervals(np.mod(entry_s, DAY_S), free_flow_intervals_s)
+    edge_code = codes[interior[off_peak]]
+    lengths_m = edges["length_m"].to_numpy(dtype=float)
+    speed_mps = pd.Series(lengths_m[edge_code] / duration_s[off_peak])
+
+    by_edge = speed_mps.groupby(edge_code)
+    observations = by_edge.size().reindex(range(len(edge_ids)), fill_value=0).to_numpy()
+    free_flow_mps = by_edge.quantile(percentile / 100).reindex(range(len(edge_ids))).to_numpy()
+    old_mps = edges["speed_limit_mps"].to_numpy(dtype=float)
+    updated = observations >= min_observations
+    capped_mps = free_flow_mps if max_speed_ratio is None else np.minimum(
+        free_flow_mps, max_speed_ratio * old_mps)
+    speeds = pd.DataFrame({
+        "edge_id": np.asarray(edge_ids, dtype=object),
+        "observations": observations.astype(np.int64),
+        "free_flow_speed_mps": free_flow_mps,
+        "old_speed_mps": old_mps,
+        "new_speed_mps": np.where(updated, capped_mps, old_mps),
+        "updated": updated,
+    })
+    return SpeedUpdate(speeds=speeds, percentile=float(percentile), min_observations=min_observations)
+
+
+def _in_intervals(time_of_day_s: np.ndarray, intervals_s: Sequence[tuple[float, float]]) -> np.ndarray:
+    """Return whether each time of day lies in one of the windows (wrapping midnight if start > end)."""
+    inside = np.zeros(len(time_of_day_s), dtype=bool)
+    for start_s, end_s in intervals_s:
+        if start_s < end_s:
+            inside |= (time_of_day_s >= start_s) & (time_of_day_s < end_s)
+        else:
+            inside |= (time_of_day_s >= start_s) | (time_of_day_s < end_s)
+    return inside
+
+
+def _check_options(
+    percentile: float,
+    min_observations: int,
+    intervals_s: Sequence[tuple[float, float]],
+    max_speed_ratio: float | None,
+) -> None:
+    if not 0 <= percentile <= 100:
+        msg = f"percentile must lie in [0, 100], got {percentile}."
+        raise InputError(msg)
+    if min_observations < 1:
+        msg = f"min_observations must be at least 1, got {min_observations}."
+        raise InputError(msg)
+    if not intervals_s:
+        msg = "free_flow_intervals_s is empty; give at least one (start_s, end_s) off-peak window."
+        raise InputError(msg)
+    for start_s, end_s in intervals_s:
+        if not (0 <= start_s <= DAY_S and 0 <= end_s <= DAY_S) or start_s == end_s:
+            msg = (
+                f"free-flow window ({start_s}, {end_s}) is not a window of the day: give "
+                f"0 <= start_s, end_s <= 86400 with start_s != end_s (start_s > end_s wraps midnight)."
+            )
+            raise InputError(msg)
+    if max_speed_ratio is not None and max_speed_ratio <= 0:
+        msg = f"max_speed_ratio must be positive or None, got {max_speed_ratio}."
+        raise InputError(msg)

@@ -1,0 +1,715 @@
+"""The twin city: a synthetic city with known truth, simulated in SUMO meso.
+
+Every later stage is measured against it. Hidden zones (k-means on edge midpoints)
+hold population and jobs; a gravity model with a weekday time-of-day profile gives
+the hourly OD matrix (AM trips toward the work zones, PM back); each origin-edge /
+destination-edge pair has 1-3 routes with true shares (shortest paths under
+perturbed free-flow costs). Each weekday is its own Poisson draw of that demand,
+simulated in SUMO meso with true supply parameters that differ from SUMO's
+defaults. The city then sees what a real one would: a Bernoulli sample of probe
+trips (with a few abnormal ones, as real probe data has), hourly counts on a
+dozen busy main-road links, and the network. The truth is kept beside it.
+
+Layout written by `build_twin`::
+
+    out_dir/input/   trips.parquet, counts.parquet, network.net.xml
+    out_dir/truth/   od_flow.parquet, path_flow.parquet, link_flow.parquet,
+                     zones.parquet, trips.parquet, parameters.json,
+                     congestion.json, routes/day{d}.rou.xml
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import shutil
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+from sklearn.cluster import KMeans
+
+from calibration import io
+from calibration import parameters as param_space
+from calibration.network import Network, bundled_network, read_network
+from calibration.simulation import run_simulation, sumo_version
+
+MPH_MPS = 0.44704
+SLOW_LIMIT_MPS = 5 * MPH_MPS  # below: parking search (the method's cleaning rule)
+FAST_LIMIT_MPS = 100 * MPH_MPS  # above: GPS drift
+HOUR_S = 3600.0
+DAY_S = 86_400.0
+
+# The method's default time-of-day intervals, in hours; congestion is reported on them.
+CONGESTION_INTERVALS_H: tuple[tuple[int, int], ...] = (
+    (0, 7), (7, 10), (10, 15), (15, 19), (19, 22), (22, 24),
+)
+AM_PEAK, MIDDAY, PM_PEAK = 1, 2, 3  # indices into CONGESTION_INTERVALS_H
+
+# True supply parameters: all differ from SUMO 1.28's defaults (tauff 1.13, taufj 1.13,
+# taujf 1.73, taujj 1.4, tls penalty 0, speedFactor 1.0, minGap 2.5) and lie inside
+# PARAMETER_SPACE, so a calibration that starts from the defaults has somewhere to go.
+TRUE_PARAMETERS: dict[str, param_space.ParameterValue] = {
+    "meso_tauff": 1.4,
+    "meso_taufj": 1.4,
+    "meso_taujf": 2.1,
+    "meso_taujj": 1.8,
+    "meso_tls_penalty": 0.8,
+    "speed_factor": 0.9,
+    "min_gap": 3.0,
+}
+
+# Hourly departure profiles of the three trip purposes (relative weights, hour 0..23)
+# and each purpose's share of the day. Together: AM peak 7-10 h and PM peak 15-19 h
+# at about twice the midday rate per hour, home→work in the morning, back at night.
+_PROFILE_HOME_TO_WORK = np.array([
+    0, 0, 0, 0, 0.2, 1, 3, 12, 13, 10, 2.5, 1.5, 1, 1, 1, 1, 1, 1, 0.8, 0.5, 0.3, 0.2, 0.1, 0.1,
+])
+_PROFILE_WORK_TO_HOME = np.array([
+    0.1, 0, 0, 0, 0, 0, 0.1, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0, 1.0, 1.2, 7, 10, 11, 8, 2.5, 1.5, 1, 0.5, 0.3,
+])
+_PROFILE_OTHER = np.array([
+    0.6, 0.3, 0.2, 0.2, 0.3, 0.8, 1.5, 2.5, 3, 4, 5, 5.5, 6, 6, 5.5, 5.5, 5.5, 5.5, 5, 4.5, 3.5,
+    2.5, 1.5, 1,
+])
+_PURPOSE_SHARE = {"home_to_work": 0.3, "work_to_home": 0.3, "other": 0.4}
+_DETERRENCE_M = 1500.0  # gravity deterrence exp(-d / _DETERRENCE_M), zone centroid distance
+_ROUTE_NOISE_SIGMA = 0.35  # log-normal perturbation of edge costs for alternative routes
+_ROUTE_DRAWS = 5  # perturbed shortest-path draws per origin edge (the first unperturbed)
+_ROUTE_MAX_DETOUR = 1.5  # an alternative may cost at most this times the shortest
+_ROUTE_SHARE_ALPHA = np.array([4.0, 2.0, 1.0])  # Dirichlet weights of route shares
+_TURN_COST_S = 2.0  # per-edge cost so that routes do not zig-zag through side streets
+_U_TURN_COST_S = 60.0  # drivers turn around only when there is no other way
+_ACCESS_MIN_LENGTH_M = 30.0  # a vehicle must fit on its departure edge
+_ACCESS_PRIORITIES = (4, 5, 6)  # residential, unclassified, tertiary (OSM import priorities)
+_COUNT_MIN_PRIORITY = 7  # secondary and primary roads
+_COUNT_SPACING_M = 300.0  # first try; halved until enough count links are found
+
+DEMO_TRIPS_PER_DAY = 75_000.0
+
+
+class TwinSpec(BaseModel):
+    """What twin city to build: demand level, days, probes, counts and the true parameters.
+
+    ``TwinSpec()`` is the demo preset; ``TwinSpec.small()`` the one for tests.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    trips_per_day: float = Field(DEMO_TRIPS_PER_DAY, gt=0,
+                                 description="expected full-scale trips of an average weekday")
+    n_days: int = Field(5, ge=1, le=60, description="simulated weekdays")
+    penetration_rate: float = Field(0.075, gt=0, le=1, description="probe share of completed trips")
+    n_zones: int = Field(10, ge=2, le=60, description="hidden zones")
+    access_edges_per_zone: int = Field(4, ge=1, description="origin/destination edges per zone")
+    max_routes_per_pair: int = Field(3, ge=1, le=3, description="routes per origin/destination edge pair")
+    n_count_links: int = Field(12, ge=0, description="counted links")
+    abnormal_share: float = Field(0.005, ge=0, le=0.5, description="abnormal share of probes")
+    min_abnormal: int = Field(5, ge=0, description="at least this many abnormal probes")
+    gps_noise_m: float = Field(5.0, ge=0, description="std. dev. of origin/destination points, m")
+    seed: int = Field(0, ge=0)
+    true_parameters: dict[str, float | int | str | bool] = Field(
+        default_factory=lambda: dict(TRUE_PARAMETERS))
+    start_date: dt.date = Field(dt.date(2024, 3, 4), description="first weekday (a Monday)")
+    network: Path | None = Field(None, description="SUMO network; None: bundled Berlin-Adlershof")
+    timeout_s: float = Field(600.0, gt=0, description="wall-clock limit of each day's SUMO run")
+
+    @field_validator("true_parameters")
+    @classmethod
+    def _check_parameters(cls, value: dict[str, Any]) -> dict[str, Any]:
+        param_space.check_values(value)
+        return value
+
+    @classmethod
+    def small(cls, **overrides: Any) -> TwinSpec:
+        """Return the test preset: about 3,000 trips a day for 2 days (seconds of SUMO)."""
+        values = {"trips_per_day": 3_000.0, "n_days": 2, "n_zones": 8, "access_edges_per_zone": 3,
+                  "penetration_rate": 0.1, "timeout_s": 120.0}
+        return cls(**(values | overrides))
+
+    @classmethod
+    def demo(cls, **overrides: Any) -> TwinSpec:
+        """Return the demo preset: a congested city, 5 weekdays (the defaults)."""
+        return cls(**overrides)
+
+    def network_file(self) -> Path:
+        """Return the network file (the bundled one when none is given)."""
+        return Path(self.network) if self.network is not None else bundled_network()
+
+    def dates(self) -> list[dt.date]:
+        """Return ``n_days`` consecutive weekdays from ``start_date`` on (weekends skipped)."""
+        dates, day = [], self.start_date
+        while len(dates) < self.n_days:
+            if day.weekday() < 5:
+                dates.append(day)
+            day += dt.timedelta(days=1)
+        return dates
+
+
+@dataclass(frozen=True)
+class TwinResult:
+    """What `build_twin` gives back: where everything is and how congested the city is.
+
+    Attributes
+    ----------
+    out_dir : the twin's folder; ``input/`` is what the city has, ``truth/`` the rest.
+    trips_file, counts_file, network_file : the city's inputs.
+    truth_dir : the known truth.
+    congestion : the content of ``truth/congestion.json``.
+    n_vehicles : simulated vehicles over all days.
+    n_probes, n_abnormal : probe trips in ``trips_file`` and how many are abnormal.
+    wall_time_s : time of the whole build.
+    """
+
+    spec: TwinSpec
+    out_dir: Path
+    trips_file: Path
+    counts_file: Path
+    network_file: Path
+    truth_dir: Path
+    congestion: dict[str, Any]
+    n_vehicles: int
+    n_probes: int
+    n_abnormal: int
+    wall_time_s: float
+
+
+# --- the city: zones, demand, routes ------------------------------------------------------
+
+@dataclass(frozen=True)
+class _City:
+    zone_of_edge: pd.Series  # edge id → zone
+    zones: pd.DataFrame  # zone: role, population, jobs, x_m, y_m, lon, lat
+    access: pd.DataFrame  # edge_id, zone, weight (share of the zone's trips)
+    paths: pd.DataFrame  # path_id, origin_edge, destination_edge, origin_zone, destination_zone, edges, share
+    path_flow: np.ndarray  # (24, n_paths) expected trips per average day
+
+
+def _local_xy_m(lon: np.ndarray, lat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return equirectangular metres around the mean point (enough for a city)."""
+    lat0 = np.deg2rad(np.mean(lat))
+    return (np.deg2rad(lon - np.mean(lon)) * 6_371_000 * np.cos(lat0),
+            np.deg2rad(lat - np.mean(lat)) * 6_371_000)
+
+
+def _edge_graph(net: Network) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the edge graph (edge → edge it can turn into) as from/to index arrays.
+
+    The third array marks U-turns (onto the same road in the other direction).
+    """
+    edges = net.edges
+    index = {e: i for i, e in enumerate(edges.index)}
+    pairs = [(index[e], index[s]) for e, succ in net.successors.items() for s in sorted(succ)]
+    rows, cols = (np.array(v, dtype=np.int64) for v in zip(*pairs, strict=True))
+    start, end = edges["from_node"].to_numpy(), edges["to_node"].to_numpy()
+    u_turn = (start[rows] == end[cols]) & (end[rows] == start[cols])
+    return rows, cols, u_turn
+
+
+def _strong_component(n: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Return a mask of the edges in the largest strongly connected part of the edge graph."""
+    graph = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    _, labels = connected_components(graph, directed=True, connection="strong")
+    return labels == np.bincount(labels).argmax()
+
+
+def _make_zones(net: Network, spec: TwinSpec, rng: np.random.Generator,
+                in_core: np.ndarray) -> tuple[pd.Series, pd.DataFrame, pd.DataFrame]:
+    """Return the zone of every edge, the zone table and the access edges."""
+    edges = net.edges
+    x, y = _local_xy_m(edges["lon"].to_numpy(), edges["lat"].to_numpy())
+    km = KMeans(n_clusters=spec.n_zones, n_init=10, random_state=int(rng.integers(2**31)))
+    labels = km.fit_predict(np.column_stack([x, y]))
+    zone_of_edge = pd.Series(labels, index=edges.index, name="zone")
+
+    n_work = max(2, round(spec.n_zones / 4))
+    work = set(rng.choice(spec.n_zones, size=n_work, replace=False).tolist())
+    zones = pd.DataFrame({"zone": np.arange(spec.n_zones)})
+    zones["role"] = ["work" if z in work else "home" for z in zones["zone"]]
+    is_work = zones["role"].eq("work").to_numpy()
+    zones["population"] = np.where(is_work, rng.uniform(0.3, 0.8, spec.n_zones),
+                                   rng.uniform(1.0, 2.0, spec.n_zones))
+    zones["jobs"] = np.where(is_work, rng.uniform(3.0, 5.0, spec.n_zones),
+                             rng.uniform(0.2, 0.5, spec.n_zones))
+    zones["x_m"] = km.cluster_centers_[:, 0]
+    zones["y_m"] = km.cluster_centers_[:, 1]
+    zones["lon"] = [edges["lon"][labels == z].mean() for z in zones["zone"]]
+    zones["lat"] = [edges["lat"][labels == z].mean() for z in zones["zone"]]
+
+    rows = []
+    for z in range(spec.n_zones):
+        mask = (labels == z) & in_core & (edges["length_m"].to_numpy() >= _ACCESS_MIN_LENGTH_M)
+        # Lower road classes first, arterials only if a zone has nothing else.
+        candidates = edges.index[mask & edges["priority"].isin(_ACCESS_PRIORITIES).to_numpy()]
+        if len(candidates) < spec.access_edges_per_zone:
+            candidates = edges.index[mask]
+        if len(candidates) == 0:
+            continue
+        k = min(spec.access_edges_per_zone, len(candidates))
+        chosen = rng.choice(np.asarray(candidates), size=k, replace=False)
+        weights = rng.dirichlet(np.full(k, 3.0))
+        rows += [(str(e), z, float(w)) for e, w in zip(chosen, weights, strict=True)]
+    access = pd.DataFrame(rows, columns=["edge_id", "zone", "weight"])
+    if access["zone"].nunique() < 2:
+        msg = "the network is too small for a twin: fewer than two zones have an access edge."
+        raise ValueError(msg)
+    return zone_of_edge, zones, access
+
+
+def _od_shares(zones: pd.DataFrame, active: np.ndarray) -> np.ndarray:
+    """Return the (24, n, n) hourly OD matrix as shares of the day's trips (gravity model)."""
+    dx = zones["x_m"].to_numpy()[:, None] - zones["x_m"].to_numpy()[None, :]
+    dy = zones["y_m"].to_numpy()[:, None] - zones["y_m"].to_numpy()[None, :]
+    deterrence = np.exp(-np.hypot(dx, dy) / _DETERRENCE_M)
+    np.fill_diagonal(deterrence, 0.0)  # no intrazonal trips: they would be a few metres
+    deterrence *= np.outer(active, active)
+    pop, jobs = zones["population"].to_numpy(), zones["jobs"].to_numpy()
+    activity = (pop + jobs) / 2
+    purposes = {
+        "home_to_work": (pop, jobs, _PROFILE_HOME_TO_WORK),
+        "work_to_home": (jobs, pop, _PROFILE_WORK_TO_HOME),
+        "other": (activity, activity, _PROFILE_OTHER),
+    }
+    shares = np.zeros((24, len(zones), len(zones)))
+    for name, (production, attraction, profile) in purposes.items():
+        gravity = np.outer(production, attraction) * deterrence
+        shares += (_PURPOSE_SHARE[name] * (profile / profile.sum()))[:, None, None] * (
+            gravity / gravity.sum())[None]
+    return shares
+
+
+def _make_routes(net: Network, spec: TwinSpec, rng: np.random.Generator,
+                 access: pd.DataFrame) -> pd.DataFrame:
+    """Return 1-3 routes per access-edge pair of different zones, with true shares."""
+    edges = net.edges
+    n = len(edges)
+    speed = edges["speed_limit_mps"].to_numpy() * float(spec.true_parameters.get("speed_factor", 1.0))
+    cost_s = edges["length_m"].to_numpy() / speed + _TURN_COST_S
+    rows_idx, cols_idx, u_turn = _edge_graph(net)
+    index = {e: i for i, e in enumerate(edges.index)}
+    names = np.asarray(edges.index)
+    origins = [index[e] for e in access["edge_id"]]
+    zone_of = dict(zip(access["edge_id"], access["zone"], strict=True))
+
+    found: dict[tuple[int, int], list[tuple[int, ...]]] = {}
+    for draw in range(_ROUTE_DRAWS):
+        noise = np.ones(n) if draw == 0 else rng.lognormal(0.0, _ROUTE_NOISE_SIGMA, n)
+        weight = cost_s[cols_idx] * noise[cols_idx] + _U_TURN_COST_S * u_turn
+        graph = csr_matrix((weight, (rows_idx, cols_idx)), shape=(n, n))
+        _, pred = dijkstra(graph, directed=True, indices=origins, return_predecessors=True)
+        for row, o in enumerate(origins):
+            for d in origins:
+                if zone_of[names[o]] == zone_of[names[d]] or pred[row, d] < 0:
+                    continue
+                path = [d]
+                while path[-1] != o:
+                    path.append(int(pred[row, path[-1]]))
+                routes = found.setdefault((o, d), [])
+                route = tuple(reversed(path))
+                if route not in routes:
+                    routes.append(route)
+
+    records = []
+    for (o, d), routes in found.items():
+        free_flow = np.array([cost_s[list(r)].sum() for r in routes])
+        order = np.argsort(free_flow, kind="stable")
+        keep = [int(i) for i in order if free_flow[i] <= _ROUTE_MAX_DETOUR * free_flow.min()]
+        keep = keep[:spec.max_routes_per_pair]
+        shares = np.sort(rng.dirichlet(_ROUTE_SHARE_ALPHA[:len(keep)]))[::-1]
+        for rank, (i, share) in enumerate(zip(keep, shares, strict=True)):
+            records.append({
+                "origin_edge": names[o], "destination_edge": names[d],
+                "origin_zone": int(zone_of[names[o]]), "destination_zone": int(zone_of[names[d]]),
+                "route_rank": rank, "edges": [str(names[k]) for k in routes[i]],
+                "free_flow_time_s": float(free_flow[i]), "share": float(share),
+            })
+    paths = pd.DataFrame(records)
+    paths.insert(0, "path_id", [f"p{i:05d}" for i in range(len(paths))])
+    return paths
+
+
+def _make_city(net: Network, spec: TwinSpec) -> _City:
+    """Return the hidden zones, access edges, true paths and true hourly path flows."""
+    rng = np.random.default_rng([spec.seed, 0])
+    n = len(net.edges)
+    rows, cols, _ = _edge_graph(net)
+    in_core = _strong_component(n, rows, cols)
+    zone_of_edge, zones, access = _make_zones(net, spec, rng, in_core)
+    paths = _make_routes(net, spec, rng, access)
+    od = _od_shares(zones, zones["zone"].isin(access["zone"]).to_numpy())
+    weight = access.set_index("edge_id")["weight"]
+    path_share = (paths["share"] * paths["origin_edge"].map(weight)
+                  * paths["destination_edge"].map(weight)).to_numpy()
+    # Renormalise per zone pair so that every zone pair's OD flow is carried in full.
+    pair = paths["origin_zone"].to_numpy() * spec.n_zones + paths["destination_zone"].to_numpy()
+    pair_total = pd.Series(path_share).groupby(pair).transform("sum").to_numpy()
+    od_of_path = od[:, paths["origin_zone"].to_numpy(), paths["destination_zone"].to_numpy()]
+    served_o, served_d = np.divmod(np.unique(pair), spec.n_zones)
+    carried = od[:, served_o, served_d].sum()
+    path_flow = spec.trips_per_day / carried * od_of_path * (path_share / pair_total)[None, :]
+    return _City(zone_of_edge, zones, access, paths, path_flow)
+
+
+# --- one day -------------------------------------------------------------------------------
+
+def _draw_day(city: _City, spec: TwinSpec, day: int) -> pd.DataFrame:
+    """Return the day's vehicles (Poisson draw of the path flows), sorted by departure."""
+    rng = np.random.default_rng([spec.seed, 1, day])
+    counts = rng.poisson(city.path_flow)
+    hour, path = np.nonzero(counts)
+    reps = counts[hour, path]
+    hour, path = np.repeat(hour, reps), np.repeat(path, reps)
+    depart = np.round(hour * HOUR_S + rng.uniform(0.0, HOUR_S, len(hour)), 2)
+    order = np.lexsort((path, depart))
+    vehicles = pd.DataFrame({"path_index": path[order], "scheduled_depart_s": depart[order]})
+    vehicles.insert(0, "vehicle_id", [f"v{i:06d}" for i in range(len(vehicles))])
+    return vehicles
+
+
+def write_route_file(path: Path, vehicles: pd.DataFrame, path_edges: Sequence[str]) -> Path:
+    """Write a SUMO route file: one untyped vehicle per row with its route, by departure."""
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<routes>"]
+    for vid, p, depart in zip(vehicles["vehicle_id"], vehicles["path_index"],
+                              vehicles["scheduled_depart_s"], strict=True):
+        lines.append(f'    <vehicle id="{vid}" depart="{depart:.2f}">'
+                     f'<route edges="{path_edges[p]}"/></vehicle>')
+    lines.append("</routes>\n")
+    return io.write_text(path, "\n".join(lines))
+
+
+def _entries(trips: pd.DataFrame) -> pd.DataFrame:
+    """Return one row per edge entered: ``edge_id``, ``entry_s`` (exit of the edge before)."""
+    driven = trips[trips["edges"].map(lambda v: isinstance(v, list) and len(v) > 0)
+                   & trips["depart_s"].notna()]
+    lengths = driven["edges"].map(len).to_numpy()
+    edges = np.concatenate(driven["edges"].to_numpy())
+    exits = np.concatenate([np.asarray(v, dtype=float) for v in driven["exit_times_s"]])
+    entry = np.empty_like(exits)
+    entry[1:] = exits[:-1]
+    entry[np.cumsum(lengths) - lengths] = driven["depart_s"].to_numpy()
+    return pd.DataFrame({"edge_id": edges, "entry_s": entry})
+
+
+# --- probes, abnormal trips, counts -----------------------------------------------------------
+
+def _point_on(shape: list[tuple[float, float]], u: float) -> tuple[float, float]:
+    """Return the lon/lat at fraction ``u`` of a polyline's length."""
+    pts = np.asarray(shape, dtype=float)
+    if len(pts) == 1:
+        return float(pts[0, 0]), float(pts[0, 1])
+    x, y = _local_xy_m(pts[:, 0], pts[:, 1])
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+    at = u * cum[-1]
+    return float(np.interp(at, cum, pts[:, 0])), float(np.interp(at, cum, pts[:, 1]))
+
+
+def _gps_points(net: Network, edges: pd.Series, rng: np.random.Generator,
+                noise_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return noisy lon/lat of a random point on each of ``edges``."""
+    shapes = net.edges["shape_lonlat"]
+    pts = np.array([_point_on(shapes[e], u) for e, u in zip(edges, rng.uniform(size=len(edges)),
+                                                             strict=True)]).reshape(-1, 2)
+    metres = rng.normal(0.0, noise_m, size=pts.shape)
+    lat0 = np.deg2rad(pts[:, 1])
+    lon = pts[:, 0] + np.rad2deg(metres[:, 0] / (6_371_000 * np.cos(lat0)))
+    lat = pts[:, 1] + np.rad2deg(metres[:, 1] / 6_371_000)
+    return lon, lat
+
+
+def _make_abnormal(probes: pd.DataFrame, net: Network, spec: TwinSpec) -> pd.DataFrame:
+    """Return the probes with a few trips' times stretched below 5 mph or squeezed above 100 mph."""
+    rng = np.random.default_rng([spec.seed, 3])
+    probes = probes.copy()
+    probes["abnormal"] = ""
+    n = min(len(probes), max(spec.min_abnormal, round(spec.abnormal_share * len(probes))))
+    if n == 0:
+        return probes
+    chosen = rng.choice(len(probes), size=n, replace=False)
+    kinds = np.where(rng.permutation(n) % 2 == 0, "slow", "fast")
+    length = net.edges["length_m"]
+    for i, kind in zip(chosen, kinds, strict=True):
+        row = probes.iloc[i]
+        edge_sum = float(length[row["edges"]].sum())
+        duration = float(row["arrival_s"] - row["depart_s"])
+        if kind == "slow":  # parking search: crawl well below 5 mph on any length measure
+            target_s = max(edge_sum, row["route_length_m"]) / rng.uniform(0.8, 1.8)
+        else:  # GPS drift: well above 100 mph on any length measure
+            target_s = max(min(edge_sum, row["route_length_m"]) / rng.uniform(55.0, 75.0), 0.5)
+        factor = target_s / max(duration, 0.1)
+        depart = float(row["depart_s"])
+        exits = [depart + (t - depart) * factor for t in row["exit_times_s"]]
+        j = probes.index[i]
+        probes.at[j, "exit_times_s"] = exits
+        probes.at[j, "arrival_s"] = depart + duration * factor
+        probes.at[j, "abnormal"] = kind
+    return probes
+
+
+def _choose_count_links(net: Network, entries: pd.DataFrame, n_links: int) -> list[str]:
+    """Return busy main-road edges, spread out: no two adjacent or closer than the spacing."""
+    if n_links == 0:
+        return []
+    edges = net.edges
+    busy = entries.loc[entries["entry_s"] < DAY_S, "edge_id"].value_counts()
+    main = edges.index[edges["priority"] >= _COUNT_MIN_PRIORITY]
+    ranked = [e for e in busy.index if e in set(main)] + [e for e in busy.index if e not in set(main)]
+    x, y = _local_xy_m(edges["lon"].to_numpy(), edges["lat"].to_numpy())
+    xy = pd.DataFrame({"x": x, "y": y}, index=edges.index)
+    spacing = _COUNT_SPACING_M
+    while True:
+        chosen: list[str] = []
+        for e in ranked:
+            near = any(np.hypot(*(xy.loc[e] - xy.loc[c])) < spacing for c in chosen)
+            adjacent = any(e in net.successors.get(c, ()) or c in net.successors.get(e, ())
+                           for c in chosen)
+            if not near and not adjacent:
+                chosen.append(e)
+            if len(chosen) == n_links:
+                return chosen
+        if spacing < 1.0:
+            return chosen
+        spacing /= 2
+
+
+# --- congestion ------------------------------------------------------------------------------
+
+def congestion_report(trips: pd.DataFrame) -> dict[str, Any]:
+    """Return time loss, travel time, trips and throughput by time-of-day interval and hour.
+
+    ``trips`` is the truth trip table (all days); a trip belongs to the interval of its
+    scheduled departure. Means are over arrived trips; ``trips_per_day`` over the days.
+    """
+    n_days = trips["day"].nunique()
+
+    def figures(group: pd.DataFrame) -> dict[str, float]:
+        arrived = group[group["arrived"]]
+        return {
+            "trips_per_day": len(group) / n_days,
+            "mean_time_loss_s": float(arrived["time_loss_s"].mean()),
+            "mean_travel_time_s": float(arrived["travel_time_s"].mean()),
+            "mean_depart_delay_s": float(arrived["depart_delay_s"].mean()),
+            "throughput": float(group["arrived"].mean()) if len(group) else float("nan"),
+        }
+
+    hour = (trips["scheduled_depart_s"] // HOUR_S).astype(int)
+    intervals = []
+    for begin_h, end_h in CONGESTION_INTERVALS_H:
+        in_interval = trips[(hour >= begin_h) & (hour < end_h)]
+        intervals.append({"begin_h": begin_h, "end_h": end_h} | figures(in_interval))
+    hourly = [{"hour": int(h)} | figures(group) for h, group in trips.groupby(hour)]
+    midday = intervals[MIDDAY]["mean_time_loss_s"]
+    return {
+        "intervals": intervals,
+        "ratio_am_peak_to_midday": intervals[AM_PEAK]["mean_time_loss_s"] / midday,
+        "ratio_pm_peak_to_midday": intervals[PM_PEAK]["mean_time_loss_s"] / midday,
+        "throughput": float(trips["arrived"].mean()),
+        "hourly": hourly,
+    }
+
+
+# --- the build -----------------------------------------------------------------------------
+
+def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None] | None = None,
+               workers: int = 1) -> TwinResult:
+    """Return the twin city built in ``out_dir``: inputs a city would have, and the truth.
+
+    Parameters
+    ----------
+    spec : what to build; the same spec gives the same twin.
+    progress : called with a short message as the build goes (one per simulated hour of
+        each day); called from worker threads, one at a time.
+    workers : days simulated side by side (each is a SUMO process); the output does not
+        depend on it.
+
+    Raises
+    ------
+    SimulationError
+        A day's SUMO run failed or ran past ``spec.timeout_s``.
+    """
+    start = time.perf_counter()
+    out_dir = Path(out_dir)
+    input_dir, truth_dir = out_dir / "input", out_dir / "truth"
+    lock = threading.Lock()
+
+    def say(message: str) -> None:
+        if progress is not None:
+            with lock:
+                progress(message)
+
+    source = spec.network_file()
+    net = read_network(source)
+    network_file = input_dir / ("network.net.xml.gz" if source.suffix == ".gz" else "network.net.xml")
+    with io.atomic_path(network_file) as tmp:
+        shutil.copyfile(source, tmp)
+    say(f"network: {len(net.edges)} drivable edges")
+
+    city = _make_city(net, spec)
+    say(f"demand: {spec.trips_per_day:,.0f} trips/day over {len(city.zones)} zones, "
+        f"{len(city.paths)} true paths")
+    path_edges = [" ".join(e) for e in city.paths["edges"]]
+    dates = spec.dates()
+    plans, route_files = [], []
+    for day in range(spec.n_days):
+        vehicles = _draw_day(city, spec, day)
+        plans.append(vehicles)
+        route_files.append(write_route_file(truth_dir / "routes" / f"day{day}.rou.xml",
+                                            vehicles, path_edges))
+
+    def simulate(day: int) -> tuple[pd.DataFrame, dict[str, float]]:
+        label = f"day {day + 1}/{spec.n_days} ({dates[day]}, {len(plans[day]):,} trips)"
+        last_hour = [-1]
+
+        def on_step(t: float) -> None:
+            if int(t // HOUR_S) > last_hour[0]:
+                last_hour[0] = int(t // HOUR_S)
+                say(f"{label}: simulated {last_hour[0]:02d}:00")
+
+        result = run_simulation(network_file, [route_files[day]], parameters=spec.true_parameters,
+                                seed=spec.seed * 1000 + day, timeout_s=spec.timeout_s,
+                                progress=on_step)
+        say(f"{label}: done in {result.summary['wall_time_s']:.1f} s, "
+            f"throughput {result.throughput:.2%}")
+        return result.trips, result.summary
+
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        outcomes = list(pool.map(simulate, range(spec.n_days)))
+
+    days_truth, probe_tables, link_tables, day_summaries = [], [], [], []
+    for day, ((sim, summary), plan) in enumerate(zip(outcomes, plans, strict=True)):
+        trips = plan.merge(sim, on="vehicle_id", how="left", validate="one_to_one")
+        trips["arrived"] = trips["arrived"].fillna(False).astype(bool)
+        trips.insert(0, "day", day)
+        trips.insert(1, "date", dates[day])
+        path = city.paths.iloc[trips["path_index"].to_numpy()]
+        trips["path_id"] = path["path_id"].to_numpy()
+        trips["origin_zone"] = path["origin_zone"].to_numpy()
+        trips["destination_zone"] = path["destination_zone"].to_numpy()
+
+        entries = _entries(trips)
+        entries["day"] = day
+        link_tables.append(entries)
+
+        rng = np.random.default_rng([spec.seed, 2, day])
+        eligible = (trips["arrived"] & (trips["depart_s"] < DAY_S)).to_numpy()
+        trips["is_probe"] = eligible & (rng.uniform(size=len(trips)) < spec.penetration_rate)
+        probes = trips[trips["is_probe"]].copy()
+        probes["trip_id"] = "d" + str(day) + "_" + probes["vehicle_id"]
+        probes["origin_lon"], probes["origin_lat"] = _gps_points(
+            net, probes["edges"].map(lambda v: v[0]), rng, spec.gps_noise_m)
+        probes["destination_lon"], probes["destination_lat"] = _gps_points(
+            net, probes["edges"].map(lambda v: v[-1]), rng, spec.gps_noise_m)
+        probe_tables.append(probes)
+        days_truth.append(trips)
+        day_summaries.append({
+            "day": day, "date": dates[day].isoformat(), "trips": len(trips),
+            "arrived": int(trips["arrived"].sum()), "throughput": float(trips["arrived"].mean()),
+            "teleports": summary.get("teleports", 0.0), "wall_time_s": summary["wall_time_s"],
+            "mean_time_loss_s": float(trips.loc[trips["arrived"], "time_loss_s"].mean()),
+        })
+
+    probes = _make_abnormal(pd.concat(probe_tables, ignore_index=True), net, spec)
+    truth = pd.concat(days_truth, ignore_index=True)
+    truth = truth.merge(probes[["day", "vehicle_id", "trip_id", "abnormal"]],
+                        on=["day", "vehicle_id"], how="left")
+    truth["abnormal"] = truth["abnormal"].fillna("")
+
+    entries = pd.concat(link_tables, ignore_index=True)
+    entries["interval"] = (entries["entry_s"] // HOUR_S).astype(int)
+    link_flow = (entries.groupby(["edge_id", "day", "interval"]).size()
+                 .rename("entries").reset_index())
+    link_flow["begin_s"] = link_flow["interval"] * HOUR_S
+    link_flow["end_s"] = link_flow["begin_s"] + HOUR_S
+    count_links = _choose_count_links(net, entries, spec.n_count_links)
+    counts = _counts(link_flow, count_links, spec.n_days)
+    say(f"probes: {len(probes):,} ({int((probes['abnormal'] != '').sum())} abnormal); "
+        f"counts on {len(count_links)} links")
+
+    # --- the city's inputs
+    trips_file = io.write_trips(input_dir / "trips.parquet", probes.sort_values(
+        ["date", "depart_s", "trip_id"]).reset_index(drop=True))
+    counts_file = io.write_counts(input_dir / "counts.parquet", counts)
+
+    # --- the truth
+    flows = _truth_flows(city, plans, spec.n_days)
+    io.write_table(truth_dir / "path_flow.parquet", flows)
+    od_flow = (flows.groupby(["interval", "begin_s", "end_s", "origin_zone", "destination_zone"],
+                             as_index=False)[["trips", "trips_realised"]].sum())
+    io.write_table(truth_dir / "od_flow.parquet", od_flow)
+    io.write_table(truth_dir / "link_flow.parquet",
+                   link_flow[["edge_id", "day", "interval", "begin_s", "end_s", "entries"]])
+    zones = city.zone_of_edge.rename_axis("edge_id").reset_index()
+    zones["is_access"] = zones["edge_id"].isin(city.access["edge_id"])
+    io.write_table(truth_dir / "zones.parquet", zones)
+    columns = ["day", "date", "vehicle_id", "path_id", "origin_zone", "destination_zone",
+               "scheduled_depart_s", "depart_s", "arrival_s", "travel_time_s", "time_loss_s",
+               "depart_delay_s", "route_length_m", "arrived", "is_probe", "trip_id", "abnormal"]
+    io.write_table(truth_dir / "trips.parquet", truth[columns])
+
+    congestion = congestion_report(truth) | {"days": day_summaries}
+    io.write_json(truth_dir / "congestion.json", congestion)
+    io.write_json(truth_dir / "parameters.json", {
+        "true_parameters": spec.true_parameters,
+        "sumo_defaults": param_space.defaults(list(spec.true_parameters)),
+        "spec": spec.model_dump(mode="json"),
+        "network": str(source),
+        "sumo_version": sumo_version(),
+        "dates": [d.isoformat() for d in dates],
+        "zones": [
+            row | {"access_edges": city.access.loc[city.access["zone"] == row["zone"],
+                                                   "edge_id"].tolist()}
+            for row in city.zones.to_dict(orient="records")
+        ],
+        "count_links": count_links,
+        "n_paths": len(city.paths),
+        "n_probes": len(probes),
+        "n_abnormal": int((probes["abnormal"] != "").sum()),
+    })
+    wall_time_s = time.perf_counter() - start
+    say(f"twin built in {wall_time_s:.0f} s")
+    return TwinResult(
+        spec=spec, out_dir=out_dir, trips_file=trips_file, counts_file=counts_file,
+        network_file=network_file, truth_dir=truth_dir, congestion=congestion,
+        n_vehicles=len(truth), n_probes=len(probes),
+        n_abnormal=int((probes["abnormal"] != "").sum()), wall_time_s=wall_time_s,
+    )
+
+
+def _counts(link_flow: pd.DataFrame, count_links: Sequence[str], n_days: int) -> pd.DataFrame:
+    """Return hourly counts of the day (0-24 h) on ``count_links``, averaged over the days."""
+    grid = pd.MultiIndex.from_product([list(count_links), range(24)], names=["edge_id", "interval"])
+    within = link_flow[link_flow["interval"] < 24]
+    total = within.groupby(["edge_id", "interval"])["entries"].sum().reindex(grid, fill_value=0)
+    counts = (total / n_days).rename("count").reset_index()
+    counts["begin_s"] = counts["interval"] * HOUR_S
+    counts["end_s"] = counts["begin_s"] + HOUR_S
+    counts["weight"] = 1.0
+    return counts[["edge_id", "begin_s", "end_s", "count", "weight"]]
+
+
+def _truth_flows(city: _City, plans: Sequence[pd.DataFrame], n_days: int) -> pd.DataFrame:
+    """Return the true path flow per hour: expected and realised trips per average day."""
+    n_paths = len(city.paths)
+    realised = np.zeros((24, n_paths))
+    for plan in plans:
+        hour = (plan["scheduled_depart_s"] // HOUR_S).astype(int).to_numpy()
+        np.add.at(realised, (hour, plan["path_index"].to_numpy()), 1.0)
+    hour, path = np.meshgrid(np.arange(24), np.arange(n_paths), indexing="ij")
+    paths = city.paths.iloc[path.ravel()].reset_index(drop=True)
+    flows = pd.DataFrame({
+        "interval": hour.ravel(), "begin_s": hour.ravel() * HOUR_S,
+        "end_s": (hour.ravel() + 1) * HOUR_S,
+    })
+    for column in ["path_id", "origin_zone", "destination_zone", "origin_edge",
+                   "destination_edge", "edges"]:
+        flows[column] = paths[column].to_numpy()
+    flows["trips"] = city.path_flow.ravel()
+    flows["trips_realised"] = realised.ravel() / n_days
+    return flows

@@ -1,0 +1,347 @@
+"""Traffic analysis zones from trip ends: a Gaussian mixture, edge zones by majority vote, polygons.
+
+Stage 3 of the method. Every trip origin and destination is one sample; a Gaussian
+mixture groups them by local density (the paper finds 60 zones for Birmingham). Each
+edge then takes the zone most of the trip ends on it fall in, and every trip gets the
+zones of its first and last edge.
+"""
+
+from __future__ import annotations
+
+from typing import Self
+
+import geopandas as gpd
+import numpy as np
+import pandas as pd
+import shapely
+from numpy.typing import ArrayLike
+from sklearn.base import BaseEstimator
+from sklearn.mixture import GaussianMixture
+from sklearn.utils import check_random_state
+from sklearn.utils.validation import check_is_fitted
+
+from calibration._errors import InputError
+from calibration.cleaning import _index_codes, _require_columns
+
+EARTH_RADIUS_M = 6_371_008.8
+"""Mean Earth radius (IUGG), for the local equirectangular frame."""
+
+_COARSE_CANDIDATES = 8
+_REFINE_CANDIDATES = 4
+
+
+class ZoneModel(BaseEstimator):
+    """A Gaussian mixture over trip-end points whose components are the zones.
+
+    Points are given as (lon, lat) in degrees and projected to a local equirectangular
+    frame in metres around their mean before fitting, so that distances mean the same
+    east-west and north-south.
+
+    Parameters
+    ----------
+    n_zones : number of zones, or None to choose it by BIC within ``n_zones_range``.
+    n_zones_range : smallest and largest number of zones tried when ``n_zones`` is None.
+        The search is coarse to stay fast: eight numbers spread geometrically over the
+        range, then up to four between the neighbours of the best one (at most twelve
+        fits); a range of at most eight numbers is searched in full.
+    covariance_type : ``GaussianMixture`` covariance type ("full", "tied", "diag", "spherical").
+    min_zone_std_m : added in quadrature to every zone's spread (``reg_covar``, in m²
+        as its square), so a zone cannot collapse onto one repeated point such as a
+        car park, which would win on likelihood and make a useless zone.
+    max_fit_points : fit (and score BIC) on a random sample of at most this many
+        points, or None for all. A month of probe trips gives close to a million trip
+        ends, and one 60-zone fit on all of them takes minutes; 50,000 points are still
+        over 800 per zone at 60 zones. BIC on a sample penalises extra zones relatively
+        more than on the full set, so the choice leans to fewer zones.
+    random_state : seed of the sample and of the k-means initialisation of every fit.
+
+    Attributes
+    ----------
+    n_zones_ : number of zones of the fitted mixture.
+    bic_ : number of zones tried → BIC of that fit (lower is better).
+    gmm_ : the fitted ``GaussianMixture`` (in the local metric frame).
+    center_lonlat_ : (lon, lat) in degrees of the local frame's origin.
+    """
+
+    def __init__(
+        self,
+        n_zones: int | None = None,
+        *,
+        n_zones_range: tuple[int, int] = (4, 60),
+        covariance_type: str = "full",
+        min_zone_std_m: float = 50.0,
+        max_fit_points: int | None = 50_000,
+        random_state: int | None = 0,
+    ) -> None:
+        self.n_zones = n_zones
+        self.n_zones_range = n_zones_range
+        self.covariance_type = covariance_type
+        self.min_zone_std_m = min_zone_std_m
+        self.max_fit_points = max_fit_points
+        self.random_state = random_state
+
+    def fit(self, points_lonlat: ArrayLike, y: None = None) -> Self:
+        """Fit the mixture to (lon, lat) points, choosing the number of zones if not given.
+
+        Parameters
+        ----------
+        points_lonlat : array of shape (n_points, 2), longitude then latitude in degrees.
+        y : ignored; present for the scikit-learn API.
+
+        Returns
+        -------
+        ZoneModel
+            The fitted model (self).
+        """
+        lonlat = _check_lonlat(points_lonlat)
+        self.center_lonlat_ = (float(lonlat[:, 0].mean()), float(lonlat[:, 1].mean()))
+        xy_m = _to_local_m(lonlat, self.center_lonlat_)
+        if self.max_fit_points is not None and len(xy_m) > self.max_fit_points:
+            sample = check_random_state(self.random_state).choice(len(xy_m), self.max_fit_points, replace=False)
+            xy_m = xy_m[sample]
+        n_points = len(xy_m)
+        if self.n_zones is not None:
+            if not 1 <= self.n_zones <= n_points:
+                msg = f"n_zones must lie in [1, {n_points}] (the number of points), got {self.n_zones}."
+                raise InputError(msg)
+            fits = {self.n_zones: self._fit_one(self.n_zones, xy_m)}
+        else:
+            low, high = self.n_zones_range
+            if not 1 <= low <= high:
+                msg = f"n_zones_range must be (low, high) with 1 <= low <= high, got {self.n_zones_range}."
+                raise InputError(msg)
+            if low > n_points:
+                msg = (
+                    f"only {n_points} points for at least {low} zones; give more trips or "
+                    f"lower n_zones_range."
+                )
+                raise InputError(msg)
+            fits = self._search(low, min(high, n_points), xy_m)
+        self.bic_ = {n: bic for n, (_, bic) in sorted(fits.items())}
+        self.n_zones_ = min(self.bic_, key=self.bic_.__getitem__)
+        self.gmm_ = fits[self.n_zones_][0]
+        return self
+
+    def predict(self, points_lonlat: ArrayLike) -> np.ndarray:
+        """Return the zone (0 .. n_zones_ - 1) of each (lon, lat) point."""
+        check_is_fitted(self, "gmm_")
+        return self.gmm_.predict(_to_local_m(_check_lonlat(points_lonlat), self.center_lonlat_))
+
+    def _fit_one(self, n_zones: int, xy_m: np.ndarray) -> tuple[GaussianMixture, float]:
+        gmm = GaussianMixture(
+            n_components=n_zones,
+            covariance_type=self.covariance_type,
+            reg_covar=self.min_zone_std_m**2,
+            random_state=self.random_state,
+        ).fit(xy_m)
+        return gmm, float(gmm.bic(xy_m))
+
+    def _search(self, low: int, high: int, xy_m: np.ndarray) -> dict[int, tuple[GaussianMixture, float]]:
+        """Fit a coarse geometric grid, then the numbers between the best one's neighbours."""
+        grid = _spread(low, high, _COARSE_CANDIDATES, geometric=True)
+        fits = {n: self._fit_one(n, xy_m) for n in grid}
+        best = grid.index(min(grid, key=lambda n: fits[n][1]))
+        below = grid[best - 1] if best > 0 else grid[best]
+        above = grid[best + 1] if best + 1 < len(grid) else grid[best]
+        # The two neighbours are fitted already; up to four new numbers lie between them.
+        for n in _spread(below, above, _REFINE_CANDIDATES + 2, geometric=False):
+            if n not in fits:
+                fits[n] = self._fit_one(n, xy_m)
+        return fits
+
+
+def assign_edge_zones(edges: pd.DataFrame, trips: pd.DataFrame, model: ZoneModel) -> pd.Series:
+    """Return edge id → zone, by majority vote of the trip ends on each edge.
+
+    A trip's origin point votes for its first edge and its destination point for its
+    last edge, each with the zone ``model`` predicts for the point. A tie goes to the
+    smaller zone id. An edge that no trip starts or ends on takes the zone ``model``
+    predicts for its midpoint (``lon``, ``lat``).
+
+    Parameters
+    ----------
+    edges : edge table indexed by ``edge_id`` with ``lon``, ``lat`` (midpoint, degrees).
+    trips : trips with ``edges``, ``origin_lon``, ``origin_lat``, ``destination_lon``,
+        ``destination_lat``.
+    model : a fitted :class:`ZoneModel`.
+
+    Returns
+    -------
+    pandas.Series
+        Zone of every edge of ``edges``, indexed by ``edge_id``, named ``zone``.
+    """
+    _require_columns(edges, ("lon", "lat"), "edges")
+    _require_columns(trips, ("trip_id", "edges", "origin_lon", "origin_lat",
+                             "destination_lon", "destination_lat"), "trips")
+    first, last = _end_edges(trips)
+    point_edge = _index_codes(np.concatenate([first, last]), edges.index.astype(str))
+    if (point_edge < 0).any():
+        at = int(np.flatnonzero(point_edge < 0)[0])
+        msg = (
+            f"trip_id {trips['trip_id'].iloc[at % len(trips)]!r} starts or ends on edge "
+            f"{np.concatenate([first, last])[at]!r}, which is not in the edge table; clean the trips first."
+        )
+        raise InputError(msg)
+    points = np.concatenate([
+        trips[["origin_lon", "origin_lat"]].to_numpy(dtype=float),
+        trips[["destination_lon", "destination_lat"]].to_numpy(dtype=float),
+    ])
+    n_edges, n_zones = len(edges), model.n_zones_
+    votes = np.bincount(point_edge * n_zones + model.predict(points), minlength=n_edges * n_zones)
+    votes = votes.reshape(n_edges, n_zones)
+    zone = votes.argmax(axis=1)  # the first maximum: ties go to the smaller zone id
+    unvoted = votes.sum(axis=1) == 0
+    if unvoted.any():
+        zone[unvoted] = model.predict(edges.loc[unvoted, ["lon", "lat"]].to_numpy(dtype=float))
+    return pd.Series(zone.astype(np.int64), index=edges.index.astype(str), name="zone").rename_axis("edge_id")
+
+
+def trip_zones(trips: pd.DataFrame, edge_zone: pd.Series) -> pd.DataFrame:
+    """Return ``trip_id``, ``origin_zone`` and ``destination_zone`` (zones of the first and last edge).
+
+    The result has the index of ``trips``, so its columns can be assigned to it directly.
+    """
+    _require_columns(trips, ("trip_id", "edges"), "trips")
+    first, last = _end_edges(trips)
+    index = edge_zone.index.astype(str)
+    origin_code, destination_code = _index_codes(first, index), _index_codes(last, index)
+    missing = (origin_code < 0) | (destination_code < 0)
+    if missing.any():
+        at = int(np.flatnonzero(missing)[0])
+        msg = (
+            f"trip_id {trips['trip_id'].iloc[at]!r} starts or ends on an edge without a zone "
+            f"({first[at]!r} or {last[at]!r}); edge_zone must cover every edge trips use."
+        )
+        raise InputError(msg)
+    return pd.DataFrame({
+        "trip_id": trips["trip_id"].to_numpy(),
+        "origin_zone": edge_zone.to_numpy(dtype=np.int64)[origin_code],
+        "destination_zone": edge_zone.to_numpy(dtype=np.int64)[destination_code],
+    }, index=trips.index)
+
+
+def zone_polygons(edges: pd.DataFrame, edge_zone: pd.Series, *, buffer_m: float = 200.0) -> gpd.GeoDataFrame:
+    """Return one polygon per zone: the union of the Voronoi cells of its edge midpoints.
+
+    The Voronoi diagram of all edge midpoints is clipped to their convex hull grown by
+    ``buffer_m``; each zone is the union of the cells of its edges, so the zones tile
+    the network area without gaps or overlaps, and a zone whose edges lie apart is a
+    MultiPolygon. Opposite edges share a midpoint; its cell goes to the zone most of
+    them have (ties to the smaller id). A zone left with no cell that way gets its
+    midpoints grown by ``buffer_m`` instead, overlapping its neighbours. Computed in
+    the local metric frame, returned in EPSG:4326.
+
+    Parameters
+    ----------
+    edges : edge table indexed by ``edge_id`` with ``lon``, ``lat`` (midpoint, degrees).
+    edge_zone : edge id → zone, as from :func:`assign_edge_zones`.
+    buffer_m : how far the outer boundary reaches beyond the outermost midpoints.
+
+    Returns
+    -------
+    geopandas.GeoDataFrame
+        ``zone_id``, ``n_edges`` and ``geometry`` (valid polygons), sorted by zone_id.
+    """
+    _require_columns(edges, ("lon", "lat"), "edges")
+    if buffer_m <= 0:
+        msg = f"buffer_m must be positive, got {buffer_m}."
+        raise InputError(msg)
+    if edge_zone.empty:
+        msg = "edge_zone is empty; give the zone of at least one edge."
+        raise InputError(msg)
+    unknown = ~edge_zone.index.isin(edges.index)
+    if unknown.any():
+        msg = f"edge_zone names edges not in the edge table, e.g. {edge_zone.index[unknown][:5].tolist()}."
+        raise InputError(msg)
+    lonlat = _check_lonlat(edges.loc[edge_zone.index, ["lon", "lat"]].to_numpy(dtype=float))
+    center = (float(lonlat[:, 0].mean()), float(lonlat[:, 1].mean()))
+    xy_m = _to_local_m(lonlat, center)
+    zone_of_edge = edge_zone.to_numpy(dtype=np.int64)
+
+    sites, site_of_edge = np.unique(xy_m, axis=0, return_inverse=True)
+    site_zone = (pd.DataFrame({"site": site_of_edge.ravel(), "zone": zone_of_edge})
+                 .value_counts().rename("n").reset_index()
+                 .sort_values(["site", "n", "zone"], ascending=[True, False, True])
+                 .drop_duplicates("site").sort_values("site")["zone"].to_numpy())
+    region = shapely.buffer(shapely.convex_hull(shapely.multipoints(sites)), buffer_m)
+    if len(sites) >= 2:
+        cells = shapely.get_parts(
+            shapely.voronoi_polygons(shapely.multipoints(sites), extend_to=region, ordered=True))
+        cells = shapely.intersection(cells, region)
+    else:
+        cells = np.array([region])
+
+    zone_ids, n_edges = np.unique(zone_of_edge, return_counts=True)
+    shapes = []
+    for zone in zone_ids:
+        own = cells[site_zone == zone]
+        if len(own):
+            shape = shapely.union_all(own)
+        else:
+            shape = shapely.buffer(shapely.multipoints(xy_m[zone_of_edge == zone]), buffer_m)
+        shape = shapely.transform(shape, lambda xy: _to_lonlat(xy, center))
+        shapes.append(shape if shape.is_valid else shapely.make_valid(shape, method="structure"))
+    return gpd.GeoDataFrame(
+        {"zone_id": zone_ids.astype(np.int64), "n_edges": n_edges.astype(np.int64)},
+        geometry=shapes, crs="EPSG:4326",
+    )
+
+
+def _end_edges(trips: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """Return the first and the last edge id of every trip; raise on an empty route."""
+    routes = trips["edges"]
+    empty = np.fromiter((len(r) == 0 for r in routes), dtype=bool, count=len(routes))
+    if empty.any():
+        msg = (
+            f"trip_id {trips['trip_id'].iloc[int(np.flatnonzero(empty)[0])]!r} has no edges "
+            f"({int(empty.sum())} such trip(s)); drop them with calibration.cleaning.clean_trips."
+        )
+        raise InputError(msg)
+    first = np.array([r[0] for r in routes], dtype=object)
+    last = np.array([r[-1] for r in routes], dtype=object)
+    return first, last
+
+
+def _spread(low: int, high: int, count: int, *, geometric: bool) -> list[int]:
+    """Return up to ``count`` distinct integers spread over [low, high], both ends included."""
+    if high - low + 1 <= count:
+        return list(range(low, high + 1))
+    space = np.geomspace if geometric else np.linspace
+    return sorted({int(n) for n in np.round(space(low, high, count))})
+
+
+def _check_lonlat(points_lonlat: ArrayLike) -> np.ndarray:
+    """Return the points as a float (n, 2) array; raise if they are not finite lon/lat degrees."""
+    lonlat = np.asarray(points_lonlat, dtype=float)
+    if lonlat.ndim != 2 or lonlat.shape[1] != 2 or len(lonlat) == 0:
+        msg = f"points must be an array of shape (n_points, 2) as (lon, lat), got shape {lonlat.shape}."
+        raise InputError(msg)
+    bad = ~np.isfinite(lonlat).all(axis=1) | (np.abs(lonlat[:, 0]) > 180) | (np.abs(lonlat[:, 1]) > 90)
+    if bad.any():
+        at = int(np.flatnonzero(bad)[0])
+        msg = (
+            f"{int(bad.sum())} point(s) are not finite (lon, lat) degrees, e.g. row {at}: "
+            f"{lonlat[at].tolist()}. A network that is not geo-referenced has x/y metres "
+            f"in lon/lat; zones need real coordinates."
+        )
+        raise InputError(msg)
+    return lonlat
+
+
+def _to_local_m(lonlat: np.ndarray, center_lonlat: tuple[float, float]) -> np.ndarray:
+    """Project (lon, lat) degrees to (x, y) metres, equirectangular around ``center_lonlat``."""
+    lon0, lat0 = np.radians(center_lonlat)
+    lon, lat = np.radians(lonlat[:, 0]), np.radians(lonlat[:, 1])
+    return np.column_stack([
+        EARTH_RADIUS_M * (lon - lon0) * np.cos(lat0),
+        EARTH_RADIUS_M * (lat - lat0),
+    ])
+
+
+def _to_lonlat(xy_m: np.ndarray, center_lonlat: tuple[float, float]) -> np.ndarray:
+    """Invert :func:`_to_local_m`."""
+    lon0, lat0 = np.radians(center_lonlat)
+    return np.degrees(np.column_stack([
+        lon0 + xy_m[:, 0] / (EARTH_RADIUS_M * np.cos(lat0)),
+        lat0 + xy_m[:, 1] / EARTH_RADIUS_M,
+    ]))
