@@ -101,14 +101,9 @@ def clean_trips(
         raise InputError(msg)
     depart_s = trips["depart_s"].to_numpy(dtype=float)
     arrival_s = trips["arrival_s"].to_numpy(dtype=float)
-    bad_time = ~(np.isfinite(depart_s) & np.isfinite(arrival_s))
-    if bad_time.any():
-        shown = trips["trip_id"].iloc[np.flatnonzero(bad_time)[:5]].tolist()
-        msg = (
-            f"{int(bad_time.sum())} trip(s) have a missing or infinite depart_s/arrival_s, "
-            f"e.g. trip_id {shown}; fill in the times or drop these trips before cleaning."
-        )
-        raise InputError(msg)
+    _reject_trips(trips, ~(np.isfinite(depart_s) & np.isfinite(arrival_s)),
+                  "have a missing or infinite depart_s/arrival_s",
+                  "fill in the times or drop these trips before cleaning")
 
     edge_ids = edges.index.astype(str)
     routes = trips["edges"]
@@ -196,6 +191,14 @@ def _require_columns(frame: pd.DataFrame, columns: Sequence[str], what: str) -> 
             f"{what} lacks column(s) {missing}; it has {list(frame.columns)}. "
             f"Give a table with {list(columns)}."
         )
+        raise InputError(msg)
+
+
+def _reject_trips(trips: pd.DataFrame, bad: np.ndarray, problem: str, fix: str) -> None:
+    """Raise an InputError naming the first trips where ``bad`` holds, if there are any."""
+    if bad.any():
+        shown = trips["trip_id"].iloc[np.flatnonzero(bad)[:5]].tolist()
+        msg = f"{int(bad.sum())} trip(s) {problem}, e.g. trip_id {shown}; {fix}."
         raise InputError(msg)
 
 

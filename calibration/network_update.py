@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from calibration._errors import InputError
-from calibration.cleaning import _flat_values, _list_offsets, _require_columns, _route_codes
+from calibration.cleaning import _flat_values, _list_offsets, _reject_trips, _require_columns, _route_codes
 
 DAY_S = 86_400.0
 
@@ -112,14 +112,8 @@ def free_flow_speed_limits(
     edge_ids = edges.index.astype(str)
     codes, offsets = _route_codes(trips["edges"], edge_ids)
     n_edges = np.diff(offsets)
-    mismatch = n_edges != np.diff(_list_offsets(trips["exit_times_s"]))
-    if mismatch.any():
-        shown = trips["trip_id"].iloc[np.flatnonzero(mismatch)[:5]].tolist()
-        msg = (
-            f"{int(mismatch.sum())} trip(s) have exit_times_s of another length than edges, "
-            f"e.g. trip_id {shown}; give one exit time per edge."
-        )
-        raise InputError(msg)
+    _reject_trips(trips, n_edges != np.diff(_list_offsets(trips["exit_times_s"])),
+                  "have exit_times_s of another length than edges", "give one exit time per edge")
     trip_of = np.repeat(np.arange(len(trips)), n_edges)
     if (codes < 0).any():
         at = int(np.flatnonzero(codes < 0)[0])

@@ -8,7 +8,7 @@ cluster keeps one representative path. The flow estimation works on these paths.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +18,7 @@ from scipy.cluster import hierarchy
 from scipy.spatial.distance import squareform
 
 from calibration._errors import InputError
-from calibration.cleaning import _flat_values, _require_columns, _route_codes
+from calibration.cleaning import _reject_trips, _require_columns, _route_codes
 
 LINKAGES = ("average", "complete", "single", "weighted")
 """Linkage methods that are sound for a non-Euclidean distance such as ``1 - J``."""
@@ -62,7 +62,7 @@ def path_similarity(
     lengths = _length_lookup(edge_length_m)
     routes = pd.Series([list(edges_a), list(edges_b)], dtype=object)
     codes, offsets = _route_codes(routes, lengths.index)
-    _check_routes(codes, offsets, routes, lengths, names=pd.Series(["edges_a", "edges_b"]))
+    _check_routes(codes, offsets, routes, lengths, label=("edges_a", "edges_b").__getitem__)
     a, b = set(codes[:offsets[1]].tolist()), set(codes[offsets[1]:].tolist())
     length_m = lengths.to_numpy()
     return float(length_m[list(a & b)].sum() / length_m[list(a | b)].sum())
@@ -80,7 +80,7 @@ def similarity_matrix(
     routes = pd.Series(list(paths), dtype=object)
     lengths = _length_lookup(edge_length_m)
     codes, offsets = _route_codes(routes, lengths.index)
-    _check_routes(codes, offsets, routes, lengths, names=None)
+    _check_routes(codes, offsets, routes, lengths, label=lambda row: f"path {row}")
     shared, total = _shared_length(codes, offsets, lengths.to_numpy())
     return _similarity(shared.toarray(), total)
 
@@ -97,8 +97,9 @@ def build_path_set(
 
     For each OD pair (``origin_zone``, ``destination_zone``) the distinct edge sequences
     its trips drove are clustered hierarchically on the distance ``1 - J`` (see
-    :func:`path_similarity`) and the tree is cut at ``distance_threshold``: paths in one
-    cluster are no farther apart than that (for ``linkage="average"``, on average). If
+    :func:`path_similarity`) and the tree is cut at ``distance_threshold``. With
+    ``"complete"`` linkage no two paths of a cluster are farther apart than that; with
+    the default ``"average"``, no merge joins groups whose mean distance exceeds it. If
     ``max_paths_per_od`` is given and the cut leaves more clusters, the same tree is cut
     higher so that at most that many remain.
 
@@ -143,17 +144,16 @@ def build_path_set(
     if max_paths_per_od is not None and max_paths_per_od < 1:
         msg = f"max_paths_per_od must be at least 1 or None, got {max_paths_per_od}."
         raise InputError(msg)
-    zones = trips[["origin_zone", "destination_zone"]]
-    no_zone = zones.isna().any(axis=1).to_numpy()
-    if no_zone.any():
-        msg = (
-            f"{int(no_zone.sum())} trip(s) have no origin or destination zone, e.g. trip_id "
-            f"{trips['trip_id'].iloc[int(np.flatnonzero(no_zone)[0])]!r}; assign zones to every trip."
-        )
+    if trips.empty:
+        msg = "trips is empty; a path set needs at least one trip."
         raise InputError(msg)
+    zones = trips[["origin_zone", "destination_zone"]]
+    _reject_trips(trips, zones.isna().any(axis=1).to_numpy(), "have no origin or destination zone",
+                  "assign zones to every trip")
     lengths = _length_lookup(edge_length_m)
     codes, offsets = _route_codes(trips["edges"], lengths.index)
-    _check_routes(codes, offsets, trips["edges"], lengths, names=trips["trip_id"])
+    _check_routes(codes, offsets, trips["edges"], lengths,
+                  label=lambda row: f"trip_id {trips['trip_id'].iloc[row]!r}")
     length_m = lengths.to_numpy()
 
     # Merge identical sequences within an OD pair: a variant is (od, sequence).
@@ -295,24 +295,21 @@ def _length_lookup(edge_length_m: Mapping[str, float] | pd.Series) -> pd.Series:
 
 
 def _check_routes(
-    codes: np.ndarray, offsets: np.ndarray, routes: pd.Series, lengths: pd.Series, *, names: pd.Series | None,
+    codes: np.ndarray, offsets: np.ndarray, routes: pd.Series, lengths: pd.Series, *,
+    label: Callable[[int], str],
 ) -> None:
-    """Raise on an empty route or an edge without a positive length, naming the route."""
-    def name(row: int) -> str:
-        return f"trip_id {names.iloc[row]!r}" if names is not None else f"path {row}"
-
+    """Raise on an empty route or an edge without a positive length; ``label(row)`` names the route."""
     empty = np.flatnonzero(np.diff(offsets) == 0)
     if len(empty):
-        msg = f"{name(int(empty[0]))} has no edges ({len(empty)} empty route(s)); drop empty routes first."
+        msg = f"{label(int(empty[0]))} has no edges ({len(empty)} empty route(s)); drop empty routes first."
         raise InputError(msg)
-    valid = lengths.to_numpy()
-    bad = (codes < 0) | ~(valid[np.maximum(codes, 0)] > 0) | ~np.isfinite(valid[np.maximum(codes, 0)])
+    positive = np.isfinite(lengths.to_numpy()) & (lengths.to_numpy() > 0)
+    bad = (codes < 0) | ~positive[np.maximum(codes, 0)]
     if bad.any():
         at = int(np.flatnonzero(bad)[0])
         row = int(np.searchsorted(offsets, at, side="right") - 1)
-        edge = _flat_values(routes)[at]
         msg = (
-            f"{name(row)} uses edge {edge!r}, which has no positive length in edge_length_m; "
-            f"give the lengths of every edge in the network."
+            f"{label(row)} uses edge {routes.iloc[row][at - offsets[row]]!r}, which has no positive "
+            f"length in edge_length_m; give the lengths of every edge in the network."
         )
         raise InputError(msg)

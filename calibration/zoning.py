@@ -21,7 +21,7 @@ from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
 
 from calibration._errors import InputError
-from calibration.cleaning import _index_codes, _require_columns
+from calibration.cleaning import _index_codes, _list_offsets, _reject_trips, _require_columns
 
 EARTH_RADIUS_M = 6_371_008.8
 """Mean Earth radius (IUGG), for the local equirectangular frame."""
@@ -45,9 +45,10 @@ class ZoneModel(BaseEstimator):
         range, then up to four between the neighbours of the best one (at most twelve
         fits); a range of at most eight numbers is searched in full.
     covariance_type : ``GaussianMixture`` covariance type ("full", "tied", "diag", "spherical").
-    min_zone_std_m : added in quadrature to every zone's spread (``reg_covar``, in m²
-        as its square), so a zone cannot collapse onto one repeated point such as a
-        car park, which would win on likelihood and make a useless zone.
+    min_zone_std_m : floor on a zone's spread, in metres: its square is added to every
+        variance (``GaussianMixture``'s ``reg_covar``), so a zone cannot collapse onto
+        one repeated point such as a car park, which would win on likelihood and make a
+        useless zone.
     max_fit_points : fit (and score BIC) on a random sample of at most this many
         points, or None for all. A month of probe trips gives close to a million trip
         ends, and one 60-zone fit on all of them takes minutes; 50,000 points are still
@@ -97,8 +98,8 @@ class ZoneModel(BaseEstimator):
         self.center_lonlat_ = (float(lonlat[:, 0].mean()), float(lonlat[:, 1].mean()))
         xy_m = _to_local_m(lonlat, self.center_lonlat_)
         if self.max_fit_points is not None and len(xy_m) > self.max_fit_points:
-            sample = check_random_state(self.random_state).choice(len(xy_m), self.max_fit_points, replace=False)
-            xy_m = xy_m[sample]
+            rng = check_random_state(self.random_state)
+            xy_m = xy_m[rng.choice(len(xy_m), self.max_fit_points, replace=False)]
         n_points = len(xy_m)
         if self.n_zones is not None:
             if not 1 <= self.n_zones <= n_points:
@@ -173,24 +174,20 @@ def assign_edge_zones(edges: pd.DataFrame, trips: pd.DataFrame, model: ZoneModel
     _require_columns(edges, ("lon", "lat"), "edges")
     _require_columns(trips, ("trip_id", "edges", "origin_lon", "origin_lat",
                              "destination_lon", "destination_lat"), "trips")
-    first, last = _end_edges(trips)
-    point_edge = _index_codes(np.concatenate([first, last]), edges.index.astype(str))
+    end_edge = np.concatenate(_end_edges(trips))
+    point_edge = _index_codes(end_edge, edges.index.astype(str))
     if (point_edge < 0).any():
         at = int(np.flatnonzero(point_edge < 0)[0])
         msg = (
             f"trip_id {trips['trip_id'].iloc[at % len(trips)]!r} starts or ends on edge "
-            f"{np.concatenate([first, last])[at]!r}, which is not in the edge table; clean the trips first."
+            f"{end_edge[at]!r}, which is not in the edge table; clean the trips first."
         )
         raise InputError(msg)
     points = np.concatenate([
         trips[["origin_lon", "origin_lat"]].to_numpy(dtype=float),
         trips[["destination_lon", "destination_lat"]].to_numpy(dtype=float),
     ])
-    n_edges, n_zones = len(edges), model.n_zones_
-    votes = np.bincount(point_edge * n_zones + model.predict(points), minlength=n_edges * n_zones)
-    votes = votes.reshape(n_edges, n_zones)
-    zone = votes.argmax(axis=1)  # the first maximum: ties go to the smaller zone id
-    unvoted = votes.sum(axis=1) == 0
+    zone, unvoted = _majority(point_edge, model.predict(points), len(edges), model.n_zones_)
     if unvoted.any():
         zone[unvoted] = model.predict(edges.loc[unvoted, ["lon", "lat"]].to_numpy(dtype=float))
     return pd.Series(zone.astype(np.int64), index=edges.index.astype(str), name="zone").rename_axis("edge_id")
@@ -258,11 +255,9 @@ def zone_polygons(edges: pd.DataFrame, edge_zone: pd.Series, *, buffer_m: float 
     xy_m = _to_local_m(lonlat, center)
     zone_of_edge = edge_zone.to_numpy(dtype=np.int64)
 
+    zone_ids, zone_code, n_edges = np.unique(zone_of_edge, return_inverse=True, return_counts=True)
     sites, site_of_edge = np.unique(xy_m, axis=0, return_inverse=True)
-    site_zone = (pd.DataFrame({"site": site_of_edge.ravel(), "zone": zone_of_edge})
-                 .value_counts().rename("n").reset_index()
-                 .sort_values(["site", "n", "zone"], ascending=[True, False, True])
-                 .drop_duplicates("site").sort_values("site")["zone"].to_numpy())
+    site_zone, _ = _majority(site_of_edge.ravel(), zone_code, len(sites), len(zone_ids))
     region = shapely.buffer(shapely.convex_hull(shapely.multipoints(sites)), buffer_m)
     if len(sites) >= 2:
         cells = shapely.get_parts(
@@ -271,14 +266,13 @@ def zone_polygons(edges: pd.DataFrame, edge_zone: pd.Series, *, buffer_m: float 
     else:
         cells = np.array([region])
 
-    zone_ids, n_edges = np.unique(zone_of_edge, return_counts=True)
     shapes = []
-    for zone in zone_ids:
-        own = cells[site_zone == zone]
+    for code in range(len(zone_ids)):
+        own = cells[site_zone == code]
         if len(own):
             shape = shapely.union_all(own)
         else:
-            shape = shapely.buffer(shapely.multipoints(xy_m[zone_of_edge == zone]), buffer_m)
+            shape = shapely.buffer(shapely.multipoints(xy_m[zone_code == code]), buffer_m)
         shape = shapely.transform(shape, lambda xy: _to_lonlat(xy, center))
         shapes.append(shape if shape.is_valid else shapely.make_valid(shape, method="structure"))
     return gpd.GeoDataFrame(
@@ -290,16 +284,22 @@ def zone_polygons(edges: pd.DataFrame, edge_zone: pd.Series, *, buffer_m: float 
 def _end_edges(trips: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     """Return the first and the last edge id of every trip; raise on an empty route."""
     routes = trips["edges"]
-    empty = np.fromiter((len(r) == 0 for r in routes), dtype=bool, count=len(routes))
-    if empty.any():
-        msg = (
-            f"trip_id {trips['trip_id'].iloc[int(np.flatnonzero(empty)[0])]!r} has no edges "
-            f"({int(empty.sum())} such trip(s)); drop them with calibration.cleaning.clean_trips."
-        )
-        raise InputError(msg)
+    _reject_trips(trips, np.diff(_list_offsets(routes)) == 0,
+                  "have no edges", "drop them with calibration.cleaning.clean_trips")
     first = np.array([r[0] for r in routes], dtype=object)
     last = np.array([r[-1] for r in routes], dtype=object)
     return first, last
+
+
+def _majority(
+    item: np.ndarray, label: np.ndarray, n_items: int, n_labels: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return the most frequent label (0 .. n_labels - 1) of each item and which items had none.
+
+    A tie goes to the smaller label; an item without any label gets 0.
+    """
+    votes = np.bincount(item * n_labels + label, minlength=n_items * n_labels).reshape(n_items, n_labels)
+    return votes.argmax(axis=1), votes.sum(axis=1) == 0
 
 
 def _spread(low: int, high: int, count: int, *, geometric: bool) -> list[int]:

@@ -18,10 +18,11 @@ def _twin(args: argparse.Namespace) -> int:
     spec = twin.TwinSpec.small() if args.preset == "small" else twin.TwinSpec.demo()
     overrides = {k: v for k, v in {"trips_per_day": args.trips_per_day, "n_days": args.days,
                                    "seed": args.seed}.items() if v is not None}
-    spec = spec.replace(**overrides) if overrides else spec
+    spec = spec.model_copy(update=overrides) if overrides else spec
     out = Path(args.out)
     start = time.perf_counter()
-    result = twin.build_twin(spec, out, progress=lambda msg: print(f"  [twin] {msg}", flush=True))
+    result = twin.build_twin(spec, out, workers=args.workers,
+                             progress=lambda msg: print(f"  [twin] {msg}", flush=True))
     # A ready-to-run configuration beside the inputs, with paths relative to it.
     config = RunConfig(
         trips=Path("input/trips.parquet"), counts=Path("input/counts.parquet"),
@@ -32,8 +33,11 @@ def _twin(args: argparse.Namespace) -> int:
     write_text(out / "config.yaml", dump_config(config))
     print(f"twin city written to {out} in {time.perf_counter() - start:.0f} s")
     print(f"  inputs: {out / 'input'}   truth: {out / 'truth'}   config: {out / 'config.yaml'}")
-    if hasattr(result, "summary"):
-        print(result.summary())
+    print(f"  {result.n_vehicles} vehicles simulated, {result.n_probes} probe trips "
+          f"({result.n_abnormal} abnormal)")
+    for row in result.congestion.get("intervals", []):
+        print(f"  {row['begin_h']:>2}-{row['end_h']:<2} h: {row['trips_per_day']:8.0f} trips/day, "
+              f"mean time loss {row['mean_time_loss_s']:6.1f} s")
     return 0
 
 
@@ -89,6 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     twin.add_argument("--days", type=int, help="weekdays to simulate")
     twin.add_argument("--seed", type=int)
     twin.add_argument("--city", default="adlershof-twin")
+    twin.add_argument("--workers", type=int, default=2, help="days simulated side by side")
     twin.set_defaults(func=_twin)
 
     validate = sub.add_parser("validate", help="check a configuration and its input files")

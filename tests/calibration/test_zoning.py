@@ -52,6 +52,13 @@ def test_fixed_number_of_zones_fits_only_that(points):
     assert fitted.n_zones_ == 2 and list(fitted.bic_) == [2]
 
 
+def test_a_sample_of_the_points_finds_the_same_zones(points, model):
+    everything = np.concatenate(list(points.values()))
+    sampled = ZoneModel(3, max_fit_points=90, random_state=0).fit(everything)
+    same = pd.crosstab(model.predict(everything), sampled.predict(everything))
+    assert (same.to_numpy() > 0).sum() == 3  # one-to-one relabelling
+
+
 @pytest.fixture(scope="module")
 def network(model) -> tuple[pd.DataFrame, pd.DataFrame, dict[str, int]]:
     """Two edges per blob, one edge far from every trip, and trips between blobs."""
