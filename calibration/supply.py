@@ -11,6 +11,7 @@ SPSA (``calibration.spsa``) sees only a function of the normalised vector u ∈ 
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -139,10 +140,11 @@ def evaluate_parameters(
     window_s: tuple[float, float] = MAIN_WINDOW_S,
 ) -> Evaluation:
     """Return L(θ) of one full-weekday SUMO meso run with parameters ``values``."""
+    start = time.perf_counter()
     sim = run_simulation(
         net_file, route_files, parameters=values, seed=seed, timeout_s=timeout_s,
         time_to_teleport_s=time_to_teleport_s, record_routes=False,
     )
     loss = travel_time_loss(sim, observed, window_s=window_s)
-    info = {**loss.as_dict(), "wall_time_s": sim.summary["wall_time_s"]}
+    info = {**loss.as_dict(), "wall_time_s": sim.summary["wall_time_s"], "eval_s": time.perf_counter() - start}
     return Evaluation(loss=loss.mse_s2, total_travel_time_s=loss.total_travel_time_s, info=info)

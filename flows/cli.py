@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -110,6 +111,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the ``trajcal`` command; errors trajcal raises on purpose print without a traceback."""
     args = build_parser().parse_args(argv)
+    # Prefect's temporary (ephemeral) server prints harmless tracebacks as it shuts down;
+    # keep them out of a modeller's terminal unless asked for.
+    os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     try:
         return args.func(args)
     except TrajcalError as exc:

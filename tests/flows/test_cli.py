@@ -1,0 +1,102 @@
+"""The command line end to end, as `make demo` runs it, in separate processes like separate runs.
+
+A calibration killed in the middle of SPSA and run again takes every finished step —
+demand stages and finished SUMO evaluations — from the cache, runs only the rest, and
+ends with the same parameters as a run that was never interrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+pytestmark = pytest.mark.sumo
+
+TRAJCAL = [sys.executable, "-m", "flows.cli"]
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _env(tmp_path: Path) -> dict:
+    env = dict(os.environ)
+    env.pop("PREFECT_API_URL", None)  # ephemeral mode, as on a fresh machine
+    env["PREFECT_HOME"] = str(tmp_path / "prefect-home")
+    env["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
+    env["PYTHONPATH"] = str(ROOT)
+    return env
+
+
+def _calibrate(config: Path, tmp_path: Path, *, kill_after: str | None = None) -> str:
+    """Run `trajcal calibrate`; with ``kill_after``, SIGKILL it when that text appears in its log."""
+    proc = subprocess.Popen([*TRAJCAL, "calibrate", "--config", str(config)], cwd=ROOT, env=_env(tmp_path),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines = []
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        lines.append(line)
+        if kill_after and kill_after in line:
+            os.killpg(proc.pid, signal.SIGKILL)
+            break
+    proc.wait(timeout=600)
+    log = "".join(lines)
+    if not kill_after:
+        assert proc.returncode == 0, log[-4000:]
+    return log
+
+
+def _states(log: str) -> dict[str, str]:
+    """Return task-run name (without Prefect's suffix) → final state, from a run's log."""
+    found = re.findall(r"Task run '([\w.-]+?)(?:-[0-9a-f]{3})?' - Finished in state (\w+)", log)
+    return dict(found)
+
+
+@pytest.fixture(scope="module")
+def twin_config(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("cli-twin")
+    done = subprocess.run([*TRAJCAL, "twin", "--preset", "small", "--out", str(out / "twin")], cwd=ROOT,
+                          env=_env(out), capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "twin city written to" in done.stdout
+    config = out / "twin" / "config.yaml"
+    raw = yaml.safe_load(config.read_text())
+    raw["supply"]["max_iter"] = 3
+    raw["supply"]["tol"] = 0.0
+    config.write_text(yaml.safe_dump(raw))
+    return config
+
+
+def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_config, tmp_path):
+    # an uninterrupted reference, in a cache of its own
+    reference_cfg = twin_config.with_name("reference.yaml")
+    raw = yaml.safe_load(twin_config.read_text())
+    reference_cfg.write_text(yaml.safe_dump(raw | {"output_dir": "reference-run", "result_storage": "reference-cache"}))
+    reference_log = _calibrate(reference_cfg, tmp_path)
+    assert "calibration finished" in reference_log
+    reference = json.loads((twin_config.parent / "reference-run" / "supply" / "calibrated_parameters.json").read_text())
+
+    # killed while SPSA's second iteration runs: iteration 1's two evaluations are finished
+    killed_log = _calibrate(twin_config, tmp_path, kill_after="SPSA iteration 1/3")
+    assert "calibration finished" not in killed_log
+
+    resumed_log = _calibrate(twin_config, tmp_path)
+    resumed = _states(resumed_log)
+    assert resumed["evaluate-k0-plus0"] == "Cached" and resumed["evaluate-k0-minus0"] == "Cached", resumed
+    for k in (1, 2):
+        assert resumed[f"evaluate-k{k}-plus0"] == "Completed", resumed
+    for name in ("build_network", "load_trips", "clean_trips", "fit_zones", "build_path_set", "build_demand"):
+        assert resumed[name] == "Cached", (name, resumed)
+    result = json.loads((twin_config.parent / "run" / "supply" / "calibrated_parameters.json").read_text())
+    assert result["parameters"] == reference["parameters"]
+
+    # and a run with nothing changed takes every step from the cache, as a second `make demo` does
+    again = _states(_calibrate(twin_config, tmp_path))
+    computed = {n: s for n, s in again.items() if s != "Cached" and not n.startswith(("write_", "start_run", "finish_run"))}
+    assert not computed, computed
