@@ -41,3 +41,83 @@ clean-demo:
 
 clean: clean-demo
 	rm -rf $(VENV) .pytest_cache *.egg-info
+
+# ---------------------------------------------------------------------------------------
+# Operations: a local Prefect server, a process work pool, two workers, the deployments.
+# See docs/operations.md. Everything listens on 127.0.0.1; the server's database, logs and
+# pid files stay in .prefect/ in the repository. Override any of these on the command line:
+#   make deploy TRAJCAL_CITY=my-city TRAJCAL_CITY_DIR=/data/my-city TRAJCAL_TIMEZONE=Europe/Paris
+PREFECT_PORT        ?= 4200
+PREFECT_DIR         ?= $(CURDIR)/.prefect
+POOL                ?= trajcal-pool
+TRAJCAL_CITY        ?= adlershof-twin
+TRAJCAL_CITY_DIR    ?= $(CURDIR)/$(DEMO)/twin
+TRAJCAL_TIMEZONE    ?= Europe/Berlin
+TRAJCAL_WEEKLY_CRON ?= 0 3 * * 1
+OPS_API             := http://127.0.0.1:$(PREFECT_PORT)/api
+
+.PHONY: server pool workers deploy stop demo-partitions
+
+# Only these targets talk to the server; `make demo` and `make test` stay in ephemeral mode.
+server pool workers deploy: export PREFECT_HOME = $(PREFECT_DIR)
+server pool workers deploy: export PREFECT_API_URL = $(OPS_API)
+server pool workers deploy: export PREFECT_SERVER_ANALYTICS_ENABLED = false
+deploy: export TRAJCAL_CITY := $(TRAJCAL_CITY)
+deploy: export TRAJCAL_CITY_DIR := $(abspath $(TRAJCAL_CITY_DIR))
+deploy: export TRAJCAL_TIMEZONE := $(TRAJCAL_TIMEZONE)
+deploy: export TRAJCAL_WEEKLY_CRON := $(TRAJCAL_WEEKLY_CRON)
+
+## Start the Prefect server in the background (UI and API at http://127.0.0.1:$(PREFECT_PORT)).
+server: $(STAMP)
+	@mkdir -p $(PREFECT_DIR)
+	@if [ -f $(PREFECT_DIR)/server.pid ] && kill -0 $$(cat $(PREFECT_DIR)/server.pid) 2>/dev/null; then \
+	  echo "server already running (pid $$(cat $(PREFECT_DIR)/server.pid))"; \
+	else \
+	  setsid $(BIN)/prefect server start --host 127.0.0.1 --port $(PREFECT_PORT) \
+	    > $(PREFECT_DIR)/server.log 2>&1 < /dev/null & echo $$! > $(PREFECT_DIR)/server.pid; \
+	fi
+	@for i in $$(seq 90); do \
+	  $(BIN)/python -c "import urllib.request as u; u.urlopen('$(OPS_API)/health', timeout=2)" 2>/dev/null \
+	    && { echo "Prefect server up: UI http://127.0.0.1:$(PREFECT_PORT), API $(OPS_API)"; exit 0; }; \
+	  sleep 1; \
+	done; echo "the server did not answer in 90 s; see $(PREFECT_DIR)/server.log"; exit 1
+
+## Create (or update) the process work pool the deployments run on.
+pool: $(STAMP)
+	$(BIN)/prefect work-pool create $(POOL) --type process --overwrite
+
+## Start two workers on the pool, in the background; each runs one flow at a time.
+workers: $(STAMP)
+	@mkdir -p $(PREFECT_DIR)
+	@for i in 1 2; do \
+	  pid=$(PREFECT_DIR)/worker-$$i.pid; \
+	  if [ -f $$pid ] && kill -0 $$(cat $$pid) 2>/dev/null; then echo "worker $$i already running"; continue; fi; \
+	  setsid $(BIN)/prefect worker start --pool $(POOL) --type process --name trajcal-worker-$$i --limit 1 \
+	    > $(PREFECT_DIR)/worker-$$i.log 2>&1 < /dev/null & echo $$! > $$pid; \
+	  echo "worker $$i started (log $(PREFECT_DIR)/worker-$$i.log)"; \
+	done
+
+## Register the deployments trajcal-calibrate and trajcal-weekly (deployments/prefect.yaml).
+deploy: $(STAMP)
+	cd $(CURDIR) && $(BIN)/prefect --no-prompt deploy --all --prefect-file deployments/prefect.yaml
+
+## Stop the workers (SIGINT: they finish their current poll) and the server; SIGKILL after 10 s.
+stop:
+	@for name in worker-1 worker-2 server; do \
+	  pid=$(PREFECT_DIR)/$$name.pid; \
+	  [ -f $$pid ] || continue; \
+	  p=$$(cat $$pid); \
+	  case $$name in server) sig=TERM;; *) sig=INT;; esac; \
+	  if kill -s $$sig -- -$$p 2>/dev/null; then \
+	    for i in $$(seq 20); do kill -s 0 -- -$$p 2>/dev/null || break; sleep 0.5; done; \
+	    kill -s 0 -- -$$p 2>/dev/null && kill -s KILL -- -$$p 2>/dev/null; \
+	    echo "stopped $$name (pid $$p)"; \
+	  fi; \
+	  rm -f $$pid; \
+	done
+
+## Split the demo twin's trips into daily partitions, the feed the weekly deployment reads.
+demo-partitions: $(STAMP) $(DEMO)/twin/config.yaml
+	$(BIN)/python -c "import sys; from calibration import io, weekly; \
+	  print(len(weekly.write_partitions(io.read_trips(sys.argv[1]), sys.argv[2])), 'partitions')" \
+	  $(DEMO)/twin/input/trips.parquet $(DEMO)/twin/input/partitions

@@ -81,6 +81,8 @@ _PROFILE_OTHER = np.array([
     2.5, 1.5, 1,
 ])
 _PURPOSE_SHARE = {"home_to_work": 0.3, "work_to_home": 0.3, "other": 0.4}
+_WORK_ZONES_CENTRAL = False
+_WORK_ZONE_SHARE = 0.25  # share of zones that are work zones (jobs, few residents)
 _DETERRENCE_M = 1500.0  # gravity deterrence exp(-d / _DETERRENCE_M), zone centroid distance
 _ROUTE_NOISE_SIGMA = 0.35  # log-normal perturbation of edge costs for alternative routes
 _ROUTE_DRAWS = 5  # perturbed shortest-path draws per origin edge (the first unperturbed)
@@ -230,8 +232,15 @@ def _make_zones(net: Network, spec: TwinSpec, rng: np.random.Generator,
     labels = km.fit_predict(np.column_stack([x, y]))
     zone_of_edge = pd.Series(labels, index=edges.index, name="zone")
 
-    n_work = max(2, round(spec.n_zones / 4))
-    work = set(rng.choice(spec.n_zones, size=n_work, replace=False).tolist())
+    n_work = max(2, round(spec.n_zones * _WORK_ZONE_SHARE))
+    if _WORK_ZONES_CENTRAL:
+        # The work zones are the central ones: the morning converges on the centre from
+        # every side and the evening leaves it the same ways, so both peaks load the
+        # central signals (random work zones load one direction of one arterial).
+        centre = np.hypot(km.cluster_centers_[:, 0], km.cluster_centers_[:, 1])
+        work = set(np.argsort(centre)[:n_work].tolist())
+    else:
+        work = set(rng.choice(spec.n_zones, size=n_work, replace=False).tolist())
     zones = pd.DataFrame({"zone": np.arange(spec.n_zones)})
     zones["role"] = ["work" if z in work else "home" for z in zones["zone"]]
     is_work = zones["role"].eq("work").to_numpy()

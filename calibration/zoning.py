@@ -28,6 +28,7 @@ EARTH_RADIUS_M = 6_371_008.8
 
 _COARSE_CANDIDATES = 8
 _REFINE_CANDIDATES = 4
+_PREDICT_CHUNK = 32_768  # points per chunk when predicting zones
 
 
 class ZoneModel(BaseEstimator):
@@ -126,7 +127,7 @@ class ZoneModel(BaseEstimator):
     def predict(self, points_lonlat: ArrayLike) -> np.ndarray:
         """Return the zone (0 .. n_zones_ - 1) of each (lon, lat) point."""
         check_is_fitted(self, "gmm_")
-        return self.gmm_.predict(_to_local_m(_check_lonlat(points_lonlat), self.center_lonlat_))
+        return _most_likely_component(self.gmm_, _to_local_m(_check_lonlat(points_lonlat), self.center_lonlat_))
 
     def _fit_one(self, n_zones: int, xy_m: np.ndarray) -> tuple[GaussianMixture, float]:
         gmm = GaussianMixture(
@@ -300,6 +301,35 @@ def _majority(
     """
     votes = np.bincount(item * n_labels + label, minlength=n_items * n_labels).reshape(n_items, n_labels)
     return votes.argmax(axis=1), votes.sum(axis=1) == 0
+
+
+def _most_likely_component(gmm: GaussianMixture, xy_m: np.ndarray, chunk: int = _PREDICT_CHUNK) -> np.ndarray:
+    """Return ``gmm.predict(xy_m)``: the argmax over k of ``log w_k + log N(x | μ_k, Σ_k)``, in chunks.
+
+    ``GaussianMixture.predict`` loops over the components with one BLAS product each and
+    holds several (n_points, n_zones) arrays at once: on a month of probe trip ends
+    (840,000 points, 60 zones) that took 20-30 s on a busy 2-core machine and 750 MB.
+    For full covariances the same sum is one matrix product over all components per chunk
+    of points, a few times faster and tens of MB; other covariance types go to sklearn by
+    chunk (same time, bounded memory).
+    """
+    labels = np.empty(len(xy_m), dtype=np.int64)
+    if gmm.covariance_type != "full":
+        for start in range(0, len(xy_m), chunk):
+            labels[start:start + chunk] = gmm.predict(xy_m[start:start + chunk])
+        return labels
+    prec = gmm.precisions_cholesky_  # (k, d, d): Σ_k⁻¹ = prec_k prec_kᵀ
+    n_zones, dim = gmm.means_.shape
+    shift = np.einsum("ki,kij->kj", gmm.means_, prec)
+    # log w_k + log det(prec_k); the −d/2 log 2π term is the same for every k.
+    const = np.log(gmm.weights_) + np.log(np.diagonal(prec, axis1=1, axis2=2)).sum(axis=1)
+    # One matrix product per chunk gives x·prec_k for every k at once: (n, k·d).
+    stacked = prec.transpose(1, 0, 2).reshape(dim, n_zones * dim)
+    for start in range(0, len(xy_m), chunk):
+        part = xy_m[start:start + chunk]
+        y = (part @ stacked).reshape(len(part), n_zones, dim) - shift
+        labels[start:start + chunk] = (const - 0.5 * np.einsum("nkj,nkj->nk", y, y)).argmax(axis=1)
+    return labels
 
 
 def _spread(low: int, high: int, count: int, *, geometric: bool) -> list[int]:

@@ -1,0 +1,573 @@
+"""Stage 10's figures and the one-file HTML report of a calibration run.
+
+Figures are matplotlib ``Figure`` objects drawn with the Agg renderer (never pyplot, so
+nothing here changes a notebook's backend or is shared between threads), with titles
+and axis units; :func:`figure_png` turns one into PNG bytes. :func:`write_report`
+writes a single self-contained HTML file — figures embedded as base64 PNG, the
+comparison table, the SPSA parameter table start → end with units, and the run's
+configuration — that can be mailed or archived as it is.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import html
+import io as _bytes_io
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pandas as pd
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.figure import Figure
+from matplotlib.patches import Polygon as PolygonPatch
+
+from calibration import io
+from calibration import parameters as param_space
+from calibration.evaluation import ScenarioFit, comparison_table, interval_label
+
+if TYPE_CHECKING:  # for the signatures only
+    import geopandas
+
+    from calibration.assignment import IntervalSystem
+    from calibration.network import Network
+    from calibration.paths import PathSet
+    from calibration.spsa import SPSAResult
+
+__all__ = [
+    "ReportFigure",
+    "comparison_markdown",
+    "figure_png",
+    "format_comparison",
+    "markdown_table",
+    "plot_assignment_matrix",
+    "plot_mse_by_interval",
+    "plot_path_clusters",
+    "plot_spsa_history",
+    "plot_trip_comparison",
+    "plot_zones",
+    "report_figures",
+    "spsa_parameter_table",
+    "write_report",
+]
+
+_FONT = {"font.size": 11, "axes.titlesize": 12, "axes.labelsize": 11, "legend.fontsize": 9,
+         "xtick.labelsize": 9, "ytick.labelsize": 9, "figure.titlesize": 13}
+_SCATTER_MAX = 3000  # above this many points a scatter becomes a hexbin
+_COLORS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+           "#7f7f7f", "#bcbd22", "#17becf"]
+
+
+@dataclass(frozen=True)
+class ReportFigure:
+    """One figure of the report: a key (file-name-like), its caption and the PNG bytes."""
+
+    key: str
+    caption: str
+    png: bytes
+
+
+def figure_png(fig: Figure, *, dpi: int = 110) -> bytes:
+    """Return the figure rendered as PNG bytes (Agg)."""
+    if not isinstance(fig.canvas, FigureCanvasAgg):
+        FigureCanvasAgg(fig)
+    buffer = _bytes_io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=dpi)
+    return buffer.getvalue()
+
+
+def _figure(width: float, height: float, **kwargs: Any) -> Figure:
+    fig = Figure(figsize=(width, height), layout="constrained", **kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _styled(draw: Callable[..., Figure]) -> Callable[..., Figure]:
+    """Draw with the report's readable font sizes, whatever the caller's rcParams."""
+    import functools
+
+    import matplotlib
+
+    @functools.wraps(draw)
+    def wrapper(*args: Any, **kwargs: Any) -> Figure:
+        with matplotlib.rc_context(_FONT):
+            return draw(*args, **kwargs)
+
+    return wrapper
+
+
+# --- per-scenario trips ---------------------------------------------------------------------
+
+def _one_to_one(ax: Any, x: np.ndarray, y: np.ndarray, *, xlabel: str, title: str) -> None:
+    """Scatter (or hexbin when dense) of simulated against observed, with the 1:1 line."""
+    ok = np.isfinite(x) & np.isfinite(y)
+    x, y = x[ok], y[ok]
+    if x.size == 0:
+        ax.text(0.5, 0.5, "no completed tagged trip", ha="center", va="center", transform=ax.transAxes)
+    elif x.size > _SCATTER_MAX:
+        hb = ax.hexbin(x, y, gridsize=40, mincnt=1, bins="log", cmap="viridis")
+        ax.figure.colorbar(hb, ax=ax, label="trips")
+    else:
+        ax.scatter(x, y, s=10, alpha=0.5, color=_COLORS[0], edgecolor="none")
+    top = float(np.nanmax(np.concatenate([x, y]))) * 1.05 if x.size else 1.0
+    ax.plot([0, top], [0, top], color="black", linewidth=1, linestyle="--", label="1:1")
+    ax.set_xlim(0, top)
+    ax.set_ylim(0, top)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel(f"observed {xlabel}")
+    ax.set_ylabel(f"simulated {xlabel}")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left")
+
+
+@_styled
+def plot_trip_comparison(fit: ScenarioFit, name: str) -> Figure:
+    """Return simulated vs observed trip distance, travel time and speed of the tagged trips.
+
+    Four panels: route length (km), travel time (min), average speed (km/h) of each
+    completed tagged probe trip against its observation (1:1 line), and the route-length
+    distribution of all simulated full-scale trips against the observed probe trips —
+    where uniform up-sampling's excess of long trips shows.
+    """
+    trips = fit.trips[fit.trips["arrived"]]
+    fig = _figure(18, 4.8)
+    axes = fig.subplots(1, 4)
+    _one_to_one(axes[0], trips["observed_length_m"].to_numpy(float) / 1000,
+                trips["simulated_length_m"].to_numpy(float) / 1000, xlabel="route length (km)",
+                title="Trip distance")
+    _one_to_one(axes[1], trips["observed_s"].to_numpy(float) / 60, trips["simulated_s"].to_numpy(float) / 60,
+                xlabel="travel time (min)", title=f"Trip travel time (MSE {fit.mse_s2:,.0f} s²)")
+    _one_to_one(axes[2], trips["observed_speed_mps"].to_numpy(float) * 3.6,
+                trips["simulated_speed_mps"].to_numpy(float) * 3.6, xlabel="speed (km/h)",
+                title="Trip travel speed")
+    ax = axes[3]
+    simulated = fit.trip_length_m[np.isfinite(fit.trip_length_m)] / 1000
+    observed = fit.trips["observed_length_m"].dropna().to_numpy(float) / 1000
+    upper = max(np.percentile(simulated, 99.5) if simulated.size else 1.0,
+                np.percentile(observed, 99.5) if observed.size else 1.0)
+    bins = np.linspace(0, upper, 40)
+    if simulated.size:
+        ax.hist(simulated, bins=bins, density=True, alpha=0.5, color=_COLORS[1],
+                label=f"simulated, all trips (n = {simulated.size:,})")
+    if observed.size:
+        ax.hist(observed, bins=bins, density=True, histtype="step", linewidth=2, color="black",
+                label=f"observed probes (n = {observed.size:,})")
+    ax.set_xlabel("route length (km)")
+    ax.set_ylabel("density (1/km)")
+    ax.set_title("Trip length distribution")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.suptitle(f"{name}: {fit.n_compared:,} completed tagged trips of {fit.n_tagged:,}; "
+                 f"throughput {fit.throughput:.1%} of {fit.n_trips:,} trips")
+    return fig
+
+
+# --- across scenarios -----------------------------------------------------------------------
+
+@_styled
+def plot_mse_by_interval(fits: Mapping[str, ScenarioFit]) -> Figure:
+    """Return the travel-time MSE and mean travel times by main time-of-day interval, per scenario."""
+    fig = _figure(14, 4.8)
+    ax_mse, ax_mean = fig.subplots(1, 2)
+    names = list(fits)
+    first = next(iter(fits.values())).by_interval if fits else pd.DataFrame()
+    main = first[first["main"]] if len(first) else first
+    labels = main["label"].tolist() if len(main) else []
+    x = np.arange(len(labels))
+    width = 0.8 / max(len(names), 1)
+    for j, name in enumerate(names):
+        rows = fits[name].by_interval.set_index("label").reindex(labels)
+        offset = (j - (len(names) - 1) / 2) * width
+        ax_mse.bar(x + offset, rows["mse_s2"], width, label=name, color=_COLORS[j % len(_COLORS)])
+        ax_mean.bar(x + offset, rows["mean_simulated_s"] / 60, width, label=f"{name} (simulated)",
+                    color=_COLORS[j % len(_COLORS)])
+    if len(main):
+        ax_mean.scatter(x, main["mean_observed_s"] / 60, marker="D", s=50, color="black", zorder=3,
+                        label="observed")
+    for ax, ylabel, title in [(ax_mse, "travel-time MSE (s²)", "Travel-time MSE by time of day"),
+                              (ax_mean, "mean travel time (min)", "Mean trip travel time by time of day")]:
+        ax.set_xticks(x, labels)
+        ax.set_xlabel("time-of-day interval")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend()
+    return fig
+
+
+# --- SPSA -----------------------------------------------------------------------------------
+
+@_styled
+def plot_spsa_history(result: SPSAResult) -> Figure:
+    """Return SPSA's history: L(θ ± c_k Δ_k), total travel time, and θ in normalised units.
+
+    ``result`` is a ``calibration.spsa.SPSAResult``; the last point of the parameter
+    traces is the final iterate (never simulated itself).
+    """
+    frame = result.history_frame()
+    fig = _figure(16, 4.6)
+    ax_loss, ax_tt, ax_theta = fig.subplots(1, 3)
+    k = frame["k"].to_numpy()
+    ax_loss.plot(k, frame["loss_plus"], marker="^", label="L(θ + c Δ)", color=_COLORS[3])
+    ax_loss.plot(k, frame["loss_minus"], marker="v", label="L(θ − c Δ)", color=_COLORS[0])
+    ax_loss.plot(k, frame["loss"], color="black", linewidth=2, label="mean")
+    ax_loss.set_ylabel("travel-time loss L (s²)")
+    ax_loss.set_title("SPSA loss")
+    if frame["total_travel_time_s"].notna().any():
+        ax_tt.plot(k, frame["total_travel_time_s"] / 3600, marker="o", color=_COLORS[2])
+    ax_tt.set_ylabel("total travel time (veh·h)")
+    ax_tt.set_title("Total travel time (stopping rule)")
+    theta = np.vstack([np.asarray(rec.theta) for rec in result.history] + [np.asarray(result.x)])
+    steps = np.arange(len(theta))
+    for j, name in enumerate(result.names):
+        ax_theta.plot(steps, theta[:, j], marker=".", label=name, color=_COLORS[j % len(_COLORS)])
+    ax_theta.set_ylim(-0.05, 1.05)
+    ax_theta.set_ylabel("θ, normalised to its bounds (0-1)")
+    ax_theta.set_title("Parameter traces")
+    ax_theta.legend(ncol=2)
+    for ax in (ax_loss, ax_tt, ax_theta):
+        ax.set_xlabel("iteration k")
+        ax.grid(alpha=0.3)
+    ax_loss.legend()
+    fig.suptitle(f"SPSA: {result.nit} iterations, {result.nfev} SUMO runs — {result.message}")
+    return fig
+
+
+def spsa_parameter_table(result: SPSAResult, fixed: Mapping[str, Any] | None = None) -> pd.DataFrame:
+    """Return one row per calibrated parameter: SUMO name, unit, bounds, start, best and final value."""
+    names = list(result.names)
+    start = param_space.from_unit(np.asarray(result.history[0].theta), names) if result.history else {}
+    final = param_space.from_unit(np.asarray(result.x), names)
+    best = param_space.from_unit(np.asarray(result.x_best), names)
+    rows = []
+    for name in names:
+        spec = param_space.PARAMETER_SPACE[name]
+        rows.append({
+            "parameter": name, "SUMO": spec.sumo, "unit": spec.unit or "–",
+            "bounds": (f"{list(spec.choices)}" if spec.categorical else f"[{spec.lower:g}, {spec.upper:g}]"),
+            "SUMO default": spec.default, "start": start.get(name), "best iterate": best[name],
+            "calibrated": final[name], "description": spec.description,
+        })
+    for name, value in (fixed or {}).items():
+        spec = param_space.PARAMETER_SPACE[name]
+        rows.append({"parameter": name, "SUMO": spec.sumo, "unit": spec.unit or "–", "bounds": "fixed",
+                     "SUMO default": spec.default, "start": value, "best iterate": value,
+                     "calibrated": value, "description": spec.description})
+    return pd.DataFrame(rows)
+
+
+# --- demand-side maps -----------------------------------------------------------------------
+
+def _edge_lines(network: Network, edge_ids: Sequence[str] | None = None) -> list[np.ndarray]:
+    shapes = network.edges["shape_lonlat"]
+    if edge_ids is not None:
+        shapes = shapes.reindex(list(edge_ids)).dropna()
+    return [np.asarray(s, dtype=float) for s in shapes if len(s) >= 2]
+
+
+def _geo_aspect(ax: Any, network: Network) -> None:
+    lat0 = float(np.nanmean(network.edges["lat"]))
+    ax.set_aspect(1.0 / np.cos(np.deg2rad(lat0)))
+    ax.set_xlabel("longitude (°)")
+    ax.set_ylabel("latitude (°)")
+
+
+@_styled
+def plot_zones(polygons: geopandas.GeoDataFrame, network: Network) -> Figure:
+    """Return a map of the zones (polygons, EPSG:4326) over the network's edges."""
+    fig = _figure(9, 8)
+    ax = fig.subplots()
+    patches, colors = [], []
+    for i, (zone, geometry) in enumerate(zip(polygons["zone_id"], polygons.geometry, strict=True)):
+        parts = getattr(geometry, "geoms", [geometry])
+        for part in parts:
+            patches.append(PolygonPatch(np.asarray(part.exterior.coords), closed=True))
+            colors.append(_COLORS[i % len(_COLORS)])
+        point = geometry.representative_point()
+        ax.annotate(str(zone), (point.x, point.y), ha="center", va="center", fontsize=10,
+                    fontweight="bold", zorder=4)
+    ax.add_collection(PatchCollection(patches, facecolor=colors, edgecolor="white", alpha=0.35,
+                                      linewidth=1.5, zorder=1))
+    ax.add_collection(LineCollection(_edge_lines(network), colors="#444444", linewidths=0.6, zorder=2))
+    ax.autoscale_view()
+    _geo_aspect(ax, network)
+    ax.set_title(f"Zones (TAZ): {len(polygons)} Gaussian-mixture zones over {len(network.edges):,} edges")
+    return fig
+
+
+@_styled
+def plot_path_clusters(path_set: PathSet, trips: pd.DataFrame, network: Network, od_id: int | None = None, *,
+                       max_clusters: int = 6) -> Figure:
+    """Return the observed route variants of one OD pair coloured by cluster, with the representatives.
+
+    ``od_id`` None takes the OD pair with the most observed trips among those with
+    more than one path (else the busiest one). Its ``max_clusters`` largest clusters
+    are drawn: each representative path thick, the distinct edge sequences its
+    trips drove thin in the same colour. ``trips`` needs ``trip_id`` and ``edges``.
+    """
+    od_pairs, paths = path_set.od_pairs, path_set.paths
+    if od_id is None:
+        multi = od_pairs[od_pairs["n_paths"] > 1]
+        pool = multi if len(multi) else od_pairs
+        od_id = int(pool.sort_values("n_trips", ascending=False, kind="stable")["od_id"].iloc[0])
+    od = od_pairs.set_index("od_id").loc[od_id]
+    own = paths[paths["od_id"] == od_id].sort_values("n_trips", ascending=False, kind="stable")
+    shown = own.head(max_clusters)
+    trip_path = path_set.trip_path
+    of_od = trips[trips["trip_id"].map(trip_path).isin(shown["path_id"])]
+    variants = (of_od.assign(path_id=of_od["trip_id"].map(trip_path), key=of_od["edges"].map(tuple))
+                .groupby(["path_id", "key"]).size().rename("n").reset_index())
+
+    fig = _figure(10, 9)
+    ax = fig.subplots()
+    used = {e for edges in shown["edges"] for e in edges} | {e for key in variants["key"] for e in key}
+    lines = _edge_lines(network, sorted(used))
+    points = np.vstack(lines) if lines else np.zeros((1, 2))
+    margin = 0.15 * max(np.ptp(points[:, 0]), np.ptp(points[:, 1]), 1e-3)
+    ax.add_collection(LineCollection(_edge_lines(network), colors="#cccccc", linewidths=0.5, zorder=1))
+    for j, row in enumerate(shown.itertuples(index=False)):
+        color = _COLORS[j % len(_COLORS)]
+        mine = variants[variants["path_id"] == row.path_id]
+        for key in mine["key"]:
+            ax.add_collection(LineCollection(_edge_lines(network, key), colors=color, linewidths=1.2,
+                                             alpha=0.45, zorder=2))
+        ax.add_collection(LineCollection(
+            _edge_lines(network, row.edges), colors=color, linewidths=4, alpha=0.85, zorder=3,
+            label=f"path {row.path_id}: {row.n_trips} trips, {len(mine)} variants, {row.length_m / 1000:.2f} km"))
+    ax.set_xlim(points[:, 0].min() - margin, points[:, 0].max() + margin)
+    ax.set_ylim(points[:, 1].min() - margin, points[:, 1].max() + margin)
+    _geo_aspect(ax, network)
+    fig.legend(loc="outside lower center", ncol=2,
+               title="representative path (thick) and the routes its trips drove (thin)")
+    more = f", the {len(shown)} largest of {len(own)} clusters" if len(own) > len(shown) else ""
+    ax.set_title(f"Path clusters of OD pair {od_id} (zone {od['origin_zone']} → {od['destination_zone']})\n"
+                 f"{int(od['n_trips'])} observed trips{more}")
+    return fig
+
+
+@_styled
+def plot_assignment_matrix(system: IntervalSystem, od_pairs: pd.DataFrame | None = None, *, max_od: int = 12,
+                           max_paths: int = 30) -> Figure:
+    """Return G of one interval as a heat map: the busiest OD pairs (columns) and their paths (rows).
+
+    The ``max_od`` OD pairs with the most observed trips in the interval are shown,
+    each with its paths of largest share (about ``max_paths`` rows in all).
+    """
+    g = system.assignment_matrix.tocsc()
+    n_paths, n_od = g.shape
+    order = np.argsort(-np.asarray(system.od_prior, dtype=float), kind="stable")[:max_od]
+    # Each OD pair shows its largest shares, so that one pair with many paths cannot fill the map.
+    per_od = max(2, max_paths // max(len(order), 1))
+    rows: list[int] = []
+    for col in order:
+        members = g.indices[g.indptr[col]:g.indptr[col + 1]]
+        shares = g.data[g.indptr[col]:g.indptr[col + 1]]
+        rows += [int(r) for r in members[np.argsort(-shares, kind="stable")][:per_od] if r not in rows]
+    sub = g[rows][:, order].toarray() if rows else np.zeros((0, len(order)))
+    if od_pairs is not None:
+        zones = od_pairs.set_index("od_id")
+        od_labels = [f"{zones.loc[o, 'origin_zone']}→{zones.loc[o, 'destination_zone']}"
+                     for o in system.od_ids[order]]
+    else:
+        od_labels = [str(o) for o in system.od_ids[order]]
+    fig = _figure(max(8, 0.7 * len(order) + 4), max(5, 0.3 * len(rows) + 2.5))
+    ax = fig.subplots()
+    image = ax.imshow(np.where(sub > 0, sub, np.nan), cmap="viridis", vmin=0, vmax=1, aspect="auto")
+    fig.colorbar(image, ax=ax, label="share of the OD pair's trips on the path")
+    if sub.size and sub.size <= 600:
+        for (i, j), value in np.ndenumerate(sub):
+            if value > 0:
+                ax.text(j, i, f"{value:.2f}", ha="center", va="center", fontsize=7,
+                        color="white" if value < 0.6 else "black")
+    ax.set_xticks(np.arange(len(order)), od_labels, rotation=45, ha="right")
+    ax.set_yticks(np.arange(len(rows)), [str(p) for p in system.path_ids[rows]])
+    ax.set_xlabel("OD pair (origin zone → destination zone)")
+    ax.set_ylabel("path id")
+    label = interval_label(system.begin_s, system.end_s)
+    ax.set_title(f"Assignment matrix G, {label}\n{len(order)} busiest of {n_od} OD pairs, "
+                 f"their {len(rows)} largest-share paths of {n_paths}")
+    return fig
+
+
+# --- tables ---------------------------------------------------------------------------------
+
+_PERCENT = ("System throughput (trips)", "Inserted share", "MAPE", "Within 15%", "GEH < 5 share")
+_THOUSANDS = ("MSE (travel time, s²)", "Loss L(θ) (s²)")
+_INTEGER = ("Trips compared", "Full-scale trips", "Teleports")
+
+
+def format_comparison(table: pd.DataFrame) -> pd.DataFrame:
+    """Return the comparison table as text: shares in %, MSE with thousands separators."""
+
+    def fmt(column: str, value: Any) -> str:
+        if isinstance(value, str):
+            return value
+        if value is None or (isinstance(value, float) and not np.isfinite(value)):
+            return "–"
+        if column in _PERCENT:
+            return f"{value:.1%}"
+        if column in _THOUSANDS:
+            return f"{value:,.0f}"
+        if column in _INTEGER:
+            return f"{int(value):,}"
+        return f"{value:,.1f}" if isinstance(value, float) else str(value)
+
+    return pd.DataFrame({c: [fmt(c, v) for v in table[c]] for c in table.columns})
+
+
+def markdown_table(frame: pd.DataFrame) -> str:
+    """Return a DataFrame as a GitHub-flavoured markdown table (cells as text, pipes escaped)."""
+
+    def cell(value: Any) -> str:
+        return str(value).replace("|", "\\|").replace("\n", " ")
+
+    header = "| " + " | ".join(cell(c) for c in frame.columns) + " |"
+    rule = "|" + "|".join("---" for _ in frame.columns) + "|"
+    body = ["| " + " | ".join(cell(v) for v in row) + " |" for row in frame.itertuples(index=False)]
+    return "\n".join([header, rule, *body])
+
+
+def comparison_markdown(fits: Mapping[str, ScenarioFit]) -> str:
+    """Return the comparison table of ``fits`` as markdown (for a Prefect artifact)."""
+    return markdown_table(format_comparison(comparison_table(fits)))
+
+
+# --- the report -----------------------------------------------------------------------------
+
+def report_figures(
+    fits: Mapping[str, ScenarioFit],
+    *,
+    spsa: SPSAResult | None = None,
+    zones: geopandas.GeoDataFrame | None = None,
+    network: Network | None = None,
+    path_set: PathSet | None = None,
+    trips: pd.DataFrame | None = None,
+    system: IntervalSystem | None = None,
+) -> list[ReportFigure]:
+    """Return the report's figures as PNG: those whose inputs are given, in report order.
+
+    Per scenario its trip comparison; the MSE by interval when there are fits; the
+    SPSA history with ``spsa``; the zone map with ``zones`` and ``network``; the path
+    clusters with ``path_set``, ``trips`` and ``network``; G with ``system``.
+    """
+    figures: list[ReportFigure] = []
+
+    def add(key: str, caption: str, fig: Figure) -> None:
+        figures.append(ReportFigure(key, caption, figure_png(fig)))
+
+    for name, fit in fits.items():
+        add(f"trips-{_slug(name)}", f"{name}: simulated against observed trip distance, travel time and "
+            "speed of the tagged probe trips, and the trip-length distribution.", plot_trip_comparison(fit, name))
+    if fits:
+        add("mse-by-interval", "Travel-time MSE and mean travel time by main time-of-day interval.",
+            plot_mse_by_interval(fits))
+    if spsa is not None and spsa.history:
+        add("spsa-history", "SPSA: loss at the perturbed points, total travel time, and the parameters "
+            "in normalised units, by iteration.", plot_spsa_history(spsa))
+    if zones is not None and network is not None:
+        add("zones", "The zones (TAZ) over the network.", plot_zones(zones, network))
+    if path_set is not None and trips is not None and network is not None and len(path_set.od_pairs):
+        add("path-clusters", "Observed route variants of a busy OD pair, coloured by cluster, with the "
+            "representative path of each cluster.", plot_path_clusters(path_set, trips, network))
+    if system is not None and system.assignment_matrix.nnz:
+        od_pairs = path_set.od_pairs if path_set is not None else None
+        add("assignment-matrix", f"The assignment matrix G of "
+            f"{interval_label(system.begin_s, system.end_s)} (busiest OD pairs).",
+            plot_assignment_matrix(system, od_pairs))
+    return figures
+
+
+def write_report(
+    path: Path,
+    fits: Mapping[str, ScenarioFit],
+    *,
+    spsa: SPSAResult | None = None,
+    fixed_parameters: Mapping[str, Any] | None = None,
+    config_yaml: str | None = None,
+    zones: geopandas.GeoDataFrame | None = None,
+    network: Network | None = None,
+    path_set: PathSet | None = None,
+    trips: pd.DataFrame | None = None,
+    system: IntervalSystem | None = None,
+    title: str = "trajcal calibration report",
+    figures: Sequence[ReportFigure] | None = None,
+) -> Path:
+    """Write the run's report as ONE self-contained HTML file (atomically); return its path.
+
+    It holds the comparison table (the paper's Table 1 and the extra figures), every
+    figure of :func:`report_figures` embedded as base64 PNG (or ``figures`` when given),
+    the SPSA parameter table start → end with units, and the configuration YAML.
+    """
+    table = format_comparison(comparison_table(fits)) if fits else pd.DataFrame()
+    if figures is None:
+        figures = report_figures(fits, spsa=spsa, zones=zones, network=network, path_set=path_set,
+                                 trips=trips, system=system)
+    parts = [
+        "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>{html.escape(title)}</title>", f"<style>{_CSS}</style></head><body>",
+        f"<h1>{html.escape(title)}</h1>",
+        f"<p class='meta'>Written {dt.datetime.now(dt.UTC).isoformat(timespec='seconds')}. "
+        "Throughput is the share of the full-scale trips that complete by the end of the simulated "
+        "day; travel-time figures are over the tagged probe trips of the main intervals that "
+        "complete; GEH is on hourly flows of the counted links.</p>",
+        "<h2>Scenario comparison</h2>",
+        table.to_html(index=False, escape=True, border=0, classes="table") if len(table) else "<p>No scenario.</p>",
+    ]
+    if fits:
+        parts.append("<h2>By time-of-day interval</h2>")
+        for name, fit in fits.items():
+            parts.append(f"<h3>{html.escape(name)}</h3>")
+            parts.append(_interval_html(fit.by_interval))
+    if spsa is not None:
+        parts += ["<h2>Supply parameters (SPSA)</h2>",
+                  f"<p>{html.escape(str(spsa.message))} {spsa.nit} iterations, {spsa.nfev} SUMO runs, "
+                  f"best mean loss {spsa.fun:,.0f} s².</p>",
+                  spsa_parameter_table(spsa, fixed_parameters).to_html(index=False, escape=True, border=0,
+                                                                       classes="table",
+                                                                       float_format=lambda v: f"{v:.4g}")]
+    parts.append("<h2>Figures</h2>")
+    for figure in figures:
+        data = base64.b64encode(figure.png).decode("ascii")
+        parts.append(f'<figure id="{html.escape(figure.key)}"><img alt="{html.escape(figure.caption)}" '
+                     f'src="data:image/png;base64,{data}"><figcaption>{html.escape(figure.caption)}'
+                     "</figcaption></figure>")
+    if config_yaml:
+        parts += ["<h2>Configuration</h2>", f"<pre>{html.escape(config_yaml)}</pre>"]
+    parts.append("</body></html>")
+    return io.write_text(Path(path), "\n".join(parts) + "\n")
+
+
+def _interval_html(by_interval: pd.DataFrame) -> str:
+    columns = {"label": "interval", "n_trips": "trips", "throughput": "throughput",
+               "n_compared": "tagged trips compared", "mse_s2": "MSE (s²)", "mape": "MAPE",
+               "within_15pct": "within 15%", "mean_simulated_s": "mean simulated (s)",
+               "mean_observed_s": "mean observed (s)", "geh_share_below_5": "GEH < 5",
+               "n_count_windows": "count windows"}
+    frame = by_interval[list(columns)].rename(columns=columns).copy()
+    for column in ("throughput", "MAPE", "within 15%", "GEH < 5"):
+        frame[column] = [f"{v:.1%}" if np.isfinite(v) else "–" for v in frame[column]]
+    for column in ("MSE (s²)", "mean simulated (s)", "mean observed (s)"):
+        frame[column] = [f"{v:,.0f}" if np.isfinite(v) else "–" for v in frame[column]]
+    return frame.to_html(index=False, escape=True, border=0, classes="table")
+
+
+def _slug(name: str) -> str:
+    return "".join(c.lower() if c.isalnum() else "-" for c in name).strip("-")
+
+
+_CSS = """
+body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1400px; color: #222; }
+h1 { font-size: 1.6em; } h2 { margin-top: 1.6em; border-bottom: 1px solid #ccc; }
+.meta { color: #555; }
+table.table { border-collapse: collapse; margin: 0.5em 0; font-size: 0.92em; }
+table.table th, table.table td { padding: 0.3em 0.7em; border-bottom: 1px solid #ddd; text-align: right; }
+table.table th { background: #f3f3f3; }
+figure { margin: 1.5em 0; } figure img { max-width: 100%; }
+figcaption { color: #444; font-size: 0.92em; }
+pre { background: #f6f6f6; padding: 1em; overflow-x: auto; }
+"""

@@ -1,0 +1,439 @@
+"""Weekly recalibration: which days a week reads, its trips from date partitions, the warm
+start from the last good week, what changed, and the ``current`` pointer.
+
+A city's trips arrive as one folder per day, ``<partitions_dir>/date=YYYY-MM-DD/*.parquet``,
+each file in the trip contract of ``calibration.io``. Week ``W`` (an ISO week, ``2024-W10``)
+reads the weekdays of the ``weeks`` weeks ending with ``W`` and writes everything into
+``<root_dir>/<city>/<W>/``. The week's calibration becomes the city's current one —
+``<root_dir>/<city>/current.json`` — only when it succeeded; a week with missing or bad
+data fails naming the partition, and the last good week stays current.
+
+No Prefect here: the tasks in ``tasks/weekly.py`` call these functions.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+import pandas as pd
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from calibration import io
+from calibration._errors import InputError
+from calibration.config import (
+    PAPER_INTERVALS_H,
+    CleaningConfig,
+    FlowConfig,
+    NetworkUpdateConfig,
+    PathsConfig,
+    RunConfig,
+    SimulationConfig,
+    SupplyConfig,
+    ZoningConfig,
+)
+
+Weekday = Literal["mon", "tue", "wed", "thu", "fri", "sat", "sun"]
+WEEKDAYS: tuple[str, ...] = ("mon", "tue", "wed", "thu", "fri", "sat", "sun")
+WEEK_PATTERN = r"^\d{4}-W(0[1-9]|[1-4]\d|5[0-3])$"
+CURRENT_FILE = "current.json"
+WEEK_DONE_FILE = "week.json"
+# Settings a week passes unchanged to its calibration run (RunConfig's fields of the same name).
+RUN_SETTINGS = ("penetration_rate", "intervals_h", "seed", "cleaning", "network_update", "zoning",
+                "paths", "flow", "supply", "simulation")
+
+
+class WeeklyConfig(BaseModel):
+    """The weekly recalibration of one city: where its data arrive, what a week reads, where it goes.
+
+    The calibration settings (``penetration_rate`` … ``simulation``) are those of ``RunConfig``
+    and mean the same; ``supply.initial`` is used only by a city's first week, later weeks
+    start from the last good week's calibrated parameters.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    city: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="name used for runs and folders")
+    timezone: str = Field("Europe/Berlin", description="the city's IANA time zone; weeks and the schedule use it")
+    partitions_dir: Path = Field(description="folder of date=YYYY-MM-DD/*.parquet trip partitions")
+    counts: Path = Field(description="link counts (Parquet, see README)")
+    network: Path = Field(description="SUMO .net.xml(.gz) or OpenStreetMap .osm(.gz)")
+    root_dir: Path = Field(Path("weeks"), description="weeks go to <root_dir>/<city>/<ISO week>/")
+    weeks: int = Field(4, ge=1, le=52, description="weeks of trips each calibration reads, ending with its week")
+    week: str | None = Field(None, pattern=WEEK_PATTERN,
+                             description="ISO week to calibrate (2024-W10); empty: the last complete week")
+    weekdays: list[Weekday] = Field(default_factory=lambda: ["mon", "tue", "wed", "thu", "fri"],
+                                    min_length=1, description="days of the week that make a typical weekday")
+    max_missing_days: int = Field(0, ge=0, description="days without a partition a week tolerates (holidays)")
+    result_storage: Path | None = Field(
+        None, description="Prefect result/cache folder; default <root_dir>/<city>/.trajcal-cache")
+    penetration_rate: float | list[float] = Field(
+        0.075, description="share of all trips the probes are: one number, or one per interval")
+    intervals_h: list[tuple[float, float]] = Field(
+        default_factory=lambda: list(PAPER_INTERVALS_H),
+        description="time-of-day intervals in hours; first is warm-up, last cool-down")
+    seed: int = 0
+    cleaning: CleaningConfig = CleaningConfig()
+    network_update: NetworkUpdateConfig = NetworkUpdateConfig()
+    zoning: ZoningConfig = ZoningConfig()
+    paths: PathsConfig = PathsConfig()
+    flow: FlowConfig = FlowConfig()
+    supply: SupplyConfig = SupplyConfig()
+    simulation: SimulationConfig = SimulationConfig()
+
+    @field_validator("timezone")
+    @classmethod
+    def _known_zone(cls, name: str) -> str:
+        try:
+            ZoneInfo(name)
+        except (ZoneInfoNotFoundError, ValueError):
+            msg = f"timezone {name!r} is not an IANA time zone (e.g. Europe/Berlin, America/New_York)"
+            raise ValueError(msg) from None
+        return name
+
+    @model_validator(mode="after")
+    def _valid_run_settings(self) -> WeeklyConfig:
+        # The settings must make a valid RunConfig; check now rather than after a week of data is read.
+        try:
+            RunConfig.model_validate({**self._run_settings(), "trips": "trips.parquet", "counts": self.counts,
+                                      "network": self.network})
+        except ValidationError as exc:
+            msg = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+            raise ValueError(msg) from None
+        return self
+
+    def _run_settings(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in RUN_SETTINGS}
+
+    @property
+    def city_dir(self) -> Path:
+        """Return the folder of this city's weeks: ``<root_dir>/<city>``."""
+        return Path(self.root_dir) / self.city
+
+    def week_dir(self, week: str) -> Path:
+        """Return the folder of one week's inputs and outputs."""
+        return self.city_dir / week
+
+
+# --- weeks -------------------------------------------------------------------------------
+
+def iso_week(day: dt.date) -> str:
+    """Return the ISO week of ``day`` as ``YYYY-Www``."""
+    year, week, _ = day.isocalendar()
+    return f"{year}-W{week:02d}"
+
+
+def week_monday(week: str) -> dt.date:
+    """Return the Monday of ISO week ``YYYY-Www``."""
+    year, number = week.split("-W")
+    return dt.date.fromisocalendar(int(year), int(number), 1)
+
+
+def shift_week(week: str, weeks: int) -> str:
+    """Return the ISO week ``weeks`` weeks after (negative: before) ``week``."""
+    return iso_week(week_monday(week) + dt.timedelta(weeks=weeks))
+
+
+def last_complete_week(moment: dt.datetime, timezone: str) -> str:
+    """Return the ISO week before the one ``moment`` falls in, in the city's time zone.
+
+    A run scheduled for Monday 03:00 calibrates the week that ended the night before.
+    """
+    if moment.tzinfo is None:
+        msg = "moment must carry a time zone (a naive datetime is ambiguous)"
+        raise ValueError(msg)
+    local_day = moment.astimezone(ZoneInfo(timezone)).date()
+    return iso_week(local_day - dt.timedelta(days=7))
+
+
+def window_days(week: str, weeks: int, weekdays: Sequence[str]) -> list[dt.date]:
+    """Return the days a week reads: the chosen weekdays of ``weeks`` weeks ending with ``week``."""
+    wanted = {WEEKDAYS.index(d) for d in weekdays}
+    first = week_monday(shift_week(week, -(weeks - 1)))
+    days = (first + dt.timedelta(days=i) for i in range(7 * weeks))
+    return [day for day in days if day.weekday() in wanted]
+
+
+# --- partitions --------------------------------------------------------------------------
+
+def partition_name(day: dt.date) -> str:
+    """Return the folder name of one day's partition: ``date=YYYY-MM-DD``."""
+    return f"date={day.isoformat()}"
+
+
+def write_partitions(trips: pd.DataFrame, out_dir: Path) -> list[Path]:
+    """Write a trip table as one partition per day, ``date=YYYY-MM-DD/part.parquet``; return the files."""
+    written = []
+    for day, group in trips.groupby("date", sort=True):
+        written.append(io.write_trips(Path(out_dir) / partition_name(day) / "part.parquet",
+                                      group.reset_index(drop=True)))
+    return written
+
+
+@dataclass(frozen=True)
+class WeekTrips:
+    """A week's trips concatenated from its partitions, and what was read."""
+
+    week: str
+    trips: pd.DataFrame
+    partitions: list[dict[str, Any]]
+    missing_days: list[dt.date]
+
+    def record(self) -> dict[str, Any]:
+        """Return what was read, for ``input/partitions.json``."""
+        return {"week": self.week, "trips": len(self.trips), "partitions": self.partitions,
+                "missing": [partition_name(d) for d in self.missing_days]}
+
+
+def read_week_trips(partitions_dir: Path, week: str, days: Sequence[dt.date], *,
+                    known_edges: set[str] | None = None, max_missing_days: int = 0) -> WeekTrips:
+    """Return the trips of ``days`` from their partitions, each validated against the trip contract.
+
+    Raises InputError naming the partition when more than ``max_missing_days`` days have no
+    partition, when a partition's file breaks the contract (see ``io.read_trips``), when it
+    holds trips of another day, or when two partitions share a trip id.
+    """
+    partitions_dir = Path(partitions_dir)
+    if not partitions_dir.is_dir():
+        msg = f"week {week}: the partitions folder {partitions_dir} does not exist."
+        raise InputError(msg)
+    files = {day: sorted((partitions_dir / partition_name(day)).glob("*.parquet")) for day in days}
+    missing = [day for day in days if not files[day]]
+    if len(missing) > max_missing_days or len(missing) == len(days):
+        names = ", ".join(partition_name(d) for d in missing)
+        msg = (f"week {week}: {len(missing)} of the {len(days)} days it reads have no trips in "
+               f"{partitions_dir}: {names} missing or empty (up to {max_missing_days} may be missing; "
+               f"raise max_missing_days for a holiday). The last good week stays current.")
+        raise InputError(msg)
+    frames, record, seen = [], [], {}
+    for day in days:
+        for file in files[day]:
+            frame = _read_partition_file(file, week, day, known_edges)
+            clash = frame["trip_id"][frame["trip_id"].isin(seen)]
+            if len(clash):
+                first = clash.iloc[0]
+                msg = (f"week {week}: partition {partition_name(day)} ({file.name}) repeats trip_id {first!r} "
+                       f"of partition {seen[first]} ({len(clash)} trip id(s) in all); trip ids must be unique.")
+                raise InputError(msg)
+            seen.update(dict.fromkeys(frame["trip_id"], f"{partition_name(day)} ({file.name})"))
+            frames.append(frame)
+            record.append({"partition": partition_name(day), "file": file.name, "trips": len(frame)})
+    trips = pd.concat(frames, ignore_index=True)
+    return WeekTrips(week, trips, record, missing)
+
+
+def _read_trips_file(file: Path, known_edges: set[str] | None) -> pd.DataFrame:
+    # pyarrow takes `date=YYYY-MM-DD` in a file's path for a hive partition column, which
+    # clashes with the file's own `date` column; read it through a path without one.
+    # (Drop this once io.read_trips reads with partitioning=None.)
+    with tempfile.TemporaryDirectory(prefix="trajcal-partition-") as tmp:
+        neutral = Path(tmp) / file.name
+        neutral.symlink_to(file.resolve())
+        try:
+            return io.read_trips(neutral, known_edges=known_edges)
+        except InputError as exc:
+            raise InputError(str(exc).replace(str(neutral), str(file))) from None
+
+
+def _read_partition_file(file: Path, week: str, day: dt.date, known_edges: set[str] | None) -> pd.DataFrame:
+    try:
+        frame = _read_trips_file(file, known_edges)
+    except InputError as exc:
+        msg = f"week {week}: partition {partition_name(day)} is bad: {exc} The last good week stays current."
+        raise InputError(msg) from exc
+    dates = pd.to_datetime(frame["date"]).dt.date
+    other = dates != day
+    if other.any():
+        i = int(other.to_numpy().nonzero()[0][0])
+        msg = (f"week {week}: partition {partition_name(day)} ({file}) holds trips of another day: "
+               f"row {i} (trip_id={frame['trip_id'].iloc[i]!r}) is dated {dates.iloc[i]} "
+               f"({int(other.sum())} row(s) in all). The last good week stays current.")
+        raise InputError(msg)
+    return frame
+
+
+# --- the last good week and the warm start ------------------------------------------------
+
+def read_current(city_dir: Path) -> dict[str, Any] | None:
+    """Return the city's ``current.json`` (the week whose calibration is in use), or None."""
+    path = Path(city_dir) / CURRENT_FILE
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def previous_good_week(city_dir: Path, week: str) -> str | None:
+    """Return the latest week before ``week`` whose calibration succeeded, or None."""
+    city_dir = Path(city_dir)
+    if not city_dir.is_dir():
+        return None
+    done = sorted(p.parent.name for p in city_dir.glob(f"*/{WEEK_DONE_FILE}"))
+    earlier = [w for w in done if w < week]  # ISO weeks 'YYYY-Www' sort as text
+    return earlier[-1] if earlier else None
+
+
+def calibrated_parameters(week_dir: Path) -> dict[str, Any]:
+    """Return the calibrated parameters a week's supply stage wrote."""
+    path = Path(week_dir) / "supply" / "calibrated_parameters.json"
+    if not path.exists():
+        msg = f"{path} does not exist: week {Path(week_dir).name} has no calibrated parameters."
+        raise InputError(msg)
+    return json.loads(path.read_text())["parameters"]
+
+
+def warm_started(supply: SupplyConfig, previous: dict[str, Any] | None) -> SupplyConfig:
+    """Return ``supply`` starting SPSA from last week's values of the parameters it calibrates."""
+    if not previous:
+        return supply
+    start = {**supply.initial, **{k: v for k, v in previous.items() if k in supply.parameters}}
+    return SupplyConfig.model_validate({**supply.model_dump(), "initial": start})
+
+
+def week_run_config(config: WeeklyConfig, week: str, trips_file: Path,
+                    previous: dict[str, Any] | None = None) -> RunConfig:
+    """Return the calibration run of one week: its trips, its folder, the warm-started supply."""
+    settings = config._run_settings() | {"supply": warm_started(config.supply, previous)}
+    return RunConfig.model_validate({
+        **settings, "trips": trips_file, "counts": config.counts, "network": config.network,
+        "output_dir": config.week_dir(week), "city": config.city,
+        "result_storage": config.result_storage or config.city_dir / ".trajcal-cache",
+    })
+
+
+# --- what changed since last week ---------------------------------------------------------
+
+@dataclass(frozen=True)
+class WeekSummary:
+    """What a week's calibration gave: parameters, vehicles per interval, fit."""
+
+    week: str
+    parameters: dict[str, Any]
+    demand: pd.DataFrame  # interval, begin_h, end_h, vehicles
+    fit: dict[str, Any]
+
+
+def read_week_summary(week_dir: Path) -> WeekSummary:
+    """Return the summary of a finished week from the files its run wrote."""
+    week_dir = Path(week_dir)
+    supply = json.loads((week_dir / "supply" / "calibrated_parameters.json").read_text())
+    run = yaml.safe_load((week_dir / "config.yaml").read_text())
+    manifest = json.loads((week_dir / "manifest.json").read_text())
+    vehicles = pd.read_parquet(week_dir / "demand" / "vehicles.parquet", columns=["interval"])
+    per_interval = vehicles["interval"].value_counts()
+    demand = pd.DataFrame([
+        {"interval": i, "begin_h": float(b), "end_h": float(e), "vehicles": int(per_interval.get(i, 0))}
+        for i, (b, e) in enumerate(run["intervals_h"])
+    ])
+    loss = supply.get("best_loss_s2")
+    fit = {
+        "travel_time_mse_s2": loss,
+        "travel_time_rmse_s": math.sqrt(loss) if loss is not None else None,
+        "iterations": supply.get("iterations"), "status": supply.get("status"),
+        "observed_trips": manifest["trips"]["observed"], "days": manifest["trips"]["days"],
+    }
+    return WeekSummary(week_dir.name, supply["parameters"], demand, fit)
+
+
+def _change(new: Any, old: Any) -> dict[str, Any]:
+    row: dict[str, Any] = {"last_week": old, "this_week": new}
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (new, old))
+    if numeric:
+        row["change"] = new - old
+        row["change_pct"] = 100.0 * (new - old) / old if old else None
+    else:
+        row["changed"] = new != old
+    return row
+
+
+def compare_weeks(current: WeekSummary, previous: WeekSummary | None) -> dict[str, Any]:
+    """Return this week against last week: parameters, vehicles per interval and fit, with changes."""
+    if previous is None:
+        return {
+            "week": current.week, "previous_week": None,
+            "parameters": {k: {"this_week": v} for k, v in current.parameters.items()},
+            "demand": [{"interval": r["interval"], "begin_h": r["begin_h"], "end_h": r["end_h"],
+                        "this_week": r["vehicles"]} for r in current.demand.to_dict("records")],
+            "fit": {k: {"this_week": v} for k, v in current.fit.items()},
+        }
+    names = list(dict.fromkeys([*current.parameters, *previous.parameters]))
+    old_demand = previous.demand.set_index("interval")["vehicles"]
+    demand = []
+    for row in current.demand.to_dict("records"):
+        vehicles = row.pop("vehicles")
+        demand.append({**row, **_change(vehicles, int(old_demand.get(row["interval"], 0)))})
+    return {
+        "week": current.week, "previous_week": previous.week,
+        "parameters": {n: _change(current.parameters.get(n), previous.parameters.get(n)) for n in names},
+        "demand": demand,
+        "fit": {k: _change(v, previous.fit.get(k)) for k, v in current.fit.items()},
+    }
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return f"{value:,.4g}" if abs(value) < 1000 else f"{value:,.0f}"
+    if isinstance(value, int):
+        return f"{value:,}"
+    return str(value)
+
+
+def _pct(value: Any) -> str:
+    return "–" if value is None else f"{value:+.1f}%"
+
+
+def changes_markdown(changes: dict[str, Any], city: str) -> str:
+    """Return the comparison as a short Markdown report."""
+    previous = changes["previous_week"]
+    lines = [f"# {city}: week {changes['week']}", ""]
+    if previous is None:
+        lines += ["First calibration of this city: there is no earlier week to compare with.", ""]
+    else:
+        lines += [f"Compared with week {previous}, the calibration this one started from.", ""]
+
+    def table(title: str, first: str, rows: list[tuple[str, dict[str, Any]]]) -> None:
+        lines.extend([f"## {title}", ""])
+        if previous is None:
+            lines.extend([f"| {first} | this week |", "|---|---:|"])
+            lines.extend(f"| {name} | {_cell(r['this_week'])} |" for name, r in rows)
+        else:
+            lines.extend([f"| {first} | last week | this week | change |", "|---|---:|---:|---:|"])
+            for name, r in rows:
+                change = _pct(r.get("change_pct")) if "change" in r else ("changed" if r.get("changed") else "")
+                lines.append(f"| {name} | {_cell(r['last_week'])} | {_cell(r['this_week'])} | {change} |")
+        lines.append("")
+
+    table("Supply parameters", "parameter", list(changes["parameters"].items()))
+    table("Demand: vehicles per interval", "interval",
+          [(f"{r['begin_h']:g}-{r['end_h']:g} h", r) for r in changes["demand"]])
+    table("Fit to observed travel times", "measure", list(changes["fit"].items()))
+    return "\n".join(lines)
+
+
+# --- publishing a good week ---------------------------------------------------------------
+
+def publish_week(city_dir: Path, week: str, *, warm_start_from: str | None,
+                 finished_at: dt.datetime) -> dict[str, Any]:
+    """Mark ``week`` as succeeded and make it current unless a later week already is; return current.
+
+    Both files are written atomically, so a reader sees the old pointer or the new one.
+    """
+    city_dir = Path(city_dir)
+    stamp = finished_at.isoformat(timespec="seconds")
+    io.write_json(city_dir / week / WEEK_DONE_FILE,
+                  {"week": week, "warm_start_from": warm_start_from, "finished_at": stamp})
+    current = read_current(city_dir)
+    if current is None or current["week"] <= week:
+        current = {"week": week, "path": week, "updated_at": stamp,
+                   "calibrated_parameters": f"{week}/supply/calibrated_parameters.json"}
+        io.write_json(city_dir / CURRENT_FILE, current)
+    return current

@@ -1,0 +1,229 @@
+"""Tasks of stage 10: the scenarios' SUMO runs and fits, the report, the scenario folder, artifacts.
+
+Each scenario run is cached under its inputs' contents, θ, the seed and the SUMO
+version; the writers are not cached (cheap, and a run into a new folder must find
+its files). The baselines and the floor run side by side with the calibrated
+scenario, each a SUMO process of its own; a baseline that fails is left out of the
+comparison with a warning, the calibrated scenario failing fails the run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+from prefect import get_run_logger, task
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
+from prefect.cache_policies import NO_CACHE
+
+from calibration import baselines, io, report, scenario
+from calibration.assignment import IntervalSystem
+from calibration import parameters as param_space
+from calibration.config import RunConfig, SimulationConfig, dump_config
+from calibration.demand import Demand, write_route_file
+from calibration.evaluation import ScenarioFit, comparison_table
+from calibration.network import Network, read_network
+from calibration.paths import PathSet
+from calibration.simulation import sumo_version
+from calibration.spsa import SPSAResult
+from tasks.caching import CONTENT_INPUTS
+
+
+@dataclass(frozen=True)
+class ScenarioCase:
+    """One scenario to simulate: its network, demand, parameters, and what it is scored against.
+
+    ``vehicles_file`` is the demand's vehicle table (Parquet); None reads the vehicles
+    from the route file. ``observed_file`` holds O_k keyed by the route file's vehicle ids.
+    """
+
+    net_file: Path
+    route_file: Path
+    vehicles_file: Path | None
+    parameters: dict
+    observed_file: Path
+    seed: int
+    additional_files: tuple[Path, ...] = field(default_factory=tuple)
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+def build_baseline_demand(trips: pd.DataFrame, intervals_s: list[tuple[float, float]],
+                          penetration_rates: list[float], reference_date: object, seed: int) -> Demand:
+    """Return the baselines' demand: the probes uniformly up-sampled, the method's reference day tagged."""
+    demand = baselines.upsampled_demand(trips, penetration_rates=penetration_rates, intervals_s=intervals_s,
+                                        reference_date=reference_date, seed=seed)
+    get_run_logger().info("up-sampled demand: %d vehicles, %d tagged probe trips",
+                          len(demand.vehicles), int(demand.vehicles["is_probe"].sum()))
+    return demand
+
+
+@task(cache_policy=NO_CACHE)
+def write_baseline_demand(demand: Demand, out_dir: Path) -> dict[str, Path]:
+    """Write the up-sampled demand's route file and vehicle table."""
+    return {
+        "routes": write_route_file(demand, out_dir / "upsampled.rou.xml"),
+        "vehicles": io.write_table(out_dir / "upsampled_vehicles.parquet", demand.vehicles),
+    }
+
+
+@task(cache_policy=NO_CACHE)
+def plan_scenarios(net_file: Path, demand_files: Mapping[str, Path], baseline_files: Mapping[str, Path],
+                   spsa: SPSAResult, observed_file: Path, seed: int,
+                   fixed: Mapping[str, param_space.ParameterValue] | None = None) -> dict[str, ScenarioCase]:
+    """Return the calibrated scenario and the paper's two baselines, all on the network SPSA used."""
+    calibrated = {**dict(fixed or {}), **param_space.from_unit(spsa.x, list(spsa.names))}
+    raised = baselines.raised_capacity_parameters()
+    net_file = Path(net_file)
+    return {
+        baselines.BASELINE_1: ScenarioCase(net_file, Path(baseline_files["routes"]),
+                                           Path(baseline_files["vehicles"]), raised, Path(observed_file), seed),
+        baselines.BASELINE_2: ScenarioCase(net_file, Path(baseline_files["routes"]),
+                                           Path(baseline_files["vehicles"]), calibrated, Path(observed_file), seed),
+        baselines.CALIBRATED: ScenarioCase(net_file, Path(demand_files["routes"]), Path(demand_files["vehicles"]),
+                                           calibrated, Path(observed_file), seed),
+    }
+
+
+@task(cache_policy=NO_CACHE)
+def plan_floor(trips_file: Path, net_file: Path, observed_file: Path, out_dir: Path) -> dict[str, ScenarioCase]:
+    """Return the floor scenario when the trips are a twin city's (true demand and parameters), else nothing.
+
+    ``net_file`` is the city's own network (the truth was simulated on it, not on the
+    speed-patched one).
+    """
+    truth_dir = baselines.twin_truth_dir(Path(trips_file))
+    if truth_dir is None:
+        return {}
+    case = baselines.twin_floor_case(truth_dir, pd.read_parquet(observed_file))
+    observed = io.write_table(Path(out_dir) / "floor_observed_travel_times.parquet", case.observed)
+    get_run_logger().info("floor: twin day %d, true parameters, seed %d", case.day, case.seed)
+    return {baselines.FLOOR: ScenarioCase(Path(net_file), case.route_file, None, case.parameters, observed,
+                                          case.seed)}
+
+
+@task(cache_policy=CONTENT_INPUTS, persist_result=True, retries=1, retry_delay_seconds=2,
+      task_run_name="simulate-{name}", tags=["sumo"])
+def simulate_scenario(name: str, case: ScenarioCase, counts: pd.DataFrame,
+                      intervals_s: list[tuple[float, float]], simulation: SimulationConfig,
+                      sumo: str) -> ScenarioFit:
+    """Return the fit of one scenario's full-weekday SUMO meso run (cached under its inputs and SUMO)."""
+    vehicles = pd.read_parquet(case.vehicles_file) if case.vehicles_file is not None else None
+    fit, _ = baselines.simulate_and_evaluate(
+        case.net_file, case.route_file, case.parameters, observed=pd.read_parquet(case.observed_file),
+        counts=counts, vehicles=vehicles, intervals_s=intervals_s,
+        edge_length_m=read_network(case.net_file).edges["length_m"], seed=case.seed,
+        additional_files=case.additional_files, timeout_s=simulation.timeout_s,
+        time_to_teleport_s=simulation.time_to_teleport_s,
+    )
+    get_run_logger().info("%s: throughput %.1f%%, MSE %.0f s², MAPE %.1f%%, GEH<5 %.0f%%", name,
+                          100 * fit.throughput, fit.mse_s2, 100 * fit.mape, 100 * fit.geh_share_below_5)
+    return fit
+
+
+def evaluate_scenarios(cases: Mapping[str, ScenarioCase], *, counts: pd.DataFrame,
+                       intervals_s: Sequence[tuple[float, float]], simulation: SimulationConfig,
+                       required: Sequence[str] = (baselines.CALIBRATED,)) -> dict[str, ScenarioFit]:
+    """Return the fit of every scenario, ``simulation.workers`` SUMO runs at a time.
+
+    Called inside a flow. A scenario not in ``required`` whose run fails is left out
+    with a warning (a baseline that gridlocks past the timeout says something, but must
+    not cost the calibration); a required one failing raises.
+    """
+    version = sumo_version()
+    names = list(cases)
+    fits: dict[str, ScenarioFit] = {}
+    logger = get_run_logger()
+    for start in range(0, len(names), simulation.workers):
+        wave = names[start:start + simulation.workers]
+        futures = {n: simulate_scenario.submit(n, cases[n], counts, list(intervals_s), simulation, version)
+                   for n in wave}
+        for name, future in futures.items():
+            state = future.wait() or future.state
+            if state.is_completed():
+                fits[name] = future.result()
+            elif name in required:
+                future.result()  # raises the run's error
+            else:
+                logger.warning("scenario %s failed and is left out of the comparison: %s", name, state.message)
+    return {n: fits[n] for n in names if n in fits}
+
+
+@task(cache_policy=NO_CACHE)
+def write_evaluation(fits: Mapping[str, ScenarioFit], out_dir: Path) -> dict[str, Path]:
+    """Write the comparison table (CSV, Parquet), the by-interval figures and each scenario's trips."""
+    out_dir = Path(out_dir)
+    table = comparison_table(fits)
+    by_interval = pd.concat([fit.by_interval.assign(scenario=n) for n, fit in fits.items()], ignore_index=True)
+    trips = pd.concat([fit.trips.assign(scenario=n) for n, fit in fits.items()], ignore_index=True)
+    counts = pd.concat([fit.counts.assign(scenario=n) for n, fit in fits.items()], ignore_index=True)
+    return {
+        "comparison": io.write_table(out_dir / "comparison.parquet", table),
+        "comparison_csv": io.write_text(out_dir / "comparison.csv", table.to_csv(index=False)),
+        "by_interval": io.write_table(out_dir / "by_interval.parquet", by_interval),
+        "trips": io.write_table(out_dir / "tagged_trips.parquet", trips),
+        "counts": io.write_table(out_dir / "link_counts.parquet", counts),
+    }
+
+
+@task(cache_policy=NO_CACHE)
+def write_scenario_task(out_dir: Path, net_file: Path, route_file: Path, parameters: dict,
+                        taz_file: Path | None, seed: int, simulation: SimulationConfig) -> Path:
+    """Write the calibrated model as a SUMO scenario folder; return its ``scenario.sumocfg``."""
+    config = scenario.write_scenario(Path(out_dir), Path(net_file), Path(route_file), parameters,
+                                     taz_file=Path(taz_file) if taz_file else None, seed=seed,
+                                     time_to_teleport_s=simulation.time_to_teleport_s)
+    io.write_json(Path(out_dir) / "parameters.json", {
+        name: {"value": value, "sumo": param_space.PARAMETER_SPACE[name].sumo,
+               "unit": param_space.PARAMETER_SPACE[name].unit}
+        for name, value in parameters.items()
+    })
+    get_run_logger().info("scenario folder: sumo -c %s", config)
+    return config
+
+
+@task(cache_policy=NO_CACHE)
+def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPSAResult | None,
+                      config: RunConfig, network: Network | None = None, zones_file: Path | None = None,
+                      path_set: PathSet | None = None, trips: pd.DataFrame | None = None,
+                      system: IntervalSystem | None = None) -> Path:
+    """Write the one-file HTML report of the run; return its path."""
+    zones = None
+    if zones_file is not None and Path(zones_file).exists():
+        import geopandas
+
+        zones = geopandas.read_parquet(zones_file)
+    path = report.write_report(
+        Path(out_file), fits, spsa=spsa, config_yaml=dump_config(config), zones=zones, network=network,
+        path_set=path_set, trips=trips, system=system, title=f"trajcal calibration report: {config.city}")
+    get_run_logger().info("report: %s", path)
+    return path
+
+
+@task(cache_policy=NO_CACHE)
+def publish_artifacts(fits: Mapping[str, ScenarioFit], report_file: Path | None = None,
+                      scenario_config: Path | None = None) -> None:
+    """Publish the comparison table and the key figures as Prefect artifacts (shown in the UI)."""
+    table = report.format_comparison(comparison_table(fits))
+    create_table_artifact(table=table.to_dict(orient="records"), key="scenario-comparison",
+                          description="Throughput and travel-time fit of the calibrated model and the baselines")
+    lines = ["## Calibration result", "", report.comparison_markdown(fits), ""]
+    if baselines.CALIBRATED in fits:
+        fit = fits[baselines.CALIBRATED]
+        lines += [
+            f"- **Calibrated**: {fit.throughput:.1%} of {fit.n_trips:,} trips complete; travel-time MSE "
+            f"{fit.mse_s2:,.0f} s² (RMSE {fit.rmse_s:.0f} s) over {fit.n_compared:,} tagged trips; "
+            f"{fit.within_15pct:.0%} within 15% of the observed time; GEH < 5 on "
+            f"{fit.geh_share_below_5:.0%} of {fit.n_count_windows} counted link windows.",
+        ]
+        if baselines.FLOOR in fits:
+            floor = fits[baselines.FLOOR]
+            lines.append(f"- **Floor** (truth re-simulated): MSE {floor.mse_s2:,.0f} s²; the calibrated MSE "
+                         f"is {fit.mse_s2 / floor.mse_s2:.2f} × the floor.")
+    if report_file is not None:
+        lines.append(f"- Report: `{report_file}`")
+    if scenario_config is not None:
+        lines.append(f"- SUMO scenario: `sumo -c {scenario_config}` (or `sumo-gui -c`)")
+    create_markdown_artifact(markdown="\n".join(lines), key="calibration-summary",
+                             description="Key figures of the calibration run")

@@ -1,0 +1,170 @@
+"""Stage 10's figures against hand-computed values on a constructed run of seven vehicles."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from calibration._errors import InputError
+from calibration.evaluation import comparison_table, evaluate_scenario, interval_label, main_window
+from calibration.simulation import SimulationResult
+
+# Three one-hour intervals: warm-up, one main interval, cool-down; the day ends at 3 h,
+# so a trip completes if it arrives by 3 h + 1 h grace = 14,400 s.
+INTERVALS = [(0.0, 3600.0), (3600.0, 7200.0), (7200.0, 10800.0)]
+LENGTHS = {"a": 100.0, "b": 200.0}
+NAN = float("nan")
+
+
+def _sim() -> SimulationResult:
+    # vehicle, depart, arrival, travel time, route length, arrived, edges, exit times
+    rows = [
+        ("p1", 4000.0, 4120.0, 120.0, 290.0, True, ["a", "b"], [4050.0, 4120.0]),
+        ("p2", 5000.0, 5180.0, 180.0, 200.0, True, ["b"], [5180.0]),
+        ("p3", 6000.0, NAN, NAN, 50.0, False, ["a"], [-1.0]),  # still driving at the end
+        ("p4", 1000.0, 1080.0, 80.0, 100.0, True, ["a"], [1080.0]),  # warm-up: not in the MSE
+        ("v1", 500.0, 600.0, 100.0, 200.0, True, ["b"], [600.0]),
+        ("v2", 8000.0, 15000.0, 7000.0, 100.0, True, ["a"], [15000.0]),  # arrives after the day
+        # v3 was never inserted: SUMO writes no tripinfo for it
+    ]
+    trips = pd.DataFrame(rows, columns=["vehicle_id", "depart_s", "arrival_s", "travel_time_s",
+                                        "route_length_m", "arrived", "edges", "exit_times_s"])
+    trips["time_loss_s"] = 0.0
+    trips["depart_delay_s"] = 0.0
+    summary = {"loaded": 7.0, "inserted": 6.0, "teleports": 2.0, "arrived": 5.0,
+               "total_travel_time_s": float(trips["travel_time_s"].sum())}
+    return SimulationResult(trips=trips, summary=summary)
+
+
+def _vehicles() -> pd.DataFrame:
+    return pd.DataFrame({
+        "vehicle_id": ["p1", "p2", "p3", "p4", "v1", "v2", "v3"],
+        "depart_s": [4000.0, 5000.0, 6000.0, 1000.0, 500.0, 8000.0, 9000.0],
+        "interval": [1, 1, 1, 0, 0, 2, 2],
+        "is_probe": [True, True, True, True, False, False, False],
+        "edges": [["a", "b"], ["b"], ["a"], ["a"], ["b"], ["a"], ["b"]],
+    })
+
+
+def _observed() -> pd.DataFrame:
+    return pd.DataFrame({"vehicle_id": ["p1", "p2", "p3", "p4"],
+                         "depart_s": [4000.0, 5000.0, 6000.0, 1000.0],
+                         "observed_s": [100.0, 200.0, 50.0, 80.0]})
+
+
+def _counts() -> pd.DataFrame:
+    return pd.DataFrame({
+        "edge_id": ["a", "b", "a", "a"],
+        "begin_s": [3600.0, 3600.0, 7200.0, 0.0],
+        "end_s": [7200.0, 7200.0, 9000.0, 1800.0],  # the third window is half an hour
+        "count": [2.0, 20.0, 4.0, 50.0],
+        "weight": [1.0, 1.0, 1.0, 0.0],  # weight 0: not compared
+    })
+
+
+@pytest.fixture()
+def fit():
+    return evaluate_scenario(_sim(), _observed(), _counts(), _vehicles(), INTERVALS, edge_length_m=LENGTHS)
+
+
+def test_throughput_shares(fit):
+    assert fit.n_trips == 7
+    assert fit.loaded_share == pytest.approx(1.0)
+    assert fit.inserted_share == pytest.approx(6 / 7)  # v3 never entered
+    assert fit.throughput == pytest.approx(4 / 7)  # p1, p2, p4, v1; v2 arrives after 4 h
+    assert fit.horizon_s == 14_400.0
+    assert fit.teleports == 2.0
+
+
+def test_travel_time_figures_over_completed_main_trips(fit):
+    # main interval: p1 (120 vs 100), p2 (180 vs 200); p3 did not arrive; p4 is warm-up
+    assert fit.n_tagged == 3 and fit.n_compared == 2
+    assert fit.mse_s2 == pytest.approx((20**2 + 20**2) / 2)
+    assert fit.rmse_s == pytest.approx(20.0)
+    assert fit.mape == pytest.approx((0.2 + 0.1) / 2)
+    assert fit.within_15pct == pytest.approx(0.5)  # p2 within 10%, p1 off by 20%
+    assert fit.mean_simulated_s == pytest.approx(150.0)
+    assert fit.mean_observed_s == pytest.approx(150.0)
+
+
+def test_loss_is_spsas_with_the_unfinished_trip_charged_a_lower_bound(fit):
+    # p3 is charged the time from its departure to the run's last arrival (15,000 s)
+    censored_error = (15_000.0 - 6000.0) - 50.0
+    assert fit.loss_s2 == pytest.approx((20**2 + 20**2 + censored_error**2) / 3)
+
+
+def test_geh_on_hourly_flows_of_counted_windows(fit):
+    counts = fit.counts.set_index(["edge_id", "begin_s"])
+    assert len(counts) == 3  # the weight-0 window is left out
+    # a, 1-2 h: entered by p1 (departs on it) and p3 → 2 against 2
+    assert counts.loc[("a", 3600.0), "simulated"] == 2
+    assert counts.loc[("a", 3600.0), "geh"] == pytest.approx(0.0)
+    # b, 1-2 h: entered by p1 when it leaves a (4050 s) and p2 → 2 against 20
+    assert counts.loc[("b", 3600.0), "simulated"] == 2
+    assert counts.loc[("b", 3600.0), "geh"] == pytest.approx(math.sqrt(2 * 18**2 / 22))
+    # a, 2-2.5 h: v2 → 1 vehicle in half an hour = 2 veh/h against 8 veh/h
+    assert counts.loc[("a", 7200.0), "simulated"] == 1
+    assert counts.loc[("a", 7200.0), "geh"] == pytest.approx(math.sqrt(2 * 6**2 / 10))
+    assert fit.geh_share_below_5 == pytest.approx(2 / 3)
+    assert fit.n_count_windows == 3
+
+
+def test_by_interval(fit):
+    rows = fit.by_interval.set_index("interval")
+    assert rows["label"].tolist() == ["00:00-01:00", "01:00-02:00", "02:00-03:00"]
+    assert rows["main"].tolist() == [False, True, False]
+    assert rows["n_trips"].tolist() == [2, 3, 2]
+    assert rows["throughput"].tolist() == pytest.approx([1.0, 2 / 3, 0.0])
+    assert rows["inserted_share"].tolist() == pytest.approx([1.0, 1.0, 0.5])
+    assert rows.loc[1, "mse_s2"] == pytest.approx(400.0)
+    assert rows.loc[0, "mse_s2"] == pytest.approx(0.0)  # p4: 80 against 80
+    assert np.isnan(rows.loc[2, "mse_s2"])  # no tagged trip
+    assert rows["geh_share_below_5"].tolist()[1:] == pytest.approx([0.5, 1.0])
+    assert np.isnan(rows.loc[0, "geh_share_below_5"])
+
+
+def test_per_trip_table(fit):
+    trips = fit.trips.set_index("vehicle_id")
+    # both lengths are summed edge lengths (a + b); SUMO's routeLength is kept beside them
+    assert trips.loc["p1", "observed_length_m"] == 300.0
+    assert trips.loc["p1", "simulated_length_m"] == 300.0
+    assert trips.loc["p1", "sumo_route_length_m"] == 290.0
+    assert trips.loc["p1", "observed_speed_mps"] == pytest.approx(3.0)
+    assert trips.loc["p1", "simulated_speed_mps"] == pytest.approx(300 / 120)
+    assert not trips.loc["p3", "arrived"] and np.isnan(trips.loc["p3", "simulated_s"])
+    assert sorted(fit.trip_length_m) == [100.0, 100.0, 200.0, 200.0, 300.0]
+
+
+def test_run_without_routes_has_no_geh():
+    sim = _sim()
+    bare = SimulationResult(trips=sim.trips.drop(columns=["edges", "exit_times_s"]), summary=sim.summary)
+    fit = evaluate_scenario(bare, _observed(), _counts(), _vehicles(), INTERVALS, edge_length_m=LENGTHS)
+    assert np.isnan(fit.geh_share_below_5) and fit.counts["geh"].isna().all()
+    assert fit.mse_s2 == pytest.approx(400.0)
+    assert fit.trips.set_index("vehicle_id").loc["p1", "simulated_length_m"] == 290.0  # SUMO's routeLength
+
+
+def test_tagged_trips_missing_from_the_run_are_an_error():
+    observed = _observed().assign(vehicle_id=["x1", "x2", "x3", "x4"])
+    with pytest.raises(InputError, match="tagged probe vehicles"):
+        evaluate_scenario(_sim(), observed, _counts(), _vehicles(), INTERVALS, edge_length_m=LENGTHS)
+
+
+def test_comparison_table_has_the_papers_columns_first(fit):
+    table = comparison_table({"Baseline 1": fit, "Calibrated": fit, "Mine": fit})
+    assert list(table.columns[:5]) == ["Scenario", "Network flow", "Link and node capacity",
+                                       "System throughput (trips)", "MSE (travel time, s²)"]
+    assert table["Scenario"].tolist() == ["Baseline 1", "Calibrated", "Mine"]
+    assert table["Network flow"].tolist() == ["Up-sampling", "Network flow estimation", ""]
+    assert table["MSE (travel time, s²)"].tolist() == pytest.approx([400.0] * 3)
+    assert {"MAPE", "Within 15%", "GEH < 5 share", "Inserted share"} <= set(table.columns)
+
+
+def test_interval_helpers():
+    assert interval_label(7 * 3600, 10 * 3600) == "07:00-10:00"
+    assert main_window([(0, 7), (7, 10), (10, 24)]) == (7.0, 10.0)
+    with pytest.raises(InputError, match="three"):
+        main_window([(0, 12), (12, 24)])

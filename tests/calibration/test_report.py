@@ -1,0 +1,140 @@
+"""The HTML report: one self-contained file holding every figure, the comparison and SPSA tables."""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import re
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from calibration import assignment, paths, zoning
+from calibration.evaluation import evaluate_scenario
+from calibration.report import comparison_markdown, markdown_table, report_figures, write_report
+from calibration.simulation import SimulationResult
+from calibration.spsa import Evaluation, spsa_minimize
+
+INTERVALS = [(0.0, 7 * 3600.0), (7 * 3600.0, 10 * 3600.0), (10 * 3600.0, 15 * 3600.0),
+             (15 * 3600.0, 24 * 3600.0)]
+
+
+def _walk(network, rng, start, length):
+    route = [start]
+    while len(route) < length:
+        nxt = sorted(e for e in network.successors.get(route[-1], ()) if e not in route)
+        if not nxt:
+            break
+        route.append(nxt[rng.integers(len(nxt))])
+    return route
+
+
+@pytest.fixture(scope="module")
+def demand_side(adlershof):
+    """Probe trips from a few start edges, four zones by longitude, their path set and G."""
+    rng = np.random.default_rng(3)
+    edges = adlershof.edges
+    edge_zone = pd.Series(pd.qcut(edges["lon"], 4, labels=False).to_numpy(), index=edges.index)
+    starts = [e for e in edges.index if adlershof.successors.get(e)][:200:40]
+    rows = []
+    for i in range(300):
+        route = _walk(adlershof, rng, starts[i % len(starts)], int(rng.integers(6, 14)))
+        rows.append({"trip_id": f"t{i}", "date": dt.date(2024, 3, 4 + i % 2),
+                     "depart_s": float(rng.uniform(6, 20) * 3600), "edges": route,
+                     "origin_zone": int(edge_zone[route[0]]), "destination_zone": int(edge_zone[route[-1]])})
+    trips = pd.DataFrame(rows)
+    path_set = paths.build_path_set(trips, edges["length_m"], distance_threshold=0.3)
+    with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # OD pairs seen in one interval only: noted, not wrong
+        systems = assignment.build_interval_systems(
+            with_paths, path_set.paths, path_set.od_pairs, None, edges, penetration_rate=0.1,
+            intervals=INTERVALS)
+    polygons = zoning.zone_polygons(edges, edge_zone)
+    return {"trips": trips, "path_set": path_set, "system": systems[1], "zones": polygons}
+
+
+def _fit(seed: int, bias: float):
+    """A scenario of 400 vehicles, 150 of them tagged, simulated ``bias`` times slower than observed."""
+    rng = np.random.default_rng(seed)
+    n, k = 400, 150
+    ids = [f"v{i}" for i in range(n)]
+    depart = np.sort(rng.uniform(0, 24 * 3600, n))
+    length = rng.uniform(300, 3000, n)
+    observed = length / rng.uniform(4, 12, n)
+    simulated = observed * bias * rng.lognormal(0, 0.2, n)
+    arrived = rng.uniform(size=n) > 0.03
+    trips = pd.DataFrame({
+        "vehicle_id": ids, "depart_s": depart, "arrival_s": np.where(arrived, depart + simulated, np.nan),
+        "travel_time_s": np.where(arrived, simulated, np.nan), "route_length_m": length * 0.98,
+        "time_loss_s": 0.0, "depart_delay_s": 0.0, "arrived": arrived,
+    })
+    sim = SimulationResult(trips=trips, summary={"loaded": n, "inserted": n, "teleports": 0.0})
+    # each vehicle drives an edge of its own, as long as its observed route
+    vehicles = pd.DataFrame({"vehicle_id": ids, "depart_s": depart, "edges": [[f"e{i}"] for i in range(n)]})
+    tagged = rng.choice(n, k, replace=False)
+    obs = pd.DataFrame({"vehicle_id": np.array(ids)[tagged], "depart_s": depart[tagged],
+                        "observed_s": observed[tagged]})
+    counts = pd.DataFrame({"edge_id": ["e0"], "begin_s": [28800.0], "end_s": [32400.0], "count": [10.0]})
+    lengths = pd.Series(length, index=[f"e{i}" for i in range(n)])
+    return evaluate_scenario(sim, obs, counts, vehicles, INTERVALS, edge_length_m=lengths)
+
+
+@pytest.fixture(scope="module")
+def fits():
+    return {"Baseline 1": _fit(1, 0.7), "Baseline 2": _fit(2, 1.3), "Calibrated": _fit(3, 1.0)}
+
+
+@pytest.fixture(scope="module")
+def spsa_result():
+    target = np.array([0.3, 0.7])
+
+    def batch(points):
+        return [Evaluation(loss=float(np.sum((p - target) ** 2)) * 1e4,
+                           total_travel_time_s=3.6e5 * (1 + float(np.sum(p)))) for p in points]
+
+    return spsa_minimize(batch, np.array([0.5, 0.5]), names=["meso_tauff", "speed_factor"],
+                         max_iter=6, tol=0.0, seed=0)
+
+
+def test_report_is_one_file_with_every_figure_and_the_tables(tmp_path, fits, spsa_result, demand_side,
+                                                             adlershof):
+    out = tmp_path / "report"
+    path = write_report(out / "report.html", fits, spsa=spsa_result, config_yaml="seed: 0\ncity: twin\n",
+                        zones=demand_side["zones"], network=adlershof, path_set=demand_side["path_set"],
+                        trips=demand_side["trips"], system=demand_side["system"])
+    assert path.exists() and [p.name for p in out.iterdir()] == ["report.html"]  # nothing else, no .part
+    text = path.read_text()
+    images = re.findall(r'<img [^>]*src="data:image/png;base64,([^"]+)"', text)
+    # three scenarios' trip figures, MSE by interval, SPSA history, zones, path clusters, G
+    assert len(images) == len(re.findall("<img ", text)) == 8
+    assert all(base64.b64decode(data)[:8] == b"\x89PNG\r\n\x1a\n" for data in images)
+    assert "src=\"http" not in text and "<link" not in text  # self-contained
+    # the comparison table, in the paper's shape
+    for header in ("Network flow", "Link and node capacity", "System throughput (trips)",
+                   "MSE (travel time, s²)", "GEH &lt; 5 share"):
+        assert header in text
+    for name in fits:
+        assert f"<td>{name}</td>" in text
+    assert f"{fits['Calibrated'].throughput:.1%}" in text
+    # SPSA parameters start → end with SUMO names and units, and the configuration
+    assert "--meso-tauff" in text and "speedFactor" in text and "<td>s</td>" in text
+    assert "calibrated" in text and "start" in text
+    assert "city: twin" in text
+
+
+def test_figures_only_for_the_inputs_given(fits):
+    figures = report_figures(fits)
+    assert [f.key for f in figures] == ["trips-baseline-1", "trips-baseline-2", "trips-calibrated",
+                                        "mse-by-interval"]
+
+
+def test_markdown_table(fits):
+    text = comparison_markdown(fits)
+    lines = text.splitlines()
+    assert lines[0].startswith("| Scenario | Network flow | Link and node capacity | System throughput")
+    assert lines[1].startswith("|---|")
+    assert len(lines) == 2 + len(fits)
+    assert markdown_table(pd.DataFrame({"a|b": ["x|y"]})) == "| a\\|b |\n|---|\n| x\\|y |"
