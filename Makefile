@@ -63,7 +63,7 @@ server pool workers deploy: export PREFECT_HOME = $(PREFECT_DIR)
 server pool workers deploy: export PREFECT_API_URL = $(OPS_API)
 server pool workers deploy: export PREFECT_SERVER_ANALYTICS_ENABLED = false
 deploy: export TRAJCAL_CITY := $(TRAJCAL_CITY)
-deploy: export TRAJCAL_CITY_DIR := $(abspath $(TRAJCAL_CITY_DIR))
+deploy: export override TRAJCAL_CITY_DIR := $(abspath $(TRAJCAL_CITY_DIR))
 deploy: export TRAJCAL_TIMEZONE := $(TRAJCAL_TIMEZONE)
 deploy: export TRAJCAL_WEEKLY_CRON := $(TRAJCAL_WEEKLY_CRON)
 
@@ -101,20 +101,22 @@ workers: $(STAMP)
 deploy: $(STAMP)
 	cd $(CURDIR) && $(BIN)/prefect --no-prompt deploy --all --prefect-file deployments/prefect.yaml
 
-## Stop the workers (SIGINT: they finish their current poll) and the server; SIGKILL after 10 s.
+## Stop the workers (SIGINT, as Ctrl-C does), then the server; SIGKILL what is left after 10 s.
 stop:
-	@for name in worker-1 worker-2 server; do \
-	  pid=$(PREFECT_DIR)/$$name.pid; \
-	  [ -f $$pid ] || continue; \
-	  p=$$(cat $$pid); \
-	  case $$name in server) sig=TERM;; *) sig=INT;; esac; \
-	  if kill -s $$sig -- -$$p 2>/dev/null; then \
-	    for i in $$(seq 20); do kill -s 0 -- -$$p 2>/dev/null || break; sleep 0.5; done; \
-	    kill -s 0 -- -$$p 2>/dev/null && kill -s KILL -- -$$p 2>/dev/null; \
-	    echo "stopped $$name (pid $$p)"; \
-	  fi; \
-	  rm -f $$pid; \
-	done
+	@stop_group() { \
+	  pids=""; \
+	  for name in "$$@"; do \
+	    f=$(PREFECT_DIR)/$$name.pid; [ -f $$f ] || continue; p=$$(cat $$f); rm -f $$f; \
+	    case $$name in server) sig=TERM;; *) sig=INT;; esac; \
+	    kill -s $$sig -- -$$p 2>/dev/null && pids="$$pids $$p" && echo "stopping $$name (pid $$p)"; \
+	  done; \
+	  for i in $$(seq 20); do \
+	    alive=""; for p in $$pids; do kill -s 0 -- -$$p 2>/dev/null && alive="$$alive $$p"; done; \
+	    [ -z "$$alive" ] && return 0; sleep 0.5; \
+	  done; \
+	  for p in $$alive; do kill -s KILL -- -$$p 2>/dev/null; done; return 0; \
+	}; \
+	stop_group worker-1 worker-2; stop_group server
 
 ## Split the demo twin's trips into daily partitions, the feed the weekly deployment reads.
 demo-partitions: $(STAMP) $(DEMO)/twin/config.yaml

@@ -357,9 +357,9 @@ def flow_child(work: Path, args: argparse.Namespace) -> dict[str, Any]:
                        city="bench-scale", penetration_rate=args.penetration_rate, seed=args.seed, zoning=zoning)
     flow = estimate_demand.with_options(result_storage=work / "cache")
     with RssSampler() as sampler:
-        start = time.perf_counter()
+        start, start_unix = time.perf_counter(), time.time()
         state = flow(config, return_state=True)
-        wall_s = time.perf_counter() - start
+        wall_s, end_unix = time.perf_counter() - start, time.time()
     if not state.is_completed():
         return {"failed": str(state.message), "demand_flow_s": wall_s}
 
@@ -383,6 +383,16 @@ def flow_child(work: Path, args: argparse.Namespace) -> dict[str, Any]:
         tasks.append({"task": r.name.rsplit("-", 1)[0] if not r.name.startswith("estimate-flows") else r.name,
                       "run_s": r.total_run_time.total_seconds(), "wall_s": end - begin,
                       "peak_rss_mb": sampler.peak_between(begin, end)})
+    # Time and memory between tasks: Prefect's own work (cache keys, results, the server).
+    ordered = sorted(runs, key=lambda r: r.start_time)
+    gaps, previous_end, previous_name = [], start_unix, "flow start"
+    for r, task in zip(ordered, tasks, strict=True):
+        begin, end = r.start_time.timestamp(), r.end_time.timestamp()
+        gaps.append({"after": previous_name, "before": task["task"], "gap_s": max(begin - previous_end, 0.0),
+                     "peak_rss_mb": sampler.peak_between(previous_end, begin)})
+        previous_end, previous_name = max(previous_end, end), task["task"]
+    gaps.append({"after": previous_name, "before": "flow end", "gap_s": max(end_unix - previous_end, 0.0),
+                 "peak_rss_mb": sampler.peak_between(previous_end, end_unix)})
     own_peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     systems, estimates = _cached_results(work / "cache")
     result = {
@@ -390,7 +400,10 @@ def flow_child(work: Path, args: argparse.Namespace) -> dict[str, Any]:
         "peak_rss_mb": own_peak_mb,
         "peak_rss_tree_mb": max((tree for _, _, tree in sampler.samples), default=float("nan")),
         "tasks": tasks,
-        "flow_started_unix": sampler.samples[0][0] if sampler.samples else None,
+        "task_run_s_total": sum(t["run_s"] for t in tasks),
+        "between_tasks": gaps,
+        "between_tasks_s_total": sum(g["gap_s"] for g in gaps),
+        "rss_timeline_mb": [(round(t - start_unix, 1), round(own)) for t, own, _ in sampler.samples[::5]],
     }
     if systems:
         biggest = max(systems, key=lambda s: s.total_trips)
@@ -463,8 +476,13 @@ def qp_child(work: Path, args: argparse.Namespace) -> dict[str, Any]:
     with open(work / "system.pkl", "rb") as fh:
         system = pickle.load(fh)
     lifted = _time_qp(system, args.runs)
+    # The worst case of the lifted program: every capacity row from the start.
+    all_rows = _time_qp(system, args.runs, capacity_rows="all")
+    prior_link = system.link_path_incidence @ (system.assignment_matrix @ system.od_prior)
+    context = {"links_over_capacity_at_prior": int((prior_link > system.link_capacity).sum()),
+               "max_prior_volume_capacity_ratio": float((prior_link / system.link_capacity).max())}
     if args.skip_naive:
-        return {"lifted": lifted, "naive": {}}
+        return {"lifted": lifted, "lifted_all_capacity_rows": all_rows, "naive": {}, **context}
 
     ctx = mp.get_context("fork")
     queue: mp.Queue = ctx.Queue()
@@ -495,7 +513,7 @@ def qp_child(work: Path, args: argparse.Namespace) -> dict[str, Any]:
         naive = {"wall_median_s": elapsed, "stopped": reason or f"exit code {child.exitcode}",
                  "note": "lower bound: killed before the first solve finished" if reason else "failed"}
     naive["peak_rss_mb"] = peak_mb
-    return {"lifted": lifted, "naive": naive}
+    return {"lifted": lifted, "lifted_all_capacity_rows": all_rows, "naive": naive, **context}
 
 
 def _run_child(stage: str, work: Path, argv: list[str], timeout_s: float) -> dict[str, Any]:
@@ -591,6 +609,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any] | None:
         "qp_naive_median_s": naive.get("wall_median_s"),
         "qp_naive_stopped": naive.get("stopped"),
         "qp_naive_is_lower_bound": bool(naive.get("stopped")),
+        "qp_all_capacity_rows_median_s": qp.get("lifted_all_capacity_rows", {}).get("wall_median_s"),
         "qp_speedup_naive_over_lifted": (naive["wall_median_s"] / lifted["wall_median_s"]
                                          if lifted and naive.get("wall_median_s") else None),
         "demand_flow_s": flow.get("demand_flow_s"),

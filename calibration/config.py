@@ -7,7 +7,7 @@ Relative paths in a YAML file are taken relative to that file's folder.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -92,6 +92,16 @@ class SimulationConfig(_Section):
     timeout_s: float = Field(1800.0, gt=0, description="wall-clock limit of one SUMO run")
     time_to_teleport_s: float = Field(300.0, description="SUMO --time-to-teleport")
     workers: int = Field(2, ge=1, description="SUMO runs side by side")
+    task_runner: Literal["threads", "dask"] = Field(
+        "threads", description="where SPSA's evaluations run: threads here, or an existing Dask cluster")
+    dask_address: str | None = Field(None, description="Dask scheduler, e.g. tcp://scheduler:8786")
+
+    @model_validator(mode="after")
+    def _dask_needs_address(self) -> SimulationConfig:
+        if self.task_runner == "dask" and not self.dask_address:
+            msg = "task_runner 'dask' needs dask_address (e.g. tcp://scheduler:8786)"
+            raise ValueError(msg)
+        return self
 
 
 class RunConfig(_Section):
@@ -103,6 +113,9 @@ class RunConfig(_Section):
     output_dir: Path = Field(Path("runs/latest"), description="where this run's outputs go")
     result_storage: Path | None = Field(
         None, description="Prefect result/cache folder; default <output_dir>/../.trajcal-cache")
+    result_storage_block: str | None = Field(
+        None, pattern=r"^[\w-]+/[\w-]+$",
+        description="a saved Prefect storage block <type>/<name>; overrides result_storage")
     city: str = Field("city", pattern=r"^[A-Za-z0-9_.-]+$", description="name used for runs and folders")
     penetration_rate: float | list[float] = Field(
         0.075, description="share of all trips the probes are: one number, or one per interval")

@@ -51,19 +51,43 @@ def _interval_of(depart_s: np.ndarray, intervals_s: Sequence[tuple[float, float]
     return np.minimum(np.searchsorted(ends, depart_s, side="right"), len(ends) - 1)
 
 
-def _draw_departures(
-    rng: np.random.Generator, n: int, observed: np.ndarray, begin_s: float, end_s: float, jitter_s: float,
+def _draw_from_pools(
+    rng: np.random.Generator, pool_s: np.ndarray, start: np.ndarray, size: np.ndarray,
+    begin_s: np.ndarray, end_s: np.ndarray, jitter_s: float,
 ) -> np.ndarray:
-    """Return ``n`` departure times in [begin_s, end_s) resampled from ``observed`` with jitter."""
-    if n == 0:
-        return np.empty(0)
-    if observed.size == 0:
-        return rng.uniform(begin_s, end_s, n)
-    times = rng.choice(observed, n) + rng.uniform(-jitter_s, jitter_s, n)
-    # reflect at the interval's edges, so the profile is kept near them too
+    """Return one departure per vehicle in [begin_s, end_s), resampled from its pool with jitter.
+
+    Vehicle ``i`` draws from ``pool_s[start[i] : start[i] + size[i]]``, shifted by a
+    uniform jitter and reflected at the interval's edges so the profile is kept near them
+    too; a vehicle with an empty pool (``size`` 0) departs uniformly in its interval.
+    All arguments but ``pool_s`` and ``jitter_s`` are per vehicle.
+    """
+    n = len(start)
+    has_pool = size > 0
+    pick = start + np.floor(rng.random(n) * size).astype(np.int64)
+    picked = pool_s[np.where(has_pool, pick, 0)] if len(pool_s) else np.zeros(n)
+    times = picked + rng.uniform(-jitter_s, jitter_s, n)
     times = np.where(times < begin_s, 2 * begin_s - times, times)
     times = np.where(times >= end_s, 2 * end_s - times - 1e-3, times)
-    return np.clip(times, begin_s, np.nextafter(end_s, begin_s))
+    times = np.clip(times, begin_s, np.nextafter(end_s, begin_s))
+    return np.where(has_pool, times, rng.uniform(begin_s, end_s))
+
+
+def _pools(trips: pd.DataFrame, levels: Sequence[list[str]]) -> tuple[np.ndarray, list[pd.DataFrame]]:
+    """Return the probe departures grouped by each level's keys, and each level's groups.
+
+    The departures of one group are contiguous in the returned array; each level's table
+    holds its key columns, ``start`` (position of the group's first departure) and ``size``.
+    """
+    parts, tables, offset = [], [], 0
+    for keys in levels:
+        ordered = trips.dropna(subset=keys).sort_values(keys, kind="stable")
+        groups = ordered.groupby(keys, sort=False).size().rename("size").reset_index()
+        groups["start"] = offset + np.concatenate([[0], np.cumsum(groups["size"].to_numpy())[:-1]]).astype(np.int64)
+        parts.append(ordered["depart_s"].to_numpy(float))
+        tables.append(groups)
+        offset += len(ordered)
+    return (np.concatenate(parts) if parts else np.empty(0)), tables
 
 
 def build_demand(
@@ -93,30 +117,35 @@ def build_demand(
     if reference_date is None:
         reference_date = trips["date"].value_counts().idxmax()
     reference = trips[trips["date"] == reference_date] if reference_date is not False else trips.iloc[:0]
-    taken = reference.groupby(["interval", "path_id"]).size()
+    taken = reference.groupby(["interval", "path_id"]).size().rename("taken").reset_index()
 
     od_of_path = paths.set_index("path_id")[["origin_zone", "destination_zone"]]
     trips = trips.join(od_of_path, on="path_id")
-    by_path = trips.groupby(["interval", "path_id"])["depart_s"].apply(np.asarray)
-    by_od = trips.groupby(["interval", "origin_zone", "destination_zone"])["depart_s"].apply(np.asarray)
-    by_interval = trips.groupby("interval")["depart_s"].apply(np.asarray)
     edges_of_path = paths.set_index("path_id")["edges"]
 
-    rows = []
-    for (interval, path_id), n in path_vehicles.set_index(["interval", "path_id"])["vehicles"].items():
-        n = int(n) - int(taken.get((interval, path_id), 0))
-        if n <= 0:
-            continue
-        begin_s, end_s = intervals_s[interval]
-        o, d = od_of_path.loc[path_id]
-        observed = by_path.get((interval, path_id))
-        if observed is None:
-            observed = by_od.get((interval, o, d))
-        if observed is None:
-            observed = by_interval.get(interval, np.empty(0))
-        for t in _draw_departures(rng, n, observed, begin_s, end_s, jitter_s):
-            rows.append((interval, int(path_id), float(t), False, None))
-    vehicles = pd.DataFrame(rows, columns=["interval", "path_id", "depart_s", "is_probe", "trip_id"])
+    # Each path's vehicles depart the way its probes did in the interval, else those of
+    # its OD pair, else those of the interval (a pool per level, looked up by merge).
+    levels = [["interval", "path_id"], ["interval", "origin_zone", "destination_zone"], ["interval"]]
+    pool_s, tables = _pools(trips, levels)
+    wanted = (path_vehicles[["interval", "path_id", "vehicles"]]
+              .merge(taken, on=["interval", "path_id"], how="left")
+              .join(od_of_path, on="path_id"))
+    wanted["n"] = wanted["vehicles"].astype(np.int64) - wanted["taken"].fillna(0).astype(np.int64)
+    wanted = wanted[wanted["n"] > 0].reset_index(drop=True)
+    start = np.zeros(len(wanted), dtype=np.int64)
+    size = np.zeros(len(wanted), dtype=np.int64)
+    for keys, table in zip(levels, tables, strict=True):
+        found = wanted[keys].merge(table, on=keys, how="left")
+        use = (size == 0) & found["size"].notna().to_numpy()
+        start[use] = found["start"].to_numpy()[use].astype(np.int64)
+        size[use] = found["size"].to_numpy()[use].astype(np.int64)
+    row = np.repeat(np.arange(len(wanted)), wanted["n"].to_numpy())
+    interval = wanted["interval"].to_numpy(np.int64)[row]
+    bounds = np.asarray(intervals_s, dtype=float)
+    depart = _draw_from_pools(rng, pool_s, start[row], size[row], bounds[interval, 0], bounds[interval, 1],
+                              jitter_s)
+    vehicles = pd.DataFrame({"interval": interval, "path_id": wanted["path_id"].to_numpy()[row],
+                             "depart_s": depart, "is_probe": False, "trip_id": None})
     vehicles["edges"] = vehicles["path_id"].map(edges_of_path)
     probes = pd.DataFrame({
         "interval": reference["interval"].to_numpy(),
@@ -126,12 +155,16 @@ def build_demand(
         "trip_id": reference["trip_id"].to_numpy(),
         "edges": reference["edges"].to_numpy(),
     })
-    vehicles = pd.concat([vehicles, probes], ignore_index=True).sort_values("depart_s", kind="stable")
+    return _with_ids(pd.concat([vehicles, probes], ignore_index=True), "v", reference_date)
+
+
+def _with_ids(vehicles: pd.DataFrame, prefix: str, reference_date: object) -> Demand:
+    """Return the vehicles sorted by departure with ids: ``probe_<trip_id>`` or prefix + position."""
+    vehicles = vehicles.sort_values("depart_s", kind="stable").reset_index(drop=True)
     vehicles["vehicle_id"] = [
-        probe_vehicle_id(t) if p else f"v{i}"
+        probe_vehicle_id(t) if p else f"{prefix}{i}"
         for i, (p, t) in enumerate(zip(vehicles["is_probe"], vehicles["trip_id"], strict=True))
     ]
-    vehicles = vehicles.reset_index(drop=True)
     return Demand(vehicles=vehicles[["vehicle_id", "depart_s", "path_id", "interval", "is_probe",
                                      "trip_id", "edges"]], reference_date=reference_date)
 
@@ -162,23 +195,24 @@ def upsample_probes(
     # stochastic rounding keeps the expected total exact
     copies = np.floor(factor).astype(int) + (rng.random(len(trips)) < factor % 1)
     is_reference = (trips["date"] == reference_date).to_numpy()
-    rows = []
-    for i, (trip, k) in enumerate(zip(trips.itertuples(index=False), copies, strict=True)):
-        begin_s, end_s = intervals_s[intervals[i]]
-        extra = k - 1 if is_reference[i] else k
-        if is_reference[i]:
-            rows.append((intervals[i], float(trip.depart_s), True, trip.trip_id, list(trip.edges)))
-        for t in _draw_departures(rng, max(extra, 0), np.array([trip.depart_s]), begin_s, end_s, jitter_s):
-            rows.append((intervals[i], float(t), False, None, list(trip.edges)))
-    vehicles = pd.DataFrame(rows, columns=["interval", "depart_s", "is_probe", "trip_id", "edges"])
-    vehicles = vehicles.sort_values("depart_s", kind="stable").reset_index(drop=True)
+    # A reference-day probe replays itself and stands for one of its copies.
+    extra = np.maximum(np.where(is_reference, copies - 1, copies), 0)
+    row = np.repeat(np.arange(len(trips)), extra)
+    depart_s = trips["depart_s"].to_numpy(float)
+    bounds = np.asarray(intervals_s, dtype=float)[intervals[row]]
+    # Each copy draws from a pool of one departure, its own trip's.
+    depart = _draw_from_pools(rng, depart_s, row, np.ones(len(row), dtype=np.int64), bounds[:, 0],
+                              bounds[:, 1], jitter_s)
+    edges = trips["edges"].to_numpy()
+    reference = np.flatnonzero(is_reference)
+    vehicles = pd.concat([
+        pd.DataFrame({"interval": intervals[reference], "depart_s": depart_s[reference], "is_probe": True,
+                      "trip_id": trips["trip_id"].to_numpy()[reference], "edges": edges[reference]}),
+        pd.DataFrame({"interval": intervals[row], "depart_s": depart, "is_probe": False, "trip_id": None,
+                      "edges": edges[row]}),
+    ], ignore_index=True)
     vehicles["path_id"] = -1
-    vehicles["vehicle_id"] = [
-        probe_vehicle_id(t) if p else f"u{i}"
-        for i, (p, t) in enumerate(zip(vehicles["is_probe"], vehicles["trip_id"], strict=True))
-    ]
-    return Demand(vehicles=vehicles[["vehicle_id", "depart_s", "path_id", "interval", "is_probe",
-                                     "trip_id", "edges"]], reference_date=reference_date)
+    return _with_ids(vehicles, "u", reference_date)
 
 
 def write_route_file(demand: Demand, path: Path) -> Path:

@@ -119,7 +119,8 @@ def _read_parquet(path: Path, what: str) -> pa.Table:
         msg = f"{what} file {path} does not exist."
         raise InputError(msg)
     try:
-        return pq.read_table(path)
+        # partitioning=None: a `date=YYYY-MM-DD` folder must not add a second `date` column
+        return pq.read_table(path, partitioning=None)
     except Exception as exc:  # pyarrow raises several types for a non-Parquet file
         msg = f"{what} file {path} is not a readable Parquet file: {exc}"
         raise InputError(msg) from exc

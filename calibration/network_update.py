@@ -59,6 +59,8 @@ def free_flow_speed_limits(
     min_observations: int = 10,
     free_flow_intervals_s: Sequence[tuple[float, float]] = FREE_FLOW_INTERVALS_S,
     max_speed_ratio: float | None = 1.3,
+    min_speed_ratio: float | None = 0.5,
+    min_edge_time_s: float = 5.0,
 ) -> SpeedUpdate:
     """Return each edge's speed limit replaced by a percentile of its off-peak probe speeds.
 
@@ -79,8 +81,13 @@ def free_flow_speed_limits(
     ``max_speed_ratio`` times its current limit; every other edge keeps its limit. The
     cap guards against timing noise on short edges (one second of error on a 20 m edge
     is several m/s) and against map-matching errors; pass ``None`` to drop it where the
-    posted limits are known to be badly wrong. Limits are lowered without a floor, as in
-    the paper.
+    posted limits are known to be badly wrong. Limits are lowered down to
+    ``min_speed_ratio`` times the current one (None: no floor, as in the paper).
+
+    Edges that take less than ``min_edge_time_s`` to cross at their current limit keep
+    it: probe timestamps (and SUMO meso's exit times) come in whole seconds, so on a
+    10 m edge one second more or less is a factor of two in speed — such edges got
+    limits of 0.2 m/s and jammed the whole network before this rule.
 
     Parameters
     ----------
@@ -93,6 +100,8 @@ def free_flow_speed_limits(
         inclusive and end exclusive; a window with ``start_s > end_s`` wraps midnight.
         Entry times past midnight (``>= 86400``) are taken modulo one day.
     max_speed_ratio : cap on the new limit as a multiple of the current one, or None.
+    min_speed_ratio : floor on the new limit as a multiple of the current one, or None.
+    min_edge_time_s : edges crossed faster than this at their current limit are not updated.
 
     Returns
     -------
@@ -140,9 +149,12 @@ def free_flow_speed_limits(
     observations = by_edge.size().reindex(range(len(edge_ids)), fill_value=0).to_numpy()
     free_flow_mps = by_edge.quantile(percentile / 100).reindex(range(len(edge_ids))).to_numpy()
     old_mps = edges["speed_limit_mps"].to_numpy(dtype=float)
-    updated = observations >= min_observations
+    timeable = lengths_m / np.maximum(old_mps, 1e-9) >= min_edge_time_s
+    updated = (observations >= min_observations) & timeable
     capped_mps = free_flow_mps if max_speed_ratio is None else np.minimum(
         free_flow_mps, max_speed_ratio * old_mps)
+    if min_speed_ratio is not None:
+        capped_mps = np.maximum(capped_mps, min_speed_ratio * old_mps)
     speeds = pd.DataFrame({
         "edge_id": np.asarray(edge_ids, dtype=object),
         "observations": observations.astype(np.int64),

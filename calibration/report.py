@@ -514,7 +514,8 @@ def write_report(
         f"<p class='meta'>Written {dt.datetime.now(dt.UTC).isoformat(timespec='seconds')}. "
         "Throughput is the share of the full-scale trips that complete by the end of the simulated "
         "day; travel-time figures are over the tagged probe trips of the main intervals that "
-        "complete; GEH is on hourly flows of the counted links.</p>",
+        "complete; GEH is on hourly flows of the counted links (the usual acceptance rule: GEH &lt; 5 on "
+        "at least 85% of them).</p>",
         "<h2>Scenario comparison</h2>",
         table.to_html(index=False, escape=True, border=0, classes="table") if len(table) else "<p>No scenario.</p>",
     ]

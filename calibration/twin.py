@@ -62,7 +62,7 @@ TRUE_PARAMETERS: dict[str, param_space.ParameterValue] = {
     "meso_taufj": 1.4,
     "meso_taujf": 2.1,
     "meso_taujj": 1.8,
-    "meso_tls_penalty": 0.8,
+    "meso_tls_penalty": 0.5,
     "speed_factor": 0.9,
     "min_gap": 3.0,
 }
@@ -77,10 +77,10 @@ _PROFILE_WORK_TO_HOME = np.array([
     0.1, 0, 0, 0, 0, 0, 0.1, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0, 1.0, 1.2, 7, 10, 11, 8, 2.5, 1.5, 1, 0.5, 0.3,
 ])
 _PROFILE_OTHER = np.array([
-    0.6, 0.3, 0.2, 0.2, 0.3, 0.8, 1.5, 2.5, 3, 4, 5, 5.5, 6, 6, 5.5, 5.5, 5.5, 5.5, 5, 4.5, 3.5,
-    2.5, 1.5, 1,
+    0.6, 0.3, 0.2, 0.2, 0.3, 0.8, 2.5, 10, 11, 10, 4.5, 4.5, 4.5, 4.5, 4.5, 8.5, 10, 10, 8.5, 4, 3, 2,
+    1.2, 0.8,
 ])
-_PURPOSE_SHARE = {"home_to_work": 0.3, "work_to_home": 0.3, "other": 0.4}
+_PURPOSE_SHARE = {"home_to_work": 0.08, "work_to_home": 0.08, "other": 0.84}
 _WORK_ZONES_CENTRAL = False
 _WORK_ZONE_SHARE = 0.25  # share of zones that are work zones (jobs, few residents)
 _DETERRENCE_M = 1500.0  # gravity deterrence exp(-d / _DETERRENCE_M), zone centroid distance
@@ -95,7 +95,8 @@ _ACCESS_PRIORITIES = (4, 5, 6)  # residential, unclassified, tertiary (OSM impor
 _COUNT_MIN_PRIORITY = 7  # secondary and primary roads
 _COUNT_SPACING_M = 300.0  # first try; halved until enough count links are found
 
-DEMO_TRIPS_PER_DAY = 75_000.0
+DEMO_TRIPS_PER_DAY = 42_000.0
+DEMO_SEED = 0
 
 
 class TwinSpec(BaseModel):
@@ -117,7 +118,7 @@ class TwinSpec(BaseModel):
     abnormal_share: float = Field(0.005, ge=0, le=0.5, description="abnormal share of probes")
     min_abnormal: int = Field(5, ge=0, description="at least this many abnormal probes")
     gps_noise_m: float = Field(5.0, ge=0, description="std. dev. of origin/destination points, m")
-    seed: int = Field(0, ge=0)
+    seed: int = Field(DEMO_SEED, ge=0)
     true_parameters: dict[str, float | int | str | bool] = Field(
         default_factory=lambda: dict(TRUE_PARAMETERS))
     start_date: dt.date = Field(dt.date(2024, 3, 4), description="first weekday (a Monday)")
@@ -617,11 +618,15 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
             net, probes["edges"].map(lambda v: v[-1]), rng, spec.gps_noise_m)
         probe_tables.append(probes)
         days_truth.append(trips)
+        day_congestion = congestion_report(trips)
         day_summaries.append({
             "day": day, "date": dates[day].isoformat(), "trips": len(trips),
             "arrived": int(trips["arrived"].sum()), "throughput": float(trips["arrived"].mean()),
             "teleports": summary.get("teleports", 0.0), "wall_time_s": summary["wall_time_s"],
             "mean_time_loss_s": float(trips.loc[trips["arrived"], "time_loss_s"].mean()),
+            "interval_time_loss_s": [i["mean_time_loss_s"] for i in day_congestion["intervals"]],
+            "ratio_am_peak_to_midday": day_congestion["ratio_am_peak_to_midday"],
+            "ratio_pm_peak_to_midday": day_congestion["ratio_pm_peak_to_midday"],
         })
 
     probes = _make_abnormal(pd.concat(probe_tables, ignore_index=True), net, spec)

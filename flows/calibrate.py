@@ -5,20 +5,20 @@ from __future__ import annotations
 from pathlib import Path
 
 from prefect import flow
-from prefect.task_runners import ThreadPoolTaskRunner
 
 from calibration.config import RunConfig
 from flows.demand import demand_stages
 from flows.supply import calibrate_supply
-from tasks import inputs, run_folder, supply
+from tasks import evaluation, inputs, run_folder, supply
 from tasks.caching import storage_from_setting
+from tasks.runners import evaluation_task_runner
 
 
 @flow(name="trajcal-calibrate", log_prints=True)
 def calibrate(config: RunConfig) -> dict:
     """Calibrate a city's SUMO meso model from its probe trajectories and link counts."""
     # Results and cache records go where the configuration says, for this run and the next.
-    stages = calibration_stages.with_options(result_storage=storage_from_setting(config.cache_dir))
+    stages = calibration_stages.with_options(result_storage=storage_from_setting(config.cache_dir, config.result_storage_block))
     return stages(config)
 
 
@@ -35,11 +35,31 @@ def calibration_stages(config: RunConfig) -> dict:
     demand = demand_stages(config, net_file, network, trips, counts)
     observed = supply.write_observed_task(demand["weekday"], demand["cleaned"].trips, out / "supply")
     spsa = calibrate_supply.with_options(
-        result_storage=storage_from_setting(config.cache_dir),
-        task_runner=ThreadPoolTaskRunner(max_workers=config.simulation.workers),
+        result_storage=storage_from_setting(config.cache_dir, config.result_storage_block),
+        task_runner=evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers,
+                                           dask_address=config.simulation.dask_address),
     )(demand["network"], [demand["demand"]["routes"]], observed, config.supply, config.simulation, config.seed)
     supply_files = supply.write_supply(spsa, out / "supply")
+    # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
+    upsampled = evaluation.build_baseline_demand(demand["cleaned"].trips, config.intervals_s,
+                                                 config.penetration_rates(), demand["weekday"].reference_date,
+                                                 config.seed)
+    baseline_files = evaluation.write_baseline_demand(upsampled, out / "baselines")
+    cases = evaluation.plan_scenarios(demand["network"], demand["demand"], baseline_files, spsa, observed,
+                                      config.seed)
+    floor = evaluation.plan_floor(config.trips, net_file, observed, out / "evaluation")
+    fits = evaluation.evaluate_scenarios({**cases, **floor}, counts=counts, intervals_s=config.intervals_s,
+                                         simulation=config.simulation)
+    evaluation_files = evaluation.write_evaluation(fits, out / "evaluation")
+    scenario_cfg = evaluation.write_scenario_task(out / "scenario", demand["network"], demand["demand"]["routes"],
+                                                  cases["Calibrated"].parameters, demand["zones"]["taz"],
+                                                  config.seed, config.simulation)
+    report_file = evaluation.write_report_task(out / "report.html", fits, spsa, config, network,
+                                               demand["zones"]["geoparquet"], demand["path_set"],
+                                               demand["cleaned"].trips, demand["systems"][1])
+    evaluation.publish_artifacts(fits, report_file, scenario_cfg)
     return run_folder.finish_run(config, network, trips, counts, {
         "network": demand["network"], "zones": demand["zones"], "demand": demand["demand"],
-        "supply": supply_files,
+        "supply": supply_files, "evaluation": evaluation_files, "scenario": scenario_cfg,
+        "report": report_file,
     })

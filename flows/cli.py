@@ -73,9 +73,17 @@ def _calibrate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     result = calibrate(config)
     print(f"\ncalibration finished in {time.perf_counter() - start:.0f} s; outputs in {config.output_dir}")
-    report = result.get("report") if isinstance(result, dict) else None
-    if report:
-        print(f"report: {report}")
+    outputs = result.get("outputs", {}) if isinstance(result, dict) else {}
+    comparison = outputs.get("evaluation", {}).get("comparison_csv")
+    if comparison:
+        import pandas as pd
+
+        with pd.option_context("display.width", 160, "display.max_columns", 20):
+            print("\n" + pd.read_csv(comparison).to_string(index=False))
+    if outputs.get("scenario"):
+        print(f"\ncalibrated SUMO scenario: {outputs['scenario']}  (sumo-gui -c {outputs['scenario']})")
+    if outputs.get("report"):
+        print(f"report: {outputs['report']}")
     return 0
 
 

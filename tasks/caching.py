@@ -156,14 +156,14 @@ class ContentInputs(CachePolicy):
 CONTENT_INPUTS = ContentInputs()
 
 
-def storage_from_setting(cache_dir: Path) -> Path | str:
-    """Return the Prefect storage block named by TRAJCAL_RESULT_STORAGE, else the folder ``cache_dir``.
+def storage_from_setting(cache_dir: Path, block: str | None = None) -> Path | str:
+    """Return the Prefect storage block ``block`` (or TRAJCAL_RESULT_STORAGE), else the folder ``cache_dir``.
 
     A block name (``"s3-bucket/city-cache"``) lets a team keep results in any Prefect
     storage block; unset, results and cache records stay in a local folder (Prefect
     takes a ``Path`` as a local file system).
     """
-    block = os.environ.get("TRAJCAL_RESULT_STORAGE")
+    block = block or os.environ.get("TRAJCAL_RESULT_STORAGE")
     if block:
         return block
     cache_dir = Path(cache_dir).resolve()

@@ -63,9 +63,21 @@ def test_cap_and_min_observations(edges):
     result = free_flow_speed_limits(trips, edges, min_observations=4)
     new = result.speeds.set_index("edge_id")["new_speed_mps"]
     assert new["e1"] == pytest.approx(13.0)  # 20 m/s capped at 1.3 x 10 m/s
-    assert new["e2"] == pytest.approx(4.0)   # lowered without a floor
-    uncapped = free_flow_speed_limits(trips, edges, min_observations=4, max_speed_ratio=None)
-    assert uncapped.new_speed_mps["e1"] == pytest.approx(20.0)
+    assert new["e2"] == pytest.approx(5.0)   # 4 m/s floored at 0.5 x 10 m/s
+    unbounded = free_flow_speed_limits(trips, edges, min_observations=4, max_speed_ratio=None,
+                                       min_speed_ratio=None)
+    assert unbounded.new_speed_mps["e1"] == pytest.approx(20.0)
+    assert unbounded.new_speed_mps["e2"] == pytest.approx(4.0)  # lowered without a floor, as in the paper
+
+
+def test_edges_too_short_to_time_keep_their_limit(edges):
+    """An edge crossed in under min_edge_time_s cannot be timed with whole-second timestamps."""
+    rows = [trip(f"t{i}", 2 * H, ["e0", "e1", "e4"], [4.0]) for i in range(12)]
+    trips = pd.DataFrame(rows)
+    length_s = edges.loc["e1", "length_m"] / edges.loc["e1", "speed_limit_mps"]
+    kept = free_flow_speed_limits(trips, edges, min_edge_time_s=length_s + 1)
+    assert "e1" not in kept.new_speed_mps
+    assert free_flow_speed_limits(trips, edges, min_edge_time_s=length_s - 1).new_speed_mps["e1"] > 0
 
 
 def test_free_flow_windows_wrap_midnight_and_exclude_their_end(edges):

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from calibration._errors import InputError
+from calibration._errors import InputError, SimulationError
 from calibration.demand import Demand, write_route_file
 from calibration.evaluation import evaluate_scenario
 from calibration.scenario import CONFIG_NAME, read_route_vehicles, run_scenario, write_scenario
@@ -108,3 +108,11 @@ def test_route_vehicles_read_from_both_route_forms(case, tmp_path):
     assert shared["vehicle_id"].tolist() == inline["vehicle_id"].tolist()
     assert shared["edges"].tolist() == inline["edges"].tolist()
     assert np.allclose(shared["depart_s"], inline["depart_s"], atol=0.01)
+
+
+def test_a_broken_folder_fails_with_sumos_log(adlershof_file, case, tmp_path):
+    config = write_scenario(tmp_path / "scenario", adlershof_file, case["routes"], {}, seed=SEED)
+    (tmp_path / "scenario" / "demand.rou.xml").write_text(
+        '<routes><vehicle id="x" depart="0"><route edges="no-such-edge"/></vehicle></routes>')
+    with pytest.raises(SimulationError, match=r"(?s)exited with code 1.*no-such-edge"):
+        run_scenario(config)

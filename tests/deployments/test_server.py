@@ -1,13 +1,14 @@
 """The deployments on a real Prefect server, set up the way docs/operations.md says.
 
 `make server`, `make pool`, `make workers` and `make deploy` against a server on a free
-loopback port with its own PREFECT_HOME: the weekly deployment carries its cron schedule in
-the configured time zone, both deployments allow one run at a time (ENQUEUE), and two
-calibration runs triggered through the API at once complete on the process workers one
-after the other, the second taking its steps from the first one's cache.
+loopback port with its own PREFECT_HOME, torn down with `make stop`. The weekly deployment
+carries its cron schedule in the configured time zone; both allow one run at a time
+(ENQUEUE); the form refuses a misspelt key; two calibration runs triggered through the API
+at once complete on the process workers one after the other, the second from the first
+one's cache; a failed run retried as the UI's Retry button does reuses every finished step.
 
 The calibration deployment itself runs, on the small twin with one SPSA iteration and a
-fixed number of zones (so that no BIC search runs): about 10 s a run.
+fixed number of zones (so that no BIC search runs): about 10 s a run on an idle machine.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from zoneinfo import ZoneInfo
 
 import pytest
 
@@ -105,6 +107,7 @@ def test_server_answers_on_loopback(ops):
 
 def test_deployments_carry_pool_schedule_timezone_and_one_run_at_a_time(client, small_twin):
     from prefect import get_client
+    from prefect.client.schemas.filters import DeploymentFilter, DeploymentFilterId
     from prefect.client.schemas.objects import ConcurrencyLimitStrategy
 
     with get_client(sync_client=True) as api:
@@ -130,6 +133,12 @@ def test_deployments_carry_pool_schedule_timezone_and_one_run_at_a_time(client, 
         assert weekly.parameters["config"]["partitions_dir"] == str(small_twin / "input" / "partitions")
         pool = api.read_work_pool("trajcal-pool")
         assert pool.type == "process"
+        # the scheduler has laid out the coming weekly runs: Mondays, 03:00 in the city
+        upcoming = api.read_flow_runs(deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[weekly.id])))
+        assert upcoming
+        for flow_run in upcoming:
+            local = flow_run.expected_start_time.astimezone(ZoneInfo(TIMEZONE))
+            assert (local.weekday(), local.hour, local.minute) == (0, 3, 0), local
 
 
 def _config(small_twin: Path, out: Path) -> dict:
@@ -143,47 +152,111 @@ def _config(small_twin: Path, out: Path) -> dict:
     }
 
 
-def test_two_runs_triggered_through_the_api_complete_on_workers_one_at_a_time(client, deployed, small_twin, tmp_path):
-    from prefect import get_client
+def test_the_form_refuses_a_misspelt_key_before_a_run_exists(client, small_twin, tmp_path):
+    from prefect.deployments import run_deployment
+
+    config = _config(small_twin, tmp_path) | {"supply": {"max_iters": 1}}
+    with pytest.raises(Exception, match="(?i)validation"):
+        run_deployment("trajcal-calibrate/trajcal-calibrate", parameters={"config": config}, timeout=0)
+
+
+def _wait(api, flow_run_ids, timeout_s: float = 240) -> tuple[list, dict[str, set[str]]]:
+    """Poll until every flow run is final; return them and the state names each went through."""
+    seen: dict[str, set[str]] = {str(i): set() for i in flow_run_ids}
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        flow_runs = [api.read_flow_run(i) for i in flow_run_ids]
+        for fr in flow_runs:
+            seen[str(fr.id)].add(fr.state.name)
+        if all(fr.state.is_final() for fr in flow_runs):
+            return flow_runs, seen
+        time.sleep(0.5)
+    pytest.fail(f"flow runs did not finish in {timeout_s:.0f} s: {seen}")
+
+
+def _task_states(api, flow_run_id, *, created_after=None) -> dict[str, str]:
+    """Return task run name → state over a flow run and its subflows (the supply flow nests two deep)."""
     from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId, FlowRunFilterParentFlowRunId
+
+    ids, frontier = [flow_run_id], [flow_run_id]
+    while frontier:
+        children = api.read_flow_runs(flow_run_filter=FlowRunFilter(
+            parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=frontier)))
+        frontier = [c.id for c in children if created_after is None or c.created > created_after]
+        ids += frontier
+    tasks = api.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=ids)))
+    return {t.name: t.state.name for t in tasks
+            if t.state and (created_after is None or t.created > created_after)}
+
+
+def test_two_runs_triggered_through_the_api_complete_on_workers_one_at_a_time(client, small_twin, tmp_path):
+    from prefect import get_client
     from prefect.deployments import run_deployment
 
     config = _config(small_twin, tmp_path)
     runs = [run_deployment("trajcal-calibrate/trajcal-calibrate", parameters={"config": config}, timeout=0)
             for _ in range(2)]
-    seen: dict[str, set[str]] = {str(r.id): set() for r in runs}
-    deadline = time.monotonic() + 240
     with get_client(sync_client=True) as api:
-        while time.monotonic() < deadline:
-            flow_runs = [api.read_flow_run(r.id) for r in runs]
-            for fr in flow_runs:
-                seen[str(fr.id)].add(fr.state.name)
-            if all(fr.state.is_final() for fr in flow_runs):
-                break
-            time.sleep(0.5)
-        else:
-            pytest.fail(f"runs did not finish in 240 s: {seen}")
+        flow_runs, seen = _wait(api, [r.id for r in runs])
         assert [fr.state.name for fr in flow_runs] == ["Completed", "Completed"], seen
         first, second = sorted(flow_runs, key=lambda fr: fr.start_time)
         # one run of the city at a time: the second waited for the first one's slot
         assert first.end_time <= second.start_time, (first.end_time, second.start_time)
         assert "AwaitingConcurrencySlot" in seen[str(second.id)], seen
         assert all(fr.work_pool_name == "trajcal-pool" for fr in flow_runs)
-
-        def task_states(flow_run_id) -> dict[str, str]:
-            """Task run name → state, over the run and its subflows (the supply flow nests two deep)."""
-            ids, frontier = [flow_run_id], [flow_run_id]
-            while frontier:
-                children = api.read_flow_runs(flow_run_filter=FlowRunFilter(
-                    parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=frontier)))
-                frontier = [c.id for c in children]
-                ids += frontier
-            tasks = api.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=ids)))
-            return {t.name: t.state.name for t in tasks if t.state}
-
-        again = task_states(second.id)
+        again = _task_states(api, second.id)
     assert again["evaluate-k0-plus0"] == "Cached" and again["evaluate-k0-minus0"] == "Cached", again
     assert any(name.startswith("fit_zones") and state == "Cached" for name, state in again.items()), again
     run = tmp_path / "run"
     assert (run / "manifest.json").exists()
     assert json.loads((run / "supply" / "calibrated_parameters.json").read_text())["iterations"] == 1
+
+
+def test_a_failed_run_retried_as_the_ui_does_takes_its_finished_steps_from_the_cache(client, small_twin, tmp_path):
+    from prefect import get_client
+    from prefect.client.schemas.objects import State, StateType
+    from prefect.deployments import run_deployment
+
+    # the last writer fails: a folder stands where the SPSA history goes
+    blocker = tmp_path / "run" / "supply" / "spsa_history.parquet"
+    blocker.mkdir(parents=True)
+    run = run_deployment("trajcal-calibrate/trajcal-calibrate",
+                         parameters={"config": _config(small_twin, tmp_path)}, timeout=0)
+    with get_client(sync_client=True) as api:
+        (failed,), _ = _wait(api, [run.id])
+        assert failed.state.name == "Failed", failed.state
+        blocker.rmdir()
+        retried_at = api.read_flow_run(run.id).updated
+        # what the UI's Retry button sends
+        api.set_flow_run_state(run.id, State(type=StateType.SCHEDULED, name="AwaitingRetry",
+                                             message="Retry from the UI"), force=False)
+        (done,), _ = _wait(api, [run.id])
+        assert done.state.name == "Completed", done.state
+        assert done.run_count == 2
+        retry = _task_states(api, run.id, created_after=retried_at)
+    computed = {n: s for n, s in retry.items() if s != "Cached" and not n.startswith(
+        ("write_", "start_run", "finish_run", "trajcal-"))}
+    assert not computed, computed
+    assert retry["evaluate-k0-plus0"] == "Cached" and retry["evaluate-k0-minus0"] == "Cached", retry
+    assert (tmp_path / "run" / "supply" / "spsa_history.parquet").is_file()
+
+
+def test_a_weekly_run_on_a_worker_calibrates_its_week_and_makes_it_current(client, small_twin, tmp_path):
+    from prefect.deployments import run_deployment
+
+    from calibration import io, weekly
+
+    weekly.write_partitions(io.read_trips(small_twin / "input" / "trips.parquet"), tmp_path / "partitions")
+    base = _config(small_twin, tmp_path)
+    config = {
+        "city": "twin-small", "timezone": TIMEZONE, "partitions_dir": str(tmp_path / "partitions"),
+        "counts": base["counts"], "network": base["network"], "root_dir": str(tmp_path / "weeks"),
+        "week": "2024-W10", "weeks": 1, "weekdays": ["mon", "tue"],
+        **{k: base[k] for k in ("penetration_rate", "seed", "supply", "zoning")},
+    }
+    flow_run = run_deployment("trajcal-weekly/trajcal-weekly", parameters={"config": config}, timeout=240)
+    assert flow_run.state.name == "Completed", flow_run.state
+    assert flow_run.name == "weekly-twin-small"
+    city = tmp_path / "weeks" / "twin-small"
+    assert json.loads((city / "current.json").read_text())["week"] == "2024-W10"
+    assert (city / "2024-W10" / "changes.md").exists()

@@ -13,10 +13,12 @@ import datetime as dt
 import json
 import shutil
 
+import pandas as pd
 import pytest
 import yaml
 
 from calibration import io, weekly
+from calibration import parameters as param_space
 from calibration._errors import InputError
 from calibration.weekly import WeeklyConfig
 
@@ -81,9 +83,6 @@ def test_two_weeks_warm_start_and_a_bad_partition_keeps_last_week_current(prefec
     assert run_w11["trips"] == str(w11 / "input" / "trips.parquet")
     assert json.loads((w11 / "week.json").read_text())["warm_start_from"] == "2024-W10"
     # SPSA's first point is last week's result, in normalised units
-    from calibration import parameters as param_space
-    import pandas as pd
-
     history = pd.read_parquet(w11 / "supply" / "spsa_history.parquet")
     names = list(calibrated_w10)
     assert history.loc[0, names].to_numpy() == pytest.approx(param_space.to_unit(calibrated_w10, names))

@@ -1,0 +1,148 @@
+"""Weeks, partitions, the warm start and the current pointer, without Prefect or SUMO."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+from zoneinfo import ZoneInfo
+
+import pandas as pd
+import pytest
+
+from calibration import io, weekly
+from calibration._errors import InputError
+from calibration.config import SupplyConfig
+from calibration.weekly import WeeklyConfig
+
+
+def test_a_monday_run_calibrates_the_week_that_just_ended_in_the_city_time_zone():
+    berlin = ZoneInfo("Europe/Berlin")
+    monday_3am = dt.datetime(2024, 3, 11, 3, 0, tzinfo=berlin)
+    assert weekly.last_complete_week(monday_3am, "Europe/Berlin") == "2024-W10"
+    # 00:30 on Monday in Berlin is still Sunday in UTC: the week comes from the city's clock
+    just_after_midnight = dt.datetime(2024, 3, 11, 0, 30, tzinfo=berlin).astimezone(dt.UTC)
+    assert weekly.last_complete_week(just_after_midnight, "Europe/Berlin") == "2024-W10"
+    assert weekly.last_complete_week(just_after_midnight, "UTC") == "2024-W09"
+    with pytest.raises(ValueError, match="time zone"):
+        weekly.last_complete_week(dt.datetime(2024, 3, 11, 3), "Europe/Berlin")
+
+
+def test_week_arithmetic_crosses_years():
+    assert weekly.week_monday("2024-W01") == dt.date(2024, 1, 1)
+    assert weekly.shift_week("2024-W01", -1) == "2023-W52"
+    assert weekly.shift_week("2020-W53", 1) == "2021-W01"
+    assert weekly.iso_week(dt.date(2021, 1, 3)) == "2020-W53"
+
+
+def test_window_takes_the_chosen_weekdays_of_the_last_weeks():
+    days = weekly.window_days("2024-W11", 2, ["tue", "wed", "thu"])
+    assert days == [dt.date(2024, 3, 5), dt.date(2024, 3, 6), dt.date(2024, 3, 7),
+                    dt.date(2024, 3, 12), dt.date(2024, 3, 13), dt.date(2024, 3, 14)]
+
+
+@pytest.fixture()
+def partitioned(trips_frame, tmp_path):
+    """The small trip table (2, 3 and 4 November 2026) written as daily partitions."""
+    weekly.write_partitions(trips_frame, tmp_path / "partitions")
+    days = [dt.date(2026, 11, 2), dt.date(2026, 11, 3), dt.date(2026, 11, 4)]
+    return tmp_path / "partitions", days
+
+
+def test_partitions_are_read_back_as_one_table(partitioned, trips_frame, adlershof):
+    folder, days = partitioned
+    assert sorted(p.name for p in folder.iterdir()) == [weekly.partition_name(d) for d in days]
+    found = weekly.read_week_trips(folder, "2026-W45", days, known_edges=set(adlershof.edges.index))
+    assert sorted(found.trips["trip_id"]) == sorted(trips_frame["trip_id"])
+    assert [p["trips"] for p in found.partitions] == [10, 10, 10] and not found.missing_days
+
+
+def test_missing_days_fail_naming_the_partitions_unless_tolerated(partitioned):
+    folder, days = partitioned
+    wanted = [*days, dt.date(2026, 11, 5)]
+    with pytest.raises(InputError, match=r"1 of the 4 days .* date=2026-11-05 missing"):
+        weekly.read_week_trips(folder, "2026-W45", wanted)
+    found = weekly.read_week_trips(folder, "2026-W45", wanted, max_missing_days=1)
+    assert found.missing_days == [dt.date(2026, 11, 5)]
+    with pytest.raises(InputError, match="does not exist"):
+        weekly.read_week_trips(folder / "nowhere", "2026-W45", days)
+
+
+def test_a_partition_with_another_day_or_a_repeated_trip_id_is_bad(partitioned, trips_frame):
+    folder, days = partitioned
+    monday = trips_frame[trips_frame["date"] == days[0]]
+    io.write_trips(folder / "date=2026-11-03" / "extra.parquet", monday)
+    with pytest.raises(InputError, match=r"partition date=2026-11-03 \(.*extra.parquet\) holds trips of another day"):
+        weekly.read_week_trips(folder, "2026-W45", days)
+    io.write_trips(folder / "date=2026-11-03" / "extra.parquet", monday.assign(date=days[1]))
+    with pytest.raises(InputError, match=r"partition date=2026-11-03 \(extra.parquet\) repeats trip_id 't0' "
+                                         r"of partition date=2026-11-02"):
+        weekly.read_week_trips(folder, "2026-W45", days)
+
+
+def test_a_partition_that_is_not_parquet_is_named(partitioned):
+    folder, days = partitioned
+    (folder / "date=2026-11-04" / "part.parquet").write_text("not parquet")
+    with pytest.raises(InputError, match=r"partition date=2026-11-04 is bad: .*date=2026-11-04/part.parquet "
+                                         r"is not a readable Parquet file"):
+        weekly.read_week_trips(folder, "2026-W45", days)
+
+
+def test_warm_start_sets_only_the_calibrated_parameters():
+    supply = SupplyConfig(parameters=["speed_factor", "min_gap"], initial={"min_gap": 2.0})
+    started = weekly.warm_started(supply, {"speed_factor": 0.9, "meso_tauff": 1.5})
+    assert started.initial == {"min_gap": 2.0, "speed_factor": 0.9}
+    assert weekly.warm_started(supply, None) is supply
+
+
+def _config(tmp_path, **changes) -> WeeklyConfig:
+    return WeeklyConfig(city="c", partitions_dir=tmp_path / "p", counts=tmp_path / "counts.parquet",
+                        network=tmp_path / "n.net.xml", root_dir=tmp_path / "weeks", **changes)
+
+
+def test_config_checks_the_run_settings_and_the_time_zone(tmp_path):
+    config = _config(tmp_path, supply={"max_iter": 3})
+    run = weekly.week_run_config(config, "2024-W10", tmp_path / "t.parquet", {"speed_factor": 0.9})
+    assert run.output_dir == tmp_path / "weeks" / "c" / "2024-W10"
+    assert run.cache_dir == tmp_path / "weeks" / "c" / ".trajcal-cache"
+    assert run.supply.initial == {"speed_factor": 0.9} and run.supply.max_iter == 3
+    with pytest.raises(ValueError, match="IANA"):
+        _config(tmp_path, timezone="Mars/Olympus")
+    with pytest.raises(ValueError, match="penetration_rate"):
+        _config(tmp_path, penetration_rate=2.0)
+    with pytest.raises(ValueError, match="extra"):
+        _config(tmp_path, weeks_back=3)
+
+
+def test_current_moves_forward_only_and_the_previous_good_week_skips_failed_ones(tmp_path):
+    city = tmp_path / "city"
+    now = dt.datetime(2024, 3, 18, tzinfo=dt.UTC)
+    weekly.publish_week(city, "2024-W10", warm_start_from=None, finished_at=now)
+    (city / "2024-W11").mkdir()  # a failed week: no week.json
+    assert weekly.previous_good_week(city, "2024-W12") == "2024-W10"
+    weekly.publish_week(city, "2024-W12", warm_start_from="2024-W10", finished_at=now)
+    assert weekly.read_current(city)["week"] == "2024-W12"
+    # re-running an older week does not move current back
+    weekly.publish_week(city, "2024-W10", warm_start_from=None, finished_at=now)
+    assert weekly.read_current(city)["week"] == "2024-W12"
+    assert weekly.previous_good_week(city, "2024-W10") is None
+
+
+def test_changes_compare_parameters_demand_and_fit():
+    demand = pd.DataFrame({"interval": [0, 1, 2], "begin_h": [0.0, 7.0, 19.0], "end_h": [7.0, 19.0, 24.0],
+                           "vehicles": [100, 1000, 50]})
+    last = weekly.WeekSummary("2024-W10", {"speed_factor": 1.0, "junction_control": "a"}, demand,
+                              {"travel_time_mse_s2": 4000.0})
+    this = weekly.WeekSummary("2024-W11", {"speed_factor": 0.9, "junction_control": "b"},
+                              demand.assign(vehicles=[100, 1100, 50]), {"travel_time_mse_s2": 3000.0})
+    changes = weekly.compare_weeks(this, last)
+    assert changes["parameters"]["speed_factor"]["change_pct"] == pytest.approx(-10.0)
+    assert changes["parameters"]["junction_control"]["changed"] is True
+    assert [row["change"] for row in changes["demand"]] == [0, 100, 0]
+    assert changes["fit"]["travel_time_mse_s2"]["change_pct"] == pytest.approx(-25.0)
+    json.dumps(changes)  # JSON-ready
+    text = weekly.changes_markdown(changes, "c")
+    assert "| 7-19 h | 1,000 | 1,100 | +10.0% |" in text
+    first = weekly.compare_weeks(this, None)
+    assert first["previous_week"] is None and first["demand"][1] == {
+        "interval": 1, "begin_h": 7.0, "end_h": 19.0, "this_week": 1100}
+    assert "First calibration" in weekly.changes_markdown(first, "c")
