@@ -216,7 +216,8 @@ def plot_spsa_history(result: SPSAResult) -> Figure:
     ax_loss.plot(k, frame["loss_plus"], marker="^", label="L(θ + c Δ)", color=_COLORS[3])
     ax_loss.plot(k, frame["loss_minus"], marker="v", label="L(θ − c Δ)", color=_COLORS[0])
     ax_loss.plot(k, frame["loss"], color="black", linewidth=2, label="mean")
-    ax_loss.set_ylabel("travel-time loss L (s²)")
+    ax_loss.set_ylabel("travel-time loss L (s², log scale)")
+    ax_loss.set_yscale("log")  # a gridlocked perturbation is orders of magnitude up
     ax_loss.set_title("SPSA loss")
     if frame["total_travel_time_s"].notna().any():
         ax_tt.plot(k, frame["total_travel_time_s"] / 3600, marker="o", color=_COLORS[2])

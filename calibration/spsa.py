@@ -94,6 +94,7 @@ class SPSAOptions:
     seed: int
     max_step: float | None
     initial_step: float
+    log_loss: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -193,6 +194,7 @@ def spsa_minimize(
     seed: int = 0,
     callback: Callable[[SPSAIteration], bool | None] | None = None,
     resume_from: SPSAResult | None = None,
+    log_loss: bool = False,
 ) -> SPSAResult:
     """Return the SPSA minimiser of a noisy loss over a box, evaluating 2q points per call.
 
@@ -230,6 +232,11 @@ def spsa_minimize(
         Seed of the perturbations; iteration k's replication r uses ``default_rng([seed, k, r])``.
     callback
         Called with each iteration's record; returning True stops the run.
+    log_loss
+        Estimate the gradient of ``log L`` instead of ``L`` (losses must be positive). The
+        minimiser is the same; a simulation loss that jumps by orders of magnitude where
+        the network gridlocks then no longer dominates every gradient estimate. Records
+        keep the raw losses.
     resume_from
         A previous result to continue: its history is kept, its ``x`` is the next ``theta``,
         and its resolved ``a`` and ``A`` are reused when ``a``/``A`` are None. The other gain,
@@ -264,6 +271,7 @@ def spsa_minimize(
     options = SPSAOptions(
         lower=_frozen(lower), upper=_frozen(upper), a=a, A=0.1 * max_iter if A is None else A,
         c=c, alpha=alpha, gamma=gamma, q=q, seed=seed, max_step=max_step, initial_step=initial_step,
+        log_loss=log_loss,
     )
     if resume_from is not None:
         _check_resume(resume_from, options, x0, names)
@@ -309,10 +317,11 @@ def _iterate(
     evaluations = list(evaluate_batch([pt.copy() for pt in points]))
     _check_evaluations(evaluations, len(points), k)
     losses = np.array([ev.loss for ev in evaluations], dtype=float)
+    descended = np.log(np.maximum(losses, 1e-12)) if o.log_loss else losses
     plus, minus = points[0::2], points[1::2]
     # The actual difference of the projected points, not 2 c_k Δ: after projection the two
     # points may be closer than 2 c_k, and dividing by 2 c_k would understate the slope.
-    pairs = zip(losses[0::2], losses[1::2], plus, minus, strict=True)
+    pairs = zip(descended[0::2], descended[1::2], plus, minus, strict=True)
     gradient = np.mean([(lp - lm) / (tp - tm) for lp, lm, tp, tm in pairs], axis=0)
     largest_gradient = float(np.max(np.abs(gradient)))
     if o.a is not None:

@@ -29,5 +29,6 @@ def calibrate_supply(
     return spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
         max_iter=config.max_iter, tol=config.tol, seed=seed, resume_from=resume_from,
+        log_loss=config.log_loss, max_step=config.max_step,
         callback=supply.progress_reporter(config.max_iter, problem.names),
     )

@@ -329,3 +329,22 @@ def test_bad_batch_results_raise() -> None:
         spsa_minimize(lambda pts: [Evaluation(loss=1.0)], X0)
     with pytest.raises(EstimationError, match="non-finite"):
         spsa_minimize(lambda pts: [Evaluation(loss=float("nan")) for _ in pts], X0)
+
+
+def test_log_loss_descends_the_same_minimum_and_ignores_gridlock_outliers():
+    """With log L, a run that 'gridlocks' (loss × 1e5) no longer throws θ away from the minimum."""
+    target = np.array([0.3, 0.7])
+
+    def batch(points):
+        out = []
+        for p in points:
+            loss = 100.0 + 1000.0 * float(np.sum((p - target) ** 2))
+            if p[0] < 0.05:  # a corner of the box where the network gridlocks
+                loss *= 1e5
+            out.append(Evaluation(loss=loss))
+        return out
+
+    result = spsa_minimize(batch, np.array([0.5, 0.5]), max_iter=60, tol=0.0, seed=3, log_loss=True,
+                           max_step=0.1)
+    assert np.abs(result.x - target).max() < 0.08
+    assert all(r.loss_plus[0] > 0 for r in result.history)  # raw losses recorded
