@@ -16,7 +16,6 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -230,22 +229,9 @@ def read_week_trips(partitions_dir: Path, week: str, days: Sequence[dt.date], *,
     return WeekTrips(week, trips, record, missing)
 
 
-def _read_trips_file(file: Path, known_edges: set[str] | None) -> pd.DataFrame:
-    # pyarrow takes `date=YYYY-MM-DD` in a file's path for a hive partition column, which
-    # clashes with the file's own `date` column; read it through a path without one.
-    # (Drop this once io.read_trips reads with partitioning=None.)
-    with tempfile.TemporaryDirectory(prefix="trajcal-partition-") as tmp:
-        neutral = Path(tmp) / file.name
-        neutral.symlink_to(file.resolve())
-        try:
-            return io.read_trips(neutral, known_edges=known_edges)
-        except InputError as exc:
-            raise InputError(str(exc).replace(str(neutral), str(file))) from None
-
-
 def _read_partition_file(file: Path, week: str, day: dt.date, known_edges: set[str] | None) -> pd.DataFrame:
     try:
-        frame = _read_trips_file(file, known_edges)
+        frame = io.read_trips(file, known_edges=known_edges)
     except InputError as exc:
         msg = f"week {week}: partition {partition_name(day)} is bad: {exc} The last good week stays current."
         raise InputError(msg) from exc
