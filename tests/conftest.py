@@ -113,3 +113,21 @@ def small_twin_config(small_twin, tmp_path):
         network=small_twin / "input" / "network.net.xml", output_dir=tmp_path / "run",
         result_storage=tmp_path / "cache", penetration_rate=spec["penetration_rate"], seed=spec["seed"],
     )
+
+
+def uncached_task_names() -> set[str]:
+    """Return the names of trajcal's tasks that are uncached by design (writers, planners)."""
+    import importlib
+    import pkgutil
+
+    from prefect import Task
+    from prefect.cache_policies import NO_CACHE
+
+    import tasks
+
+    names = set()
+    for module in pkgutil.iter_modules(tasks.__path__):
+        for value in vars(importlib.import_module(f"tasks.{module.name}")).values():
+            if isinstance(value, Task) and value.cache_policy is NO_CACHE:
+                names.add(value.name)
+    return names

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -185,7 +186,8 @@ def _task_states(api, flow_run_id, *, created_after=None) -> dict[str, str]:
         frontier = [c.id for c in children if created_after is None or c.created > created_after]
         ids += frontier
     tasks = api.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=ids)))
-    return {t.name: t.state.name for t in tasks
+    # task names without Prefect's random suffix, so that two runs' states can be compared
+    return {re.sub(r"-[0-9a-f]{3}$", "", t.name): t.state.name for t in tasks
             if t.state and (created_after is None or t.created > created_after)}
 
 
@@ -227,6 +229,7 @@ def test_a_failed_run_retried_as_the_ui_does_takes_its_finished_steps_from_the_c
         assert failed.state.name == "Failed", failed.state
         blocker.rmdir()
         retried_at = api.read_flow_run(run.id).updated
+        finished_before = {n for n, s in _task_states(api, run.id).items() if s in ("Completed", "Cached")}
         # what the UI's Retry button sends
         api.set_flow_run_state(run.id, State(type=StateType.SCHEDULED, name="AwaitingRetry",
                                              message="Retry from the UI"), force=False)
@@ -234,8 +237,12 @@ def test_a_failed_run_retried_as_the_ui_does_takes_its_finished_steps_from_the_c
         assert done.state.name == "Completed", done.state
         assert done.run_count == 2
         retry = _task_states(api, run.id, created_after=retried_at)
-    computed = {n: s for n, s in retry.items() if s != "Cached" and not n.startswith(
-        ("write_", "start_run", "finish_run", "trajcal-"))}
+    from conftest import uncached_task_names
+
+    # every cacheable step that had finished before the failure comes from the cache
+    uncached = uncached_task_names()
+    computed = {n: s for n, s in retry.items() if n in finished_before and s != "Cached"
+                and n not in uncached}
     assert not computed, computed
     assert retry["evaluate-k0-plus0"] == "Cached" and retry["evaluate-k0-minus0"] == "Cached", retry
     assert (tmp_path / "run" / "supply" / "spsa_history.parquet").is_file()

@@ -97,6 +97,10 @@ def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_con
     assert result["parameters"] == reference["parameters"]
 
     # and a run with nothing changed takes every step from the cache, as a second `make demo` does
+    from conftest import uncached_task_names
+
     again = _states(_calibrate(twin_config, tmp_path))
-    computed = {n: s for n, s in again.items() if s != "Cached" and not n.startswith(("write_", "start_run", "finish_run"))}
+    uncached = uncached_task_names()
+    assert {"write_demand", "publish_artifacts"} <= uncached
+    computed = {n: s for n, s in again.items() if s != "Cached" and n not in uncached}
     assert not computed, computed
