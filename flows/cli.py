@@ -123,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     # keep them out of a modeller's terminal unless asked for.
     os.environ.setdefault("PREFECT_SERVER_LOGGING_LEVEL", "CRITICAL")
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    # On a busy machine the temporary server can take longer than Prefect's default to start.
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
     try:
         return args.func(args)
     except TrajcalError as exc:

@@ -115,8 +115,9 @@ def small_twin_config(small_twin, tmp_path):
     )
 
 
-def uncached_task_names() -> set[str]:
-    """Return the names of trajcal's tasks that are uncached by design (writers, planners)."""
+@pytest.fixture(scope="session")
+def uncached_tasks() -> set[str]:
+    """The names of trajcal's tasks that are uncached by design (writers, planners)."""
     import importlib
     import pkgutil
 

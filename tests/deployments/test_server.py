@@ -214,7 +214,7 @@ def test_two_runs_triggered_through_the_api_complete_on_workers_one_at_a_time(cl
     assert json.loads((run / "supply" / "calibrated_parameters.json").read_text())["iterations"] == 1
 
 
-def test_a_failed_run_retried_as_the_ui_does_takes_its_finished_steps_from_the_cache(client, small_twin, tmp_path):
+def test_a_failed_run_retried_as_the_ui_does_takes_its_finished_steps_from_the_cache(client, small_twin, tmp_path, uncached_tasks):
     from prefect import get_client
     from prefect.client.schemas.objects import State, StateType
     from prefect.deployments import run_deployment
@@ -237,10 +237,8 @@ def test_a_failed_run_retried_as_the_ui_does_takes_its_finished_steps_from_the_c
         assert done.state.name == "Completed", done.state
         assert done.run_count == 2
         retry = _task_states(api, run.id, created_after=retried_at)
-    from conftest import uncached_task_names
-
     # every cacheable step that had finished before the failure comes from the cache
-    uncached = uncached_task_names()
+    uncached = uncached_tasks
     computed = {n: s for n, s in retry.items() if n in finished_before and s != "Cached"
                 and n not in uncached}
     assert not computed, computed

@@ -73,7 +73,7 @@ def twin_config(tmp_path_factory) -> Path:
     return config
 
 
-def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_config, tmp_path):
+def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_config, tmp_path, uncached_tasks):
     # an uninterrupted reference, in a cache of its own
     reference_cfg = twin_config.with_name("reference.yaml")
     raw = yaml.safe_load(twin_config.read_text())
@@ -97,10 +97,8 @@ def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_con
     assert result["parameters"] == reference["parameters"]
 
     # and a run with nothing changed takes every step from the cache, as a second `make demo` does
-    from conftest import uncached_task_names
-
     again = _states(_calibrate(twin_config, tmp_path))
-    uncached = uncached_task_names()
+    uncached = uncached_tasks
     assert {"write_demand", "publish_artifacts"} <= uncached
     computed = {n: s for n, s in again.items() if s != "Cached" and n not in uncached}
     assert not computed, computed
