@@ -239,8 +239,9 @@ def test_a_failed_run_retried_as_the_ui_does_takes_its_finished_steps_from_the_c
         retry = _task_states(api, run.id, created_after=retried_at)
     # every cacheable step that had finished before the failure comes from the cache
     uncached = uncached_tasks
+    # (a subflow shows as a task run named after its flow; flows are not cached, their tasks are)
     computed = {n: s for n, s in retry.items() if n in finished_before and s != "Cached"
-                and n not in uncached}
+                and n not in uncached and not n.startswith("trajcal-")}
     assert not computed, computed
     assert retry["evaluate-k0-plus0"] == "Cached" and retry["evaluate-k0-minus0"] == "Cached", retry
     assert (tmp_path / "run" / "supply" / "spsa_history.parquet").is_file()
