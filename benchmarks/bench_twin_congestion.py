@@ -102,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="trips per day to try (demo preset otherwise)")
     parser.add_argument("--days", type=int, default=1, help="days per level")
     parser.add_argument("--seed", type=int, help="seed of the levels' twins (the demo's by default)")
+    parser.add_argument("--timeout", type=float,
+                        help="SUMO wall-clock limit per day for the levels, s (a gridlock fails fast)")
     parser.add_argument("--demo", action="store_true", help="also build the demo preset as it is")
     parser.add_argument("--workers", type=int, default=2, help="days simulated side by side")
     parser.add_argument("--out", type=Path, default=RESULTS)
@@ -109,8 +111,10 @@ def main(argv: list[str] | None = None) -> int:
 
     runs = []
     for level in args.levels:
-        seed = {} if args.seed is None else {"seed": args.seed}
-        spec = TwinSpec.demo(trips_per_day=level, n_days=args.days, **seed)
+        options = {"trips_per_day": level, "n_days": args.days}
+        options |= {} if args.seed is None else {"seed": args.seed}
+        options |= {} if args.timeout is None else {"timeout_s": args.timeout}
+        spec = TwinSpec.demo(**options)
         runs.append(measure(spec, f"level {level:,.0f}", workers=args.workers))
         print(markdown(runs[-1]), flush=True)
     if args.demo:

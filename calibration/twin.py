@@ -57,6 +57,9 @@ AM_PEAK, MIDDAY, PM_PEAK = 1, 2, 3  # indices into CONGESTION_INTERVALS_H
 # True supply parameters: all differ from SUMO 1.28's defaults (tauff 1.13, taufj 1.13,
 # taujf 1.73, taujj 1.4, tls penalty 0, speedFactor 1.0, minGap 2.5) and lie inside
 # PARAMETER_SPACE, so a calibration that starts from the defaults has somewhere to go.
+# The signal penalty is the one that shapes congestion: it both delays every crossing
+# and scales a signal's flow by its green share (1 - penalty × red share); at 0 the
+# network never congests, at 0.8 it gridlocks before both peaks congest.
 TRUE_PARAMETERS: dict[str, param_space.ParameterValue] = {
     "meso_tauff": 1.4,
     "meso_taufj": 1.4,
@@ -68,20 +71,26 @@ TRUE_PARAMETERS: dict[str, param_space.ParameterValue] = {
 }
 
 # Hourly departure profiles of the three trip purposes (relative weights, hour 0..23)
-# and each purpose's share of the day. Together: AM peak 7-10 h and PM peak 15-19 h
-# at about twice the midday rate per hour, home→work in the morning, back at night.
+# and each purpose's share of the day. Commuting is home→work in the morning and back
+# in the evening; "other" trips (shopping, business, school runs) are symmetric between
+# zones and carry most of both peaks. Measured on Adlershof with
+# benchmarks/bench_twin_congestion.py: with commuting as most of the peaks, only one peak
+# congested (the direction whose signals saturate first) and the other stayed free until
+# the first gridlocked; with symmetric peaks the evening (origins packed in the work
+# zones, 4 busy hours) still saturated first, so the morning peak is the sharper and
+# higher of the two.
 _PROFILE_HOME_TO_WORK = np.array([
     0, 0, 0, 0, 0.2, 1, 3, 12, 13, 10, 2.5, 1.5, 1, 1, 1, 1, 1, 1, 0.8, 0.5, 0.3, 0.2, 0.1, 0.1,
 ])
 _PROFILE_WORK_TO_HOME = np.array([
-    0.1, 0, 0, 0, 0, 0, 0.1, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0, 1.0, 1.2, 7, 10, 11, 8, 2.5, 1.5, 1, 0.5, 0.3,
+    0.1, 0, 0, 0, 0, 0, 0.1, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0, 1.0, 1.2, 7, 10, 11, 8, 2.5, 1.5, 1,
+    0.5, 0.3,
 ])
 _PROFILE_OTHER = np.array([
-    0.6, 0.3, 0.2, 0.2, 0.3, 0.8, 2.5, 12, 14, 12, 4.5, 4.5, 4.5, 4.5, 4.5, 6.5, 9.5, 10.5, 8.5, 4, 3,
-    2, 1.2, 0.8,
+    0.6, 0.3, 0.2, 0.2, 0.3, 0.8, 2.5, 12, 14, 12, 4.5, 4.5, 4.5, 4.5, 4.5, 6.5, 9.5, 10.5, 8.5,
+    4, 3, 2, 1.2, 0.8,
 ])
 _PURPOSE_SHARE = {"home_to_work": 0.08, "work_to_home": 0.08, "other": 0.84}
-_WORK_ZONES_CENTRAL = False
 _WORK_ZONE_SHARE = 0.25  # share of zones that are work zones (jobs, few residents)
 _DETERRENCE_M = 1500.0  # gravity deterrence exp(-d / _DETERRENCE_M), zone centroid distance
 _ROUTE_NOISE_SIGMA = 0.35  # log-normal perturbation of edge costs for alternative routes
@@ -95,8 +104,12 @@ _ACCESS_PRIORITIES = (4, 5, 6)  # residential, unclassified, tertiary (OSM impor
 _COUNT_MIN_PRIORITY = 7  # secondary and primary roads
 _COUNT_SPACING_M = 300.0  # first try; halved until enough count links are found
 
-DEMO_TRIPS_PER_DAY = 42_000.0
-DEMO_SEED = 0
+# The demo city: 48,000 trips a day, seed 2 (zones and work zones). Chosen with
+# benchmarks/bench_twin_congestion.py: both peaks' mean time loss at over twice the
+# midday one (5 days pooled), no teleports; at 55,000 a day gridlocks. Other seeds put
+# one peak's bottleneck much closer to the other's cliff (see docs/benchmarks.md).
+DEMO_TRIPS_PER_DAY = 48_000.0
+DEMO_SEED = 2
 
 
 class TwinSpec(BaseModel):
@@ -113,7 +126,8 @@ class TwinSpec(BaseModel):
     penetration_rate: float = Field(0.075, gt=0, le=1, description="probe share of completed trips")
     n_zones: int = Field(10, ge=2, le=60, description="hidden zones")
     access_edges_per_zone: int = Field(4, ge=1, description="origin/destination edges per zone")
-    max_routes_per_pair: int = Field(3, ge=1, le=3, description="routes per origin/destination edge pair")
+    max_routes_per_pair: int = Field(3, ge=1, le=3,
+                                     description="routes per origin/destination edge pair")
     n_count_links: int = Field(12, ge=0, description="counted links")
     abnormal_share: float = Field(0.005, ge=0, le=0.5, description="abnormal share of probes")
     min_abnormal: int = Field(5, ge=0, description="at least this many abnormal probes")
@@ -133,9 +147,13 @@ class TwinSpec(BaseModel):
 
     @classmethod
     def small(cls, **overrides: Any) -> TwinSpec:
-        """Return the test preset: about 3,000 trips a day for 2 days (seconds of SUMO)."""
-        values = {"trips_per_day": 3_000.0, "n_days": 2, "n_zones": 8, "access_edges_per_zone": 3,
-                  "penetration_rate": 0.1, "timeout_s": 120.0}
+        """Return the test preset: 6,000 trips a day for 2 days, free-flowing (seconds of SUMO).
+
+        The probe share is twice the demo's so that each time-of-day interval of two days
+        still holds a hundred-odd probe trips.
+        """
+        values = {"trips_per_day": 6_000.0, "n_days": 2, "n_zones": 8, "access_edges_per_zone": 3,
+                  "penetration_rate": 0.15, "timeout_s": 120.0}
         return cls(**(values | overrides))
 
     @classmethod
@@ -192,7 +210,7 @@ class _City:
     zone_of_edge: pd.Series  # edge id → zone
     zones: pd.DataFrame  # zone: role, population, jobs, x_m, y_m, lon, lat
     access: pd.DataFrame  # edge_id, zone, weight (share of the zone's trips)
-    paths: pd.DataFrame  # path_id, origin_edge, destination_edge, origin_zone, destination_zone, edges, share
+    paths: pd.DataFrame  # path_id, origin/destination edge and zone, edges, share
     path_flow: np.ndarray  # (24, n_paths) expected trips per average day
 
 
@@ -234,14 +252,7 @@ def _make_zones(net: Network, spec: TwinSpec, rng: np.random.Generator,
     zone_of_edge = pd.Series(labels, index=edges.index, name="zone")
 
     n_work = max(2, round(spec.n_zones * _WORK_ZONE_SHARE))
-    if _WORK_ZONES_CENTRAL:
-        # The work zones are the central ones: the morning converges on the centre from
-        # every side and the evening leaves it the same ways, so both peaks load the
-        # central signals (random work zones load one direction of one arterial).
-        centre = np.hypot(km.cluster_centers_[:, 0], km.cluster_centers_[:, 1])
-        work = set(np.argsort(centre)[:n_work].tolist())
-    else:
-        work = set(rng.choice(spec.n_zones, size=n_work, replace=False).tolist())
+    work = set(rng.choice(spec.n_zones, size=n_work, replace=False).tolist())
     zones = pd.DataFrame({"zone": np.arange(spec.n_zones)})
     zones["role"] = ["work" if z in work else "home" for z in zones["zone"]]
     is_work = zones["role"].eq("work").to_numpy()
@@ -301,7 +312,8 @@ def _make_routes(net: Network, spec: TwinSpec, rng: np.random.Generator,
     """Return 1-3 routes per access-edge pair of different zones, with true shares."""
     edges = net.edges
     n = len(edges)
-    speed = edges["speed_limit_mps"].to_numpy() * float(spec.true_parameters.get("speed_factor", 1.0))
+    speed_factor = float(spec.true_parameters.get("speed_factor", 1.0))
+    speed = edges["speed_limit_mps"].to_numpy() * speed_factor
     cost_s = edges["length_m"].to_numpy() / speed + _TURN_COST_S
     rows_idx, cols_idx, u_turn = _edge_graph(net)
     index = {e: i for i, e in enumerate(edges.index)}
@@ -397,8 +409,10 @@ def write_route_file(path: Path, vehicles: pd.DataFrame, path_edges: Sequence[st
 
 def _entries(trips: pd.DataFrame) -> pd.DataFrame:
     """Return one row per edge entered: ``edge_id``, ``entry_s`` (exit of the edge before)."""
+    # Vehicles never inserted have no route record; a route and its exit times always pair up.
     driven = trips[trips["edges"].map(lambda v: isinstance(v, list) and len(v) > 0)
                    & trips["depart_s"].notna()]
+    driven = driven[driven["edges"].map(len) == driven["exit_times_s"].map(len)]
     lengths = driven["edges"].map(len).to_numpy()
     edges = np.concatenate(driven["edges"].to_numpy())
     exits = np.concatenate([np.asarray(v, dtype=float) for v in driven["exit_times_s"]])
@@ -452,7 +466,7 @@ def _make_abnormal(probes: pd.DataFrame, net: Network, spec: TwinSpec) -> pd.Dat
         if kind == "slow":  # parking search: crawl well below 5 mph on any length measure
             target_s = max(edge_sum, row["route_length_m"]) / rng.uniform(0.8, 1.8)
         else:  # GPS drift: well above 100 mph on any length measure
-            target_s = max(min(edge_sum, row["route_length_m"]) / rng.uniform(55.0, 75.0), 0.5)
+            target_s = min(edge_sum, row["route_length_m"]) / rng.uniform(55.0, 75.0)
         factor = target_s / max(duration, 0.1)
         depart = float(row["depart_s"])
         exits = [depart + (t - depart) * factor for t in row["exit_times_s"]]
@@ -469,8 +483,8 @@ def _choose_count_links(net: Network, entries: pd.DataFrame, n_links: int) -> li
         return []
     edges = net.edges
     busy = entries.loc[entries["entry_s"] < DAY_S, "edge_id"].value_counts()
-    main = edges.index[edges["priority"] >= _COUNT_MIN_PRIORITY]
-    ranked = [e for e in busy.index if e in set(main)] + [e for e in busy.index if e not in set(main)]
+    main = set(edges.index[edges["priority"] >= _COUNT_MIN_PRIORITY])
+    ranked = [e for e in busy.index if e in main] + [e for e in busy.index if e not in main]
     x, y = _local_xy_m(edges["lon"].to_numpy(), edges["lat"].to_numpy())
     xy = pd.DataFrame({"x": x, "y": y}, index=edges.index)
     spacing = _COUNT_SPACING_M
@@ -556,7 +570,8 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
 
     source = spec.network_file()
     net = read_network(source)
-    network_file = input_dir / ("network.net.xml.gz" if source.suffix == ".gz" else "network.net.xml")
+    name = "network.net.xml.gz" if source.suffix == ".gz" else "network.net.xml"
+    network_file = input_dir / name
     with io.atomic_path(network_file) as tmp:
         shutil.copyfile(source, tmp)
     say(f"network: {len(net.edges)} drivable edges")
@@ -566,6 +581,8 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
         f"{len(city.paths)} true paths")
     path_edges = [" ".join(e) for e in city.paths["edges"]]
     dates = spec.dates()
+    for stale in (truth_dir / "routes").glob("day*.rou.xml"):  # of an earlier build here
+        stale.unlink()
     plans, route_files = [], []
     for day in range(spec.n_days):
         vehicles = _draw_day(city, spec, day)
@@ -590,7 +607,13 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
         return result.trips, result.summary
 
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        outcomes = list(pool.map(simulate, range(spec.n_days)))
+        futures = [pool.submit(simulate, day) for day in range(spec.n_days)]
+        try:
+            outcomes = [future.result() for future in futures]
+        except BaseException:
+            for future in futures:  # days not started yet need not run
+                future.cancel()
+            raise
 
     days_truth, probe_tables, link_tables, day_summaries = [], [], [], []
     for day, ((sim, summary), plan) in enumerate(zip(outcomes, plans, strict=True)):
@@ -631,9 +654,15 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
 
     probes = _make_abnormal(pd.concat(probe_tables, ignore_index=True), net, spec)
     truth = pd.concat(days_truth, ignore_index=True)
-    truth = truth.merge(probes[["day", "vehicle_id", "trip_id", "abnormal"]],
+    truth = truth.merge(probes[["day", "vehicle_id", "trip_id", "abnormal",
+                                "arrival_s"]].rename(columns={"arrival_s": "observed_arrival_s"}),
                         on=["day", "vehicle_id"], how="left")
     truth["abnormal"] = truth["abnormal"].fillna("")
+    # Congestion alone pushes some real trips below 5 mph; the cleaning rule drops them
+    # too, so the truth says which trips, as the city sees them, break the speed limits.
+    observed = truth["observed_arrival_s"].fillna(truth["arrival_s"])
+    truth["outside_speed_limits"] = truth["arrived"] & _outside_speed_limits(
+        truth["edges"], truth["depart_s"], observed, net)
 
     entries = pd.concat(link_tables, ignore_index=True)
     entries["interval"] = (entries["entry_s"] // HOUR_S).astype(int)
@@ -664,7 +693,8 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
     io.write_table(truth_dir / "zones.parquet", zones)
     columns = ["day", "date", "vehicle_id", "path_id", "origin_zone", "destination_zone",
                "scheduled_depart_s", "depart_s", "arrival_s", "travel_time_s", "time_loss_s",
-               "depart_delay_s", "route_length_m", "arrived", "is_probe", "trip_id", "abnormal"]
+               "depart_delay_s", "route_length_m", "arrived", "is_probe", "trip_id", "abnormal",
+               "outside_speed_limits"]
     io.write_table(truth_dir / "trips.parquet", truth[columns])
 
     congestion = congestion_report(truth) | {"days": day_summaries}
@@ -685,6 +715,8 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
         "n_paths": len(city.paths),
         "n_probes": len(probes),
         "n_abnormal": int((probes["abnormal"] != "").sum()),
+        "n_normal_probes_outside_speed_limits": int(
+            (truth["is_probe"] & truth["outside_speed_limits"] & (truth["abnormal"] == "")).sum()),
     })
     wall_time_s = time.perf_counter() - start
     say(f"twin built in {wall_time_s:.0f} s")
@@ -696,9 +728,19 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
     )
 
 
+def _outside_speed_limits(edges: pd.Series, depart_s: pd.Series, arrival_s: pd.Series,
+                          net: Network) -> pd.Series:
+    """Return whether each trip averages below 5 mph or above 100 mph over its edges."""
+    length = net.edges["length_m"].to_dict()
+    metres = edges.map(lambda e: sum(length[x] for x in e) if isinstance(e, list) else np.nan)
+    speed = metres / (arrival_s - depart_s).clip(lower=1e-9)
+    return (speed < SLOW_LIMIT_MPS) | (speed > FAST_LIMIT_MPS)
+
+
 def _counts(link_flow: pd.DataFrame, count_links: Sequence[str], n_days: int) -> pd.DataFrame:
     """Return hourly counts of the day (0-24 h) on ``count_links``, averaged over the days."""
-    grid = pd.MultiIndex.from_product([list(count_links), range(24)], names=["edge_id", "interval"])
+    grid = pd.MultiIndex.from_product([list(count_links), range(24)],
+                                      names=["edge_id", "interval"])
     within = link_flow[link_flow["interval"] < 24]
     total = within.groupby(["edge_id", "interval"])["entries"].sum().reindex(grid, fill_value=0)
     counts = (total / n_days).rename("count").reset_index()

@@ -90,6 +90,14 @@ def test_abnormal_trips_are_beyond_the_limits(twin, truth, network):
     # Exit times move with the trip: still increasing, the last one is the arrival.
     assert abnormal["exit_times_s"].map(lambda t: bool(np.all(np.diff(t) >= 0))).all()
     assert np.allclose(abnormal["exit_times_s"].map(lambda t: t[-1]), abnormal["arrival_s"])
+    # The truth marks every probe the 5/100 mph rule drops, abnormal or merely congested.
+    observed = io.read_trips(result.trips_file)
+    speed = (observed["edges"].map(lambda e: network.edges.loc[e, "length_m"].sum())
+             / (observed["arrival_s"] - observed["depart_s"]).clip(lower=1e-9))
+    outside = (speed < SLOW_LIMIT_MPS) | (speed > FAST_LIMIT_MPS)
+    marked = observed[["trip_id"]].merge(truth[["trip_id", "outside_speed_limits"]], on="trip_id")
+    assert (marked["outside_speed_limits"].to_numpy() == outside.to_numpy()).all()
+    assert truth.loc[truth["abnormal"] != "", "outside_speed_limits"].all()
 
 
 def test_counts_are_the_true_entry_counts(twin):
@@ -97,8 +105,10 @@ def test_counts_are_the_true_entry_counts(twin):
     n_days = result.spec.n_days
     counts = io.read_counts(result.counts_file)
     link_flow = pd.read_parquet(result.truth_dir / "link_flow.parquet")
-    day_total = link_flow[link_flow["begin_s"] < 86_400].groupby(["edge_id", "begin_s"])["entries"].sum()
-    expected = day_total.reindex(pd.MultiIndex.from_frame(counts[["edge_id", "begin_s"]]), fill_value=0)
+    within_day = link_flow[link_flow["begin_s"] < 86_400]
+    day_total = within_day.groupby(["edge_id", "begin_s"])["entries"].sum()
+    windows = pd.MultiIndex.from_frame(counts[["edge_id", "begin_s"]])
+    expected = day_total.reindex(windows, fill_value=0)
     assert np.allclose(counts["count"].to_numpy(), expected.to_numpy() / n_days)
     assert counts["count"].sum() > 0
 
