@@ -1,0 +1,59 @@
+"""Building a SUMO network from OpenStreetMap with netconvert, and the speed patch, for real."""
+
+from __future__ import annotations
+
+import pytest
+
+from calibration._errors import InputError
+from calibration.network import osm_to_network, read_network, write_speed_patched_network
+
+pytestmark = pytest.mark.sumo
+
+# A small grid of residential streets in Berlin, with a signal at its centre.
+NODES = {(i, j): (52.4300 + 0.002 * i, 13.5300 + 0.003 * j) for i in range(3) for j in range(3)}
+
+
+def _osm() -> str:
+    ids = {key: 100 + n for n, key in enumerate(NODES)}
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>', '<osm version="0.6" generator="trajcal-test">']
+    for key, (lat, lon) in NODES.items():
+        tag = '<tag k="highway" v="traffic_signals"/>' if key == (1, 1) else ""
+        lines.append(f'  <node id="{ids[key]}" lat="{lat}" lon="{lon}" version="1">{tag}</node>')
+    way = 1
+    for i in range(3):
+        for a, b in (((i, 0), (i, 1)), ((i, 1), (i, 2)), ((0, i), (1, i)), ((1, i), (2, i))):
+            lines.append(f'  <way id="{way}" version="1"><nd ref="{ids[a]}"/><nd ref="{ids[b]}"/>'
+                         f'<tag k="highway" v="residential"/><tag k="maxspeed" v="30"/></way>')
+            way += 1
+    lines.append("</osm>")
+    return "\n".join(lines)
+
+
+def test_osm_extract_becomes_a_geo_referenced_drivable_network(tmp_path):
+    osm = tmp_path / "city.osm"
+    osm.write_text(_osm())
+    net_file = osm_to_network(osm, tmp_path / "out" / "city.net.xml")
+    network = read_network(net_file)
+    assert network.has_geo
+    assert len(network.edges) >= 12  # 12 two-way streets, some joined by --geometry.remove
+    assert (network.edges["speed_limit_mps"] - 30 / 3.6).abs().max() < 0.1
+    assert 13.52 < network.edges["lon"].mean() < 13.54
+    assert "tlLogic" in net_file.read_text()  # the OSM signal became a SUMO traffic light
+    assert [p.name for p in net_file.parent.iterdir()] == ["city.net.xml"]  # nothing half-written
+
+
+def test_bad_osm_leaves_nothing_behind(tmp_path):
+    bad = tmp_path / "bad.osm"
+    bad.write_text("<osm><way id='1'><nd ref='9'/></way>")
+    with pytest.raises(InputError, match="netconvert could not build a network"):
+        osm_to_network(bad, tmp_path / "out" / "bad.net.xml")
+    assert not any((tmp_path / "out").iterdir())
+
+
+def test_speed_patch_changes_only_the_named_edges(tmp_path, adlershof_file, adlershof):
+    edge = adlershof.edges.index[0]
+    out = write_speed_patched_network(adlershof_file, {edge: 7.5}, tmp_path / "patched.net.xml")
+    patched = read_network(out).edges
+    assert patched.loc[edge, "speed_limit_mps"] == pytest.approx(7.5)
+    others = patched.index != edge
+    assert (patched.loc[others, "speed_limit_mps"] == adlershof.edges.loc[others, "speed_limit_mps"]).all()
