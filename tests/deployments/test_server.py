@@ -135,8 +135,12 @@ def test_deployments_carry_pool_schedule_timezone_and_one_run_at_a_time(client, 
         pool = api.read_work_pool("trajcal-pool")
         assert pool.type == "process"
         # the scheduler has laid out the coming weekly runs: Mondays, 03:00 in the city
-        upcoming = api.read_flow_runs(deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[weekly.id])))
-        assert upcoming
+        # (the scheduler service lays them out on its own loop: wait for it, on a busy machine too)
+        deadline = time.monotonic() + 90
+        while not (upcoming := api.read_flow_runs(
+                deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[weekly.id])))):
+            assert time.monotonic() < deadline, "the scheduler laid out no weekly run in 90 s"
+            time.sleep(1)
         for flow_run in upcoming:
             local = flow_run.expected_start_time.astimezone(ZoneInfo(TIMEZONE))
             assert (local.weekday(), local.hour, local.minute) == (0, 3, 0), local
