@@ -30,8 +30,8 @@ def calibration_stages(config: RunConfig) -> dict:
     net_gz = inputs.build_network(config.network)
     net_file = inputs.write_network(net_gz, out / "network" / "network.net.xml")
     network = inputs.load_network(net_file)
-    trips = inputs.load_trips(config.trips, net_file)
-    counts = inputs.load_counts(config.counts, net_file)
+    trips = inputs.load_trips(config.trips, network)
+    counts = inputs.load_counts(config.counts, network)
     demand = demand_stages(config, net_file, network, trips, counts)
     observed = supply.write_observed_task(demand["weekday"], demand["cleaned"].trips, out / "supply")
     spsa = calibrate_supply.with_options(

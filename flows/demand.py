@@ -35,7 +35,7 @@ def estimate_demand(config: RunConfig) -> dict:
     net_file = inputs.write_network(inputs.build_network(config.network),
                                     Path(config.output_dir) / "network" / "network.net.xml")
     network = inputs.load_network(net_file)
-    trips = inputs.load_trips(config.trips, net_file)
-    counts = inputs.load_counts(config.counts, net_file)
+    trips = inputs.load_trips(config.trips, network)
+    counts = inputs.load_counts(config.counts, network)
     outputs = demand_stages(config, net_file, network, trips, counts)
     return {k: v for k, v in outputs.items() if k in ("network", "zones", "demand")}

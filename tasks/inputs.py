@@ -44,14 +44,12 @@ def load_network(net_file: Path) -> network.Network:
 
 
 @task(cache_policy=CONTENT_INPUTS, persist_result=True)
-def load_trips(trips_file: Path, net_file: Path) -> pd.DataFrame:
-    """Return the validated map-matched trips."""
-    known = set(network.read_network(net_file).edges.index)
-    return io.read_trips(trips_file, known_edges=known)
+def load_trips(trips_file: Path, net: network.Network) -> pd.DataFrame:
+    """Return the validated map-matched trips (edge ids checked against the loaded network)."""
+    return io.read_trips(trips_file, known_edges=set(net.edges.index))
 
 
 @task(cache_policy=CONTENT_INPUTS, persist_result=True)
-def load_counts(counts_file: Path, net_file: Path) -> pd.DataFrame:
-    """Return the validated link counts."""
-    known = set(network.read_network(net_file).edges.index)
-    return io.read_counts(counts_file, known_edges=known)
+def load_counts(counts_file: Path, net: network.Network) -> pd.DataFrame:
+    """Return the validated link counts (edge ids checked against the loaded network)."""
+    return io.read_counts(counts_file, known_edges=set(net.edges.index))
