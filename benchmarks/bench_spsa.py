@@ -113,13 +113,14 @@ def main() -> None:
         return callback
 
     last[0] = time.perf_counter()
+    same = {"log_loss": SupplyConfig().log_loss, "max_step": SupplyConfig().max_step}  # as the flow's
     raw = spsa_minimize(raw_batch, problem.x0, names=problem.names, max_iter=k, tol=0.0, seed=args.seed,
-                        callback=stamp(iter_raw))
+                        callback=stamp(iter_raw), **same)
     slower = [max(i["eval_s"] for i in r.info) for r in raw.history]
     # Prefect per-iteration wall times, from a fresh parallel run with a timing callback
     from prefect.task_runners import ThreadPoolTaskRunner
 
-    from calibration.config import SimulationConfig
+    from calibration.config import SimulationConfig, SupplyConfig
     from tasks.supply import batch_evaluator
 
     @flow(task_runner=ThreadPoolTaskRunner(max_workers=2), result_storage=work / "cache-timed")
@@ -128,22 +129,27 @@ def main() -> None:
                                 seed=args.seed, simulation=SimulationConfig())
         last[0] = time.perf_counter()
         return spsa_minimize(batch, problem.x0, names=problem.names, max_iter=k, tol=0.0, seed=args.seed,
-                             callback=stamp(iter_prefect))
+                             callback=stamp(iter_prefect), **same)
 
     prefect_result = timed()
     slower_prefect = [max(i["eval_s"] for i in r.info) for r in prefect_result.history]
 
     # --- 2. convergence from SUMO's defaults, and the floor ------------------------------
+    # Start, end and floor are all judged with a seed the calibration never saw, so that
+    # the end cannot look good by fitting the calibration seed's noise.
+    judge = args.seed + 100
     start = evaluate_parameters(param_space.defaults(NAMES), net_file=net, route_files=[routes],
-                                observed=observed, seed=args.seed)
+                                observed=observed, seed=judge)
     floor = evaluate_parameters(true_params, net_file=net, route_files=[routes], observed=observed,
-                                seed=args.seed + 100)
+                                seed=judge)
     t0 = time.perf_counter()
     calibrated, _ = run_prefect(problem, case, workers=2, iterations=args.iterations,
                                 cache=work / "cache-converge", seed=args.seed)
     converge_s = time.perf_counter() - t0
     end_values = problem.values(calibrated.x)
-    end = evaluate_parameters(end_values, net_file=net, route_files=[routes], observed=observed, seed=args.seed)
+    end = evaluate_parameters(end_values, net_file=net, route_files=[routes], observed=observed, seed=judge)
+    end_in_sample = evaluate_parameters(end_values, net_file=net, route_files=[routes], observed=observed,
+                                        seed=args.seed)
     history = calibrated.history_frame()
     history.to_csv(args.output.with_name("spsa_history.csv"), index=False)
 
@@ -163,6 +169,8 @@ def main() -> None:
         "mse_start": start.loss,
         "mse_end": end.loss,
         "mse_floor": floor.loss,
+        "mse_end_calibration_seed": end_in_sample.loss,
+        "judge_seed": judge,
         "gap_closed": (start.loss - end.loss) / (start.loss - floor.loss) if start.loss > floor.loss else None,
         "iterations": calibrated.nit,
         "converge_wall_s": converge_s,

@@ -37,7 +37,7 @@ DEFAULT_GAMMA = 0.101
 DEFAULT_C = 0.1
 
 _MESSAGES = {
-    0: "Relative change in total travel time (or loss, without one) fell below `tol`.",
+    0: "Relative change in total travel time (or loss, without one) stayed below `tol` for `patience` iterations.",
     1: "Maximum number of iterations reached.",
     2: "Stopped by `callback`.",
 }
@@ -189,6 +189,7 @@ def spsa_minimize(
     q: int = 1,
     max_iter: int = 25,
     tol: float = 0.002,
+    patience: int = 1,
     max_step: float | None = 0.2,
     initial_step: float = 0.1,
     seed: int = 0,
@@ -223,6 +224,11 @@ def spsa_minimize(
         any evaluation has none) changes by less than ``tol`` relative to the previous
         iteration's; 0 disables the rule. The quantity is measured at the perturbed points,
         since ``theta_k`` itself is never simulated.
+    patience
+        How many consecutive iterations the ``tol`` rule must hold before it stops the run.
+        The paper's rule is ``patience=1``; with a noisy simulation loss one small change
+        happens by chance (measured on the demo twin: a stop at iteration 9 of 25, far from
+        the optimum), so the supply stage uses 3.
     max_step
         Cap on the largest coordinate of a step; larger steps are scaled down, keeping their
         direction. None disables it.
@@ -257,7 +263,7 @@ def spsa_minimize(
         msg = f"`names` must be {p} distinct names, one per coordinate of x0; got {names}."
         raise InputError(msg)
     _check_options(a=a, c=c, A=A, q=q, max_iter=max_iter, tol=tol, max_step=max_step,
-                   initial_step=initial_step, seed=seed)
+                   initial_step=initial_step, seed=seed, patience=patience)
 
     history: list[SPSAIteration] = []
     theta = x0
@@ -276,7 +282,11 @@ def spsa_minimize(
     if resume_from is not None:
         _check_resume(resume_from, options, x0, names)
 
-    status = 0 if history and history[-1].relative_change < tol else None
+    def converged() -> bool:
+        recent = history[-patience:]
+        return len(recent) == patience and all(rec.relative_change < tol for rec in recent)
+
+    status = 0 if converged() else None
     while status is None:
         k = len(history)
         if k >= max_iter:
@@ -289,7 +299,7 @@ def spsa_minimize(
             record = _with_relative_change(record, history[-1])
         history.append(record)
         stop_requested = callback(record) if callback is not None else None
-        if record.relative_change < tol:
+        if converged():
             status = 0
         elif stop_requested:
             status = 2
@@ -399,12 +409,12 @@ def _check_options(**options: Any) -> None:
         "a": lambda v: v is None or v > 0, "c": lambda v: v > 0, "A": lambda v: v is None or v >= 0,
         "q": lambda v: count(v, 1), "max_iter": lambda v: count(v, 1), "tol": lambda v: v >= 0,
         "max_step": lambda v: v is None or v > 0, "initial_step": lambda v: v > 0,
-        "seed": lambda v: count(v, 0),
+        "seed": lambda v: count(v, 0), "patience": lambda v: count(v, 1),
     }
     bad = [f"{name}={value!r}" for name, value in options.items() if not rules[name](value)]
     if bad:
         msg = ("Invalid SPSA options: " + ", ".join(bad) + " (a, c, max_step, initial_step > 0; "
-               "A, tol >= 0; q, max_iter integers >= 1; seed an integer >= 0).")
+               "A, tol >= 0; q, max_iter, patience integers >= 1; seed an integer >= 0).")
         raise InputError(msg)
 
 

@@ -26,6 +26,12 @@ from calibration.spsa import Evaluation
 
 MAIN_WINDOW_S = (7 * 3600.0, 22 * 3600.0)
 
+#: Most error one unfinished tagged trip is charged, in seconds. Charged in full, the
+#: lower bound (departure to the end of the run) reached 5·10⁴ s for a single vehicle
+#: lost at a teleport on the demo twin: one trip then outweighed 3,000 others (L ≈ 10⁶
+#: s² against 10³), and SPSA's gradient estimate was that vehicle's noise.
+UNFINISHED_PENALTY_S = 1800.0
+
 
 @dataclass(frozen=True)
 class SupplyProblem:
@@ -91,12 +97,14 @@ def travel_time_loss(
     observed: pd.DataFrame,
     *,
     window_s: tuple[float, float] = MAIN_WINDOW_S,
+    unfinished_penalty_s: float = UNFINISHED_PENALTY_S,
 ) -> LossBreakdown:
     """Return the travel-time MSE of the tagged trips departing in ``window_s``.
 
     A tagged vehicle that never arrives is charged the time from its (intended)
-    departure to the last arrival of the run: a lower bound of its travel time, so
-    that parameters which jam the network can never look good by losing trips.
+    departure to the last arrival of the run — a lower bound of its travel time, so
+    that parameters which jam the network can never look good by losing trips — but
+    at most its observed time plus ``unfinished_penalty_s``.
     """
     obs = observed[(observed["depart_s"] >= window_s[0]) & (observed["depart_s"] < window_s[1])]
     if obs.empty:
@@ -112,9 +120,11 @@ def travel_time_loss(
         raise InputError(msg)
     end_s = float(np.nanmax(trips["arrival_s"].to_numpy(float))) if trips["arrived"].any() else window_s[1]
     unfinished = np.isnan(sim_tt)
-    censored = np.maximum(end_s - obs["depart_s"].to_numpy(float), 0.0)
+    observed_s = obs["observed_s"].to_numpy(float)
+    censored = np.minimum(np.maximum(end_s - obs["depart_s"].to_numpy(float), 0.0),
+                          observed_s + unfinished_penalty_s)
     sim_tt = np.where(unfinished, censored, sim_tt)
-    errors = sim_tt - obs["observed_s"].to_numpy(float)
+    errors = sim_tt - observed_s
     return LossBreakdown(
         mse_s2=float(np.mean(errors**2)),
         n_trips=len(obs),

@@ -28,7 +28,7 @@ def calibrate_supply(
         seed=seed, simulation=simulation)
     return spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
-        max_iter=config.max_iter, tol=config.tol, seed=seed, resume_from=resume_from,
+        max_iter=config.max_iter, tol=config.tol, patience=config.patience, seed=seed, resume_from=resume_from,
         log_loss=config.log_loss, max_step=config.max_step,
         callback=supply.progress_reporter(config.max_iter, problem.names),
     )

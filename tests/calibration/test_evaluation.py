@@ -11,6 +11,7 @@ import pytest
 from calibration._errors import InputError
 from calibration.evaluation import comparison_table, evaluate_scenario, interval_label, main_window
 from calibration.simulation import SimulationResult
+from calibration.supply import UNFINISHED_PENALTY_S, travel_time_loss
 
 # Three one-hour intervals: warm-up, one main interval, cool-down; the day ends at 3 h,
 # so a trip completes if it arrives by 3 h + 1 h grace = 14,400 s.
@@ -90,10 +91,17 @@ def test_travel_time_figures_over_completed_main_trips(fit):
     assert fit.mean_observed_s == pytest.approx(150.0)
 
 
-def test_loss_is_spsas_with_the_unfinished_trip_charged_a_lower_bound(fit):
-    # p3 is charged the time from its departure to the run's last arrival (15,000 s)
-    censored_error = (15_000.0 - 6000.0) - 50.0
-    assert fit.loss_s2 == pytest.approx((20**2 + 20**2 + censored_error**2) / 3)
+def test_loss_is_spsas_with_the_unfinished_trip_charged_a_capped_lower_bound(fit):
+    # p3's lower bound, departure to the run's last arrival, is 15,000 - 6000 s; its error
+    # is capped at UNFINISHED_PENALTY_S beyond its observed 50 s
+    assert (15_000.0 - 6000.0) - 50.0 > UNFINISHED_PENALTY_S
+    assert fit.loss_s2 == pytest.approx((20**2 + 20**2 + UNFINISHED_PENALTY_S**2) / 3)
+
+
+def test_unfinished_trip_below_the_cap_is_charged_its_lower_bound():
+    loose = travel_time_loss(_sim(), _observed(), window_s=(3600.0, 7200.0), unfinished_penalty_s=1e6)
+    assert loose.mse_s2 == pytest.approx((20**2 + 20**2 + ((15_000.0 - 6000.0) - 50.0) ** 2) / 3)
+    assert loose.n_unfinished == 1
 
 
 def test_geh_on_hourly_flows_of_counted_windows(fit):

@@ -243,6 +243,23 @@ def test_stops_when_total_travel_time_stops_changing() -> None:
     assert result.message.startswith("Relative change in total travel time")
 
 
+def test_patience_needs_the_rule_to_hold_several_iterations_in_a_row() -> None:
+    # Total travel time: 1000, 1000.5 (a chance small change), 1100, then flat from k = 3 on.
+    series = [1000.0, 1000.5, 1100.0] + [1100.0] * 20
+    calls = []
+
+    def evaluate(points: list[np.ndarray]) -> list[Evaluation]:
+        calls.append(None)
+        return [Evaluation(loss=1.0, total_travel_time_s=series[len(calls) - 1]) for _ in points]
+
+    one = spsa_minimize(evaluate, X0, max_iter=20, tol=0.01)
+    assert one.nit == 2  # the chance change at k = 1 stops the paper's rule
+    calls.clear()
+    three = spsa_minimize(evaluate, X0, max_iter=20, tol=0.01, patience=3)
+    assert three.success and three.nit == 6  # k = 3, 4, 5 below tol in a row
+    assert [rec.relative_change < 0.01 for rec in three.history[1:]] == [True, False, True, True, True]
+
+
 def test_stopping_falls_back_to_loss_without_travel_time() -> None:
     result = spsa_minimize(lambda pts: [Evaluation(loss=3.0) for _ in pts], X0, max_iter=50, tol=1e-6)
 
@@ -311,6 +328,7 @@ def test_records_are_read_only() -> None:
         {"seed": -1},
         {"c": 0.0},
         {"tol": -1.0},
+        {"patience": 0},
         {"lower": np.ones(4)},
         {"upper": np.ones(3)},
         {"names": ["a", "a", "b", "c"]},
