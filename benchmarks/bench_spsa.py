@@ -29,6 +29,7 @@ import pandas as pd
 
 from calibration import io
 from calibration import parameters as param_space
+from calibration.config import SupplyConfig
 from calibration.spsa import spsa_minimize
 from calibration.supply import SupplyProblem, evaluate_parameters, observed_travel_times
 
@@ -48,7 +49,7 @@ def twin_case(twin: Path, day: int) -> tuple[Path, Path, pd.DataFrame, dict]:
 def run_prefect(problem, case, *, workers: int, iterations: int, cache: Path, seed: int):
     from prefect.task_runners import ThreadPoolTaskRunner
 
-    from calibration.config import SimulationConfig, SupplyConfig
+    from calibration.config import SimulationConfig
     from flows.supply import calibrate_supply
 
     net, routes, observed_file = case
@@ -120,7 +121,7 @@ def main() -> None:
     # Prefect per-iteration wall times, from a fresh parallel run with a timing callback
     from prefect.task_runners import ThreadPoolTaskRunner
 
-    from calibration.config import SimulationConfig, SupplyConfig
+    from calibration.config import SimulationConfig
     from tasks.supply import batch_evaluator
 
     @flow(task_runner=ThreadPoolTaskRunner(max_workers=2), result_storage=work / "cache-timed")
