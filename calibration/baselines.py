@@ -9,6 +9,13 @@
   parameters, simulated with another seed. Under congestion trip travel times are
   noisy; this is the MSE a perfect calibration would still show, and the figure to
   judge the calibrated one against (not zero).
+* **Floor (typical day)** — the same, but with the true demand of *another* twin day
+  (the reference day's probe trips in place of that day's): a model of a typical
+  weekday, however perfect, cannot know which of a day's random trips queue where, so
+  this is the floor of any weekday model. Measured on the demo twin it is 3-6 × the
+  same-day floor (973-2,086 s² against 328 s²): near capacity, where a queue forms
+  depends on that day's trips. Built for every other day; the day with the median
+  MSE is reported (:func:`typical_day_floor`).
 
 Every scenario is run and scored the same way (:func:`simulate_and_evaluate`), with
 the same insertion and teleport rules, so the throughputs are comparable.
@@ -17,6 +24,7 @@ the same insertion and teleport rules, so the throughputs are comparable.
 from __future__ import annotations
 
 import json
+import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from calibration import io
 from calibration import parameters as param_space
 from calibration._errors import InputError
 from calibration.demand import PROBE_PREFIX, Demand, upsample_probes
@@ -36,6 +45,7 @@ __all__ = [
     "BASELINE_2",
     "CALIBRATED",
     "FLOOR",
+    "TYPICAL_DAY_FLOOR",
     "HEADWAY_SCALE",
     "MIN_GAP_SCALE",
     "SPEED_FACTOR_SCALE",
@@ -44,6 +54,8 @@ __all__ = [
     "raised_capacity_parameters",
     "simulate_and_evaluate",
     "twin_floor_case",
+    "typical_day_floor",
+    "typical_day_route_file",
     "twin_truth_dir",
     "upsampled_demand",
 ]
@@ -52,6 +64,7 @@ BASELINE_1 = "Baseline 1"
 BASELINE_2 = "Baseline 2"
 CALIBRATED = "Calibrated"
 FLOOR = "Floor"
+TYPICAL_DAY_FLOOR = "Floor (typical day)"
 
 # Baseline 1's capacity increase, relative to its base parameters (SUMO's defaults).
 # A meso segment lets a vehicle out every tau·(gap) seconds, so its outflow capacity
@@ -246,3 +259,57 @@ def floor_fit(
         time_to_teleport_s=time_to_teleport_s,
     )
     return fit
+
+
+# --- the typical-day floor ----------------------------------------------------------------
+
+def typical_day_route_file(truth_dir: Path, case: TwinFloorCase, other_day: int, out_file: Path) -> Path:
+    """Write day ``other_day``'s true demand with ``case``'s probe trips in place of its own.
+
+    The other day's probe vehicles leave (so that the total stays a day's); the
+    reference day's tagged trips come in with their true routes and departures and
+    their own ids, so ``case.observed`` scores them. The others are renamed
+    ``d<day>_<id>`` to keep ids unique.
+    """
+    truth_dir = Path(truth_dir)
+    if other_day == case.day:
+        msg = f"the typical-day floor needs a day other than the reference day {case.day}."
+        raise InputError(msg)
+    other_file = truth_dir / "routes" / f"day{other_day}.rou.xml"
+    if not other_file.exists():
+        msg = f"{other_file}: no true route file for twin day {other_day}."
+        raise InputError(msg)
+    truth = pd.read_parquet(truth_dir / "trips.parquet", columns=["day", "vehicle_id", "is_probe"])
+    other_probes = set(truth.loc[(truth["day"] == other_day) & truth["is_probe"], "vehicle_id"])
+    tagged = set(case.observed["vehicle_id"])
+    vehicles = [v for v in ET.parse(other_file).getroot().iter("vehicle")
+                if v.get("id") not in other_probes]
+    for vehicle in vehicles:
+        vehicle.set("id", f"d{other_day}_{vehicle.get('id')}")
+    reference = [v for v in ET.parse(case.route_file).getroot().iter("vehicle") if v.get("id") in tagged]
+    if len(reference) != len(tagged):
+        msg = (f"{case.route_file}: {len(tagged) - len(reference)} of the {len(tagged)} tagged trips "
+               "are not in the reference day's true route file.")
+        raise InputError(msg)
+    root = ET.Element("routes")
+    root.append(ET.Comment(f" true demand of twin day {other_day} with the {len(reference)} probe trips "
+                           f"of day {case.day} "))
+    root.extend(sorted(vehicles + reference, key=lambda v: float(v.get("depart"))))
+    ET.indent(root, space="    ")
+    with io.atomic_path(out_file) as tmp:
+        ET.ElementTree(root).write(tmp, encoding="utf-8", xml_declaration=True)
+    return Path(out_file)
+
+
+def typical_day_floor(fits: Mapping[str, ScenarioFit]) -> tuple[ScenarioFit, dict[str, float]]:
+    """Return the typical-day floor among ``fits`` (one per other day) and every day's MSE.
+
+    The floor is the day with the median MSE (the lower middle for an even count): one
+    real run, so every figure of its row belongs together.
+    """
+    if not fits:
+        msg = "no typical-day floor run to choose from."
+        raise InputError(msg)
+    ranked = sorted(fits, key=lambda name: fits[name].mse_s2)
+    median = ranked[(len(ranked) - 1) // 2]
+    return fits[median], {name: float(fits[name].mse_s2) for name in ranked}

@@ -13,6 +13,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from calibration import parameters as param_space
+from calibration.supply import MAX_TELEPORTS
 from calibration._errors import ConfigError
 
 HOUR_S = 3600.0
@@ -94,6 +95,9 @@ class SimulationConfig(_Section):
 
     timeout_s: float = Field(1800.0, gt=0, description="wall-clock limit of one SUMO run")
     time_to_teleport_s: float = Field(300.0, description="SUMO --time-to-teleport")
+    max_teleports: int | None = Field(
+        MAX_TELEPORTS, ge=0,
+        description="SPSA runs stop as gridlocked past this many teleports (None: never)")
     workers: int = Field(2, ge=1, description="SUMO runs side by side")
     task_runner: Literal["threads", "dask"] = Field(
         "threads", description="where SPSA's evaluations run: threads here, or an existing Dask cluster")

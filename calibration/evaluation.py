@@ -38,6 +38,7 @@ __all__ = [
     "GEH_TARGET_SHARE",
     "ScenarioFit",
     "comparison_table",
+    "metrics_document",
     "evaluate_scenario",
     "interval_label",
     "main_window",
@@ -54,6 +55,7 @@ DEFAULT_DESCRIPTIONS: dict[str, tuple[str, str]] = {
     "Baseline 2": ("Up-sampling", "Calibrated parameters"),
     "Calibrated": ("Network flow estimation", "Calibrated parameters"),
     "Floor": ("True demand", "True parameters, another seed"),
+    "Floor (typical day)": ("True demand of another day", "True parameters, another seed"),
 }
 
 
@@ -257,6 +259,28 @@ def comparison_table(
             "Full-scale trips": fit.n_trips, "Teleports": fit.teleports,
         })
     return pd.DataFrame(rows)
+
+
+def metrics_document(fits: Mapping[str, ScenarioFit], **extra: object) -> dict:
+    """Return the comparison's figures as plain JSON-able data: per scenario, totals and by interval.
+
+    Shares are in [0, 1]; NaN (e.g. GEH without counts) becomes None. Targets that
+    compare two scenarios (``mse_over_floor`` ...) are left to the reader of the file.
+    """
+    def clean(value: object) -> object:
+        if isinstance(value, (float, np.floating)):
+            return None if not np.isfinite(value) else float(value)
+        if isinstance(value, (np.integer, np.bool_)):
+            return value.item()
+        return value
+
+    scenarios = {}
+    for name, fit in fits.items():
+        by_interval = [{key: clean(value) for key, value in row.items()}
+                       for row in fit.by_interval.to_dict(orient="records")]
+        scenarios[name] = {**{key: clean(value) for key, value in fit.as_row().items()},
+                           "by_interval": by_interval}
+    return {"scenarios": scenarios, **extra}
 
 
 # --- the pieces -----------------------------------------------------------------------------

@@ -153,6 +153,7 @@ def run_simulation(
     timeout_s: float = 3600.0,
     record_routes: bool = True,
     time_to_teleport_s: float = 300.0,
+    max_teleports: int | None = None,
     extra_options: Sequence[str] = (),
     work_dir: Path | None = None,
     keep_outputs: bool = False,
@@ -165,6 +166,11 @@ def run_simulation(
     parameters : supply parameters by trajcal name (see ``calibration.parameters``);
         missing ones take SUMO's defaults.
     end_s : stop the simulation here; None runs until every vehicle has left.
+    max_teleports : SUMO stops the run (``--max-num-teleports``) once more vehicles than
+        this were teleported out of jams: a gridlocked run otherwise simulates for
+        minutes of wall time (measured: 4-5 min against 5 s on the demo twin). Its
+        outputs are kept and ``summary["gridlocked"]`` is 1; vehicles not yet loaded
+        are missing from ``trips``.
     timeout_s : wall-clock limit; a SUMO still running then is killed and the run fails.
     keep_outputs : keep SUMO's XML outputs in ``work_dir`` (else a temporary folder is removed).
     progress : called with the simulated time in seconds as SUMO reports it.
@@ -192,9 +198,10 @@ def run_simulation(
             [vtype_file, *[Path(p) for p in additional_files]], out_dir,
             values=values, begin_s=begin_s, end_s=end_s, seed=seed,
             record_routes=record_routes, time_to_teleport_s=time_to_teleport_s,
-            extra_options=extra_options,
+            extra_options=[*(["--max-num-teleports", str(int(max_teleports))] if max_teleports is not None
+                             else []), *extra_options],
         )
-        wall_time_s = _run(command, out_dir, timeout_s=timeout_s, progress=progress)
+        wall_time_s, output = _run(command, out_dir, timeout_s=timeout_s, progress=progress)
         trips = read_tripinfo(out_dir / "tripinfo.xml")
         if record_routes:
             trips = trips.merge(read_vehroutes(out_dir / "vehroutes.xml"), on="vehicle_id", how="left")
@@ -202,6 +209,7 @@ def run_simulation(
         # SUMO's own count may include unfinished trips; the trip table is the authority.
         summary["arrived"] = float(trips["arrived"].sum())
         summary["wall_time_s"] = wall_time_s
+        summary["gridlocked"] = float("Too many teleports" in output)
         summary["total_travel_time_s"] = float(trips["travel_time_s"].sum())
         return SimulationResult(trips=trips, summary=summary, command=command)
     finally:
@@ -215,8 +223,8 @@ _STEP = re.compile(rb"Step #(\d+(?:\.\d+)?)")
 def _run(
     command: list[str], out_dir: Path, *, timeout_s: float,
     progress: Callable[[float], None] | None,
-) -> float:
-    """Run SUMO, return its wall time; raise SimulationError on failure or timeout."""
+) -> tuple[float, str]:
+    """Run SUMO, return its wall time and the end of its output; raise SimulationError on failure or timeout."""
     start = time.perf_counter()
     # A session of its own, so that a timeout kills SUMO and nothing else.
     proc = subprocess.Popen(
@@ -258,7 +266,7 @@ def _run(
             f"--- command ---\n{' '.join(command)}"
         )
         raise SimulationError(msg)
-    return time.perf_counter() - start
+    return time.perf_counter() - start, b"".join(tail).decode(errors="replace")
 
 
 def _float(value: str | None) -> float:

@@ -26,11 +26,17 @@ from calibration.spsa import Evaluation
 
 MAIN_WINDOW_S = (7 * 3600.0, 22 * 3600.0)
 
-#: Most error one unfinished tagged trip is charged, in seconds. Charged in full, the
-#: lower bound (departure to the end of the run) reached 5·10⁴ s for a single vehicle
-#: lost at a teleport on the demo twin: one trip then outweighed 3,000 others (L ≈ 10⁶
-#: s² against 10³), and SPSA's gradient estimate was that vehicle's noise.
+#: The error charged to a tagged trip that does not arrive, in seconds (30 min late).
+#: Charging the lower bound of its travel time instead (departure to the end of the
+#: run) gave 5·10⁴ s for a single vehicle lost at a teleport on the demo twin: one trip
+#: outweighed 3,000 others (L ≈ 10⁶ s² against 10³) and SPSA's gradient estimate was
+#: that vehicle's noise. A flat charge keeps the count of lost trips as the signal.
 UNFINISHED_PENALTY_S = 1800.0
+
+#: SPSA's runs stop once this many vehicles were teleported out of jams (SUMO's
+#: ``--max-num-teleports``): the run is gridlocked, its tagged trips that did not
+#: arrive are charged the penalty, and it costs seconds instead of minutes.
+MAX_TELEPORTS = 1000
 
 
 @dataclass(frozen=True)
@@ -101,10 +107,9 @@ def travel_time_loss(
 ) -> LossBreakdown:
     """Return the travel-time MSE of the tagged trips departing in ``window_s``.
 
-    A tagged vehicle that never arrives is charged the time from its (intended)
-    departure to the last arrival of the run — a lower bound of its travel time, so
-    that parameters which jam the network can never look good by losing trips — but
-    at most its observed time plus ``unfinished_penalty_s``.
+    A tagged vehicle that does not arrive (or was never loaded, in a run SUMO stopped
+    as gridlocked) is charged ``unfinished_penalty_s`` of error, so that parameters
+    which jam the network can never look good by losing trips.
     """
     obs = observed[(observed["depart_s"] >= window_s[0]) & (observed["depart_s"] < window_s[1])]
     if obs.empty:
@@ -118,12 +123,9 @@ def travel_time_loss(
     if n_missing == len(obs):
         msg = "none of the tagged probe vehicles is in the simulation's output: are they in the route file?"
         raise InputError(msg)
-    end_s = float(np.nanmax(trips["arrival_s"].to_numpy(float))) if trips["arrived"].any() else window_s[1]
     unfinished = np.isnan(sim_tt)
     observed_s = obs["observed_s"].to_numpy(float)
-    censored = np.minimum(np.maximum(end_s - obs["depart_s"].to_numpy(float), 0.0),
-                          observed_s + unfinished_penalty_s)
-    sim_tt = np.where(unfinished, censored, sim_tt)
+    sim_tt = np.where(unfinished, observed_s + unfinished_penalty_s, sim_tt)
     errors = sim_tt - observed_s
     return LossBreakdown(
         mse_s2=float(np.mean(errors**2)),
@@ -147,14 +149,16 @@ def evaluate_parameters(
     seed: int = 0,
     timeout_s: float = 1800.0,
     time_to_teleport_s: float = 300.0,
+    max_teleports: int | None = MAX_TELEPORTS,
     window_s: tuple[float, float] = MAIN_WINDOW_S,
 ) -> Evaluation:
     """Return L(θ) of one full-weekday SUMO meso run with parameters ``values``."""
     start = time.perf_counter()
     sim = run_simulation(
         net_file, route_files, parameters=values, seed=seed, timeout_s=timeout_s,
-        time_to_teleport_s=time_to_teleport_s, record_routes=False,
+        time_to_teleport_s=time_to_teleport_s, max_teleports=max_teleports, record_routes=False,
     )
     loss = travel_time_loss(sim, observed, window_s=window_s)
-    info = {**loss.as_dict(), "wall_time_s": sim.summary["wall_time_s"], "eval_s": time.perf_counter() - start}
+    info = {**loss.as_dict(), "gridlocked": sim.summary["gridlocked"], "wall_time_s": sim.summary["wall_time_s"],
+            "eval_s": time.perf_counter() - start}
     return Evaluation(loss=loss.mse_s2, total_travel_time_s=loss.total_travel_time_s, info=info)

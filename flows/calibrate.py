@@ -50,7 +50,8 @@ def calibration_stages(config: RunConfig) -> dict:
     floor = evaluation.plan_floor(config.trips, net_file, observed, out / "evaluation")
     fits = evaluation.evaluate_scenarios({**cases, **floor}, counts=counts, intervals_s=config.intervals_s,
                                          simulation=config.simulation)
-    evaluation_files = evaluation.write_evaluation(fits, out / "evaluation")
+    fits, floor_by_day = evaluation.select_typical_day_floor(fits)
+    evaluation_files = evaluation.write_evaluation(fits, out / "evaluation", out / "metrics.json", floor_by_day)
     scenario_cfg = evaluation.write_scenario_task(out / "scenario", demand["network"], demand["demand"]["routes"],
                                                   cases["Calibrated"].parameters, demand["zones"]["taz"],
                                                   config.seed, config.simulation)

@@ -9,6 +9,7 @@ comparison with a warning, the calibrated scenario failing fails the run.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +24,7 @@ from calibration.assignment import IntervalSystem
 from calibration import parameters as param_space
 from calibration.config import RunConfig, SimulationConfig, dump_config
 from calibration.demand import Demand, write_route_file
-from calibration.evaluation import ScenarioFit, comparison_table
+from calibration.evaluation import ScenarioFit, comparison_table, metrics_document
 from calibration.network import Network, read_network
 from calibration.paths import PathSet
 from calibration.simulation import sumo_version
@@ -88,19 +89,44 @@ def plan_scenarios(net_file: Path, demand_files: Mapping[str, Path], baseline_fi
 
 @task(cache_policy=NO_CACHE)
 def plan_floor(trips_file: Path, net_file: Path, observed_file: Path, out_dir: Path) -> dict[str, ScenarioCase]:
-    """Return the floor scenario when the trips are a twin city's (true demand and parameters), else nothing.
+    """Return the floors when the trips are a twin city's (true demand and parameters), else nothing.
 
-    ``net_file`` is the city's own network (the truth was simulated on it, not on the
-    speed-patched one).
+    The floor re-simulates the reference day's true demand; the typical-day floor runs
+    once per other twin day (``Floor (typical day) d<day>``), of which
+    `select_typical_day_floor` keeps the median. ``net_file`` is the city's own network
+    (the truth was simulated on it, not on the speed-patched one).
     """
     truth_dir = baselines.twin_truth_dir(Path(trips_file))
     if truth_dir is None:
         return {}
+    out_dir = Path(out_dir)
     case = baselines.twin_floor_case(truth_dir, pd.read_parquet(observed_file))
-    observed = io.write_table(Path(out_dir) / "floor_observed_travel_times.parquet", case.observed)
+    observed = io.write_table(out_dir / "floor_observed_travel_times.parquet", case.observed)
     get_run_logger().info("floor: twin day %d, true parameters, seed %d", case.day, case.seed)
-    return {baselines.FLOOR: ScenarioCase(Path(net_file), case.route_file, None, case.parameters, observed,
-                                          case.seed)}
+    cases = {baselines.FLOOR: ScenarioCase(Path(net_file), case.route_file, None, case.parameters, observed,
+                                           case.seed)}
+    n_days = len(json.loads((truth_dir / "parameters.json").read_text())["dates"])
+    for day in range(n_days):
+        if day != case.day:
+            routes = baselines.typical_day_route_file(truth_dir, case, day, out_dir / f"floor_day{day}.rou.xml")
+            cases[f"{baselines.TYPICAL_DAY_FLOOR} d{day}"] = ScenarioCase(
+                Path(net_file), routes, None, case.parameters, observed, case.seed)
+    return cases
+
+
+@task(cache_policy=NO_CACHE)
+def select_typical_day_floor(fits: Mapping[str, ScenarioFit]) -> tuple[dict[str, ScenarioFit], dict[str, float]]:
+    """Return ``fits`` with the per-day typical-day floors replaced by their median one, and each day's MSE."""
+    prefix = f"{baselines.TYPICAL_DAY_FLOOR} d"
+    per_day = {name: fit for name, fit in fits.items() if name.startswith(prefix)}
+    kept = {name: fit for name, fit in fits.items() if name not in per_day}
+    if not per_day:
+        return kept, {}
+    floor, mses = baselines.typical_day_floor(per_day)
+    kept[baselines.TYPICAL_DAY_FLOOR] = floor
+    get_run_logger().info("typical-day floor: median of %d other days, MSE %.0f s² (days: %s)", len(mses),
+                          floor.mse_s2, ", ".join(f"{n.removeprefix(prefix)} {v:.0f}" for n, v in mses.items()))
+    return kept, {name.removeprefix(prefix): mse for name, mse in mses.items()}
 
 
 @task(cache_policy=CONTENT_INPUTS, persist_result=True, retries=1, retry_delay_seconds=2,
@@ -151,14 +177,20 @@ def evaluate_scenarios(cases: Mapping[str, ScenarioCase], *, counts: pd.DataFram
 
 
 @task(cache_policy=NO_CACHE)
-def write_evaluation(fits: Mapping[str, ScenarioFit], out_dir: Path) -> dict[str, Path]:
-    """Write the comparison table (CSV, Parquet), the by-interval figures and each scenario's trips."""
+def write_evaluation(fits: Mapping[str, ScenarioFit], out_dir: Path, metrics_file: Path | None = None,
+                     floor_by_day: Mapping[str, float] | None = None) -> dict[str, Path]:
+    """Write the comparison table (CSV, Parquet), the by-interval figures, each scenario's trips, metrics.json."""
     out_dir = Path(out_dir)
+    written = {}
+    if metrics_file is not None:
+        extra = {"typical_day_floor_mse_by_day": dict(floor_by_day)} if floor_by_day else {}
+        written["metrics"] = io.write_json(Path(metrics_file), metrics_document(fits, **extra))
     table = comparison_table(fits)
     by_interval = pd.concat([fit.by_interval.assign(scenario=n) for n, fit in fits.items()], ignore_index=True)
     trips = pd.concat([fit.trips.assign(scenario=n) for n, fit in fits.items()], ignore_index=True)
     counts = pd.concat([fit.counts.assign(scenario=n) for n, fit in fits.items()], ignore_index=True)
     return {
+        **written,
         "comparison": io.write_table(out_dir / "comparison.parquet", table),
         "comparison_csv": io.write_text(out_dir / "comparison.csv", table.to_csv(index=False)),
         "by_interval": io.write_table(out_dir / "by_interval.parquet", by_interval),
@@ -221,6 +253,10 @@ def publish_artifacts(fits: Mapping[str, ScenarioFit], report_file: Path | None 
             floor = fits[baselines.FLOOR]
             lines.append(f"- **Floor** (truth re-simulated): MSE {floor.mse_s2:,.0f} s²; the calibrated MSE "
                          f"is {fit.mse_s2 / floor.mse_s2:.2f} × the floor.")
+        if baselines.TYPICAL_DAY_FLOOR in fits:
+            typical = fits[baselines.TYPICAL_DAY_FLOOR]
+            lines.append(f"- **Floor (typical day)** (another day's true demand): MSE {typical.mse_s2:,.0f} s²; "
+                         f"the calibrated MSE is {fit.mse_s2 / typical.mse_s2:.2f} × it.")
     if report_file is not None:
         lines.append(f"- Report: `{report_file}`")
     if scenario_config is not None:

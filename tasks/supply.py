@@ -33,6 +33,7 @@ def evaluate_theta(
     return supply.evaluate_parameters(
         values, net_file=net_file, route_files=route_files, observed=observed, seed=seed,
         timeout_s=simulation.timeout_s, time_to_teleport_s=simulation.time_to_teleport_s,
+        max_teleports=simulation.max_teleports,
     )
 
 

@@ -91,17 +91,12 @@ def test_travel_time_figures_over_completed_main_trips(fit):
     assert fit.mean_observed_s == pytest.approx(150.0)
 
 
-def test_loss_is_spsas_with_the_unfinished_trip_charged_a_capped_lower_bound(fit):
-    # p3's lower bound, departure to the run's last arrival, is 15,000 - 6000 s; its error
-    # is capped at UNFINISHED_PENALTY_S beyond its observed 50 s
-    assert (15_000.0 - 6000.0) - 50.0 > UNFINISHED_PENALTY_S
+def test_loss_is_spsas_with_the_unfinished_trip_charged_the_penalty(fit):
+    # p3 did not arrive: it costs UNFINISHED_PENALTY_S of error, whatever the run's end
     assert fit.loss_s2 == pytest.approx((20**2 + 20**2 + UNFINISHED_PENALTY_S**2) / 3)
-
-
-def test_unfinished_trip_below_the_cap_is_charged_its_lower_bound():
-    loose = travel_time_loss(_sim(), _observed(), window_s=(3600.0, 7200.0), unfinished_penalty_s=1e6)
-    assert loose.mse_s2 == pytest.approx((20**2 + 20**2 + ((15_000.0 - 6000.0) - 50.0) ** 2) / 3)
-    assert loose.n_unfinished == 1
+    other = travel_time_loss(_sim(), _observed(), window_s=(3600.0, 7200.0), unfinished_penalty_s=600.0)
+    assert other.mse_s2 == pytest.approx((20**2 + 20**2 + 600.0**2) / 3)
+    assert other.n_unfinished == 1
 
 
 def test_geh_on_hourly_flows_of_counted_windows(fit):

@@ -138,3 +138,27 @@ def test_markdown_table(fits):
     assert lines[1].startswith("|---|")
     assert len(lines) == 2 + len(fits)
     assert markdown_table(pd.DataFrame({"a|b": ["x|y"]})) == "| a\\|b |\n|---|\n| x\\|y |"
+
+
+def test_typical_day_floor_is_the_median_day_and_metrics_are_plain_json(fits):
+    import json
+
+    from calibration.baselines import typical_day_floor
+    from calibration.evaluation import metrics_document
+
+    per_day = {"d0": fits["Baseline 1"], "d1": fits["Baseline 2"], "d3": fits["Calibrated"]}
+    ranked = sorted(per_day, key=lambda n: per_day[n].mse_s2)
+    floor, mses = typical_day_floor(per_day)
+    assert floor is per_day[ranked[1]]  # the middle of three
+    assert list(mses) == ranked and mses[ranked[0]] <= mses[ranked[2]]
+    two = {n: per_day[n] for n in ranked[:2]}
+    assert typical_day_floor(two)[0] is per_day[ranked[0]]  # the lower middle of two
+
+    document = metrics_document(fits, typical_day_floor_mse_by_day={"1": 10.0})
+    text = json.dumps(document, allow_nan=False)  # NaN would not be JSON: it must have become null
+    back = json.loads(text)
+    assert set(back["scenarios"]) == set(fits)
+    row = back["scenarios"]["Calibrated"]
+    assert row["mse_s2"] == pytest.approx(fits["Calibrated"].mse_s2)
+    assert len(row["by_interval"]) == len(fits["Calibrated"].by_interval)
+    assert back["typical_day_floor_mse_by_day"] == {"1": 10.0}

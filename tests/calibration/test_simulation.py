@@ -74,3 +74,34 @@ def test_killed_sumo_fails_only_its_run(adlershof_file, route_file_factory, tmp_
 def test_missing_input_is_named(adlershof_file, tmp_path):
     with pytest.raises(SimulationError, match="does not exist"):
         run_simulation(adlershof_file, [tmp_path / "nothing.rou.xml"])
+
+
+def test_gridlocked_run_stops_at_max_teleports_and_lost_trips_are_charged_the_penalty(adlershof_file,
+                                                                                      route_file_factory):
+    import numpy as np
+    import pandas as pd
+
+    from calibration.supply import UNFINISHED_PENALTY_S, travel_time_loss
+
+    # 3,000 vehicles in 10 minutes, teleported after 10 s of waiting: a jam within minutes
+    routes = route_file_factory(3000, horizon_s=600.0, name="jam")
+    heavy = {"meso_tls_penalty": 2.0, "min_gap": 5.0}
+    free = run_simulation(adlershof_file, [routes], parameters=heavy, time_to_teleport_s=10.0,
+                          record_routes=False)
+    assert free.summary["teleports"] > 20 and free.summary["gridlocked"] == 0.0
+    stopped = run_simulation(adlershof_file, [routes], parameters=heavy, time_to_teleport_s=10.0,
+                             max_teleports=20, record_routes=False)
+    assert stopped.summary["gridlocked"] == 1.0
+    assert stopped.trips["arrived"].sum() < free.trips["arrived"].sum()
+    assert stopped.trips["depart_s"].max() < free.trips["depart_s"].max()
+
+    # every tagged trip that did not arrive in the stopped run costs the flat penalty
+    tagged = free.trips[free.trips["arrived"]].sample(200, random_state=0)
+    observed = pd.DataFrame({"vehicle_id": tagged["vehicle_id"], "depart_s": tagged["depart_s"],
+                             "observed_s": tagged["travel_time_s"]})
+    loss = travel_time_loss(stopped, observed, window_s=(0.0, 1e6))
+    arrived = stopped.trips.set_index("vehicle_id")["travel_time_s"].reindex(observed["vehicle_id"])
+    lost = arrived.isna().to_numpy()
+    assert lost.any() and loss.n_missing + loss.n_unfinished == lost.sum()
+    errors = np.where(lost, UNFINISHED_PENALTY_S, arrived.to_numpy() - observed["observed_s"].to_numpy())
+    assert loss.mse_s2 == pytest.approx(np.mean(errors**2))

@@ -58,6 +58,24 @@ def _states(log: str) -> dict[str, str]:
     return dict(found)
 
 
+def _check_outputs(run: Path, log: str) -> None:
+    """The run folder holds what the README promises: metrics.json, the report, the scenario."""
+    metrics = json.loads((run / "metrics.json").read_text())
+    scenarios = metrics["scenarios"]
+    assert set(scenarios) == {"Baseline 1", "Baseline 2", "Calibrated", "Floor", "Floor (typical day)"}
+    calibrated = scenarios["Calibrated"]
+    assert 0.9 <= calibrated["throughput"] <= 1.0 and calibrated["n_compared"] > 50
+    assert calibrated["mse_s2"] > 0 and [row["label"] for row in calibrated["by_interval"]][1] == "07:00-10:00"
+    # the small twin has two days: the typical-day floor is the other one
+    assert list(metrics["typical_day_floor_mse_by_day"]) == ["0"] or list(metrics["typical_day_floor_mse_by_day"]) == ["1"]
+    floor_days = metrics["typical_day_floor_mse_by_day"]
+    assert scenarios["Floor (typical day)"]["mse_s2"] == pytest.approx(next(iter(floor_days.values())))
+    html = (run / "report.html").read_text()
+    assert html.count("<img") >= 9 and "Floor (typical day)" in html
+    assert (run / "scenario" / "scenario.sumocfg").exists()
+    assert "Floor (typical day)" in log and str(run / "report.html") in log
+
+
 @pytest.fixture(scope="module")
 def twin_config(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("cli-twin")
@@ -80,7 +98,9 @@ def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_con
     reference_cfg.write_text(yaml.safe_dump(raw | {"output_dir": "reference-run", "result_storage": "reference-cache"}))
     reference_log = _calibrate(reference_cfg, tmp_path)
     assert "calibration finished" in reference_log
-    reference = json.loads((twin_config.parent / "reference-run" / "supply" / "calibrated_parameters.json").read_text())
+    reference_dir = twin_config.parent / "reference-run"
+    reference = json.loads((reference_dir / "supply" / "calibrated_parameters.json").read_text())
+    _check_outputs(reference_dir, reference_log)
 
     # killed while SPSA's second iteration runs: iteration 1's two evaluations are finished
     killed_log = _calibrate(twin_config, tmp_path, kill_after="SPSA iteration 1/3")
