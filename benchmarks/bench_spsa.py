@@ -66,9 +66,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--twin", type=Path, required=True, help="a twin built by `trajcal twin`")
     parser.add_argument("--day", type=int, default=0)
-    parser.add_argument("--speed-iterations", type=int, default=3)
+    parser.add_argument("--speed-iterations", type=int, default=4)
     parser.add_argument("--iterations", type=int, default=25)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--parts", nargs="+", choices=["speed", "convergence"], default=["speed", "convergence"],
+                        help="run only some parts; the others' figures are kept from --output")
     parser.add_argument("--output", type=Path, default=Path("benchmarks/results/spsa.json"))
     args = parser.parse_args()
 
@@ -78,7 +80,6 @@ def main() -> None:
     problem = SupplyProblem(tuple(NAMES))
     case = (net, routes, observed_file)
 
-    # --- 1. speed: parallel vs sequential, with and without Prefect -------------------
     from prefect import flow
 
     @flow
@@ -86,16 +87,26 @@ def main() -> None:
         """Start Prefect's ephemeral server before anything is timed."""
 
     warm_up()
+    figures = json.loads(args.output.read_text()) if args.output.exists() else {}
+    if "speed" in args.parts:
+        figures.update(speed(args, problem, case, observed, work))
+    if "convergence" in args.parts:
+        figures.update(convergence(args, problem, case, observed, true_params, work))
+    figures["twin"] = str(args.twin)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    io.write_json(args.output, figures)
+    print(json.dumps(figures, indent=2))
+
+
+def speed(args, problem, case, observed, work) -> dict:
+    """Parallel against sequential (Prefect), and Prefect against a raw thread pool, side by side."""
+    net, routes, observed_file = case
     k = args.speed_iterations
     seconds = {}
-    evaluations = {}
     for label, workers in (("parallel", 2), ("sequential", 1)):
         t0 = time.perf_counter()
-        result, _ = run_prefect(problem, case, workers=workers, iterations=k, cache=work / f"cache-{label}",
-                                seed=args.seed)
+        run_prefect(problem, case, workers=workers, iterations=k, cache=work / f"cache-{label}", seed=args.seed)
         seconds[label] = time.perf_counter() - t0
-        evaluations[label] = result
-    # the same iterations without Prefect: a thread pool of two, each starting SUMO
     pool = ThreadPoolExecutor(max_workers=2)
 
     def raw_batch(points):
@@ -113,12 +124,12 @@ def main() -> None:
             last[0] = now
         return callback
 
+    same = {"log_loss": SupplyConfig().log_loss, "max_step": SupplyConfig().max_step,
+            "gain_replications": SupplyConfig().gain_replications}  # as the flow's
     last[0] = time.perf_counter()
-    same = {"log_loss": SupplyConfig().log_loss, "max_step": SupplyConfig().max_step}  # as the flow's
     raw = spsa_minimize(raw_batch, problem.x0, names=problem.names, max_iter=k, tol=0.0, seed=args.seed,
                         callback=stamp(iter_raw), **same)
-    slower = [max(i["eval_s"] for i in r.info) for r in raw.history]
-    # Prefect per-iteration wall times, from a fresh parallel run with a timing callback
+    from prefect import flow
     from prefect.task_runners import ThreadPoolTaskRunner
 
     from calibration.config import SimulationConfig
@@ -133,58 +144,73 @@ def main() -> None:
                              callback=stamp(iter_prefect), **same)
 
     prefect_result = timed()
-    slower_prefect = [max(i["eval_s"] for i in r.info) for r in prefect_result.history]
+    pool.shutdown()
+    # Iteration 0 evaluates 2 × gain_replications points to size the gain: the per-iteration
+    # figures are over the ordinary iterations 1..k-1 (two evaluations side by side).
+    slower_raw = [max(i["eval_s"] for i in r.info) for r in raw.history][1:]
+    slower = [max(i["eval_s"] for i in r.info) for r in prefect_result.history][1:]
+    iter_raw, iter_prefect = iter_raw[1:], iter_prefect[1:]
+    return {
+        "iteration_over_slower_eval": statistics.median(t / s for t, s in zip(iter_prefect, slower, strict=True)),
+        "parallel_speedup": seconds["sequential"] / seconds["parallel"],
+        "prefect_overhead_s": statistics.median(iter_prefect) - statistics.median(iter_raw),
+        "iteration_median_s": statistics.median(iter_prefect),
+        "iteration_raw_median_s": statistics.median(iter_raw),
+        "slower_eval_median_s": statistics.median(slower),
+        "raw_iteration_over_slower_eval": statistics.median(
+            t / s for t, s in zip(iter_raw, slower_raw, strict=True)),
+        "speed_runs_s": seconds,
+        "speed_iterations": k,
+    }
 
-    # --- 2. convergence from SUMO's defaults, and the floor ------------------------------
+
+def convergence(args, problem, case, observed, true_params, work) -> dict:
+    """From SUMO's defaults, ``--iterations`` SPSA iterations; start, end and floor on an unseen seed."""
+    net, routes, _ = case
     # Start, end and floor are all judged with a seed the calibration never saw, so that
     # the end cannot look good by fitting the calibration seed's noise.
     judge = args.seed + 100
-    start = evaluate_parameters(param_space.defaults(NAMES), net_file=net, route_files=[routes],
-                                observed=observed, seed=judge)
-    floor = evaluate_parameters(true_params, net_file=net, route_files=[routes], observed=observed,
-                                seed=judge)
+
+    def mse(values, seed=judge):
+        return evaluate_parameters(values, net_file=net, route_files=[routes], observed=observed, seed=seed).loss
+
+    start, floor = mse(param_space.defaults(NAMES)), mse(true_params)
+    # How much the loss cares about each parameter: the truth with that one at its default.
+    defaults = param_space.defaults(NAMES)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        one_off = dict(zip(NAMES, pool.map(lambda n: mse({**true_params, n: defaults[n]}), NAMES), strict=True))
     t0 = time.perf_counter()
     calibrated, _ = run_prefect(problem, case, workers=2, iterations=args.iterations,
                                 cache=work / "cache-converge", seed=args.seed)
     converge_s = time.perf_counter() - t0
     end_values = problem.values(calibrated.x)
-    end = evaluate_parameters(end_values, net_file=net, route_files=[routes], observed=observed, seed=judge)
-    end_in_sample = evaluate_parameters(end_values, net_file=net, route_files=[routes], observed=observed,
-                                        seed=args.seed)
+    end, end_in_sample = mse(end_values), mse(end_values, args.seed)
     history = calibrated.history_frame()
     history.to_csv(args.output.with_name("spsa_history.csv"), index=False)
 
     def unit(values):
         return dict(zip(NAMES, param_space.to_unit(values, NAMES).round(3).tolist(), strict=True))
 
-    figures = {
-        "iteration_over_slower_eval": statistics.median(
-            t / s for t, s in zip(iter_prefect, slower_prefect, strict=True)),
-        "parallel_speedup": seconds["sequential"] / seconds["parallel"],
-        "prefect_overhead_s": statistics.median(iter_prefect) - statistics.median(iter_raw),
-        "iteration_median_s": statistics.median(iter_prefect),
-        "iteration_raw_median_s": statistics.median(iter_raw),
-        "slower_eval_median_s": statistics.median(slower_prefect),
-        "raw_iteration_over_slower_eval": statistics.median(t / s for t, s in zip(iter_raw, slower, strict=True)),
-        "speed_runs_s": seconds,
-        "mse_start": start.loss,
-        "mse_end": end.loss,
-        "mse_floor": floor.loss,
-        "mse_end_calibration_seed": end_in_sample.loss,
+    theta0, theta_end = unit(param_space.defaults(NAMES)), unit(end_values)
+    truth = unit({n: true_params[n] for n in NAMES})
+    return {
+        "mse_start": start,
+        "mse_end": end,
+        "mse_floor": floor,
+        "mse_end_calibration_seed": end_in_sample,
         "judge_seed": judge,
-        "gap_closed": (start.loss - end.loss) / (start.loss - floor.loss) if start.loss > floor.loss else None,
+        "gap_closed": (start - end) / (start - floor) if start > floor else None,
         "iterations": calibrated.nit,
+        "evaluations": calibrated.nfev,
         "converge_wall_s": converge_s,
-        "theta_start_unit": unit(param_space.defaults(NAMES)),
-        "theta_end_unit": unit(end_values),
-        "theta_true_unit": unit({n: true_params[n] for n in NAMES}),
-        "twin": str(args.twin),
+        "theta_start_unit": theta0,
+        "theta_end_unit": theta_end,
+        "theta_true_unit": truth,
+        "distance_to_truth_unit": {n: [round(abs(theta0[n] - truth[n]), 3), round(abs(theta_end[n] - truth[n]), 3)]
+                                   for n in NAMES},
+        "sensitivity_mse_with_default": {n: round(v, 1) for n, v in one_off.items()},
         "loss_history": history["loss"].round(1).tolist(),
     }
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    io.write_json(args.output, figures)
-    print(json.dumps(figures, indent=2))
-    pool.shutdown()
 
 
 if __name__ == "__main__":

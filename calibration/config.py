@@ -80,6 +80,8 @@ class SupplyConfig(_Section):
     a: float | None = Field(None, gt=0, description="step gain; None sizes the first step")
     tol: float = Field(0.002, ge=0, description="stop when total travel time changes less (relative)")
     patience: int = Field(3, ge=1, description="iterations in a row the tol rule must hold to stop")
+    gain_replications: int = Field(
+        4, ge=1, description="gradient estimates at the start that size the step gain a (when a is None)")
     log_loss: bool = Field(True, description="step on the gradient of log L: robust to gridlocked runs")
     max_step: float = Field(0.1, gt=0, le=1, description="largest step of one coordinate (normalised)")
 

@@ -95,6 +95,7 @@ class SPSAOptions:
     max_step: float | None
     initial_step: float
     log_loss: bool = False
+    gain_replications: int = 1
 
 
 @dataclass(frozen=True, eq=False)
@@ -192,6 +193,7 @@ def spsa_minimize(
     patience: int = 1,
     max_step: float | None = 0.2,
     initial_step: float = 0.1,
+    gain_replications: int = 1,
     seed: int = 0,
     callback: Callable[[SPSAIteration], bool | None] | None = None,
     resume_from: SPSAResult | None = None,
@@ -214,7 +216,8 @@ def spsa_minimize(
         Gains ``a_k = a / (k + 1 + A) ** alpha`` and ``c_k = c / (k + 1) ** gamma``. ``A``
         defaults to 10% of ``max_iter``. If ``a`` is None it is calibrated on the first
         non-zero gradient estimate ``g`` so that step moves ``initial_step`` in its largest
-        coordinate, ``a = initial_step * (k + 1 + A) ** alpha / max|g|`` (Spall's guideline).
+        coordinate, ``a = initial_step * (k + 1 + A) ** alpha / max|g|`` (Spall's guideline);
+        with ``gain_replications`` > 1, ``max|g|`` is averaged over that many estimates.
     q
         Replications per iteration: q independent perturbations, gradient estimates averaged.
     max_iter
@@ -234,6 +237,11 @@ def spsa_minimize(
         direction. None disables it.
     initial_step
         Target size of the first step when ``a`` is calibrated.
+    gain_replications
+        Gradient estimates at ``x0`` that calibrate ``a`` (iteration 0 then evaluates
+        ``2 max(q, gain_replications)`` points, all at once). One estimate is a poor scale:
+        on the demo twin its ± losses differed by 1 % where later ones differed by 15-20 %,
+        so ``a`` came out ten times too large and every later step hit ``max_step``.
     seed
         Seed of the perturbations; iteration k's replication r uses ``default_rng([seed, k, r])``.
     callback
@@ -263,7 +271,8 @@ def spsa_minimize(
         msg = f"`names` must be {p} distinct names, one per coordinate of x0; got {names}."
         raise InputError(msg)
     _check_options(a=a, c=c, A=A, q=q, max_iter=max_iter, tol=tol, max_step=max_step,
-                   initial_step=initial_step, seed=seed, patience=patience)
+                   initial_step=initial_step, seed=seed, patience=patience,
+                   gain_replications=gain_replications)
 
     history: list[SPSAIteration] = []
     theta = x0
@@ -277,6 +286,7 @@ def spsa_minimize(
     options = SPSAOptions(
         lower=_frozen(lower), upper=_frozen(upper), a=a, A=0.1 * max_iter if A is None else A,
         c=c, alpha=alpha, gamma=gamma, q=q, seed=seed, max_step=max_step, initial_step=initial_step,
+        gain_replications=gain_replications,
         log_loss=log_loss,
     )
     if resume_from is not None:
@@ -308,7 +318,7 @@ def spsa_minimize(
     best = min(history, key=lambda rec: rec.loss)
     return SPSAResult(
         x=_frozen(theta), x_best=best.theta, fun=best.loss, success=status == 0, status=status,
-        message=_MESSAGES[status], nit=len(history), nfev=2 * q * len(history),
+        message=_MESSAGES[status], nit=len(history), nfev=sum(2 * len(rec.loss_plus) for rec in history),
         history=tuple(history), names=names, options=options,
     )
 
@@ -321,8 +331,9 @@ def _iterate(
 ) -> SPSAIteration:
     """Return iteration k's record: evaluate the perturbed points, estimate, step, project."""
     o = options
+    q = max(o.q, o.gain_replications) if o.a is None else o.q  # more estimates while `a` is unknown
     points = spsa_points(
-        theta, k, c=o.c, gamma=o.gamma, q=o.q, seed=o.seed, lower=o.lower, upper=o.upper
+        theta, k, c=o.c, gamma=o.gamma, q=q, seed=o.seed, lower=o.lower, upper=o.upper
     )
     evaluations = list(evaluate_batch([pt.copy() for pt in points]))
     _check_evaluations(evaluations, len(points), k)
@@ -332,8 +343,9 @@ def _iterate(
     # The actual difference of the projected points, not 2 c_k Δ: after projection the two
     # points may be closer than 2 c_k, and dividing by 2 c_k would understate the slope.
     pairs = zip(descended[0::2], descended[1::2], plus, minus, strict=True)
-    gradient = np.mean([(lp - lm) / (tp - tm) for lp, lm, tp, tm in pairs], axis=0)
-    largest_gradient = float(np.max(np.abs(gradient)))
+    estimates = np.array([(lp - lm) / (tp - tm) for lp, lm, tp, tm in pairs])
+    gradient = estimates.mean(axis=0)
+    largest_gradient = float(np.mean(np.max(np.abs(estimates), axis=1)))
     if o.a is not None:
         a_k = o.a / (k + 1 + o.A) ** o.alpha
     elif largest_gradient > 0:
@@ -410,6 +422,7 @@ def _check_options(**options: Any) -> None:
         "q": lambda v: count(v, 1), "max_iter": lambda v: count(v, 1), "tol": lambda v: v >= 0,
         "max_step": lambda v: v is None or v > 0, "initial_step": lambda v: v > 0,
         "seed": lambda v: count(v, 0), "patience": lambda v: count(v, 1),
+        "gain_replications": lambda v: count(v, 1),
     }
     bad = [f"{name}={value!r}" for name, value in options.items() if not rules[name](value)]
     if bad:

@@ -30,5 +30,6 @@ def calibrate_supply(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
         max_iter=config.max_iter, tol=config.tol, patience=config.patience, seed=seed, resume_from=resume_from,
         log_loss=config.log_loss, max_step=config.max_step,
+        gain_replications=config.gain_replications,
         callback=supply.progress_reporter(config.max_iter, problem.names),
     )

@@ -297,6 +297,22 @@ def test_first_step_is_calibrated_to_initial_step_and_steps_are_capped() -> None
     assert all(np.max(np.abs(record.step)) <= 0.1 + 1e-12 for record in given.history)
 
 
+def test_gain_replications_size_a_from_several_estimates_at_the_start() -> None:
+    evaluate = noisy_quadratic()
+    one = spsa_minimize(evaluate, X0, max_iter=4, tol=0, seed=2)
+    four = spsa_minimize(noisy_quadratic(), X0, max_iter=4, tol=0, seed=2, gain_replications=4)
+    assert [len(rec.loss_plus) for rec in four.history] == [4, 1, 1, 1]  # 8 points, then 2 a time
+    assert four.nfev == 8 + 3 * 2 and one.nfev == 4 * 2
+    first = four.history[0]
+    estimates = [(lp - lm) / (tp - tm) for lp, lm, tp, tm in
+                 zip(first.loss_plus, first.loss_minus, first.theta_plus, first.theta_minus, strict=True)]
+    mean_largest = np.mean([np.max(np.abs(g)) for g in estimates])
+    assert first.a_k == pytest.approx(0.1 / mean_largest)  # initial_step over the mean estimate
+    assert four.options.a == pytest.approx(first.a_k * (1 + four.options.A) ** 0.602)
+    # the replicated start is the points spsa_points gives with q = 4
+    np.testing.assert_array_equal(first.theta_plus[3], spsa_points(X0, 0, q=4, seed=2)[6])
+
+
 def test_history_frame_has_one_row_per_iteration_with_named_columns() -> None:
     names = ["meso_tauff", "meso_taufj", "speed_factor", "min_gap_m"]
     result = spsa_minimize(noisy_quadratic(), X0, names=names, max_iter=6, tol=0)
