@@ -233,8 +233,11 @@ def spsa_minimize(
         happens by chance (measured on the demo twin: a stop at iteration 9 of 25, far from
         the optimum), so the supply stage uses 3.
     max_step
-        Cap on the largest coordinate of a step; larger steps are scaled down, keeping their
-        direction. None disables it.
+        Cap on the largest coordinate of the first step; larger steps are scaled down,
+        keeping their direction. The cap shrinks as the gain does,
+        ``max_step * ((1 + A) / (k + 1 + A)) ** alpha``: a constant cap that binds turns SPSA
+        into steps of constant size that never settle (seen on the demo twin, where every
+        step hit it and θ wandered across the box). None disables it.
     initial_step
         Target size of the first step when ``a`` is calibrated.
     gain_replications
@@ -356,8 +359,9 @@ def _iterate(
     # One unlucky perturbation (a noisy simulation, a gridlock) can give a huge difference
     # quotient; capping the step keeps it from throwing theta across the box.
     largest_step = float(np.max(np.abs(step)))
-    if o.max_step is not None and largest_step > o.max_step:
-        step *= o.max_step / largest_step
+    cap = None if o.max_step is None else o.max_step * ((1 + o.A) / (k + 1 + o.A)) ** o.alpha
+    if cap is not None and largest_step > cap:
+        step *= cap / largest_step
     theta_next = np.clip(theta + step, o.lower, o.upper)
     travel_times = [ev.total_travel_time_s for ev in evaluations]
     return SPSAIteration(

@@ -382,3 +382,15 @@ def test_log_loss_descends_the_same_minimum_and_ignores_gridlock_outliers():
                            max_step=0.1)
     assert np.abs(result.x - target).max() < 0.08
     assert all(r.loss_plus[0] > 0 for r in result.history)  # raw losses recorded
+
+
+def test_step_cap_shrinks_with_the_gain() -> None:
+    # a far too large: every step hits the cap, which follows the gain's decay
+    result = spsa_minimize(noisy_quadratic(), np.full(4, 0.5), a=1e6, A=2.0, max_step=0.1, max_iter=8, tol=0)
+    caps = [0.1 * (3.0 / (k + 3.0)) ** 0.602 for k in range(8)]
+    steps = [float(np.max(np.abs(rec.theta_next - rec.theta))) for rec in result.history]
+    inside = [not (np.isin(rec.theta_next, [0.0, 1.0]).any()) for rec in result.history]
+    for step, cap, free in zip(steps, caps, inside, strict=True):
+        assert step <= cap + 1e-12
+        if free:
+            assert step == pytest.approx(cap)
