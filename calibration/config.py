@@ -113,19 +113,12 @@ class SimulationConfig(_Section):
         return self
 
 
-class RunConfig(_Section):
-    """Everything one calibration run needs. Paths may be relative to the YAML file."""
+class MethodSettings(_Section):
+    """The method's settings, shared by one run (`RunConfig`) and the weekly recalibration.
 
-    trips: Path = Field(description="map-matched trips (Parquet, see README)")
-    counts: Path = Field(description="link counts (Parquet, see README)")
-    network: Path = Field(description="SUMO .net.xml(.gz) or OpenStreetMap .osm(.gz)")
-    output_dir: Path = Field(Path("runs/latest"), description="where this run's outputs go")
-    result_storage: Path | None = Field(
-        None, description="Prefect result/cache folder; default <output_dir>/../.trajcal-cache")
-    result_storage_block: str | None = Field(
-        None, pattern=r"^[\w-]+/[\w-]+$",
-        description="a saved Prefect storage block <type>/<name>; overrides result_storage")
-    city: str = Field("city", pattern=r"^[A-Za-z0-9_.-]+$", description="name used for runs and folders")
+    Everything that says *how* to calibrate, none of *what* (the files) or *where to*.
+    """
+
     penetration_rate: float | list[float] = Field(
         0.075, description="share of all trips the probes are: one number, or one per interval")
     intervals_h: list[tuple[float, float]] = Field(
@@ -168,7 +161,7 @@ class RunConfig(_Section):
         return intervals
 
     @model_validator(mode="after")
-    def _rates_per_interval(self) -> RunConfig:
+    def _rates_per_interval(self) -> MethodSettings:
         if isinstance(self.penetration_rate, list) and len(self.penetration_rate) != len(self.intervals_h):
             msg = (f"penetration_rate has {len(self.penetration_rate)} values but there are "
                    f"{len(self.intervals_h)} intervals: give one number or one per interval")
@@ -184,6 +177,20 @@ class RunConfig(_Section):
         rates = self.penetration_rate
         return list(rates) if isinstance(rates, list) else [rates] * len(self.intervals_h)
 
+
+class RunConfig(MethodSettings):
+    """Everything one calibration run needs. Paths may be relative to the YAML file."""
+
+    trips: Path = Field(description="map-matched trips (Parquet, see README)")
+    counts: Path = Field(description="link counts (Parquet, see README)")
+    network: Path = Field(description="SUMO .net.xml(.gz) or OpenStreetMap .osm(.gz)")
+    output_dir: Path = Field(Path("runs/latest"), description="where this run's outputs go")
+    result_storage: Path | None = Field(
+        None, description="Prefect result/cache folder; default <output_dir>/../.trajcal-cache")
+    result_storage_block: str | None = Field(
+        None, pattern=r"^[\w-]+/[\w-]+$",
+        description="a saved Prefect storage block <type>/<name>; overrides result_storage")
+    city: str = Field("city", pattern=r"^[A-Za-z0-9_.-]+$", description="name used for runs and folders")
     @property
     def cache_dir(self) -> Path:
         return self.result_storage or self.output_dir.parent / ".trajcal-cache"
@@ -228,4 +235,8 @@ def validate_config(raw: dict[str, Any], *, source: str = "configuration") -> Ru
 
 def dump_config(config: RunConfig) -> str:
     """Return the configuration as YAML (what a run records beside its outputs)."""
-    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
+    data = config.model_dump(mode="json")
+    # The run's own fields (files, folders, city) first, then the method's settings.
+    own = [name for name in type(config).model_fields if name not in MethodSettings.model_fields]
+    ordered = {name: data[name] for name in own} | {k: v for k, v in data.items() if k not in own}
+    return yaml.safe_dump(ordered, sort_keys=False)

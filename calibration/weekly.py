@@ -24,41 +24,28 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import pandas as pd
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, field_validator
 
 from calibration import io
 from calibration._errors import InputError
-from calibration.config import (
-    PAPER_INTERVALS_H,
-    CleaningConfig,
-    FlowConfig,
-    NetworkUpdateConfig,
-    PathsConfig,
-    RunConfig,
-    SimulationConfig,
-    SupplyConfig,
-    ZoningConfig,
-)
+from calibration.config import MethodSettings, RunConfig, SupplyConfig
 
 Weekday = Literal["mon", "tue", "wed", "thu", "fri", "sat", "sun"]
 WEEKDAYS: tuple[str, ...] = ("mon", "tue", "wed", "thu", "fri", "sat", "sun")
 WEEK_PATTERN = r"^\d{4}-W(0[1-9]|[1-4]\d|5[0-3])$"
 CURRENT_FILE = "current.json"
 WEEK_DONE_FILE = "week.json"
-# Settings a week passes unchanged to its calibration run (RunConfig's fields of the same name).
-RUN_SETTINGS = ("penetration_rate", "intervals_h", "seed", "cleaning", "network_update", "zoning",
-                "paths", "flow", "supply", "simulation")
+# Settings a week passes unchanged to its calibration run: the method's, shared with RunConfig.
+RUN_SETTINGS = tuple(MethodSettings.model_fields)
 
 
-class WeeklyConfig(BaseModel):
+class WeeklyConfig(MethodSettings):
     """The weekly recalibration of one city: where its data arrive, what a week reads, where it goes.
 
-    The calibration settings (``penetration_rate`` … ``simulation``) are those of ``RunConfig``
-    and mean the same; ``supply.initial`` is used only by a city's first week, later weeks
-    start from the last good week's calibrated parameters.
+    The calibration settings (``penetration_rate`` … ``simulation``) are ``MethodSettings``,
+    the same as a ``RunConfig``'s; ``supply.initial`` is used only by a city's first week,
+    later weeks start from the last good week's calibrated parameters.
     """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     city: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="name used for runs and folders")
     timezone: str = Field("Europe/Berlin", description="the city's IANA time zone; weeks and the schedule use it")
@@ -74,19 +61,6 @@ class WeeklyConfig(BaseModel):
     max_missing_days: int = Field(0, ge=0, description="days without a partition a week tolerates (holidays)")
     result_storage: Path | None = Field(
         None, description="Prefect result/cache folder; default <root_dir>/<city>/.trajcal-cache")
-    penetration_rate: float | list[float] = Field(
-        0.075, description="share of all trips the probes are: one number, or one per interval")
-    intervals_h: list[tuple[float, float]] = Field(
-        default_factory=lambda: list(PAPER_INTERVALS_H),
-        description="time-of-day intervals in hours; first is warm-up, last cool-down")
-    seed: int = 0
-    cleaning: CleaningConfig = CleaningConfig()
-    network_update: NetworkUpdateConfig = NetworkUpdateConfig()
-    zoning: ZoningConfig = ZoningConfig()
-    paths: PathsConfig = PathsConfig()
-    flow: FlowConfig = FlowConfig()
-    supply: SupplyConfig = SupplyConfig()
-    simulation: SimulationConfig = SimulationConfig()
 
     @field_validator("timezone")
     @classmethod
@@ -97,17 +71,6 @@ class WeeklyConfig(BaseModel):
             msg = f"timezone {name!r} is not an IANA time zone (e.g. Europe/Berlin, America/New_York)"
             raise ValueError(msg) from None
         return name
-
-    @model_validator(mode="after")
-    def _valid_run_settings(self) -> WeeklyConfig:
-        # The settings must make a valid RunConfig; check now rather than after a week of data is read.
-        try:
-            RunConfig.model_validate({**self._run_settings(), "trips": "trips.parquet", "counts": self.counts,
-                                      "network": self.network})
-        except ValidationError as exc:
-            msg = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
-            raise ValueError(msg) from None
-        return self
 
     def _run_settings(self) -> dict[str, Any]:
         return {name: getattr(self, name) for name in RUN_SETTINGS}
