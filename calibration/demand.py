@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from calibration import io
+from calibration.cleaning import as_python_lists
 
 PROBE_PREFIX = "probe_"
 
@@ -153,7 +154,7 @@ def build_demand(
         "depart_s": reference["depart_s"].to_numpy(float),
         "is_probe": True,
         "trip_id": reference["trip_id"].to_numpy(),
-        "edges": reference["edges"].to_numpy(),
+        "edges": as_python_lists(reference["edges"]),
     })
     return _with_ids(pd.concat([vehicles, probes], ignore_index=True), "v", reference_date)
 
@@ -203,13 +204,15 @@ def upsample_probes(
     # Each copy draws from a pool of one departure, its own trip's.
     depart = _draw_from_pools(rng, depart_s, row, np.ones(len(row), dtype=np.int64), bounds[:, 0],
                               bounds[:, 1], jitter_s)
-    edges = trips["edges"].to_numpy()
     reference = np.flatnonzero(is_reference)
+    # Python lists only for the trips that become vehicles, one list per trip shared by its copies.
+    used, at = np.unique(np.concatenate([reference, row]), return_inverse=True)
+    edges = as_python_lists(trips["edges"].iloc[used])[at]
     vehicles = pd.concat([
         pd.DataFrame({"interval": intervals[reference], "depart_s": depart_s[reference], "is_probe": True,
-                      "trip_id": trips["trip_id"].to_numpy()[reference], "edges": edges[reference]}),
+                      "trip_id": trips["trip_id"].to_numpy()[reference], "edges": edges[:len(reference)]}),
         pd.DataFrame({"interval": intervals[row], "depart_s": depart, "is_probe": False, "trip_id": None,
-                      "edges": edges[row]}),
+                      "edges": edges[len(reference):]}),
     ], ignore_index=True)
     vehicles["path_id"] = -1
     return _with_ids(vehicles, "u", reference_date)

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from calibration._errors import InputError
@@ -182,6 +183,9 @@ def read_trips(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
     Raises InputError for a missing or mistyped column, an empty table, a duplicate or
     empty trip id, a null value, arrival before departure, an empty route, an edge id
     not in ``known_edges`` (when given), or ``exit_times_s`` of the wrong length.
+
+    ``edges`` and ``exit_times_s`` are Arrow-backed list columns (``pd.ArrowDtype``): a
+    row's value is a Python list, and the stages read the columns through Arrow.
     """
     path = Path(path)
     table = _read_parquet(path, "trips")
@@ -189,7 +193,9 @@ def read_trips(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
         msg = f"{path}: the trips table is empty; it needs at least one map-matched trip."
         raise InputError(msg)
     table = _check_schema(table, path, TRIP_SCHEMA, TRIP_OPTIONAL)
-    df = table.to_pandas()
+    # List columns stay Arrow-backed (pd.ArrowDtype): a city's trips hold ~9 million edge ids
+    # and exit times, 3-4x the memory as Python lists, and such a table pickles 50x slower.
+    df = table.to_pandas(types_mapper=_arrow_list_dtype)
     for column in df.columns:
         _row_error(path, df, df[column].isna(), f"column {column!r} has missing values", "trip_id")
     _row_error(path, df, df["trip_id"].str.len() == 0, "empty trip_id", None)
@@ -197,27 +203,36 @@ def read_trips(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
     _row_error(path, df, df["arrival_s"] < df["depart_s"], "arrival_s before depart_s", "trip_id")
     _row_error(path, df, (df["depart_s"] < 0) | (df["depart_s"] >= 86_400),
                "depart_s outside [0, 86400) seconds since midnight", "trip_id")
-    n_edges = df["edges"].map(len)
-    _row_error(path, df, n_edges == 0, "empty 'edges' list", "trip_id")
+    edges = table.column("edges")
+    n_edges = pc.list_value_length(edges).to_numpy().astype(np.int64)
+    _row_error(path, df, pd.Series(n_edges == 0), "empty 'edges' list", "trip_id")
     if known_edges is not None:
-        unknown = df["edges"].map(lambda edges: next((e for e in edges if e not in known_edges), None))
-        bad = unknown.notna()
-        if bad.any():
-            i = int(np.flatnonzero(bad.to_numpy())[0])
+        # The first unknown item in flat order is the first unknown edge of the first bad trip.
+        flat = pc.list_flatten(edges)
+        unknown_at = np.flatnonzero(~pc.is_in(flat, value_set=pa.array(sorted(known_edges), pa.string()))
+                                    .to_numpy(zero_copy_only=False))
+        if len(unknown_at):
+            row_of = np.searchsorted(np.cumsum(n_edges), unknown_at, side="right")
+            i = int(row_of[0])
             msg = (
                 f"{path}: row {i} (trip_id={df['trip_id'].iloc[i]!r}) uses edge "
-                f"{unknown.iloc[i]!r}, which is not a drivable edge of the network "
-                f"({int(bad.sum())} trip(s) in all). Map-match the trips to this network, "
+                f"{flat[int(unknown_at[0])].as_py()!r}, which is not a drivable edge of the network "
+                f"({len(np.unique(row_of))} trip(s) in all). Map-match the trips to this network, "
                 f"or give the network they were matched to."
             )
             raise InputError(msg)
     if "exit_times_s" in df.columns:
-        _row_error(path, df, df["exit_times_s"].map(len) != n_edges,
+        n_exits = pc.list_value_length(table.column("exit_times_s")).to_numpy().astype(np.int64)
+        _row_error(path, df, pd.Series(n_exits != n_edges),
                    "'exit_times_s' must hold one time per edge", "trip_id")
-    df["edges"] = df["edges"].map(list)
-    if "exit_times_s" in df.columns:
-        df["exit_times_s"] = df["exit_times_s"].map(list)
     return df
+
+
+def _arrow_list_dtype(arrow_type: pa.DataType) -> pd.ArrowDtype | None:
+    """``to_pandas`` types mapper: list columns as ``pd.ArrowDtype``, everything else as usual."""
+    if pa.types.is_list(arrow_type) or pa.types.is_large_list(arrow_type):
+        return pd.ArrowDtype(arrow_type)
+    return None
 
 
 def read_counts(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:

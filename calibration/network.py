@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from calibration._errors import InputError
+from calibration.cleaning import _first_and_last
 from calibration.simulation import sumo_binary, sumo_home
 
 VCLASS = "passenger"
@@ -201,8 +202,9 @@ def fill_trip_end_points(trips: pd.DataFrame, network: Network) -> pd.DataFrame:
     if all(c in trips.columns for c in columns) and not trips[columns].isna().any().any():
         return trips
     shapes = network.edges["shape_lonlat"]
-    start = trips["edges"].map(lambda e: shapes.at[e[0]][0])
-    end = trips["edges"].map(lambda e: shapes.at[e[-1]][-1])
+    first, last = _first_and_last(trips["edges"])
+    start = pd.Series(first, index=trips.index).map(lambda e: shapes.at[e][0])
+    end = pd.Series(last, index=trips.index).map(lambda e: shapes.at[e][-1])
     fill = {
         "origin_lon": start.map(lambda p: p[0]), "origin_lat": start.map(lambda p: p[1]),
         "destination_lon": end.map(lambda p: p[0]), "destination_lat": end.map(lambda p: p[1]),

@@ -321,7 +321,7 @@ def plot_path_clusters(path_set: PathSet, trips: pd.DataFrame, network: Network,
     shown = own.head(max_clusters)
     trip_path = path_set.trip_path
     of_od = trips[trips["trip_id"].map(trip_path).isin(shown["path_id"])]
-    variants = (of_od.assign(path_id=of_od["trip_id"].map(trip_path), key=of_od["edges"].map(tuple))
+    variants = (of_od.assign(path_id=of_od["trip_id"].map(trip_path), key=[tuple(e) for e in of_od["edges"]])
                 .groupby(["path_id", "key"]).size().rename("n").reset_index())
 
     fig = _figure(10, 9)

@@ -21,7 +21,7 @@ from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
 
 from calibration._errors import InputError
-from calibration.cleaning import _index_codes, _list_offsets, _reject_trips, _require_columns
+from calibration.cleaning import _first_and_last, _index_codes, _list_offsets, _reject_trips, _require_columns
 
 EARTH_RADIUS_M = 6_371_008.8
 """Mean Earth radius (IUGG), for the local equirectangular frame."""
@@ -287,9 +287,7 @@ def _end_edges(trips: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     routes = trips["edges"]
     _reject_trips(trips, np.diff(_list_offsets(routes)) == 0,
                   "have no edges", "drop them with calibration.cleaning.clean_trips")
-    first = np.array([r[0] for r in routes], dtype=object)
-    last = np.array([r[-1] for r in routes], dtype=object)
-    return first, last
+    return _first_and_last(routes)
 
 
 def _majority(

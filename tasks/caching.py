@@ -10,23 +10,31 @@ changed input or a changed algorithm misses it.
 
 from __future__ import annotations
 
+import base64
 import dataclasses
 import hashlib
+import io
 import os
+import pickle
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+import cloudpickle
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
 from prefect.cache_policies import CachePolicy
 from prefect.context import TaskRunContext
+from prefect.serializers import Serializer
 from prefect.utilities.hashing import hash_objects
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 from scipy import sparse
 
 import calibration
+from calibration.cleaning import _arrow_lists
 
 _PACKAGES = ("calibration", "tasks")
 _digests: dict[tuple[str, int, int], str] = {}
@@ -78,7 +86,33 @@ def _cell_text(value: Any) -> str:
     return repr(value)
 
 
+def _digest_arrow_lists(series: pd.Series) -> str | None:
+    """Digest an Arrow-backed list column by its lengths and flattened values; None if it is not one."""
+    arrow = _arrow_lists(series)
+    if arrow is None:
+        return None
+    lengths = pc.fill_null(pc.list_value_length(arrow), -1).to_numpy().astype(np.int64)
+    flat = pc.list_flatten(arrow)
+    h = hashlib.sha256(_digest_array(lengths).encode())
+    if pa.types.is_string(flat.type) or pa.types.is_large_string(flat.type):
+        # A few thousand distinct edge ids: hash them once, then an integer code per item;
+        # codes are ranks in the sorted vocabulary, so the digest does not depend on chunking.
+        encoded = [pc.dictionary_encode(chunk) for chunk in flat.chunks]
+        words = [e.dictionary.to_numpy(zero_copy_only=False) for e in encoded]
+        vocab = np.unique(np.concatenate(words)) if words else np.empty(0, dtype=object)
+        codes = [np.searchsorted(vocab, w).astype(np.int64)[e.indices.to_numpy(zero_copy_only=False)]
+                 for w, e in zip(words, encoded, strict=True)]
+        h.update(_digest_series(pd.Series(vocab, dtype=object)).encode())
+        h.update(_digest_array(np.concatenate(codes) if codes else np.empty(0, dtype=np.int64)).encode())
+    else:
+        h.update(_digest_array(flat.to_numpy()).encode())
+    return h.hexdigest() + "arrow-list"
+
+
 def _digest_series(series: pd.Series) -> str:
+    arrow_digest = _digest_arrow_lists(series)
+    if arrow_digest is not None:
+        return arrow_digest
     values = series.to_numpy()
     if values.dtype == object and len(values) and all(isinstance(v, (list, tuple, np.ndarray)) for v in values[:100]):
         # list columns (edges, exit times): digest the flattened values and the lengths,
@@ -162,6 +196,50 @@ class ContentInputs(CachePolicy):
 
 
 CONTENT_INPUTS = ContentInputs()
+
+
+# --- compact results for trip tables ----------------------------------------------------------
+
+def _arrow_lists_from_ipc(data: bytes) -> pd.api.extensions.ExtensionArray:
+    with pa.ipc.open_stream(data) as reader:
+        return pd.arrays.ArrowExtensionArray(reader.read_all().column(0))
+
+
+class _CompactPickler(cloudpickle.Pickler):
+    """cloudpickle, with Arrow-backed list columns (edges, exit times) as zstd-compressed Arrow IPC."""
+
+    def reducer_override(self, obj: Any) -> Any:
+        if type(obj) is pd.arrays.ArrowExtensionArray and (pa.types.is_list(obj.dtype.pyarrow_dtype)
+                                                           or pa.types.is_large_list(obj.dtype.pyarrow_dtype)):
+            table = pa.table({"values": obj.__arrow_array__()})
+            sink = pa.BufferOutputStream()
+            with pa.ipc.new_stream(sink, table.schema, options=pa.ipc.IpcWriteOptions(compression="zstd")) as out:
+                out.write_table(table)
+            return _arrow_lists_from_ipc, (sink.getvalue().to_pybytes(),)
+        return super().reducer_override(obj)
+
+
+class CompactPickleSerializer(Serializer):
+    """Prefect's pickle serializer, with Arrow list columns compressed (for results holding trip tables).
+
+    Prefect keeps a persisted result base64-encoded inside a JSON record, so writing one
+    holds about four copies of the pickle at once: for a city's ~420,000 trips, ~180 MB
+    pickled meant ~950 MB more RSS while each trip table was persisted. The edge ids
+    compress about tenfold.
+    """
+
+    type: str = Field(default="trajcal-compact-pickle", frozen=True)
+
+    def dumps(self, obj: Any) -> bytes:
+        buffer = io.BytesIO()
+        _CompactPickler(buffer, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
+        return base64.encodebytes(buffer.getbuffer())
+
+    def loads(self, blob: bytes) -> Any:
+        return pickle.loads(base64.decodebytes(blob))
+
+
+COMPACT_PICKLE = CompactPickleSerializer()
 
 
 def storage_from_setting(cache_dir: Path, block: str | None = None) -> Path | str:

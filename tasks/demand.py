@@ -17,10 +17,11 @@ from prefect.cache_policies import NO_CACHE
 from calibration import assignment, cleaning, demand, flow_estimation, io, network_update, paths, rounding, zoning
 from calibration.config import CleaningConfig, FlowConfig, NetworkUpdateConfig, PathsConfig, ZoningConfig
 from calibration.network import Network, fill_trip_end_points, write_speed_patched_network
-from tasks.caching import CONTENT_INPUTS
+from tasks.caching import COMPACT_PICKLE, CONTENT_INPUTS
 
 
-@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+# Compact results: the kept trips are the whole trip table again (see COMPACT_PICKLE).
+@task(cache_policy=CONTENT_INPUTS, persist_result=True, result_serializer=COMPACT_PICKLE)
 def clean_trips(trips: pd.DataFrame, network: Network, config: CleaningConfig) -> cleaning.CleaningResult:
     """Return the trips kept and those dropped (too slow, too fast, disconnected)."""
     result = cleaning.clean_trips(trips, network.edges, network.successors,

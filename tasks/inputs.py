@@ -10,7 +10,7 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from calibration import io, network
-from tasks.caching import CONTENT_INPUTS
+from tasks.caching import COMPACT_PICKLE, CONTENT_INPUTS
 
 OSM_SUFFIXES = (".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")
 
@@ -43,7 +43,8 @@ def load_network(net_file: Path) -> network.Network:
     return network.read_network(net_file)
 
 
-@task(cache_policy=CONTENT_INPUTS, persist_result=True)
+# Compact results: a city's trip table is the biggest thing persisted (see COMPACT_PICKLE).
+@task(cache_policy=CONTENT_INPUTS, persist_result=True, result_serializer=COMPACT_PICKLE)
 def load_trips(trips_file: Path, net: network.Network) -> pd.DataFrame:
     """Return the validated map-matched trips (edge ids checked against the loaded network)."""
     return io.read_trips(trips_file, known_edges=set(net.edges.index))

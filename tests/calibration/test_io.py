@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -108,3 +109,49 @@ def test_config_resolves_relative_paths_and_checks_values(tmp_path):
     cfg.write_text("trips: t\ncounts: c\nnetwork: n\nsupply:\n  parameters: [meso_tau]\n")
     with pytest.raises(ConfigError, match="unknown supply parameter"):
         load_config(cfg)
+
+
+def test_trips_keep_arrow_backed_lists_and_every_stage_reads_them_as_lists(tmp_path, trips_frame, adlershof):
+    """read_trips keeps edges and exit times in Arrow (memory, fast pickling); stages see no difference."""
+    from calibration import cleaning, demand, network_update, paths, zoning
+    from calibration.network import fill_trip_end_points
+    from tasks.caching import stable_value
+
+    arrow = io.read_trips(io.write_trips(tmp_path / "trips.parquet", trips_frame))
+    assert isinstance(arrow["edges"].dtype, pd.ArrowDtype)
+    assert isinstance(arrow["exit_times_s"].dtype, pd.ArrowDtype)
+    lists = arrow.assign(edges=[list(v) for v in arrow["edges"]],
+                         exit_times_s=[list(v) for v in arrow["exit_times_s"]])
+    assert lists["edges"].tolist() == trips_frame["edges"].tolist()
+
+    def stages(trips):
+        kept = cleaning.clean_trips(trips, adlershof.edges, adlershof.successors, min_speed_mph=5,
+                                    max_speed_mph=100).trips
+        speeds = network_update.free_flow_speed_limits(kept, adlershof.edges, percentile=80,
+                                                       min_observations=1).speeds
+        ends = fill_trip_end_points(kept.drop(columns=[c for c in kept.columns if c.startswith(("origin", "dest"))]),
+                                    adlershof)
+        points = np.concatenate([ends[["origin_lon", "origin_lat"]].to_numpy(float),
+                                 ends[["destination_lon", "destination_lat"]].to_numpy(float)])
+        model = zoning.ZoneModel(3, random_state=0).fit(points)
+        edge_zone = zoning.assign_edge_zones(adlershof.edges, ends, model)
+        with_zones = ends.merge(zoning.trip_zones(ends, edge_zone), on="trip_id")
+        path_set = paths.build_path_set(with_zones, adlershof.edges["length_m"])
+        upsampled = demand.upsample_probes(kept, penetration_rates=[0.1], intervals_s=[(0.0, 86_400.0)])
+        return kept, speeds, ends, edge_zone, path_set, upsampled
+
+    a, b = stages(arrow), stages(lists)
+    pd.testing.assert_frame_equal(a[0].drop(columns=["edges", "exit_times_s"]),
+                                  b[0].drop(columns=["edges", "exit_times_s"]))
+    pd.testing.assert_frame_equal(a[1], b[1])
+    pd.testing.assert_frame_equal(a[2][["origin_lon", "origin_lat", "destination_lon", "destination_lat"]],
+                                  b[2][["origin_lon", "origin_lat", "destination_lon", "destination_lat"]])
+    pd.testing.assert_series_equal(a[3], b[3])
+    pd.testing.assert_frame_equal(a[4].paths, b[4].paths)
+    pd.testing.assert_series_equal(a[4].trip_path, b[4].trip_path)
+    pd.testing.assert_frame_equal(a[5].vehicles, b[5].vehicles)
+    assert all(isinstance(e, list) for e in a[5].vehicles["edges"])
+    # cache keys follow the contents, not how Arrow happens to chunk them
+    rechunked = arrow.assign(edges=pd.concat([arrow["edges"].iloc[:7], arrow["edges"].iloc[7:]]))
+    assert stable_value(rechunked) == stable_value(arrow)
+    assert stable_value(arrow) != stable_value(arrow.iloc[1:])

@@ -120,3 +120,27 @@ def test_upstream_results_are_keyed_by_value():
     changed = make()
     changed.table.loc[1, "edges"] = ["e3", "e4"]
     assert stable_value(changed) != stable_value(make())
+
+
+def test_compact_results_round_trip_trip_tables_exactly(tmp_path, trips_frame):
+    """Results holding Arrow-backed trip tables persist smaller and come back equal, dtypes and all."""
+    from prefect.results import ResultRecord, ResultRecordMetadata
+    from prefect.serializers import PickleSerializer
+
+    from calibration.cleaning import CleaningResult
+    from tasks.caching import COMPACT_PICKLE
+
+    trips = io.read_trips(io.write_trips(tmp_path / "trips.parquet", pd.concat([trips_frame] * 20).assign(
+        trip_id=[f"t{i}" for i in range(20 * len(trips_frame))])))
+    result = CleaningResult(trips=trips.iloc[3:], dropped=pd.DataFrame({"trip_id": ["t0"], "reason": ["too_slow"],
+                                                                        "detail": ["x"]}))
+
+    def record(serializer):
+        return ResultRecord(result=result, metadata=ResultRecordMetadata(serializer=serializer, storage_key="k"))
+
+    blob = record(COMPACT_PICKLE).serialize()
+    back = ResultRecord.deserialize(blob).result
+    pd.testing.assert_frame_equal(back.trips, result.trips)
+    pd.testing.assert_frame_equal(back.dropped, result.dropped)
+    assert isinstance(back.trips["edges"].dtype, pd.ArrowDtype)
+    assert len(blob) < len(record(PickleSerializer()).serialize())
