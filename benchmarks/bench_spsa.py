@@ -99,67 +99,81 @@ def main() -> None:
 
 
 def speed(args, problem, case, observed, work) -> dict:
-    """Parallel against sequential (Prefect), and Prefect against a raw thread pool, side by side."""
+    """The same SPSA iterations three ways, one after another in one run.
+
+    Prefect with the ± runs side by side (2 threads), Prefect one after the other
+    (1 thread), and side by side without Prefect (a raw thread pool), each iteration
+    timed by a callback. The Prefect runs use the flow's own task and progress artifact.
+    """
+    from prefect import flow
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    from calibration.config import SimulationConfig
+    from tasks.supply import batch_evaluator, progress_reporter
+
     net, routes, observed_file = case
     k = args.speed_iterations
-    seconds = {}
-    for label, workers in (("parallel", 2), ("sequential", 1)):
-        t0 = time.perf_counter()
-        run_prefect(problem, case, workers=workers, iterations=k, cache=work / f"cache-{label}", seed=args.seed)
-        seconds[label] = time.perf_counter() - t0
-    pool = ThreadPoolExecutor(max_workers=2)
+    same = {"log_loss": SupplyConfig().log_loss, "max_step": SupplyConfig().max_step,
+            "gain_replications": SupplyConfig().gain_replications}  # as the flow's
+    last = [0.0]
 
-    def raw_batch(points):
-        futures = [pool.submit(evaluate_parameters, problem.values(u), net_file=net, route_files=[routes],
-                               observed=observed, seed=args.seed) for u in points]
-        return [f.result() for f in futures]
-
-    iter_raw, iter_prefect = [], []
-    last = [time.perf_counter()]
-
-    def stamp(store):
+    def stamp(store, report=None):
         def callback(record):
+            if report is not None:
+                report(record)
             now = time.perf_counter()
             store.append(now - last[0])
             last[0] = now
         return callback
 
-    same = {"log_loss": SupplyConfig().log_loss, "max_step": SupplyConfig().max_step,
-            "gain_replications": SupplyConfig().gain_replications}  # as the flow's
-    last[0] = time.perf_counter()
-    raw = spsa_minimize(raw_batch, problem.x0, names=problem.names, max_iter=k, tol=0.0, seed=args.seed,
-                        callback=stamp(iter_raw), **same)
-    from prefect import flow
-    from prefect.task_runners import ThreadPoolTaskRunner
+    def prefect_run(workers: int):
+        times: list[float] = []
 
-    from calibration.config import SimulationConfig
-    from tasks.supply import batch_evaluator
+        @flow(task_runner=ThreadPoolTaskRunner(max_workers=workers), result_storage=work / f"cache-{workers}")
+        def timed():
+            batch = batch_evaluator(problem, net_file=net, route_files=[routes], observed_file=observed_file,
+                                    seed=args.seed, simulation=SimulationConfig())
+            report = progress_reporter(k, problem.names)
+            last[0] = time.perf_counter()
+            return spsa_minimize(batch, problem.x0, names=problem.names, max_iter=k, tol=0.0, seed=args.seed,
+                                 callback=stamp(times, report), **same)
 
-    @flow(task_runner=ThreadPoolTaskRunner(max_workers=2), result_storage=work / "cache-timed")
-    def timed():
-        batch = batch_evaluator(problem, net_file=net, route_files=[routes], observed_file=observed_file,
-                                seed=args.seed, simulation=SimulationConfig())
+        t0 = time.perf_counter()
+        result = timed()
+        return result, times, time.perf_counter() - t0
+
+    parallel, iter_parallel, parallel_s = prefect_run(2)
+    sequential, iter_sequential, sequential_s = prefect_run(1)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        def raw_batch(points):
+            futures = [pool.submit(evaluate_parameters, problem.values(u), net_file=net, route_files=[routes],
+                                   observed=observed, seed=args.seed) for u in points]
+            return [f.result() for f in futures]
+
+        iter_raw: list[float] = []
         last[0] = time.perf_counter()
-        return spsa_minimize(batch, problem.x0, names=problem.names, max_iter=k, tol=0.0, seed=args.seed,
-                             callback=stamp(iter_prefect), **same)
-
-    prefect_result = timed()
-    pool.shutdown()
+        raw = spsa_minimize(raw_batch, problem.x0, names=problem.names, max_iter=k, tol=0.0, seed=args.seed,
+                            callback=stamp(iter_raw), **same)
     # Iteration 0 evaluates 2 × gain_replications points to size the gain: the per-iteration
-    # figures are over the ordinary iterations 1..k-1 (two evaluations side by side).
-    slower_raw = [max(i["eval_s"] for i in r.info) for r in raw.history][1:]
-    slower = [max(i["eval_s"] for i in r.info) for r in prefect_result.history][1:]
-    iter_raw, iter_prefect = iter_raw[1:], iter_prefect[1:]
+    # figures are over the ordinary iterations 1..k-1 (two evaluations each).
+    def ordinary(values):
+        return values[1:]
+
+    slower = ordinary([max(i["eval_s"] for i in r.info) for r in parallel.history])
+    slower_raw = ordinary([max(i["eval_s"] for i in r.info) for r in raw.history])
+    iter_parallel, iter_sequential, iter_raw = map(ordinary, (iter_parallel, iter_sequential, iter_raw))
     return {
-        "iteration_over_slower_eval": statistics.median(t / s for t, s in zip(iter_prefect, slower, strict=True)),
-        "parallel_speedup": seconds["sequential"] / seconds["parallel"],
-        "prefect_overhead_s": statistics.median(iter_prefect) - statistics.median(iter_raw),
-        "iteration_median_s": statistics.median(iter_prefect),
+        "iteration_over_slower_eval": statistics.median(t / s for t, s in zip(iter_parallel, slower, strict=True)),
+        "parallel_speedup": statistics.median(iter_sequential) / statistics.median(iter_parallel),
+        "prefect_overhead_s": statistics.median(iter_parallel) - statistics.median(iter_raw),
+        "iteration_median_s": statistics.median(iter_parallel),
+        "iteration_sequential_median_s": statistics.median(iter_sequential),
         "iteration_raw_median_s": statistics.median(iter_raw),
         "slower_eval_median_s": statistics.median(slower),
         "raw_iteration_over_slower_eval": statistics.median(
             t / s for t, s in zip(iter_raw, slower_raw, strict=True)),
-        "speed_runs_s": seconds,
+        "parallel_speedup_whole_run": sequential_s / parallel_s,
+        "speed_runs_s": {"parallel": parallel_s, "sequential": sequential_s},
         "speed_iterations": k,
     }
 
