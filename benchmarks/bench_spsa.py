@@ -31,7 +31,7 @@ from calibration import io
 from calibration import parameters as param_space
 from calibration.config import SupplyConfig
 from calibration.spsa import spsa_minimize
-from calibration.supply import SupplyProblem, evaluate_parameters, observed_travel_times
+from calibration.supply import SupplyProblem, evaluate_parameters, history_table, observed_travel_times
 
 NAMES = ["meso_tauff", "meso_taufj", "meso_taujf", "meso_taujj", "meso_tls_penalty", "speed_factor", "min_gap"]
 
@@ -199,7 +199,7 @@ def convergence(args, problem, case, observed, true_params, work) -> dict:
     converge_s = time.perf_counter() - t0
     end_values = problem.values(calibrated.x)
     end, end_in_sample = mse(end_values), mse(end_values, args.seed)
-    history = calibrated.history_frame()
+    history = history_table(calibrated)
     history.to_csv(args.output.with_name("spsa_history.csv"), index=False)
 
     def unit(values):

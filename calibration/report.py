@@ -51,6 +51,7 @@ __all__ = [
     "plot_trip_comparison",
     "plot_zones",
     "report_figures",
+    "spsa_history_table",
     "spsa_parameter_table",
     "write_report",
 ]
@@ -237,6 +238,17 @@ def plot_spsa_history(result: SPSAResult) -> Figure:
     ax_loss.legend()
     fig.suptitle(f"SPSA: {result.nit} iterations, {result.nfev} SUMO runs — {result.message}")
     return fig
+
+
+def spsa_history_table(result: SPSAResult) -> pd.DataFrame:
+    """Return one row per SPSA iteration: both losses, the step, and what the runs lost."""
+    from calibration.supply import history_table
+
+    frame = history_table(result)
+    columns = {"k": "k", "loss_plus": "L(θ+cΔ) (s²)", "loss_minus": "L(θ−cΔ) (s²)", "step_max": "largest step",
+               "total_travel_time_s": "total travel time (s)", "throughput_min": "lowest throughput",
+               "teleports_max": "most teleports", "gridlocked_sum": "runs stopped as gridlocked"}
+    return frame[[c for c in columns if c in frame.columns]].rename(columns=columns)
 
 
 def spsa_parameter_table(result: SPSAResult, fixed: Mapping[str, Any] | None = None) -> pd.DataFrame:
@@ -531,7 +543,10 @@ def write_report(
                   f"best mean loss {spsa.fun:,.0f} s².</p>",
                   spsa_parameter_table(spsa, fixed_parameters).to_html(index=False, escape=True, border=0,
                                                                        classes="table",
-                                                                       float_format=lambda v: f"{v:.4g}")]
+                                                                       float_format=lambda v: f"{v:.4g}"),
+                  "<h3>Iterations</h3>",
+                  spsa_history_table(spsa).to_html(index=False, escape=True, border=0, classes="table",
+                                                   float_format=lambda v: f"{v:.4g}")]
     parts.append("<h2>Figures</h2>")
     for figure in figures:
         data = base64.b64encode(figure.png).decode("ascii")

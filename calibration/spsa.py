@@ -120,8 +120,13 @@ class SPSAResult:
     names: tuple[str, ...]
     options: SPSAOptions
 
-    def history_frame(self) -> pd.DataFrame:
-        """Return the convergence report: one row per iteration, theta columns named by ``names``."""
+    def history_frame(self, info: Mapping[str, str] | None = None) -> pd.DataFrame:
+        """Return the convergence report: one row per iteration, theta columns named by ``names``.
+
+        ``info`` maps a key of the evaluations' ``info`` to ``"min"``, ``"max"`` or ``"sum"``
+        over the iteration's evaluations, as column ``<key>_<how>`` (missing keys: NaN).
+        """
+        how = {"min": np.nanmin, "max": np.nanmax, "sum": np.nansum}
         rows = []
         for rec in self.history:
             row: dict[str, Any] = {"k": rec.k}
@@ -137,6 +142,9 @@ class SPSAResult:
                 "step_max": float(np.max(np.abs(rec.step))),
             }
             row.update(zip((f"gradient_{n}" for n in self.names), rec.gradient.tolist(), strict=True))
+            for key, agg in (info or {}).items():
+                values = [float(ev.get(key, np.nan)) for ev in rec.info]
+                row[f"{key}_{agg}"] = float(how[agg](values)) if not np.isnan(values).all() else np.nan
             rows.append(row)
         return pd.DataFrame(rows)
 

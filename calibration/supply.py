@@ -39,6 +39,18 @@ UNFINISHED_PENALTY_S = 1800.0
 MAX_TELEPORTS = 1000
 
 
+#: What the SPSA history shows of each iteration's runs besides the losses: the worst
+#: throughput and teleport count, how many runs SUMO stopped as gridlocked, the most
+#: tagged trips a run lost — so that a run that loses trips is visible in the history.
+HISTORY_INFO = {"throughput": "min", "teleports": "max", "gridlocked": "sum", "n_unfinished": "max",
+                "n_missing": "max", "eval_s": "max"}
+
+
+def history_table(result) -> pd.DataFrame:
+    """Return the SPSA history of a supply calibration with the runs' throughput and losses of trips."""
+    return result.history_frame(info=HISTORY_INFO)
+
+
 @dataclass(frozen=True)
 class SupplyProblem:
     """Which parameters are calibrated, where they start, and the fixed values of the rest."""

@@ -99,7 +99,7 @@ def write_observed_task(weekday: Demand, trips: pd.DataFrame, out_dir: Path) -> 
 @task(cache_policy=NO_CACHE)
 def write_supply(result: SPSAResult, out_dir: Path) -> dict[str, Path]:
     """Write the SPSA history table and the calibrated parameters."""
-    history = result.history_frame()
+    history = supply.history_table(result)
     calibrated = param_space.from_unit(result.x, list(result.names))
     return {
         "history": io.write_table(out_dir / "spsa_history.parquet", history),

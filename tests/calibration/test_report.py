@@ -122,6 +122,8 @@ def test_report_is_one_file_with_every_figure_and_the_tables(tmp_path, fits, sps
     # SPSA parameters start → end with SUMO names and units, and the configuration
     assert "--meso-tauff" in text and "speedFactor" in text and "<td>s</td>" in text
     assert "calibrated" in text and "start" in text
+    # the SPSA history as a table, one row per iteration, with what the runs lost
+    assert "<h3>Iterations</h3>" in text and "lowest throughput" in text and "runs stopped as gridlocked" in text
     assert "city: twin" in text
 
 

@@ -394,3 +394,15 @@ def test_step_cap_shrinks_with_the_gain() -> None:
         assert step <= cap + 1e-12
         if free:
             assert step == pytest.approx(cap)
+
+
+def test_history_frame_aggregates_the_evaluations_info() -> None:
+    def evaluate(points: list[np.ndarray]) -> list[Evaluation]:
+        return [Evaluation(loss=1.0 + i, info={"throughput": 1.0 - 0.1 * i, "gridlocked": float(i == 1)})
+                for i, _ in enumerate(points)]
+
+    frame = spsa_minimize(evaluate, X0, max_iter=2, tol=0).history_frame(
+        info={"throughput": "min", "gridlocked": "sum", "teleports": "max"})
+    assert frame["throughput_min"].tolist() == pytest.approx([0.9, 0.9])
+    assert frame["gridlocked_sum"].tolist() == [1.0, 1.0]
+    assert frame["teleports_max"].isna().all()  # not in info: NaN, not an error
