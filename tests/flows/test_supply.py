@@ -81,9 +81,14 @@ def test_killed_sumo_fails_only_its_evaluation_and_the_retry_succeeds(
             pids = _sumo_pids(routes)
             if len(pids) == 2:
                 time.sleep(0.5)
-                os.kill(pids[0], 9)
-                killed.append(pids[0])
-                return
+                # under load one run may have ended meanwhile: kill only a pair still running
+                if _sumo_pids(routes) == pids:
+                    try:
+                        os.kill(pids[0], 9)
+                    except ProcessLookupError:
+                        continue
+                    killed.append(pids[0])
+                    return
             time.sleep(0.05)
 
     @flow(task_runner=ThreadPoolTaskRunner(max_workers=2), result_storage=tmp_path / "cache")
