@@ -71,6 +71,7 @@ def test_killed_sumo_fails_only_its_evaluation_and_the_retry_succeeds(
     from tasks.supply import evaluate_theta
 
     # a heavier demand with rerouting, so that both runs are still going when one is killed
+    # (it jams: without the teleport limit, which would stop it within a second)
     routes = route_file_factory(8000, seed=9, horizon_s=9 * 3600, name="heavy")
     _, obs_file = supply_case
     killed: list[int] = []
@@ -95,7 +96,8 @@ def test_killed_sumo_fails_only_its_evaluation_and_the_retry_succeeds(
     def pair():
         version = sumo_version()
         futures = [evaluate_theta.submit({"speed_factor": v, **REROUTE}, adlershof_file, [routes], obs_file, 1,
-                                         SimulationConfig(), version, label=f"sf{v}") for v in (0.9, 1.1)]
+                                         SimulationConfig(max_teleports=None), version, label=f"sf{v}")
+                   for v in (0.9, 1.1)]
         return [f.state for f in futures] and [f.result() for f in futures]
 
     threading.Thread(target=kill_one, daemon=True).start()
@@ -106,5 +108,5 @@ def test_killed_sumo_fails_only_its_evaluation_and_the_retry_succeeds(
     from calibration.supply import evaluate_parameters
 
     clean = evaluate_parameters({"speed_factor": 0.9, **REROUTE}, net_file=adlershof_file, route_files=[routes],
-                                observed=pd.read_parquet(obs_file), seed=1)
+                                observed=pd.read_parquet(obs_file), seed=1, max_teleports=None)
     assert results[0].loss == clean.loss
