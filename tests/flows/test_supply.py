@@ -58,8 +58,17 @@ def test_spsa_on_sumo_moves_speed_factor_toward_truth(prefect_harness, adlershof
 
 def _sumo_pids(route_file: Path) -> list[int]:
     """Return the pids of the SUMO processes running this route file (and no one else's)."""
-    out = os.popen(f"pgrep -f 'bin/sumo .*{route_file}'").read().split()
-    return sorted(int(p) for p in out)
+    # Read /proc rather than `pgrep -f` through a shell: the shell's own command line
+    # matches the pattern, and it counted as a second SUMO.
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if argv and argv[0].endswith(b"bin/sumo") and str(route_file).encode() in b" ".join(argv):
+            pids.append(int(proc.name))
+    return sorted(pids)
 
 
 def test_killed_sumo_fails_only_its_evaluation_and_the_retry_succeeds(
