@@ -114,12 +114,13 @@ class Twin:
                                           intervals_s=intervals_s, n_days=self.n_days)
 
 
-def run_config(twin: Twin, work: Path) -> RunConfig:
+def run_config(twin: Twin, work: Path, distance_threshold: float | None = None) -> RunConfig:
     """Return the run configuration of the method on the twin (defaults, the twin's rate and seed)."""
+    paths = {} if distance_threshold is None else {"paths": {"distance_threshold": distance_threshold}}
     return RunConfig(
         trips=twin.trips, counts=twin.counts, network=twin.network, output_dir=work / "run",
         result_storage=work / "cache", city="bench-twin",
-        penetration_rate=twin.spec["penetration_rate"], seed=twin.spec["seed"],
+        penetration_rate=twin.spec["penetration_rate"], seed=twin.spec["seed"], **paths,
     )
 
 
@@ -173,17 +174,24 @@ def task_times(flow_run_id: Any, timeout_s: float = 30.0) -> dict[str, float]:
 
 
 def cleaned_probes(config: RunConfig) -> pd.DataFrame:
-    """Return the probe trips the method keeps after cleaning (same rules, same network)."""
+    """Return the probe trips the method keeps after cleaning (same rules, same network).
+
+    ``attrs["penetration_rates"]`` holds the kept trips' rate per interval, as the
+    method uses it (``cleaning.effective_penetration_rates``).
+    """
     network = read_network(config.network)
     trips = io.read_trips(config.trips, known_edges=set(network.edges.index))
-    return cleaning.clean_trips(trips, network.edges, network.successors,
+    kept = cleaning.clean_trips(trips, network.edges, network.successors,
                                 min_speed_mph=config.cleaning.min_speed_mph,
                                 max_speed_mph=config.cleaning.max_speed_mph).trips
+    kept.attrs["penetration_rates"] = cleaning.effective_penetration_rates(
+        trips, kept, config.intervals_s, config.penetration_rates()).tolist()
+    return kept
 
 
 def uniform_routes(probes: pd.DataFrame, config: RunConfig, out: Path, seed: int) -> Path:
     """Write the uniform up-sampling of the probes as a route file."""
-    demand = upsample_probes(probes, penetration_rates=config.penetration_rates(),
+    demand = upsample_probes(probes, penetration_rates=probes.attrs["penetration_rates"],
                              intervals_s=config.intervals_s, seed=seed)
     return write_route_file(demand, out)
 
@@ -191,7 +199,7 @@ def uniform_routes(probes: pd.DataFrame, config: RunConfig, out: Path, seed: int
 def hourly_totals(probes: pd.DataFrame, config: RunConfig) -> np.ndarray:
     """Return the up-sampled probe trips departing in each hour of the day (trips/day)."""
     n_days = probes["date"].nunique()
-    rates = np.asarray(config.penetration_rates())
+    rates = np.asarray(probes.attrs["penetration_rates"])
     hour = np.floor(probes["depart_s"].to_numpy(float) / HOUR_S).astype(int).clip(0, 23)
     interval = metrics.interval_of(hour * HOUR_S, config.intervals_s)
     return np.bincount(hour, weights=1.0 / (n_days * rates[interval]), minlength=24)
@@ -211,9 +219,14 @@ def write_edgedata_counts(counts: pd.DataFrame, path: Path) -> Path:
     return path
 
 
+def _routes(probes: pd.DataFrame) -> pd.Series:
+    """Return each probe's route as a tuple (the trip table's edges are Arrow lists)."""
+    return pd.Series([tuple(edges) for edges in probes["edges"].tolist()], index=probes.index, dtype=object)
+
+
 def write_candidate_routes(probes: pd.DataFrame, path: Path) -> Path:
     """Write the distinct probe routes with ``probability`` = how many probe trips drove each."""
-    frequency = probes["edges"].map(tuple).value_counts(sort=True)
+    frequency = _routes(probes).value_counts(sort=True)
     root = ET.Element("routes")
     for i, (edges, n) in enumerate(frequency.items()):
         ET.SubElement(root, "route", id=f"c{i}", edges=" ".join(edges), probability=str(int(n)))
@@ -250,7 +263,7 @@ def routesampler_routes(probes: pd.DataFrame, counts: pd.DataFrame, config: RunC
         log["calls"].append({"interval": k, "wall_s": time.perf_counter() - start,
                              "command": " ".join(command[1:]), "stdout_tail": done.stdout[-600:],
                              "stderr_tail": done.stderr[-600:]})
-        log["candidate_routes"].append(int(probes[in_k]["edges"].map(tuple).nunique()))
+        log["candidate_routes"].append(int(_routes(probes[in_k]).nunique()))
         files.append(out)
     return files, log
 
@@ -384,6 +397,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                              "method's speed-patched one")
     parser.add_argument("--no-patched-run", action="store_true",
                         help="skip the extra run of the method's demand on the patched network")
+    parser.add_argument("--distance-threshold", type=float, default=None,
+                        help="paths.distance_threshold of the method (default: the configuration's)")
     parser.add_argument("--output", type=Path, default=Path("benchmarks/results/demand_twin.json"))
     args = parser.parse_args(argv)
 
@@ -392,7 +407,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     isolate_prefect(work)
     twin = Twin.read(args.twin)
-    config = run_config(twin, work)
+    config = run_config(twin, work, args.distance_threshold)
     counts = io.read_counts(config.counts)
     say = lambda msg: print(f"[bench-demand-twin] {msg}", file=sys.stderr, flush=True)  # noqa: E731
 

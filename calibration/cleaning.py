@@ -295,3 +295,26 @@ def _index_codes(values: Sequence[str], index: pd.Index) -> np.ndarray:
 
 def _is_list(value: object) -> bool:
     return isinstance(value, (list, tuple, np.ndarray))
+
+
+def effective_penetration_rates(
+    trips: pd.DataFrame, kept: pd.DataFrame, intervals_s: Sequence[tuple[float, float]],
+    penetration_rates: Sequence[float],
+) -> np.ndarray:
+    """Return each interval's penetration rate of the *kept* trips: rate × kept ÷ observed.
+
+    Cleaning drops trajectories, not trips: a probe too slow for the speed rule was
+    still a vehicle on the road. Dividing the kept trips by the probes' rate would count
+    every dropped one as a trip that never happened — on the congested demo twin the
+    5 mph rule drops 2.4 % of the probes, most of them in the peaks, and the AM total
+    came out 5.6 % low. Intervals by departure; one without kept trips keeps its rate.
+    """
+    rates = np.asarray(penetration_rates, dtype=float)
+    depart = trips["depart_s"].to_numpy(float)
+    is_kept = trips["trip_id"].isin(kept["trip_id"]).to_numpy()
+    out = rates.copy()
+    for k, (begin_s, end_s) in enumerate(intervals_s):
+        inside = (depart >= begin_s) & (depart < end_s)
+        if is_kept[inside].any():
+            out[k] = rates[k] * is_kept[inside].sum() / inside.sum()
+    return out

@@ -53,7 +53,9 @@ class PathsConfig(_Section):
     """Stage 4: clustered path sets."""
 
     linkage: str = Field("average", pattern="^(average|complete|single|weighted)$")
-    distance_threshold: float = Field(0.3, ge=0, le=1, description="cut at 1 − Jaccard similarity")
+    # 0.3 merged 29 % of the demo twin's probes into another route: GEH < 5 on only 80 % of
+    # all link-hours (uniform up-sampling 99 %); 0.1 gives 98 % (benchmarks/bench_demand_twin.py).
+    distance_threshold: float = Field(0.1, ge=0, le=1, description="cut at 1 − Jaccard similarity")
 
 
 class FlowConfig(_Section):

@@ -90,7 +90,7 @@ def build_path_set(
     edge_length_m: Mapping[str, float] | pd.Series,
     *,
     linkage: str = "average",
-    distance_threshold: float = 0.3,
+    distance_threshold: float = 0.1,
     max_paths_per_od: int | None = None,
 ) -> PathSet:
     """Return the representative paths of every OD pair and the path of every trip.

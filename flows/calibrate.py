@@ -42,7 +42,7 @@ def calibration_stages(config: RunConfig) -> dict:
     supply_files = supply.write_supply(spsa, out / "supply")
     # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
     upsampled = evaluation.build_baseline_demand(demand["cleaned"].trips, config.intervals_s,
-                                                 config.penetration_rates(), demand["weekday"].reference_date,
+                                                 demand["rates"], demand["weekday"].reference_date,
                                                  config.seed)
     baseline_files = evaluation.write_baseline_demand(upsampled, out / "baselines")
     cases = evaluation.plan_scenarios(demand["network"], demand["demand"], baseline_files, spsa, observed,

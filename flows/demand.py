@@ -15,17 +15,18 @@ def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, co
     """Compose stages 1-8 inside the calling flow; return what they wrote."""
     out = Path(config.output_dir)
     cleaned = demand.clean_trips(trips, network, config.cleaning)
+    rates = demand.effective_penetration_rates(trips, cleaned, config.intervals_s, config.penetration_rates())
     speeds = demand.update_speed_limits(cleaned.trips, network, config.network_update)
     sim_net = demand.write_network_outputs(net_file, speeds, out / "network", config.network_update.enabled)
     zones = demand.fit_zones(cleaned.trips, network, config.zoning, config.seed)
     zone_files = demand.write_zones(zones, out / "zones")
     path_set = demand.build_path_set(cleaned.trips, zones, network, config.paths)
     systems = demand.build_interval_systems(cleaned.trips, path_set, counts, network, config.intervals_s,
-                                            config.penetration_rates(), config.flow)
+                                            rates, config.flow)
     estimates = [demand.estimate_flows(system, config.flow) for system in systems]
     weekday = demand.build_demand(systems, estimates, path_set, cleaned.trips, config.intervals_s, config.seed)
     demand_files = demand.write_demand(weekday, estimates, systems, out / "demand")
-    return {"network": sim_net, "zones": zone_files, "demand": demand_files, "cleaned": cleaned,
+    return {"network": sim_net, "zones": zone_files, "demand": demand_files, "cleaned": cleaned, "rates": rates,
             "path_set": path_set, "systems": systems, "estimates": estimates, "weekday": weekday}
 
 

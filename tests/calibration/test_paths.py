@@ -53,7 +53,7 @@ def test_similarity_matrix_matches_pairs():
 
 def test_near_paths_cluster_and_a_detour_stays_apart():
     trips = make_trips([(0, 1, MAIN, 5), (0, 1, NEAR, 2), (0, 1, DETOUR, 1)])
-    result = build_path_set(trips, LENGTH_M)
+    result = build_path_set(trips, LENGTH_M, distance_threshold=0.3)
     paths = result.paths
     assert paths["path_id"].tolist() == [0, 1]
     assert paths["edges"].tolist() == [MAIN, DETOUR]
@@ -65,7 +65,7 @@ def test_near_paths_cluster_and_a_detour_stays_apart():
     # cut below d(MAIN, NEAR) = 190/1790 = 0.106 and the near variant becomes a path of its own
     assert len(build_path_set(trips, LENGTH_M, distance_threshold=0.1).paths) == 3
     # capped at one path per OD pair, every trip maps to the medoid of all three
-    capped = build_path_set(trips, LENGTH_M, max_paths_per_od=1)
+    capped = build_path_set(trips, LENGTH_M, max_paths_per_od=1, distance_threshold=0.3)
     assert capped.paths["edges"].tolist() == [MAIN]
     assert capped.trip_path.tolist() == [0] * 8
 
@@ -79,15 +79,15 @@ def test_representative_is_the_trip_weighted_medoid(counts, medoid):
     # d(A,B) = d(B,C) = 200/1300 = 2/13 and d(A,C) = 400/1400 = 2/7, all in one cluster.
     a, b, c = ["s", "e1", "e2"], ["s", "e2", "e3"], ["s", "e3", "e4"]
     trips = make_trips([(0, 1, a, counts[0]), (0, 1, b, counts[1]), (0, 1, c, counts[2])])
-    result = build_path_set(trips, LENGTH_M)
+    result = build_path_set(trips, LENGTH_M, distance_threshold=0.3)
     assert result.paths["edges"].tolist() == [medoid]
     assert result.paths["n_variants"].tolist() == [3]
 
 
 def test_tied_medoid_goes_to_the_more_travelled_path():
     a, b = ["s", "e1"], ["s", "e2"]
-    assert build_path_set(make_trips([(0, 1, a, 1), (0, 1, b, 2)]), LENGTH_M).paths["edges"][0] == b
-    assert build_path_set(make_trips([(0, 1, b, 1), (0, 1, a, 1)]), LENGTH_M).paths["edges"][0] == b
+    assert build_path_set(make_trips([(0, 1, a, 1), (0, 1, b, 2)]), LENGTH_M, distance_threshold=0.3).paths["edges"][0] == b
+    assert build_path_set(make_trips([(0, 1, b, 1), (0, 1, a, 1)]), LENGTH_M, distance_threshold=0.3).paths["edges"][0] == b
 
 
 def test_od_pairs_keep_single_and_intra_zonal_trips():
@@ -96,7 +96,7 @@ def test_od_pairs_keep_single_and_intra_zonal_trips():
         (0, 1, MAIN, 3), (0, 1, DETOUR, 4),
         (1, 1, ["c", "d"], 2),          # intra-zonal
     ])
-    result = build_path_set(trips, LENGTH_M)
+    result = build_path_set(trips, LENGTH_M, distance_threshold=0.3)
     od = result.od_pairs
     assert od[["origin_zone", "destination_zone"]].values.tolist() == [[0, 1], [1, 1], [2, 0]]
     assert od["od_id"].tolist() == [0, 1, 2]
