@@ -31,7 +31,7 @@ def clean_trips(trips: pd.DataFrame, network: Network, config: CleaningConfig) -
     return result
 
 
-@task(cache_policy=NO_CACHE)
+@task(cache_policy=CONTENT_INPUTS, persist_result=True)
 def effective_penetration_rates(trips: pd.DataFrame, cleaned: cleaning.CleaningResult,
                                 intervals_s: list[tuple[float, float]], rates: list[float]) -> list[float]:
     """Return the penetration rate of the kept trips per interval (the dropped ones were trips too)."""

@@ -78,7 +78,7 @@ def test_unchanged_inputs_hit_the_cache_changed_file_misses(prefect_harness, tmp
 
     first = flow(config, return_state=True)
     assert first.is_completed()
-    states1 = _task_states(first.state_details.flow_run_id, expect=15)
+    states1 = _task_states(first.state_details.flow_run_id, expect=16)
     assert states1["load_trips"] == "Completed" and states1["build_path_set"] == "Completed"
 
     # A second, separate run with another output folder and the same inputs: every cached step hits,
