@@ -8,11 +8,15 @@ the supply stage is judged on its own:
    (Prefect, 1 thread), and the same parallel iterations without Prefect
    (concurrent.futures) to isolate Prefect's own overhead per iteration.
 2. Convergence: from SUMO's defaults, ``--iterations`` SPSA iterations; the MSE at the
-   start, at the end, and the floor (true demand, true parameters, another seed).
+   start, at the end, and the floor (true demand, true parameters), all three on a seed
+   the calibration never saw; and each parameter's sensitivity (the truth with only
+   that parameter at its default).
 
     .venv/bin/python benchmarks/bench_spsa.py --twin demo/twin --iterations 25
+    .venv/bin/python benchmarks/bench_spsa.py --twin demo/twin --parts speed --speed-iterations 6
 
-Writes ``benchmarks/results/spsa.json``.
+Speed figures mean something only on a quiet machine. Writes (merges into)
+``benchmarks/results/spsa.json`` and the convergence history ``spsa_history.csv``.
 """
 
 from __future__ import annotations
