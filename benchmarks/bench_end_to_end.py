@@ -55,6 +55,8 @@ def scenario_figures(row: dict) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--work", type=Path, default=None, help="folder for the twin (default: a temp dir)")
+    parser.add_argument("--probe-length-bias", type=float, default=None,
+                        help="build the twin with probes that over-represent long trips (trajcal twin option)")
     parser.add_argument("--output", type=Path, default=ROOT / "benchmarks" / "results" / "end_to_end.json")
     args = parser.parse_args()
 
@@ -62,7 +64,8 @@ def main() -> None:
     env = dict(os.environ, PYTHONPATH=str(ROOT), PREFECT_HOME=str(work / "prefect-home"),
                PREFECT_SERVER_ANALYTICS_ENABLED="false")
     env.pop("PREFECT_API_URL", None)
-    twin_s = _run(["twin", "--preset", "demo", "--out", str(work / "twin")], env)
+    bias = [] if args.probe_length_bias is None else ["--probe-length-bias", str(args.probe_length_bias)]
+    twin_s = _run(["twin", "--preset", "demo", "--out", str(work / "twin"), *bias], env)
     calibrate_s = _run(["calibrate", "--config", str(work / "twin" / "config.yaml")], env)
 
     run = work / "twin" / "run"
@@ -87,7 +90,9 @@ def main() -> None:
         "demo_s": twin_s + calibrate_s,
         "twin_s": twin_s,
         "calibrate_s": calibrate_s,
-        "command": "python benchmarks/bench_end_to_end.py",
+        "probe_length_bias": args.probe_length_bias or 0.0,
+        "command": "python benchmarks/bench_end_to_end.py"
+                   + (f" --probe-length-bias {args.probe_length_bias}" if args.probe_length_bias else ""),
     }
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(figures, indent=2) + "\n")

@@ -124,6 +124,9 @@ class TwinSpec(BaseModel):
                                  description="expected full-scale trips of an average weekday")
     n_days: int = Field(5, ge=1, le=60, description="simulated weekdays")
     penetration_rate: float = Field(0.075, gt=0, le=1, description="probe share of completed trips")
+    probe_length_bias: float = Field(
+        0.0, ge=0, le=3,
+        description="a trip's chance of being a probe grows as (route length / mean) ** bias; 0: uniform")
     n_zones: int = Field(10, ge=2, le=60, description="hidden zones")
     access_edges_per_zone: int = Field(4, ge=1, description="origin/destination edges per zone")
     max_routes_per_pair: int = Field(3, ge=1, le=3,
@@ -435,6 +438,34 @@ def _point_on(shape: list[tuple[float, float]], u: float) -> tuple[float, float]
     return float(np.interp(at, cum, pts[:, 0])), float(np.interp(at, cum, pts[:, 1]))
 
 
+def probe_probability(length_m: np.ndarray, eligible: np.ndarray, penetration_rate: float,
+                      bias: float = 0.0) -> np.ndarray:
+    """Return each trip's chance of being a probe: ∝ (length / mean length) ** bias, mean = the rate.
+
+    Real connected-car data over-represent long trips (a trip of a few minutes is often
+    not recorded at all); the paper's uniform up-sampling baselines jammed for that
+    reason. ``bias`` 0 gives every eligible trip ``penetration_rate``. The mean over the
+    eligible trips stays ``penetration_rate`` (chances are capped at 1 and the rest
+    rescaled); ineligible trips get 0.
+    """
+    chance = np.zeros(len(length_m))
+    if not eligible.any():
+        return chance
+    if bias == 0:
+        chance[eligible] = penetration_rate
+        return chance
+    length = length_m[eligible]
+    weight = (np.where(np.isfinite(length), length, np.nanmean(length)) / np.nanmean(length)) ** bias
+    p = weight * penetration_rate / weight.mean()
+    capped = np.zeros(p.size, dtype=bool)
+    while (p > 1).any():  # cap at 1 and share what is left among the others; ends: capped only grows
+        capped |= p >= 1
+        budget = penetration_rate * p.size - capped.sum()
+        p = np.where(capped, 1.0, weight * budget / weight[~capped].sum())
+    chance[eligible] = p
+    return chance
+
+
 def _gps_points(net: Network, edges: pd.Series, rng: np.random.Generator,
                 noise_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Return noisy lon/lat of a random point on each of ``edges``."""
@@ -632,7 +663,9 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
 
         rng = np.random.default_rng([spec.seed, 2, day])
         eligible = (trips["arrived"] & (trips["depart_s"] < DAY_S)).to_numpy()
-        trips["is_probe"] = eligible & (rng.uniform(size=len(trips)) < spec.penetration_rate)
+        chance = probe_probability(trips["route_length_m"].to_numpy(float), eligible, spec.penetration_rate,
+                                   spec.probe_length_bias)
+        trips["is_probe"] = eligible & (rng.uniform(size=len(trips)) < chance)
         probes = trips[trips["is_probe"]].copy()
         probes["trip_id"] = "d" + str(day) + "_" + probes["vehicle_id"]
         probes["origin_lon"], probes["origin_lat"] = _gps_points(

@@ -214,3 +214,25 @@ def test_dates_skip_weekends():
     dates = TwinSpec.small(n_days=6, start_date=dt.date(2024, 3, 7)).dates()
     assert [d.isoformat() for d in dates] == [
         "2024-03-07", "2024-03-08", "2024-03-11", "2024-03-12", "2024-03-13", "2024-03-14"]
+
+
+def test_probe_probability_over_represents_long_trips_and_keeps_the_rate():
+    import numpy as np
+
+    from calibration.twin import probe_probability
+
+    rng = np.random.default_rng(0)
+    length = rng.lognormal(7.0, 0.6, 5000)
+    eligible = np.ones(length.size, dtype=bool)
+    eligible[:50] = False
+    uniform = probe_probability(length, eligible, 0.075)
+    assert (uniform[eligible] == 0.075).all() and (uniform[~eligible] == 0).all()
+    for bias in (1.0, 2.0):
+        chance = probe_probability(length, eligible, 0.075, bias)
+        assert chance[eligible].mean() == pytest.approx(0.075)
+        assert (chance[~eligible] == 0).all() and chance.max() <= 1.0
+        longest, shortest = np.argmax(np.where(eligible, length, 0)), np.argmin(np.where(eligible, length, np.inf))
+        assert chance[longest] > 10 * chance[shortest]
+    # a rate so high that long trips are certain: capped at 1, the rest share the remainder
+    capped = probe_probability(length, eligible, 0.6, 3.0)
+    assert capped.max() == 1.0 and capped[eligible].mean() == pytest.approx(0.6)
