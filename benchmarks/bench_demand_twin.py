@@ -177,15 +177,16 @@ def cleaned_probes(config: RunConfig) -> pd.DataFrame:
     """Return the probe trips the method keeps after cleaning (same rules, same network).
 
     ``attrs["penetration_rates"]`` holds the kept trips' rate per interval, as the
-    method uses it (``cleaning.effective_penetration_rates``).
+    method uses it (``CleaningResult.effective_penetration_rates``).
     """
     network = read_network(config.network)
     trips = io.read_trips(config.trips, known_edges=set(network.edges.index))
-    kept = cleaning.clean_trips(trips, network.edges, network.successors,
-                                min_speed_mph=config.cleaning.min_speed_mph,
-                                max_speed_mph=config.cleaning.max_speed_mph).trips
-    kept.attrs["penetration_rates"] = cleaning.effective_penetration_rates(
-        trips, kept, config.intervals_s, config.penetration_rates()).tolist()
+    result = cleaning.clean_trips(trips, network.edges, network.successors,
+                                  min_speed_mph=config.cleaning.min_speed_mph,
+                                  max_speed_mph=config.cleaning.max_speed_mph)
+    kept = result.trips
+    kept.attrs["penetration_rates"] = result.effective_penetration_rates(
+        config.intervals_s, config.penetration_rates()).tolist()
     return kept
 
 

@@ -33,8 +33,8 @@ class CleaningResult:
     Attributes
     ----------
     trips : the kept rows of the input, unchanged and with their original index.
-    dropped : one row per dropped trip, in input order: ``trip_id``, ``reason`` (one of
-        :data:`DROP_REASONS`) and ``detail`` (what was found, for a human).
+    dropped : one row per dropped trip, in input order: ``trip_id``, ``depart_s``, ``reason``
+        (one of :data:`DROP_REASONS`) and ``detail`` (what was found, for a human).
     """
 
     trips: pd.DataFrame
@@ -44,6 +44,28 @@ class CleaningResult:
         """Return the number of dropped trips per reason (every reason, zeros included)."""
         counts = self.dropped["reason"].value_counts()
         return counts.reindex(list(DROP_REASONS), fill_value=0).rename("n_trips").rename_axis("reason")
+
+    def effective_penetration_rates(
+        self, intervals_s: Sequence[tuple[float, float]], penetration_rates: Sequence[float],
+    ) -> np.ndarray:
+        """Return each interval's penetration rate of the *kept* trips: rate × kept ÷ observed.
+
+        Cleaning drops trajectories, not trips: a probe too slow for the speed rule was
+        still a vehicle on the road. Dividing the kept trips by the probes' rate would count
+        every dropped one as a trip that never happened — on the congested demo twin the
+        5 mph rule drops 2.4 % of the probes, most of them in the peaks, and the AM total
+        came out 5.6 % low. Intervals by departure; one without kept trips keeps its rate.
+        """
+        rates = np.asarray(penetration_rates, dtype=float)
+        kept_s = self.trips["depart_s"].to_numpy(float)
+        dropped_s = self.dropped["depart_s"].to_numpy(float)
+        out = rates.copy()
+        for k, (begin_s, end_s) in enumerate(intervals_s):
+            kept = np.count_nonzero((kept_s >= begin_s) & (kept_s < end_s))
+            if kept:
+                lost = np.count_nonzero((dropped_s >= begin_s) & (dropped_s < end_s))
+                out[k] = rates[k] * kept / (kept + lost)
+        return out
 
 
 def clean_trips(
@@ -162,9 +184,10 @@ def clean_trips(
     kept[rows] = False
     table = pd.DataFrame({
         "trip_id": trips["trip_id"].to_numpy()[rows],
+        "depart_s": trips["depart_s"].to_numpy(float)[rows],
         "reason": [dropped[r][0] for r in rows],
         "detail": [dropped[r][1] for r in rows],
-    }, columns=["trip_id", "reason", "detail"])
+    }, columns=["trip_id", "depart_s", "reason", "detail"])
     return CleaningResult(trips=trips.loc[kept], dropped=table)
 
 
@@ -295,26 +318,3 @@ def _index_codes(values: Sequence[str], index: pd.Index) -> np.ndarray:
 
 def _is_list(value: object) -> bool:
     return isinstance(value, (list, tuple, np.ndarray))
-
-
-def effective_penetration_rates(
-    trips: pd.DataFrame, kept: pd.DataFrame, intervals_s: Sequence[tuple[float, float]],
-    penetration_rates: Sequence[float],
-) -> np.ndarray:
-    """Return each interval's penetration rate of the *kept* trips: rate × kept ÷ observed.
-
-    Cleaning drops trajectories, not trips: a probe too slow for the speed rule was
-    still a vehicle on the road. Dividing the kept trips by the probes' rate would count
-    every dropped one as a trip that never happened — on the congested demo twin the
-    5 mph rule drops 2.4 % of the probes, most of them in the peaks, and the AM total
-    came out 5.6 % low. Intervals by departure; one without kept trips keeps its rate.
-    """
-    rates = np.asarray(penetration_rates, dtype=float)
-    depart = trips["depart_s"].to_numpy(float)
-    is_kept = trips["trip_id"].isin(kept["trip_id"]).to_numpy()
-    out = rates.copy()
-    for k, (begin_s, end_s) in enumerate(intervals_s):
-        inside = (depart >= begin_s) & (depart < end_s)
-        if is_kept[inside].any():
-            out[k] = rates[k] * is_kept[inside].sum() / inside.sum()
-    return out

@@ -15,7 +15,7 @@ def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, co
     """Compose stages 1-8 inside the calling flow; return what they wrote."""
     out = Path(config.output_dir)
     cleaned = demand.clean_trips(trips, network, config.cleaning)
-    rates = demand.effective_penetration_rates(trips, cleaned, config.intervals_s, config.penetration_rates())
+    rates = demand.effective_penetration_rates(cleaned, config.intervals_s, config.penetration_rates())
     speeds = demand.update_speed_limits(cleaned.trips, network, config.network_update)
     sim_net = demand.write_network_outputs(net_file, speeds, out / "network", config.network_update.enabled)
     zones = demand.fit_zones(cleaned.trips, network, config.zoning, config.seed)

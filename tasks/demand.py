@@ -32,10 +32,10 @@ def clean_trips(trips: pd.DataFrame, network: Network, config: CleaningConfig) -
 
 
 @task(cache_policy=CONTENT_INPUTS, persist_result=True)
-def effective_penetration_rates(trips: pd.DataFrame, cleaned: cleaning.CleaningResult,
-                                intervals_s: list[tuple[float, float]], rates: list[float]) -> list[float]:
+def effective_penetration_rates(cleaned: cleaning.CleaningResult, intervals_s: list[tuple[float, float]],
+                                rates: list[float]) -> list[float]:
     """Return the penetration rate of the kept trips per interval (the dropped ones were trips too)."""
-    effective = cleaning.effective_penetration_rates(trips, cleaned.trips, intervals_s, rates)
+    effective = cleaned.effective_penetration_rates(intervals_s, rates)
     get_run_logger().info("penetration rate of the kept trips by interval: %s",
                           ", ".join(f"{r:.4f}" for r in effective))
     return effective.tolist()

@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 
 from calibration._errors import InputError
-from calibration.cleaning import DROP_REASONS, MPS_PER_MPH, clean_trips, effective_penetration_rates
+from calibration.cleaning import DROP_REASONS, MPS_PER_MPH, CleaningResult, clean_trips
 
 
 @pytest.fixture
@@ -89,8 +89,9 @@ def test_bad_input_is_reported(network):
 def test_effective_penetration_rate_counts_the_dropped_trips_as_trips():
     trips = pd.DataFrame({"trip_id": [f"t{i}" for i in range(10)],
                           "depart_s": [100.0, 200, 300, 400, 4000, 4100, 4200, 4300, 8000, 8100]})
-    kept = trips[trips["trip_id"].isin(["t0", "t1", "t2", "t4", "t5", "t6", "t7"])]
-    rates = effective_penetration_rates(trips, kept, [(0, 3600), (3600, 7200), (7200, 10800), (10800, 14400)],
-                                        [0.1, 0.1, 0.2, 0.3])
+    is_kept = trips["trip_id"].isin(["t0", "t1", "t2", "t4", "t5", "t6", "t7"])
+    result = CleaningResult(trips=trips[is_kept], dropped=trips[~is_kept].assign(reason="too_slow", detail=""))
+    rates = result.effective_penetration_rates([(0, 3600), (3600, 7200), (7200, 10800), (10800, 14400)],
+                                               [0.1, 0.1, 0.2, 0.3])
     # 3 of 4 kept; 4 of 4; 0 of 2 (nothing kept: rate unchanged); no trips at all
     assert rates.tolist() == pytest.approx([0.075, 0.1, 0.2, 0.3])
