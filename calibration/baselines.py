@@ -55,7 +55,7 @@ __all__ = [
     "simulate_and_evaluate",
     "twin_floor_case",
     "typical_day_floor",
-    "typical_day_route_file",
+    "typical_day_route_files",
     "twin_truth_dir",
     "upsampled_demand",
 ]
@@ -263,42 +263,45 @@ def floor_fit(
 
 # --- the typical-day floor ----------------------------------------------------------------
 
-def typical_day_route_file(truth_dir: Path, case: TwinFloorCase, other_day: int, out_file: Path) -> Path:
-    """Write day ``other_day``'s true demand with ``case``'s probe trips in place of its own.
+def typical_day_route_files(truth_dir: Path, case: TwinFloorCase, out_dir: Path) -> dict[int, Path]:
+    """Write, for every twin day but the reference one, its true demand with ``case``'s probe trips.
 
-    The other day's probe vehicles leave (so that the total stays a day's); the
+    Each other day's probe vehicles leave (so that the total stays a day's); the
     reference day's tagged trips come in with their true routes and departures and
     their own ids, so ``case.observed`` scores them. The others are renamed
-    ``d<day>_<id>`` to keep ids unique.
+    ``d<day>_<id>`` to keep ids unique. Returns day → ``floor_day<day>.rou.xml``.
     """
-    truth_dir = Path(truth_dir)
-    if other_day == case.day:
-        msg = f"the typical-day floor needs a day other than the reference day {case.day}."
-        raise InputError(msg)
-    other_file = truth_dir / "routes" / f"day{other_day}.rou.xml"
-    if not other_file.exists():
-        msg = f"{other_file}: no true route file for twin day {other_day}."
-        raise InputError(msg)
+    truth_dir, out_dir = Path(truth_dir), Path(out_dir)
+    n_days = len(json.loads((truth_dir / "parameters.json").read_text())["dates"])
     truth = pd.read_parquet(truth_dir / "trips.parquet", columns=["day", "vehicle_id", "is_probe"])
-    other_probes = set(truth.loc[(truth["day"] == other_day) & truth["is_probe"], "vehicle_id"])
     tagged = set(case.observed["vehicle_id"])
-    vehicles = [v for v in ET.parse(other_file).getroot().iter("vehicle")
-                if v.get("id") not in other_probes]
-    for vehicle in vehicles:
-        vehicle.set("id", f"d{other_day}_{vehicle.get('id')}")
     reference = [v for v in ET.parse(case.route_file).getroot().iter("vehicle") if v.get("id") in tagged]
     if len(reference) != len(tagged):
         msg = (f"{case.route_file}: {len(tagged) - len(reference)} of the {len(tagged)} tagged trips "
                "are not in the reference day's true route file.")
         raise InputError(msg)
-    root = ET.Element("routes")
-    root.append(ET.Comment(f" true demand of twin day {other_day} with the {len(reference)} probe trips "
-                           f"of day {case.day} "))
-    root.extend(sorted(vehicles + reference, key=lambda v: float(v.get("depart"))))
-    ET.indent(root, space="    ")
-    with io.atomic_path(out_file) as tmp:
-        ET.ElementTree(root).write(tmp, encoding="utf-8", xml_declaration=True)
-    return Path(out_file)
+    written = {}
+    for day in range(n_days):
+        if day == case.day:
+            continue
+        day_file = truth_dir / "routes" / f"day{day}.rou.xml"
+        if not day_file.exists():
+            msg = f"{day_file}: no true route file for twin day {day}."
+            raise InputError(msg)
+        day_probes = set(truth.loc[(truth["day"] == day) & truth["is_probe"], "vehicle_id"])
+        vehicles = [v for v in ET.parse(day_file).getroot().iter("vehicle") if v.get("id") not in day_probes]
+        for vehicle in vehicles:
+            vehicle.set("id", f"d{day}_{vehicle.get('id')}")
+        root = ET.Element("routes")
+        root.append(ET.Comment(f" true demand of twin day {day} with the {len(reference)} probe trips "
+                               f"of day {case.day} "))
+        root.extend(sorted(vehicles + reference, key=lambda v: float(v.get("depart"))))
+        ET.indent(root, space="    ")
+        out_file = out_dir / f"floor_day{day}.rou.xml"
+        with io.atomic_path(out_file) as tmp:
+            ET.ElementTree(root).write(tmp, encoding="utf-8", xml_declaration=True)
+        written[day] = out_file
+    return written
 
 
 def typical_day_floor(fits: Mapping[str, ScenarioFit]) -> tuple[ScenarioFit, dict[str, float]]:

@@ -9,7 +9,6 @@ comparison with a warning, the calibrated scenario failing fails the run.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -105,12 +104,9 @@ def plan_floor(trips_file: Path, net_file: Path, observed_file: Path, out_dir: P
     get_run_logger().info("floor: twin day %d, true parameters, seed %d", case.day, case.seed)
     cases = {baselines.FLOOR: ScenarioCase(Path(net_file), case.route_file, None, case.parameters, observed,
                                            case.seed)}
-    n_days = len(json.loads((truth_dir / "parameters.json").read_text())["dates"])
-    for day in range(n_days):
-        if day != case.day:
-            routes = baselines.typical_day_route_file(truth_dir, case, day, out_dir / f"floor_day{day}.rou.xml")
-            cases[f"{baselines.TYPICAL_DAY_FLOOR} d{day}"] = ScenarioCase(
-                Path(net_file), routes, None, case.parameters, observed, case.seed)
+    for day, routes in baselines.typical_day_route_files(truth_dir, case, out_dir).items():
+        cases[f"{baselines.TYPICAL_DAY_FLOOR} d{day}"] = ScenarioCase(
+            Path(net_file), routes, None, case.parameters, observed, case.seed)
     return cases
 
 
@@ -124,9 +120,10 @@ def select_typical_day_floor(fits: Mapping[str, ScenarioFit]) -> tuple[dict[str,
         return kept, {}
     floor, mses = baselines.typical_day_floor(per_day)
     kept[baselines.TYPICAL_DAY_FLOOR] = floor
-    get_run_logger().info("typical-day floor: median of %d other days, MSE %.0f s² (days: %s)", len(mses),
-                          floor.mse_s2, ", ".join(f"{n.removeprefix(prefix)} {v:.0f}" for n, v in mses.items()))
-    return kept, {name.removeprefix(prefix): mse for name, mse in mses.items()}
+    by_day = {name.removeprefix(prefix): mse for name, mse in mses.items()}
+    get_run_logger().info("typical-day floor: median of %d other days, MSE %.0f s² (days: %s)", len(by_day),
+                          floor.mse_s2, ", ".join(f"{day} {mse:.0f}" for day, mse in by_day.items()))
+    return kept, by_day
 
 
 @task(cache_policy=CONTENT_INPUTS, persist_result=True, retries=1, retry_delay_seconds=2,
