@@ -43,7 +43,6 @@ import pickle
 import platform
 import re
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -67,6 +66,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from calibration import io  # noqa: E402
 from calibration.network import Network, read_network  # noqa: E402
 from calibration.simulation import sumo_binary  # noqa: E402
+from bench_flow_qp import time_qp  # noqa: E402  (the same timing loop, one place)
 
 HOUR_S = 3600.0
 BIRMINGHAM_LONLAT = (-86.80, 33.52)  # Birmingham, Alabama: the paper's city
@@ -451,33 +451,19 @@ def _cached_results(cache: Path) -> tuple[list, list]:
 
 # --- the QP of one interval ------------------------------------------------------------------------
 
-def _time_qp(system: Any, runs: int, **options: Any) -> dict[str, Any]:
-    from calibration.flow_estimation import estimate_flows
-
-    wall, osqp_s = [], []
-    for _ in range(runs):
-        start = time.perf_counter()
-        estimate = estimate_flows(system, **options)
-        wall.append(time.perf_counter() - start)
-        osqp_s.append(estimate.solve_time_s)
-    return {"wall_median_s": statistics.median(wall), "osqp_median_s": statistics.median(osqp_s), "runs_s": wall,
-            "status": estimate.status, "objective": estimate.objective.value, "iterations": estimate.iterations,
-            "rounds": estimate.rounds, "capacity_rows": estimate.capacity_rows_added}
-
-
 def _naive_grandchild(queue: mp.Queue, system_file: str, runs: int) -> None:
     with open(system_file, "rb") as fh:
         system = pickle.load(fh)
-    queue.put(_time_qp(system, runs, formulation="naive"))
+    queue.put(time_qp(system, runs, formulation="naive"))
 
 
 def qp_child(work: Path, args: argparse.Namespace) -> dict[str, Any]:
     """Time the lifted QP (median of runs) and the naive one with a time and memory cap."""
     with open(work / "system.pkl", "rb") as fh:
         system = pickle.load(fh)
-    lifted = _time_qp(system, args.runs)
+    lifted = time_qp(system, args.runs)
     # The worst case of the lifted program: every capacity row from the start.
-    all_rows = _time_qp(system, args.runs, capacity_rows="all")
+    all_rows = time_qp(system, args.runs, capacity_rows="all")
     prior_link = system.link_path_incidence @ (system.assignment_matrix @ system.od_prior)
     context = {"links_over_capacity_at_prior": int((prior_link > system.link_capacity).sum()),
                "max_prior_volume_capacity_ratio": float((prior_link / system.link_capacity).max())}

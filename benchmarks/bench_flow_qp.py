@@ -180,7 +180,7 @@ def random_system(
     )
 
 
-def _time(system: IntervalSystem, runs: int, **options: object) -> dict:
+def time_qp(system: IntervalSystem, runs: int, **options: object) -> dict:
     """Return wall and OSQP times (median of runs) and the last estimate's figures."""
     wall, osqp_s = [], []
     for _ in range(runs):
@@ -202,7 +202,7 @@ def _time(system: IntervalSystem, runs: int, **options: object) -> dict:
 
 def _naive_child(queue: mp.Queue, size: dict, runs: int) -> None:
     system = random_system(**size)
-    queue.put(_time(system, runs, formulation="naive"))
+    queue.put(time_qp(system, runs, formulation="naive"))
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -229,8 +229,8 @@ def main(argv: list[str] | None = None) -> dict:
     system = random_system(**size)
     build_s = time.perf_counter() - start
 
-    lifted = _time(system, args.runs)
-    lifted_all = _time(system, args.runs, capacity_rows="all")
+    lifted = time_qp(system, args.runs)
+    lifted_all = time_qp(system, args.runs, capacity_rows="all")
 
     queue: mp.Queue = mp.get_context("fork").Queue()
     child = mp.get_context("fork").Process(target=_naive_child, args=(queue, size, args.runs))
