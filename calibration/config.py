@@ -193,6 +193,7 @@ class RunConfig(MethodSettings):
         None, pattern=r"^[\w-]+/[\w-]+$",
         description="a saved Prefect storage block <type>/<name>; overrides result_storage")
     city: str = Field("city", pattern=r"^[A-Za-z0-9_.-]+$", description="name used for runs and folders")
+
     @property
     def cache_dir(self) -> Path:
         return self.result_storage or self.output_dir.parent / ".trajcal-cache"

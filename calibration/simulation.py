@@ -109,6 +109,7 @@ def build_command(
     record_routes: bool,
     time_to_teleport_s: float,
     extra_options: Sequence[str],
+    max_teleports: int | None = None,
 ) -> list[str]:
     """Return the SUMO command line of one meso run writing its outputs to ``out_dir``."""
     command = [
@@ -130,6 +131,8 @@ def build_command(
     ]
     if end_s is not None:
         command += ["--end", f"{end_s:g}"]
+    if max_teleports is not None:
+        command += ["--max-num-teleports", str(int(max_teleports))]
     if record_routes:
         command += [
             "--vehroute-output", str(out_dir / "vehroutes.xml"),
@@ -198,8 +201,7 @@ def run_simulation(
             [vtype_file, *[Path(p) for p in additional_files]], out_dir,
             values=values, begin_s=begin_s, end_s=end_s, seed=seed,
             record_routes=record_routes, time_to_teleport_s=time_to_teleport_s,
-            extra_options=[*(["--max-num-teleports", str(int(max_teleports))] if max_teleports is not None
-                             else []), *extra_options],
+            extra_options=extra_options, max_teleports=max_teleports,
         )
         wall_time_s, output = _run(command, out_dir, timeout_s=timeout_s, progress=progress)
         trips = read_tripinfo(out_dir / "tripinfo.xml")

@@ -451,11 +451,9 @@ def probe_probability(length_m: np.ndarray, eligible: np.ndarray, penetration_ra
     chance = np.zeros(len(length_m))
     if not eligible.any():
         return chance
-    if bias == 0:
-        chance[eligible] = penetration_rate
-        return chance
     length = length_m[eligible]
-    weight = (np.where(np.isfinite(length), length, np.nanmean(length)) / np.nanmean(length)) ** bias
+    mean = np.nanmean(length)
+    weight = (np.where(np.isfinite(length), length, mean) / mean) ** bias  # bias 0: all 1, the uniform rate
     p = weight * penetration_rate / weight.mean()
     capped = np.zeros(p.size, dtype=bool)
     while (p > 1).any():  # cap at 1 and share what is left among the others; ends: capped only grows
