@@ -210,7 +210,10 @@ def build_interval_systems(
         Probe trips with columns ``trip_id``, ``date``, ``depart_s`` (seconds
         since midnight) and ``path_id``. A trip belongs to the interval its
         departure falls in, ``begin_s <= depart_s < end_s``. Trips without a
-        path (``path_id`` missing) are left out with a warning.
+        path (``path_id`` missing) are left out with a warning. An optional
+        ``weight`` column says how many probe trips each one counts for in G,
+        x̃ and the bounds (default 1; see
+        :meth:`calibration.cleaning.CleaningResult.departure_weights`).
     paths : pandas.DataFrame
         The path set: ``path_id``, ``origin_zone``, ``destination_zone``,
         ``edges`` (list of edge ids).
@@ -317,7 +320,7 @@ def build_interval_systems(
         (np.ones(n_paths), (od_of_path, np.arange(n_paths))), shape=(n_od, n_paths)
     )
 
-    trip_path, trip_depart_s, days = _index_trips(trips_with_paths, path_ids)
+    trip_path, trip_depart_s, trip_weight, days = _index_trips(trips_with_paths, path_ids)
     if n_days is None:
         n_days = days
     if not (isinstance(n_days, (int, np.integer)) and n_days >= 1):
@@ -333,7 +336,7 @@ def build_interval_systems(
         )
         warnings.warn(msg, stacklevel=2)
 
-    all_day_path = np.bincount(trip_path, minlength=n_paths).astype(float)
+    all_day_path = np.bincount(trip_path, weights=trip_weight, minlength=n_paths)
     all_day_od = od_path @ all_day_path
     n_paths_of_od = np.bincount(od_of_path, minlength=n_od).astype(float)
 
@@ -343,7 +346,7 @@ def build_interval_systems(
     for k, (begin_s, end_s) in enumerate(bounds):
         label = format_interval(k, begin_s, end_s)
         in_k = trip_interval == k
-        observed_path = np.bincount(trip_path[in_k], minlength=n_paths).astype(float)
+        observed_path = np.bincount(trip_path[in_k], weights=trip_weight[in_k], minlength=n_paths)
         observed_od = od_path @ observed_path
         n_observed = float(observed_path.sum())
         if n_observed == 0:
@@ -536,8 +539,8 @@ def _lanes(edges: pd.DataFrame, edge_ids: np.ndarray) -> np.ndarray:
     return values
 
 
-def _index_trips(trips: pd.DataFrame, path_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Return each usable trip's path position and departure, and the number of dates."""
+def _index_trips(trips: pd.DataFrame, path_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Return each usable trip's path position, departure and weight, and the number of dates."""
     _require_columns(trips, ["trip_id", "date", "depart_s", "path_id"], "trips_with_paths")
     n_dates = int(trips["date"].nunique())
     depart_s = pd.to_numeric(trips["depart_s"], errors="coerce").to_numpy(dtype=float)
@@ -558,7 +561,13 @@ def _index_trips(trips: pd.DataFrame, path_ids: np.ndarray) -> tuple[np.ndarray,
         bad = trips.loc[has_path, "trip_id"].to_numpy()[trip_path.isna().to_numpy()][:5].tolist()
         msg = f"trips {bad} name a path_id that is not in `paths`; merge trip_path from the same path set."
         raise InputError(msg)
-    return trip_path.to_numpy(dtype=np.int64), depart_s[has_path], n_dates
+    weight = np.ones(len(trips)) if "weight" not in trips else pd.to_numeric(
+        trips["weight"], errors="coerce").to_numpy(dtype=float)
+    if not (np.isfinite(weight) & (weight > 0)).all():
+        bad = trips.loc[~(np.isfinite(weight) & (weight > 0)), "trip_id"].head(5).tolist()
+        msg = f"trips {bad} have a `weight` that is not a positive number (trips it stands for)."
+        raise InputError(msg)
+    return trip_path.to_numpy(dtype=np.int64), depart_s[has_path], weight[has_path], n_dates
 
 
 def _interval_of(depart_s: np.ndarray, bounds: list[tuple[float, float]]) -> np.ndarray:

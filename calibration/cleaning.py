@@ -22,6 +22,9 @@ from calibration._errors import InputError
 MPS_PER_MPH = 0.44704
 """Metres per second in one mile per hour (exact)."""
 
+DEPARTURE_BIN_S = 1800.0
+"""Width of the time-of-day bins in which :meth:`CleaningResult.departure_weights` counts drops."""
+
 DROP_REASONS = ("empty_route", "unknown_edge", "disconnected", "too_slow", "too_fast")
 """Why a trip is dropped, in the order the checks run; a trip gets the first that applies."""
 
@@ -44,6 +47,41 @@ class CleaningResult:
         """Return the number of dropped trips per reason (every reason, zeros included)."""
         counts = self.dropped["reason"].value_counts()
         return counts.reindex(list(DROP_REASONS), fill_value=0).rename("n_trips").rename_axis("reason")
+
+    def departure_weights(
+        self, intervals_s: Sequence[tuple[float, float]] | None = None, bin_s: float = DEPARTURE_BIN_S,
+    ) -> np.ndarray:
+        """Return, per kept trip, how many observed trips it stands for in its departure bin.
+
+        The weight is (kept + dropped) ÷ kept among the trips departing in the same
+        ``bin_s``-wide bin of the day. The speed rule drops the probes stuck in queues, so
+        the drops crowd into the peak hours (on the congested demo twin 3-6 % of the probes
+        of 08:00-10:00 and 17:00-19:00, under 1 % in the shoulders), on the paths that
+        queue; demand built from the kept trips alone moves from the peak hour and its
+        queued paths to the shoulders, and the queues shrink. Weighted, they come back.
+
+        With ``intervals_s`` the weights are scaled to sum to the kept trips of each
+        interval: they then move demand within an interval and leave its total to
+        :meth:`effective_penetration_rates`, which already counts the drops.
+        """
+        if bin_s <= 0:
+            msg = f"bin_s must be positive, got {bin_s}."
+            raise InputError(msg)
+        kept_s = self.trips["depart_s"].to_numpy(float)
+        kept_bin = np.floor(kept_s / bin_s).astype(np.int64)
+        dropped_bin = np.floor(self.dropped["depart_s"].to_numpy(float) / bin_s)
+        dropped_bin = dropped_bin[np.isfinite(dropped_bin)].astype(np.int64)
+        bins, kept_at = np.unique(kept_bin, return_inverse=True)
+        kept = np.bincount(kept_at, minlength=len(bins))
+        position = np.searchsorted(bins, dropped_bin)
+        matched = (position < len(bins)) & (bins[np.minimum(position, len(bins) - 1)] == dropped_bin)
+        lost = np.bincount(position[matched], minlength=len(bins))  # drops in a bin without kept trips are lost
+        weights = ((kept + lost) / kept)[kept_at]
+        for begin_s, end_s in intervals_s or ():
+            inside = (kept_s >= begin_s) & (kept_s < end_s)
+            if inside.any():
+                weights[inside] *= np.count_nonzero(inside) / weights[inside].sum()
+        return weights
 
     def effective_penetration_rates(
         self, intervals_s: Sequence[tuple[float, float]], penetration_rates: Sequence[float],

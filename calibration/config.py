@@ -39,6 +39,9 @@ class NetworkUpdateConfig(_Section):
     enabled: bool = True
     percentile: float = Field(80.0, gt=0, le=100)
     min_observations: int = Field(10, ge=1, description="edges seen less often keep their limit")
+    relative: bool = Field(True, description="read free-flow speeds against the network's typical ratio to the "
+                                             "limits (false: the paper's absolute rule)")
+    tolerance: float = Field(0.1, ge=0, lt=1, description="smallest relative change of a limit that is made")
 
 
 class ZoningConfig(_Section):

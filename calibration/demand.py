@@ -54,18 +54,27 @@ def _interval_of(depart_s: np.ndarray, intervals_s: Sequence[tuple[float, float]
 
 def _draw_from_pools(
     rng: np.random.Generator, pool_s: np.ndarray, start: np.ndarray, size: np.ndarray,
-    begin_s: np.ndarray, end_s: np.ndarray, jitter_s: float,
+    begin_s: np.ndarray, end_s: np.ndarray, jitter_s: float, pool_weight: np.ndarray | None = None,
 ) -> np.ndarray:
     """Return one departure per vehicle in [begin_s, end_s), resampled from its pool with jitter.
 
-    Vehicle ``i`` draws from ``pool_s[start[i] : start[i] + size[i]]``, shifted by a
+    Vehicle ``i`` draws from ``pool_s[start[i] : start[i] + size[i]]`` (each departure with
+    probability proportional to its ``pool_weight``, equal without), shifted by a
     uniform jitter and reflected at the interval's edges so the profile is kept near them
     too; a vehicle with an empty pool (``size`` 0) departs uniformly in its interval.
-    All arguments but ``pool_s`` and ``jitter_s`` are per vehicle.
+    All arguments but ``pool_s``, ``pool_weight`` and ``jitter_s`` are per vehicle.
     """
     n = len(start)
     has_pool = size > 0
-    pick = start + np.floor(rng.random(n) * size).astype(np.int64)
+    if pool_weight is None or not len(pool_s):
+        pick = start + np.floor(rng.random(n) * size).astype(np.int64)
+    else:
+        # Inverse CDF within each vehicle's slice of the cumulative weights.
+        cumulative = np.cumsum(pool_weight, dtype=float)
+        last = np.maximum(start + size - 1, 0)
+        below = np.where(start > 0, cumulative[np.maximum(start - 1, 0)], 0.0)
+        target = below + rng.random(n) * (cumulative[last] - below)
+        pick = np.clip(np.searchsorted(cumulative, target, side="right"), start, last)
     picked = pool_s[np.where(has_pool, pick, 0)] if len(pool_s) else np.zeros(n)
     times = picked + rng.uniform(-jitter_s, jitter_s, n)
     times = np.where(times < begin_s, 2 * begin_s - times, times)
@@ -74,21 +83,24 @@ def _draw_from_pools(
     return np.where(has_pool, times, rng.uniform(begin_s, end_s))
 
 
-def _pools(trips: pd.DataFrame, levels: Sequence[list[str]]) -> tuple[np.ndarray, list[pd.DataFrame]]:
-    """Return the probe departures grouped by each level's keys, and each level's groups.
+def _pools(trips: pd.DataFrame, levels: Sequence[list[str]]) -> tuple[np.ndarray, np.ndarray, list[pd.DataFrame]]:
+    """Return the probe departures and weights grouped by each level's keys, and each level's groups.
 
-    The departures of one group are contiguous in the returned array; each level's table
+    The departures of one group are contiguous in the returned arrays; each level's table
     holds its key columns, ``start`` (position of the group's first departure) and ``size``.
     """
-    parts, tables, offset = [], [], 0
+    parts, weights, tables, offset = [], [], [], 0
     for keys in levels:
         ordered = trips.dropna(subset=keys).sort_values(keys, kind="stable")
         groups = ordered.groupby(keys, sort=False).size().rename("size").reset_index()
         groups["start"] = offset + np.concatenate([[0], np.cumsum(groups["size"].to_numpy())[:-1]]).astype(np.int64)
         parts.append(ordered["depart_s"].to_numpy(float))
+        weights.append(ordered["weight"].to_numpy(float) if "weight" in ordered else np.ones(len(ordered)))
         tables.append(groups)
         offset += len(ordered)
-    return (np.concatenate(parts) if parts else np.empty(0)), tables
+    if not parts:
+        return np.empty(0), np.empty(0), tables
+    return np.concatenate(parts), np.concatenate(weights), tables
 
 
 def build_demand(
@@ -108,7 +120,9 @@ def build_demand(
     path_vehicles : ``interval``, ``path_id``, ``vehicles`` (whole vehicles from rounding).
     paths : the path set (``path_id``, ``origin_zone``, ``destination_zone``, ``edges``).
     trips : the cleaned probe trips with ``path_id`` (their representative path),
-        ``date``, ``depart_s``, ``edges``.
+        ``date``, ``depart_s``, ``edges``, and optionally ``weight``: how many observed
+        trips each stands for in the departure profile (default 1; see
+        :meth:`calibration.cleaning.CleaningResult.departure_weights`).
     reference_date : the day whose probes replay as tagged vehicles; default the day
         with the most probe trips. None of them if ``reference_date`` is False.
     """
@@ -127,7 +141,7 @@ def build_demand(
     # Each path's vehicles depart the way its probes did in the interval, else those of
     # its OD pair, else those of the interval (a pool per level, looked up by merge).
     levels = [["interval", "path_id"], ["interval", "origin_zone", "destination_zone"], ["interval"]]
-    pool_s, tables = _pools(trips, levels)
+    pool_s, pool_weight, tables = _pools(trips, levels)
     wanted = (path_vehicles[["interval", "path_id", "vehicles"]]
               .merge(taken, on=["interval", "path_id"], how="left")
               .join(od_of_path, on="path_id"))
@@ -144,7 +158,7 @@ def build_demand(
     interval = wanted["interval"].to_numpy(np.int64)[row]
     bounds = np.asarray(intervals_s, dtype=float)
     depart = _draw_from_pools(rng, pool_s, start[row], size[row], bounds[interval, 0], bounds[interval, 1],
-                              jitter_s)
+                              jitter_s, pool_weight)
     vehicles = pd.DataFrame({"interval": interval, "path_id": wanted["path_id"].to_numpy()[row],
                              "depart_s": depart, "is_probe": False, "trip_id": None})
     vehicles["edges"] = vehicles["path_id"].map(edges_of_path)

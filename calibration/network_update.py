@@ -3,6 +3,16 @@
 Stage 1 of the method: OpenStreetMap speed limits are often outdated or wrong, so each
 edge the probes cover well takes the 80th percentile of its observed free-flow speeds.
 Writing the patched network is :func:`calibration.network.write_speed_patched_network`.
+
+By default the percentile is read *relative to the network*: an edge's limit changes
+only when its ratio of free-flow speed to posted limit stands out from the typical
+(median) ratio of all covered edges. The typical ratio is the drivers' speed factor and
+the delay at junctions, which the supply stage calibrates (``speed_factor``, the meso
+junction penalties); copying it into every limit counts it twice. On the demo twin,
+whose limits are right, the absolute rule lowered 99 edges by a median 11 % (the true
+speed factor is 0.9), travel times on the patched network came out 8 % longer under the
+true parameters, and SPSA made up for it with too little junction delay, which left the
+peaks under-congested.
 """
 
 from __future__ import annotations
@@ -33,16 +43,19 @@ class SpeedUpdate:
     ----------
     speeds : one row per edge of the edge table, in its order: ``edge_id``,
         ``observations`` (off-peak traversals used), ``free_flow_speed_mps`` (the
-        percentile of those traversal speeds, NaN without any), ``old_speed_mps``,
-        ``new_speed_mps`` and ``updated`` (whether the edge had enough observations
-        to take a new limit).
+        percentile of those traversal speeds, NaN without any), ``relative_speed``
+        (free-flow speed ÷ old limit ÷ ``network_ratio``), ``old_speed_mps``,
+        ``new_speed_mps`` and ``updated`` (whether the edge took a new limit).
     percentile : the percentile of the off-peak speeds that was used.
     min_observations : the fewest off-peak traversals an edge needed to be updated.
+    network_ratio : the typical ratio of free-flow speed to limit that the speeds were
+        read against (1.0 for the absolute rule).
     """
 
     speeds: pd.DataFrame
     percentile: float
     min_observations: int
+    network_ratio: float = 1.0
 
     @property
     def new_speed_mps(self) -> dict[str, float]:
@@ -61,6 +74,8 @@ def free_flow_speed_limits(
     max_speed_ratio: float | None = 1.3,
     min_speed_ratio: float | None = 0.5,
     min_edge_time_s: float = 5.0,
+    relative: bool = True,
+    tolerance: float = 0.1,
 ) -> SpeedUpdate:
     """Return each edge's speed limit replaced by a percentile of its off-peak probe speeds.
 
@@ -84,6 +99,13 @@ def free_flow_speed_limits(
     posted limits are known to be badly wrong. Limits are lowered down to
     ``min_speed_ratio`` times the current one (None: no floor, as in the paper).
 
+    With ``relative`` (the default) the free-flow speed is first divided by the
+    network's typical ratio r = median over the edges with enough observations of
+    (free-flow speed ÷ limit): such an edge's new limit is limit × ratio ÷ r, and it
+    keeps its limit unless that differs from it by more than ``tolerance`` (a share;
+    percentile noise on a well-observed edge is a few per cent). The absolute rule of
+    the paper, new limit = free-flow speed, is ``relative=False, tolerance=0``.
+
     Edges that take less than ``min_edge_time_s`` to cross at their current limit keep
     it: probe timestamps (and SUMO meso's exit times) come in whole seconds, so on a
     10 m edge one second more or less is a factor of two in speed — such edges got
@@ -102,6 +124,8 @@ def free_flow_speed_limits(
     max_speed_ratio : cap on the new limit as a multiple of the current one, or None.
     min_speed_ratio : floor on the new limit as a multiple of the current one, or None.
     min_edge_time_s : edges crossed faster than this at their current limit are not updated.
+    relative : read the free-flow speeds against the network's typical ratio to the limits.
+    tolerance : smallest relative change of a limit that is made, in [0, 1).
 
     Returns
     -------
@@ -116,7 +140,7 @@ def free_flow_speed_limits(
     """
     _require_columns(trips, ("trip_id", "edges", "exit_times_s"), "trips")
     _require_columns(edges, ("length_m", "speed_limit_mps"), "edges")
-    _check_options(percentile, min_observations, free_flow_intervals_s, max_speed_ratio)
+    _check_options(percentile, min_observations, free_flow_intervals_s, max_speed_ratio, tolerance)
 
     edge_ids = edges.index.astype(str)
     codes, offsets = _route_codes(trips["edges"], edge_ids)
@@ -150,20 +174,26 @@ def free_flow_speed_limits(
     free_flow_mps = by_edge.quantile(percentile / 100).reindex(range(len(edge_ids))).to_numpy()
     old_mps = edges["speed_limit_mps"].to_numpy(dtype=float)
     timeable = lengths_m / np.maximum(old_mps, 1e-9) >= min_edge_time_s
-    updated = (observations >= min_observations) & timeable
-    capped_mps = free_flow_mps if max_speed_ratio is None else np.minimum(
-        free_flow_mps, max_speed_ratio * old_mps)
+    eligible = (observations >= min_observations) & timeable
+    ratio = free_flow_mps / np.maximum(old_mps, 1e-9)
+    network_ratio = float(np.median(ratio[eligible])) if relative and eligible.any() else 1.0
+    target_mps = old_mps * ratio / network_ratio
+    capped_mps = target_mps if max_speed_ratio is None else np.minimum(target_mps, max_speed_ratio * old_mps)
     if min_speed_ratio is not None:
         capped_mps = np.maximum(capped_mps, min_speed_ratio * old_mps)
+    with np.errstate(invalid="ignore"):
+        updated = eligible & (np.abs(capped_mps / old_mps - 1.0) > tolerance)
     speeds = pd.DataFrame({
         "edge_id": np.asarray(edge_ids, dtype=object),
         "observations": observations.astype(np.int64),
         "free_flow_speed_mps": free_flow_mps,
+        "relative_speed": ratio / network_ratio,
         "old_speed_mps": old_mps,
         "new_speed_mps": np.where(updated, capped_mps, old_mps),
         "updated": updated,
     })
-    return SpeedUpdate(speeds=speeds, percentile=float(percentile), min_observations=min_observations)
+    return SpeedUpdate(speeds=speeds, percentile=float(percentile), min_observations=min_observations,
+                       network_ratio=network_ratio)
 
 
 def _in_intervals(time_of_day_s: np.ndarray, intervals_s: Sequence[tuple[float, float]]) -> np.ndarray:
@@ -182,7 +212,11 @@ def _check_options(
     min_observations: int,
     intervals_s: Sequence[tuple[float, float]],
     max_speed_ratio: float | None,
+    tolerance: float = 0.0,
 ) -> None:
+    if not 0 <= tolerance < 1:
+        msg = f"tolerance must lie in [0, 1) (a share of the limit), got {tolerance}."
+        raise InputError(msg)
     if not 0 <= percentile <= 100:
         msg = f"percentile must lie in [0, 100], got {percentile}."
         raise InputError(msg)

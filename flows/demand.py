@@ -21,10 +21,10 @@ def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, co
     zones = demand.fit_zones(cleaned.trips, network, config.zoning, config.seed)
     zone_files = demand.write_zones(zones, out / "zones")
     path_set = demand.build_path_set(cleaned.trips, zones, network, config.paths)
-    systems = demand.build_interval_systems(cleaned.trips, path_set, counts, network, config.intervals_s,
+    systems = demand.build_interval_systems(cleaned, path_set, counts, network, config.intervals_s,
                                             rates, config.flow)
     estimates = [demand.estimate_flows(system, config.flow) for system in systems]
-    weekday = demand.build_demand(systems, estimates, path_set, cleaned.trips, config.intervals_s, config.seed)
+    weekday = demand.build_demand(systems, estimates, path_set, cleaned, config.intervals_s, config.seed)
     demand_files = demand.write_demand(weekday, estimates, systems, out / "demand")
     return {"network": sim_net, "zones": zone_files, "demand": demand_files, "cleaned": cleaned, "rates": rates,
             "path_set": path_set, "systems": systems, "estimates": estimates, "weekday": weekday}

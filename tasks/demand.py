@@ -46,9 +46,10 @@ def update_speed_limits(trips: pd.DataFrame, network: Network,
                         config: NetworkUpdateConfig) -> network_update.SpeedUpdate:
     """Return each covered edge's new limit: the percentile of its off-peak probe speeds."""
     update = network_update.free_flow_speed_limits(
-        trips, network.edges, percentile=config.percentile, min_observations=config.min_observations)
-    get_run_logger().info("speed limits: %d of %d edges updated", int(update.speeds["updated"].sum()),
-                          len(update.speeds))
+        trips, network.edges, percentile=config.percentile, min_observations=config.min_observations,
+        relative=config.relative, tolerance=config.tolerance)
+    get_run_logger().info("speed limits: %d of %d edges updated (typical free-flow speed %.2f × the limit)",
+                          int(update.speeds["updated"].sum()), len(update.speeds), update.network_ratio)
     return update
 
 
@@ -112,11 +113,17 @@ def build_path_set(trips: pd.DataFrame, zones: Zones, network: Network, config: 
 
 
 @task(cache_policy=CONTENT_INPUTS, persist_result=True)
-def build_interval_systems(trips: pd.DataFrame, path_set: paths.PathSet, counts: pd.DataFrame,
+def build_interval_systems(cleaned: cleaning.CleaningResult, path_set: paths.PathSet, counts: pd.DataFrame,
                            network: Network, intervals_s: list[tuple[float, float]],
                            penetration_rates: list[float], config: FlowConfig) -> list[assignment.IntervalSystem]:
-    """Return G, Φ, Ω, x̃, z̃, W, α, β, C for every time-of-day interval."""
-    with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path))
+    """Return G, Φ, Ω, x̃, z̃, W, α, β, C for every time-of-day interval.
+
+    Each kept trip counts for the trips cleaning dropped in its half hour (within the
+    interval's total, which the rates already carry).
+    """
+    trips = cleaned.trips
+    with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path),
+                              weight=cleaned.departure_weights(intervals_s))
     systems = assignment.build_interval_systems(
         with_paths, path_set.paths, path_set.od_pairs, counts, network.edges,
         penetration_rate=penetration_rates, intervals=intervals_s,
@@ -141,9 +148,13 @@ def estimate_flows(system: assignment.IntervalSystem, config: FlowConfig) -> flo
 
 @task(cache_policy=CONTENT_INPUTS, persist_result=True)
 def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_estimation.FlowEstimate],
-                 path_set: paths.PathSet, trips: pd.DataFrame, intervals_s: list[tuple[float, float]],
-                 seed: int) -> demand.Demand:
-    """Return the weekday's whole vehicles with departure times, plus the tagged probes."""
+                 path_set: paths.PathSet, cleaned: cleaning.CleaningResult,
+                 intervals_s: list[tuple[float, float]], seed: int) -> demand.Demand:
+    """Return the weekday's whole vehicles with departure times, plus the tagged probes.
+
+    Departures follow the kept probes', each weighted for the trips cleaning dropped in
+    its half hour, so that the peak hours keep the demand of their queued probes.
+    """
     rows = []
     for system, estimate in zip(systems, estimates, strict=True):
         path_od = path_set.paths.set_index("path_id").loc[system.path_ids, "od_id"].to_numpy()
@@ -151,7 +162,9 @@ def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_
         rows.append(pd.DataFrame({"interval": system.interval, "path_id": system.path_ids,
                                   "vehicles": rounded.vehicles}))
     path_vehicles = pd.concat(rows, ignore_index=True)
-    with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path))
+    trips = cleaned.trips
+    with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path),
+                              weight=cleaned.departure_weights(intervals_s))
     result = demand.build_demand(path_vehicles, path_set.paths, with_paths, intervals_s=intervals_s, seed=seed)
     get_run_logger().info("demand: %d vehicles, %d of them tagged probe trips of %s",
                           len(result.vehicles), int(result.vehicles["is_probe"].sum()), result.reference_date)

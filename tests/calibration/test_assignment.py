@@ -107,6 +107,17 @@ def test_assignment_pools_trips_over_days(trips, paths, od_pairs, edges):
     np.testing.assert_allclose(dense(system.assignment_matrix).sum(axis=0), 1.0)
 
 
+def test_weighted_trips_count_for_more_in_g_and_the_totals(trips, paths, od_pairs, edges):
+    # OD 0's day-2 trip on path 1 stands for three (its neighbours were dropped by cleaning).
+    weighted = trips.assign(weight=np.where(trips["depart_s"] == 1500.0, 3.0, 1.0))
+    system = build(weighted, paths, od_pairs, None, edges)[0]
+
+    np.testing.assert_allclose(dense(system.assignment_matrix)[:2, 0], [0.5, 0.5])
+    assert system.total_trips == pytest.approx(7 / 2 / 0.1)
+    with pytest.raises(InputError, match="weight"):
+        build(trips.assign(weight=0.0), paths, od_pairs, None, edges)
+
+
 def test_od_unseen_in_interval_takes_all_day_shares(trips, paths, od_pairs, edges):
     system = build(trips, paths, od_pairs, None, edges)[1]
 

@@ -95,3 +95,20 @@ def test_effective_penetration_rate_counts_the_dropped_trips_as_trips():
                                                [0.1, 0.1, 0.2, 0.3])
     # 3 of 4 kept; 4 of 4; 0 of 2 (nothing kept: rate unchanged); no trips at all
     assert rates.tolist() == pytest.approx([0.075, 0.1, 0.2, 0.3])
+
+
+def test_departure_weights_put_back_the_dropped_trips_of_each_half_hour():
+    trips = pd.DataFrame({"trip_id": [f"t{i}" for i in range(9)],
+                          "depart_s": [100.0, 200, 300, 400, 1900, 2000, 2100, 5500, 9000]})
+    is_kept = trips["trip_id"].isin(["t0", "t1", "t4", "t8"])
+    result = CleaningResult(trips=trips[is_kept], dropped=trips[~is_kept].assign(reason="too_slow", detail=""))
+    # 0-30 min: 2 kept of 4; 30-60 min: 1 of 3; t7 (90-120 min) has no kept trip in its bin; t8 alone.
+    assert result.departure_weights().tolist() == pytest.approx([2.0, 2.0, 3.0, 1.0])
+    # One bin for the whole day: 4 kept stand for 9.
+    assert result.departure_weights(bin_s=86_400.0).tolist() == pytest.approx([2.25] * 4)
+    # Within intervals the weights keep the interval's kept total: 0-1 h holds 3 kept trips
+    # weighing 2, 2, 3 → scaled by 3/7; the 1-3 h interval's one kept trip keeps weight 1.
+    scaled = result.departure_weights([(0, 3600), (3600, 10800)])
+    assert scaled.tolist() == pytest.approx([6 / 7, 6 / 7, 9 / 7, 1.0])
+    with pytest.raises(InputError, match="bin_s"):
+        result.departure_weights(bin_s=0)

@@ -10,6 +10,7 @@ from calibration._errors import InputError
 from calibration.network_update import free_flow_speed_limits
 
 H = 3600.0
+PAPER = {"relative": False, "tolerance": 0.0}  # the paper's absolute rule: new limit = free-flow speed
 
 
 @pytest.fixture
@@ -37,7 +38,7 @@ def test_percentile_of_off_peak_interior_traversals(edges):
     rows = [trip(f"night{i}", 23 * H, ["e0", "e1", "e4"], [v]) for i, v in enumerate(range(5, 15))]
     rows += [trip(f"peak{i}", 8 * H, ["e0", "e1", "e4"], [2.0]) for i in range(20)]
     rows += [trip(f"few{i}", 12 * H, ["e0", "e2", "e4"], [9.0]) for i in range(3)]
-    result = free_flow_speed_limits(pd.DataFrame(rows), edges)
+    result = free_flow_speed_limits(pd.DataFrame(rows), edges, **PAPER)
     table = result.speeds.set_index("edge_id")
 
     # 80th percentile (linear) of 5, 6, ..., 14 m/s is 5 + 0.8 * 9.
@@ -60,12 +61,12 @@ def test_percentile_of_off_peak_interior_traversals(edges):
 def test_cap_and_min_observations(edges):
     rows = [trip(f"t{i}", 2 * H, ["e0", "e1", "e2", "e4"], [20.0, 4.0]) for i in range(4)]
     trips = pd.DataFrame(rows)
-    result = free_flow_speed_limits(trips, edges, min_observations=4)
+    result = free_flow_speed_limits(trips, edges, min_observations=4, **PAPER)
     new = result.speeds.set_index("edge_id")["new_speed_mps"]
     assert new["e1"] == pytest.approx(13.0)  # 20 m/s capped at 1.3 x 10 m/s
     assert new["e2"] == pytest.approx(5.0)   # 4 m/s floored at 0.5 x 10 m/s
     unbounded = free_flow_speed_limits(trips, edges, min_observations=4, max_speed_ratio=None,
-                                       min_speed_ratio=None)
+                                       min_speed_ratio=None, **PAPER)
     assert unbounded.new_speed_mps["e1"] == pytest.approx(20.0)
     assert unbounded.new_speed_mps["e2"] == pytest.approx(4.0)  # lowered without a floor, as in the paper
 
@@ -75,9 +76,9 @@ def test_edges_too_short_to_time_keep_their_limit(edges):
     rows = [trip(f"t{i}", 2 * H, ["e0", "e1", "e4"], [4.0]) for i in range(12)]
     trips = pd.DataFrame(rows)
     length_s = edges.loc["e1", "length_m"] / edges.loc["e1", "speed_limit_mps"]
-    kept = free_flow_speed_limits(trips, edges, min_edge_time_s=length_s + 1)
+    kept = free_flow_speed_limits(trips, edges, min_edge_time_s=length_s + 1, **PAPER)
     assert "e1" not in kept.new_speed_mps
-    assert free_flow_speed_limits(trips, edges, min_edge_time_s=length_s - 1).new_speed_mps["e1"] > 0
+    assert free_flow_speed_limits(trips, edges, min_edge_time_s=length_s - 1, **PAPER).new_speed_mps["e1"] > 0
 
 
 def test_free_flow_windows_wrap_midnight_and_exclude_their_end(edges):
@@ -102,3 +103,38 @@ def test_bad_input_is_reported(edges):
         free_flow_speed_limits(pd.DataFrame([unknown]), edges, percentile=120)
     with pytest.raises(InputError, match="window"):
         free_flow_speed_limits(pd.DataFrame([unknown]), edges, free_flow_intervals_s=[(H, H)])
+
+
+def test_relative_rule_changes_only_the_edges_that_stand_out(edges):
+    """Drivers at 0.9 × the limit everywhere is the speed factor, not wrong limits."""
+    rows = []
+    for i in range(12):  # e1, e2, e3 driven at 9 m/s: 0.9 × their 10 m/s limit
+        rows.append(trip(f"a{i}", 23 * H, ["e0", "e1", "e2", "e3", "e4"], [9.0, 9.0, 9.0]))
+        rows.append(trip(f"b{i}", 23 * H, ["e0", "e3", "e4"], [9.0]))
+    table_rows = free_flow_speed_limits(pd.DataFrame(rows), edges)
+    assert table_rows.network_ratio == pytest.approx(0.9)
+    assert table_rows.new_speed_mps == {}  # every edge at the typical ratio keeps its limit
+    # Now e2 is driven at 4.5 m/s, half the typical speed: only it changes, to 10 × 0.5.
+    slow = [dict(r, exit_times_s=list(r["exit_times_s"])) for r in rows]
+    for r in slow:
+        if r["trip_id"].startswith("a"):
+            r["exit_times_s"][2:] = [t + 100 / 4.5 - 100 / 9.0 for t in r["exit_times_s"][2:]]
+    result = free_flow_speed_limits(pd.DataFrame(slow), edges)
+    assert result.new_speed_mps == {"e2": pytest.approx(5.0, rel=1e-6)}
+    table = result.speeds.set_index("edge_id")
+    assert table.loc["e2", "relative_speed"] == pytest.approx(0.5, rel=1e-6)
+    assert table.loc["e1", "relative_speed"] == pytest.approx(1.0)
+    # The paper's rule copies the 0.9 into every covered edge.
+    paper = free_flow_speed_limits(pd.DataFrame(rows), edges, **PAPER)
+    assert paper.network_ratio == 1.0
+    assert paper.new_speed_mps == {"e1": pytest.approx(9.0), "e2": pytest.approx(9.0),
+                                   "e3": pytest.approx(9.0)}
+
+
+def test_tolerance_keeps_small_changes(edges):
+    rows = [trip(f"t{i}", 23 * H, ["e0", "e1", "e4"], [9.2]) for i in range(10)]
+    assert free_flow_speed_limits(pd.DataFrame(rows), edges, relative=False, tolerance=0.1).new_speed_mps == {}
+    assert free_flow_speed_limits(pd.DataFrame(rows), edges, relative=False,
+                                  tolerance=0.05).new_speed_mps == {"e1": pytest.approx(9.2)}
+    with pytest.raises(InputError, match="tolerance"):
+        free_flow_speed_limits(pd.DataFrame(rows), edges, tolerance=1.0)
