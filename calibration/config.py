@@ -81,7 +81,12 @@ class SupplyConfig(_Section):
         default_factory=dict, description="starting values; missing ones start at SUMO's defaults")
     max_iter: int = Field(25, ge=1)
     replications: int = Field(1, ge=1, description="q gradient replications per iteration")
-    c: float = Field(0.1, gt=0, le=0.5, description="perturbation size in normalised units")
+    # Small on purpose: near capacity the loss has a cliff on the congested side (one ±
+    # pair in four near the truth gridlocked at c = 0.1), and a wide perturbation averages
+    # the cliff in, so SPSA settles on the free-flowing side of the optimum. Measured on
+    # the demo twin: c = 0.1 ended with the peaks' mean travel times 6-7 % short (MSE 1,882
+    # s²); c = 0.05 within 4.1 % in every main interval (MSE 1,751; another seed 1,809).
+    c: float = Field(0.05, gt=0, le=0.5, description="perturbation size in normalised units")
     a: float | None = Field(None, gt=0, description="step gain; None sizes the first step")
     tol: float = Field(0.002, ge=0, description="stop when total travel time changes less (relative)")
     patience: int = Field(3, ge=1, description="iterations in a row the tol rule must hold to stop")
