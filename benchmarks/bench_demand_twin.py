@@ -174,16 +174,18 @@ def task_times(flow_run_id: Any, timeout_s: float = 30.0) -> dict[str, float]:
 
 
 def cleaned_probes(config: RunConfig) -> pd.DataFrame:
-    """Return the probe trips the method keeps after cleaning (same rules, same network).
+    """Return the probe trips the method counts as demand after cleaning (same rules, same network).
 
-    ``attrs["penetration_rates"]`` holds the kept trips' rate per interval, as the
-    method uses it (``CleaningResult.effective_penetration_rates``).
+    ``attrs["penetration_rates"]`` holds their rate per interval, as the method uses it
+    (``CleaningResult.effective_penetration_rates``).
     """
     network = read_network(config.network)
     trips = io.read_trips(config.trips, known_edges=set(network.edges.index))
     result = cleaning.clean_trips(trips, network.edges, network.successors,
                                   min_speed_mph=config.cleaning.min_speed_mph,
                                   max_speed_mph=config.cleaning.max_speed_mph)
+    if config.cleaning.slow_trips_in_demand:
+        result = result.for_demand()
     kept = result.trips
     kept.attrs["penetration_rates"] = result.effective_penetration_rates(
         config.intervals_s, config.penetration_rates()).tolist()

@@ -266,18 +266,22 @@ def floor_fit(
 def typical_day_route_files(truth_dir: Path, case: TwinFloorCase, out_dir: Path) -> dict[int, Path]:
     """Write, for every twin day but the reference one, its true demand with ``case``'s probe trips.
 
-    Each other day's probe vehicles leave (so that the total stays a day's); the
-    reference day's tagged trips come in with their true routes and departures and
-    their own ids, so ``case.observed`` scores them. The others are renamed
-    ``d<day>_<id>`` to keep ids unique. Returns day → ``floor_day<day>.rou.xml``.
+    Each other day's probe vehicles leave (so that the total stays a day's); every probe
+    vehicle of the reference day comes in with its true route and departure and its own
+    id — the tagged trips, which ``case.observed`` scores, and the probes cleaning kept
+    out of the travel-time comparison, which the method's demand carries as vehicles too.
+    The others are renamed ``d<day>_<id>`` to keep ids unique. Returns day →
+    ``floor_day<day>.rou.xml``.
     """
     truth_dir, out_dir = Path(truth_dir), Path(out_dir)
     n_days = len(json.loads((truth_dir / "parameters.json").read_text())["dates"])
     truth = pd.read_parquet(truth_dir / "trips.parquet", columns=["day", "vehicle_id", "is_probe"])
     tagged = set(case.observed["vehicle_id"])
-    reference = [v for v in ET.parse(case.route_file).getroot().iter("vehicle") if v.get("id") in tagged]
-    if len(reference) != len(tagged):
-        msg = (f"{case.route_file}: {len(tagged) - len(reference)} of the {len(tagged)} tagged trips "
+    probes = set(truth.loc[(truth["day"] == case.day) & truth["is_probe"], "vehicle_id"]) | tagged
+    reference = [v for v in ET.parse(case.route_file).getroot().iter("vehicle") if v.get("id") in probes]
+    missing = tagged - {v.get("id") for v in reference}
+    if missing:
+        msg = (f"{case.route_file}: {len(missing)} of the {len(tagged)} tagged trips "
                "are not in the reference day's true route file.")
         raise InputError(msg)
     written = {}
@@ -294,7 +298,7 @@ def typical_day_route_files(truth_dir: Path, case: TwinFloorCase, out_dir: Path)
             vehicle.set("id", f"d{day}_{vehicle.get('id')}")
         root = ET.Element("routes")
         root.append(ET.Comment(f" true demand of twin day {day} with the {len(reference)} probe trips "
-                               f"of day {case.day} "))
+                               f"of day {case.day} ({len(tagged)} of them tagged) "))
         root.extend(sorted(vehicles + reference, key=lambda v: float(v.get("depart"))))
         ET.indent(root, space="    ")
         out_file = out_dir / f"floor_day{day}.rou.xml"

@@ -38,10 +38,30 @@ class CleaningResult:
     trips : the kept rows of the input, unchanged and with their original index.
     dropped : one row per dropped trip, in input order: ``trip_id``, ``depart_s``, ``reason``
         (one of :data:`DROP_REASONS`) and ``detail`` (what was found, for a human).
+    slow : the input rows of the trips dropped as ``too_slow`` (None: not kept).
     """
 
     trips: pd.DataFrame
     dropped: pd.DataFrame
+    slow: pd.DataFrame | None = None
+
+    def for_demand(self) -> CleaningResult:
+        """Return the trips that count as demand: the kept ones and the too-slow ones, in input order.
+
+        A trip below the speed rule has a drivable route and was a vehicle on it; its
+        travel time is what is implausible (a parking search, a car that idled). In a
+        congested city most such probes are stuck in the worst queues, on the paths that
+        lead into them: on the demo twin 3-6 % of the probes of the peak hours, and with
+        them dropped the estimated demand no longer formed those queues (simulated with
+        the true parameters, 0.1 % of its AM trips were that slow against 1.3 % in a true
+        day). So they count in the zones, paths, G and x̃, and stay out of the travel-time
+        comparison, which takes :attr:`trips`.
+        """
+        if self.slow is None or self.slow.empty:
+            return self
+        trips = pd.concat([self.trips, self.slow]).sort_index(kind="stable")
+        dropped = self.dropped[self.dropped["reason"] != "too_slow"].reset_index(drop=True)
+        return CleaningResult(trips=trips, dropped=dropped, slow=self.slow.iloc[:0])
 
     def summary(self) -> pd.Series:
         """Return the number of dropped trips per reason (every reason, zeros included)."""
@@ -226,7 +246,8 @@ def clean_trips(
         "reason": [dropped[r][0] for r in rows],
         "detail": [dropped[r][1] for r in rows],
     }, columns=["trip_id", "depart_s", "reason", "detail"])
-    return CleaningResult(trips=trips.loc[kept], dropped=table)
+    too_slow = np.array([r for r in rows if dropped[r][0] == "too_slow"], dtype=np.int64)
+    return CleaningResult(trips=trips.loc[kept], dropped=table, slow=trips.iloc[too_slow])
 
 
 def _successor_keys(successors: Mapping[str, Iterable[str]], edge_ids: pd.Index) -> np.ndarray:

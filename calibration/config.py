@@ -31,6 +31,9 @@ class CleaningConfig(_Section):
 
     min_speed_mph: float = Field(5.0, gt=0, description="drop trips slower than this on average")
     max_speed_mph: float = Field(100.0, gt=0, description="drop trips faster than this on average")
+    slow_trips_in_demand: bool = Field(
+        True, description="trips below min_speed_mph still count as demand on their routes (they stay out "
+                          "of the travel-time comparison); false drops them everywhere, as the paper does")
 
 
 class NetworkUpdateConfig(_Section):

@@ -41,7 +41,7 @@ def calibration_stages(config: RunConfig) -> dict:
     )(demand["network"], [demand["demand"]["routes"]], observed, config.supply, config.simulation, config.seed)
     supply_files = supply.write_supply(spsa, out / "supply")
     # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
-    upsampled = evaluation.build_baseline_demand(demand["cleaned"].trips, config.intervals_s,
+    upsampled = evaluation.build_baseline_demand(demand["counted"].trips, config.intervals_s,
                                                  demand["rates"], demand["weekday"].reference_date,
                                                  config.seed)
     baseline_files = evaluation.write_baseline_demand(upsampled, out / "baselines")
@@ -57,7 +57,7 @@ def calibration_stages(config: RunConfig) -> dict:
                                                   config.seed, config.simulation)
     report_file = evaluation.write_report_task(out / "report.html", fits, spsa, config, network,
                                                demand["zones"]["geoparquet"], demand["path_set"],
-                                               demand["cleaned"].trips, demand["systems"][1])
+                                               demand["counted"].trips, demand["systems"][1])
     evaluation.publish_artifacts(fits, report_file, scenario_cfg)
     return run_folder.finish_run(config, network, trips, counts, {
         "network": demand["network"], "zones": demand["zones"], "demand": demand["demand"],

@@ -15,19 +15,22 @@ def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, co
     """Compose stages 1-8 inside the calling flow; return what they wrote."""
     out = Path(config.output_dir)
     cleaned = demand.clean_trips(trips, network, config.cleaning)
-    rates = demand.effective_penetration_rates(cleaned, config.intervals_s, config.penetration_rates())
+    # Travel times and speeds come from the plausible trips; demand counts the too-slow ones too.
+    counted = cleaned.for_demand() if config.cleaning.slow_trips_in_demand else cleaned
+    rates = demand.effective_penetration_rates(counted, config.intervals_s, config.penetration_rates())
     speeds = demand.update_speed_limits(cleaned.trips, network, config.network_update)
     sim_net = demand.write_network_outputs(net_file, speeds, out / "network", config.network_update.enabled)
-    zones = demand.fit_zones(cleaned.trips, network, config.zoning, config.seed)
+    zones = demand.fit_zones(counted.trips, network, config.zoning, config.seed)
     zone_files = demand.write_zones(zones, out / "zones")
-    path_set = demand.build_path_set(cleaned.trips, zones, network, config.paths)
-    systems = demand.build_interval_systems(cleaned, path_set, counts, network, config.intervals_s,
+    path_set = demand.build_path_set(counted.trips, zones, network, config.paths)
+    systems = demand.build_interval_systems(counted, path_set, counts, network, config.intervals_s,
                                             rates, config.flow)
     estimates = [demand.estimate_flows(system, config.flow) for system in systems]
-    weekday = demand.build_demand(systems, estimates, path_set, cleaned, config.intervals_s, config.seed)
+    weekday = demand.build_demand(systems, estimates, path_set, counted, config.intervals_s, config.seed)
     demand_files = demand.write_demand(weekday, estimates, systems, out / "demand")
-    return {"network": sim_net, "zones": zone_files, "demand": demand_files, "cleaned": cleaned, "rates": rates,
-            "path_set": path_set, "systems": systems, "estimates": estimates, "weekday": weekday}
+    return {"network": sim_net, "zones": zone_files, "demand": demand_files, "cleaned": cleaned,
+            "counted": counted, "rates": rates, "path_set": path_set, "systems": systems,
+            "estimates": estimates, "weekday": weekday}
 
 
 @flow(name="trajcal-demand", log_prints=True)

@@ -112,3 +112,18 @@ def test_departure_weights_put_back_the_dropped_trips_of_each_half_hour():
     assert scaled.tolist() == pytest.approx([6 / 7, 6 / 7, 9 / 7, 1.0])
     with pytest.raises(InputError, match="bin_s"):
         result.departure_weights(bin_s=0)
+
+
+def test_slow_trips_count_as_demand_but_keep_out_of_travel_times(network):
+    edges, successors = network
+    trips = make_trips([("ok", ["a", "b"], 60.0), ("crawl", ["a", "b", "c"], 3_600.0),
+                        ("bad", ["a", "x"], 60.0), ("ok2", ["c", "d"], 60.0)])
+    result = clean_trips(trips, edges, successors)
+    assert result.trips["trip_id"].tolist() == ["ok", "ok2"]
+    assert result.slow["trip_id"].tolist() == ["crawl"]
+    assert result.slow["edges"].iloc[0] == ["a", "b", "c"]  # the whole input row, route and all
+
+    counted = result.for_demand()
+    assert counted.trips["trip_id"].tolist() == ["ok", "crawl", "ok2"]  # input order
+    assert counted.dropped["reason"].tolist() == ["disconnected"]
+    assert counted.slow.empty and counted.for_demand() is counted
