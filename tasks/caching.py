@@ -109,10 +109,37 @@ def _digest_arrow_lists(series: pd.Series) -> str | None:
     return h.hexdigest() + "arrow-list"
 
 
+def _digest_arrow_strings(series: pd.Series) -> str | None:
+    """Digest an Arrow-backed string column by its offsets and bytes; None if it is not one.
+
+    Trip ids of a city's half-million trips: a string per cell through Python took 1.6 s of
+    a 2.3 s trip-table digest; the buffers take milliseconds. Chunking and slicing do not
+    change the digest (one chunk, offsets from zero, only the bytes in use).
+    """
+    array = getattr(series.array, "_pa_array", None)
+    if array is None or not (pa.types.is_string(array.type) or pa.types.is_large_string(array.type)):
+        return None
+    strings = array.cast(pa.large_string()).combine_chunks()
+    _, offset_buffer, data_buffer = strings.buffers()
+    offsets = np.zeros(1, dtype=np.int64) if offset_buffer is None else np.frombuffer(
+        offset_buffer, dtype=np.int64)[strings.offset:strings.offset + len(strings) + 1]
+    h = hashlib.sha256(_digest_array(offsets - offsets[0]).encode())
+    if data_buffer is not None:
+        h.update(memoryview(data_buffer)[offsets[0]:offsets[-1]])
+    if strings.null_count:
+        h.update(_digest_array(strings.is_null().to_numpy(zero_copy_only=False)).encode())
+    return h.hexdigest() + "arrow-string"
+
+
 def _digest_series(series: pd.Series) -> str:
     arrow_digest = _digest_arrow_lists(series)
+    if arrow_digest is None:
+        arrow_digest = _digest_arrow_strings(series)
     if arrow_digest is not None:
         return arrow_digest
+    if series.dtype == object and pd.api.types.infer_dtype(series, skipna=False) == "date":
+        # datetime.date cells (the trip table's `date`): one vectorised conversion, not repr per cell
+        return _digest_array(pd.to_datetime(series).to_numpy().view(np.int64)) + "date"
     values = series.to_numpy()
     if values.dtype == object and len(values) and all(isinstance(v, (list, tuple, np.ndarray)) for v in values[:100]):
         # list columns (edges, exit times): digest the flattened values and the lengths,

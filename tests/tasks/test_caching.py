@@ -122,6 +122,25 @@ def test_upstream_results_are_keyed_by_value():
     assert stable_value(changed) != stable_value(make())
 
 
+def test_string_and_date_columns_are_keyed_by_value_however_stored():
+    import datetime as dt
+
+    import pyarrow as pa
+
+    ids = pd.Series(["d0_v1", "d0_v2", None, "d1_v10"], dtype="string[pyarrow]")
+    chunked = pd.Series(pd.arrays.ArrowStringArray(pa.chunked_array([["x", "d0_v1"], ["d0_v2", None, "d1_v10"]])))
+    assert stable_value(ids) == stable_value(ids.copy())
+    assert stable_value(chunked.iloc[1:].reset_index(drop=True)) == stable_value(ids)  # sliced, two chunks
+    assert stable_value(ids.fillna("")) != stable_value(ids)  # a missing id is not an empty one
+    assert stable_value(ids.str.replace("v10", "v11")) != stable_value(ids)
+    assert stable_value(pd.Series(["ab", "c"], dtype="string[pyarrow]")) != stable_value(
+        pd.Series(["a", "bc"], dtype="string[pyarrow]"))  # same bytes, other boundaries
+
+    days = pd.Series([dt.date(2024, 3, 4), dt.date(2024, 3, 5)], dtype=object)
+    assert stable_value(days) == stable_value(days.copy())
+    assert stable_value(days) != stable_value(pd.Series([dt.date(2024, 3, 4), dt.date(2024, 3, 6)], dtype=object))
+
+
 def test_compact_results_round_trip_trip_tables_exactly(tmp_path, trips_frame):
     """Results holding Arrow-backed trip tables persist smaller and come back equal, dtypes and all."""
     from prefect.results import ResultRecord, ResultRecordMetadata
