@@ -177,16 +177,19 @@ def cleaned_probes(config: RunConfig) -> pd.DataFrame:
     """Return the probe trips the method counts as demand after cleaning (same rules, same network).
 
     ``attrs["penetration_rates"]`` holds their rate per interval, as the method uses it
-    (``CleaningResult.effective_penetration_rates``).
+    (``CleaningResult.effective_penetration_rates``); ``attrs["timed"]`` the ids of the
+    trips whose travel time is compared (the kept ones, not those below the speed rule).
     """
     network = read_network(config.network)
     trips = io.read_trips(config.trips, known_edges=set(network.edges.index))
     result = cleaning.clean_trips(trips, network.edges, network.successors,
                                   min_speed_mph=config.cleaning.min_speed_mph,
                                   max_speed_mph=config.cleaning.max_speed_mph)
+    timed = set(result.trips["trip_id"])
     if config.cleaning.slow_trips_in_demand:
         result = result.for_demand()
     kept = result.trips
+    kept.attrs["timed"] = timed
     kept.attrs["penetration_rates"] = result.effective_penetration_rates(
         config.intervals_s, config.penetration_rates()).tolist()
     return kept
@@ -422,7 +425,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     say(f"method: {method['wall_s']:.0f} s")
 
     probes = cleaned_probes(config)
-    observed_tt = probes.assign(travel_time_s=probes["arrival_s"] - probes["depart_s"])[
+    timed = probes[probes["trip_id"].isin(probes.attrs["timed"])]
+    observed_tt = timed.assign(travel_time_s=timed["arrival_s"] - timed["depart_s"])[
         ["trip_id", "depart_s", "travel_time_s"]]
     demands["uniform"] = [uniform_routes(probes, config, work / "uniform.rou.xml", args.seed)]
     start = time.perf_counter()

@@ -27,7 +27,10 @@ def clean_trips(trips: pd.DataFrame, network: Network, config: CleaningConfig) -
     result = cleaning.clean_trips(trips, network.edges, network.successors,
                                   min_speed_mph=config.min_speed_mph, max_speed_mph=config.max_speed_mph)
     summary = ", ".join(f"{n} {reason}" for reason, n in result.summary().items() if n) or "none"
-    get_run_logger().info("cleaning: kept %d of %d trips; dropped: %s", len(result.trips), len(trips), summary)
+    slow = (f"; the {len(result.slow)} too_slow still count as demand" if config.slow_trips_in_demand
+            and result.slow is not None and len(result.slow) else "")
+    get_run_logger().info("cleaning: kept %d of %d trips; dropped: %s%s", len(result.trips), len(trips), summary,
+                          slow)
     return result
 
 
