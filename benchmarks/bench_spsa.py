@@ -61,7 +61,11 @@ def run_prefect(problem, case, *, workers: int, iterations: int, cache: Path, se
     flow = calibrate_supply.with_options(result_storage=cache, task_runner=ThreadPoolTaskRunner(max_workers=workers))
     config = SupplyConfig(parameters=list(problem.names), max_iter=iterations, tol=0.0)
     start = time.perf_counter()
-    result = flow(net, [routes], observed_file, config, SimulationConfig(), seed=seed)
+    from calibration.assignment import DEFAULT_INTERVALS_S
+
+    # The run's default intervals, so that the loss is the flow's (interval-mean term included).
+    result = flow(net, [routes], observed_file, config, SimulationConfig(), seed=seed,
+                  intervals_s=list(DEFAULT_INTERVALS_S))
     total = time.perf_counter() - start
     return result, total
 

@@ -97,6 +97,9 @@ class SupplyConfig(_Section):
         4, ge=1, description="gradient estimates at the start that size the step gain a (when a is None)")
     log_loss: bool = Field(True, description="step on the gradient of log L: robust to gridlocked runs")
     max_step: float = Field(0.1, gt=0, le=1, description="largest step of one coordinate (normalised)")
+    interval_mean_weight: float = Field(
+        10.0, ge=0, description="λ of the loss term λ × mean over main intervals of (their mean travel-time "
+                                "error)²; 0 is the paper's loss, the MSE alone")
 
     @field_validator("parameters")
     @classmethod

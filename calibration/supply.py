@@ -3,7 +3,9 @@
 L(θ) = (1/K) Σ_k (S_k(θ) − O_k)² over the tagged probe trips k that depart in the main
 intervals (7:00-22:00 by default: the first interval warms the network up, the last
 cools it down). S_k is the simulated travel time of the vehicle that replays trip k
-inside the full-scale demand, O_k its observed travel time.
+inside the full-scale demand, O_k its observed travel time. With an interval-mean weight
+λ > 0 the loss adds λ × the mean over the main intervals of (S̄_i − Ō_i)², the squared
+error of each interval's mean travel time (see `travel_time_loss`).
 
 SPSA (``calibration.spsa``) sees only a function of the normalised vector u ∈ [0, 1]^p;
 ``SupplyProblem`` maps u to SUMO parameters and back.
@@ -43,7 +45,7 @@ MAX_TELEPORTS = 1000
 #: throughput and teleport count, how many runs SUMO stopped as gridlocked, the most
 #: tagged trips a run lost — so that a run that loses trips is visible in the history.
 HISTORY_INFO = {"throughput": "min", "teleports": "max", "gridlocked": "sum", "n_unfinished": "max",
-                "n_missing": "max", "eval_s": "max"}
+                "n_missing": "max", "mse_s2": "min", "interval_bias_s2": "min", "eval_s": "max"}
 
 
 def history_table(result) -> pd.DataFrame:
@@ -105,6 +107,8 @@ class LossBreakdown:
     total_travel_time_s: float
     mean_simulated_s: float
     mean_observed_s: float
+    interval_bias_s2: float = 0.0
+    loss_s2: float = float("nan")
 
     def as_dict(self) -> dict[str, float]:
         return dict(self.__dict__)
@@ -116,12 +120,24 @@ def travel_time_loss(
     *,
     window_s: tuple[float, float] = MAIN_WINDOW_S,
     unfinished_penalty_s: float = UNFINISHED_PENALTY_S,
+    intervals_s: Sequence[tuple[float, float]] = (),
+    interval_mean_weight: float = 0.0,
 ) -> LossBreakdown:
-    """Return the travel-time MSE of the tagged trips departing in ``window_s``.
+    """Return the travel-time MSE of the tagged trips departing in ``window_s``, and L(θ).
 
     A tagged vehicle that does not arrive (or was never loaded, in a run SUMO stopped
     as gridlocked) is charged ``unfinished_penalty_s`` of error, so that parameters
     which jam the network can never look good by losing trips.
+
+    ``interval_bias_s2`` is the mean of (S̄_i − Ō_i)² over the ``intervals_s`` inside the
+    window that have tagged trips, each interval counting alike however many trips it
+    has, and ``loss_s2`` = ``mse_s2`` + ``interval_mean_weight`` × ``interval_bias_s2``.
+    The MSE already holds each interval's mean error once, weighted by its share of the
+    trips, but next to the per-trip scatter of a congested day — which queue a trip met —
+    it is a few per cent: on the demo twin a 7 % error in both peaks' mean travel times
+    was 3.5 % of the MSE, within seed noise, and SPSA ended with all four main intervals
+    6-13 % off on one seed in three. Weighted up, the level of congestion of every
+    interval, the short evening one too, is fitted first.
     """
     obs = observed[(observed["depart_s"] >= window_s[0]) & (observed["depart_s"] < window_s[1])]
     if obs.empty:
@@ -139,8 +155,16 @@ def travel_time_loss(
     observed_s = obs["observed_s"].to_numpy(float)
     sim_tt = np.where(unfinished, observed_s + unfinished_penalty_s, sim_tt)
     errors = sim_tt - observed_s
+    mse_s2 = float(np.mean(errors**2))
+    depart_s = obs["depart_s"].to_numpy(float)
+    squared_mean_errors = [
+        float(errors[inside].mean()) ** 2
+        for begin_s, end_s in intervals_s if begin_s >= window_s[0] and end_s <= window_s[1]
+        if (inside := (depart_s >= begin_s) & (depart_s < end_s)).any()
+    ]
+    bias_s2 = float(np.mean(squared_mean_errors)) if squared_mean_errors else 0.0
     return LossBreakdown(
-        mse_s2=float(np.mean(errors**2)),
+        mse_s2=mse_s2,
         n_trips=len(obs),
         n_unfinished=int(unfinished.sum()) - n_missing,
         n_missing=n_missing,
@@ -149,6 +173,8 @@ def travel_time_loss(
         total_travel_time_s=float(sim.summary.get("total_travel_time_s", np.nan)),
         mean_simulated_s=float(sim_tt.mean()),
         mean_observed_s=float(obs["observed_s"].mean()),
+        interval_bias_s2=bias_s2,
+        loss_s2=mse_s2 + interval_mean_weight * bias_s2,
     )
 
 
@@ -163,14 +189,17 @@ def evaluate_parameters(
     time_to_teleport_s: float = 300.0,
     max_teleports: int | None = MAX_TELEPORTS,
     window_s: tuple[float, float] = MAIN_WINDOW_S,
+    intervals_s: Sequence[tuple[float, float]] = (),
+    interval_mean_weight: float = 0.0,
 ) -> Evaluation:
-    """Return L(θ) of one full-weekday SUMO meso run with parameters ``values``."""
+    """Return L(θ) of one full-weekday SUMO meso run with parameters ``values`` (see `travel_time_loss`)."""
     start = time.perf_counter()
     sim = run_simulation(
         net_file, route_files, parameters=values, seed=seed, timeout_s=timeout_s,
         time_to_teleport_s=time_to_teleport_s, max_teleports=max_teleports, record_routes=False,
     )
-    loss = travel_time_loss(sim, observed, window_s=window_s)
+    loss = travel_time_loss(sim, observed, window_s=window_s, intervals_s=intervals_s,
+                            interval_mean_weight=interval_mean_weight)
     info = {**loss.as_dict(), "gridlocked": sim.summary["gridlocked"], "wall_time_s": sim.summary["wall_time_s"],
             "eval_s": time.perf_counter() - start}
-    return Evaluation(loss=loss.mse_s2, total_travel_time_s=loss.total_travel_time_s, info=info)
+    return Evaluation(loss=loss.loss_s2, total_travel_time_s=loss.total_travel_time_s, info=info)

@@ -38,7 +38,8 @@ def calibration_stages(config: RunConfig) -> dict:
         result_storage=storage_from_setting(config.cache_dir, config.result_storage_block),
         task_runner=evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers,
                                            dask_address=config.simulation.dask_address),
-    )(demand["network"], [demand["demand"]["routes"]], observed, config.supply, config.simulation, config.seed)
+    )(demand["network"], [demand["demand"]["routes"]], observed, config.supply, config.simulation, config.seed,
+      intervals_s=config.intervals_s)
     supply_files = supply.write_supply(spsa, out / "supply")
     # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
     upsampled = evaluation.build_baseline_demand(demand["counted"].trips, config.intervals_s,

@@ -20,12 +20,17 @@ def calibrate_supply(
     net_file: Path, route_files: list[Path], observed_file: Path,
     config: SupplyConfig = SupplyConfig(), simulation: SimulationConfig = SimulationConfig(),
     seed: int = 0, fixed: dict | None = None, resume_from: SPSAResult | None = None,
+    intervals_s: list[tuple[float, float]] | None = None,
 ) -> SPSAResult:
-    """Return the SPSA result of calibrating ``config.parameters`` against observed trip times."""
+    """Return the SPSA result of calibrating ``config.parameters`` against observed trip times.
+
+    ``intervals_s`` are the run's time-of-day intervals, for the loss's interval-mean term.
+    """
     problem = SupplyProblem(tuple(config.parameters), initial=config.initial, fixed=fixed or {})
     evaluate_batch = supply.batch_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
-        seed=seed, simulation=simulation)
+        seed=seed, simulation=simulation, intervals_s=intervals_s or (),
+        interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0)
     return spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
         max_iter=config.max_iter, tol=config.tol, patience=config.patience, seed=seed, resume_from=resume_from,

@@ -27,13 +27,15 @@ from tasks.caching import CONTENT_INPUTS
 def evaluate_theta(
     values: dict, net_file: Path, route_files: list[Path], observed_file: Path, seed: int,
     simulation: SimulationConfig, sumo: str, label: str = "theta",
+    intervals_s: list[tuple[float, float]] | None = None, interval_mean_weight: float = 0.0,
 ) -> Evaluation:
     """Return L(θ) from one full-weekday SUMO meso run (cached under θ, inputs, seed, SUMO version)."""
     observed = pd.read_parquet(observed_file)
     return supply.evaluate_parameters(
         values, net_file=net_file, route_files=route_files, observed=observed, seed=seed,
         timeout_s=simulation.timeout_s, time_to_teleport_s=simulation.time_to_teleport_s,
-        max_teleports=simulation.max_teleports,
+        max_teleports=simulation.max_teleports, intervals_s=intervals_s or (),
+        interval_mean_weight=interval_mean_weight,
     )
 
 
@@ -45,6 +47,7 @@ def write_observed(probe_trips: pd.DataFrame, out_file: Path) -> Path:
 def batch_evaluator(
     problem: supply.SupplyProblem, *, net_file: Path, route_files: Sequence[Path],
     observed_file: Path, seed: int, simulation: SimulationConfig,
+    intervals_s: Sequence[tuple[float, float]] = (), interval_mean_weight: float = 0.0,
 ) -> Callable[[list[np.ndarray]], list[Evaluation]]:
     """Return SPSA's batch function: submit all 2q points at once, wait for all of them.
 
@@ -61,6 +64,7 @@ def batch_evaluator(
             evaluate_theta.submit(
                 problem.values(u), Path(net_file), [Path(p) for p in route_files], Path(observed_file),
                 seed, simulation, version, label=f"k{k}-{'plus' if i % 2 == 0 else 'minus'}{i // 2}",
+                intervals_s=[tuple(iv) for iv in intervals_s], interval_mean_weight=interval_mean_weight,
             )
             for i, u in enumerate(points)
         ]

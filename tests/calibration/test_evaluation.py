@@ -171,3 +171,17 @@ def test_interval_helpers():
     assert main_window([(0, 7), (7, 10), (10, 24)]) == (7.0, 10.0)
     with pytest.raises(InputError, match="three"):
         main_window([(0, 12), (12, 24)])
+
+
+def test_interval_mean_term_adds_each_main_intervals_squared_mean_error():
+    # p1 +20 s and p2 −20 s (1-2 h); p3 unfinished, charged 600 s (also 1-2 h); p4 departs in the warm-up.
+    plain = travel_time_loss(_sim(), _observed(), window_s=(3600.0, 7200.0), unfinished_penalty_s=600.0)
+    assert plain.interval_bias_s2 == 0.0 and plain.loss_s2 == pytest.approx(plain.mse_s2)
+    weighted = travel_time_loss(_sim(), _observed(), window_s=(3600.0, 7200.0), unfinished_penalty_s=600.0,
+                                intervals_s=[(0.0, 3600.0), (3600.0, 5400.0), (5400.0, 7200.0)],
+                                interval_mean_weight=10.0)
+    # Only intervals inside the window count, each alike. 1:00-1:30: p1 and p2, mean
+    # error 0; 1:30-2:00: p3 alone, 600 s.
+    assert weighted.interval_bias_s2 == pytest.approx((0.0 + 600.0**2) / 2)
+    assert weighted.loss_s2 == pytest.approx(plain.mse_s2 + 10.0 * weighted.interval_bias_s2)
+    assert weighted.mse_s2 == pytest.approx(plain.mse_s2)
