@@ -78,7 +78,10 @@ class CleaningResult:
         the drops crowd into the peak hours (on the congested demo twin 3-6 % of the probes
         of 08:00-10:00 and 17:00-19:00, under 1 % in the shoulders), on the paths that
         queue; demand built from the kept trips alone moves from the peak hour and its
-        queued paths to the shoulders, and the queues shrink. Weighted, they come back.
+        queued paths to the shoulders, and the queues shrink. Weighted, the time profile
+        comes back (measured: about 60 % of the lost peak-hour demand; the queued paths
+        only come back with the too-slow trips counted, :meth:`for_demand`, after which
+        the weights carry the drops that remain).
 
         With ``intervals_s`` the weights are scaled to sum to the kept trips of each
         interval: they then move demand within an interval and leave its total to

@@ -87,8 +87,10 @@ class SupplyConfig(_Section):
     # Small on purpose: near capacity the loss has a cliff on the congested side (one ±
     # pair in four near the truth gridlocked at c = 0.1), and a wide perturbation averages
     # the cliff in, so SPSA settles on the free-flowing side of the optimum. Measured on
-    # the demo twin: c = 0.1 ended with the peaks' mean travel times 6-7 % short (MSE 1,882
-    # s²); c = 0.05 within 4.1 % in every main interval (MSE 1,751; another seed 1,809).
+    # the demo twin's estimated demand: c = 0.1 left every main interval's mean travel time
+    # 6.6-12.8 % short (MSE 1,810 s²), c = 0.05 within 3.1 % (1,293 s²) — on the demo's
+    # seed; other run seeds spread by ±5-7 % (docs/benchmarks.md). On the twin's true
+    # demand c = 0.1 closes more of the gap (94 % against 82 %).
     c: float = Field(0.05, gt=0, le=0.5, description="perturbation size in normalised units")
     a: float | None = Field(None, gt=0, description="step gain; None sizes the first step")
     tol: float = Field(0.002, ge=0, description="stop when total travel time changes less (relative)")

@@ -10,9 +10,9 @@ only when its ratio of free-flow speed to posted limit stands out from the typic
 the delay at junctions, which the supply stage calibrates (``speed_factor``, the meso
 junction penalties); copying it into every limit counts it twice. On the demo twin,
 whose limits are right, the absolute rule lowered 99 edges by a median 11 % (the true
-speed factor is 0.9), travel times on the patched network came out 8 % longer under the
-true parameters, and SPSA made up for it with too little junction delay, which left the
-peaks under-congested.
+speed factor is 0.9) and travel times on the patched network came out 8 % longer under
+the true parameters; the relative rule changes 20 edges (4.5 % longer: most of them are
+approaches to signals, whose meso penalty slows every traversal).
 """
 
 from __future__ import annotations

@@ -121,8 +121,8 @@ def build_interval_systems(cleaned: cleaning.CleaningResult, path_set: paths.Pat
                            penetration_rates: list[float], config: FlowConfig) -> list[assignment.IntervalSystem]:
     """Return G, Φ, Ω, x̃, z̃, W, α, β, C for every time-of-day interval.
 
-    Each kept trip counts for the trips cleaning dropped in its half hour (within the
-    interval's total, which the rates already carry).
+    Each trip counts for the trips cleaning dropped in its half hour, without taking them
+    into the totals, which the rates already carry (see ``CleaningResult.departure_weights``).
     """
     trips = cleaned.trips
     with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path),
@@ -155,8 +155,8 @@ def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_
                  intervals_s: list[tuple[float, float]], seed: int) -> demand.Demand:
     """Return the weekday's whole vehicles with departure times, plus the tagged probes.
 
-    Departures follow the kept probes', each weighted for the trips cleaning dropped in
-    its half hour, so that the peak hours keep the demand of their queued probes.
+    Departures follow the probes', each weighted for the trips cleaning dropped in its
+    half hour (``CleaningResult.departure_weights``).
     """
     rows = []
     for system, estimate in zip(systems, estimates, strict=True):
