@@ -31,7 +31,8 @@ class Network:
     net_file : the .net.xml it was read from.
     edges : DataFrame indexed by ``edge_id``: ``from_node``, ``to_node``, ``length_m``,
         ``speed_limit_mps``, ``lanes`` (passenger lanes), ``priority``, ``type``, ``name``,
-        ``lon``, ``lat`` (midpoint), ``shape_lonlat`` (list of (lon, lat)).
+        ``signalised`` (the edge ends at a traffic light), ``lon``, ``lat`` (midpoint),
+        ``shape_lonlat`` (list of (lon, lat)).
     successors : edge id → set of edge ids a passenger car can turn into.
     has_geo : whether the network is geo-referenced (lon/lat are real).
     """
@@ -89,6 +90,8 @@ def read_network(net_file: Path) -> Network:
             "priority": int(edge.getPriority()),
             "type": edge.getType(),
             "name": edge.getName() or "",
+            # traffic_light, traffic_light_unregulated, traffic_light_right_on_red
+            "signalised": edge.getToNode().getType().startswith("traffic_light"),
             "lon": float(lon),
             "lat": float(lat),
             "shape_lonlat": lonlat,

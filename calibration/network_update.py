@@ -6,13 +6,15 @@ Writing the patched network is :func:`calibration.network.write_speed_patched_ne
 
 By default the percentile is read *relative to the network*: an edge's limit changes
 only when its ratio of free-flow speed to posted limit stands out from the typical
-(median) ratio of all covered edges. The typical ratio is the drivers' speed factor and
-the delay at junctions, which the supply stage calibrates (``speed_factor``, the meso
-junction penalties); copying it into every limit counts it twice. On the demo twin,
-whose limits are right, the absolute rule lowered 99 edges by a median 11 % (the true
-speed factor is 0.9) and travel times on the patched network came out 8 % longer under
-the true parameters; the relative rule changes 20 edges (4.5 % longer: most of them are
-approaches to signals, whose meso penalty slows every traversal).
+(median) ratio of covered edges of its own kind — those that end at a traffic light and
+those that do not. The typical ratio is the drivers' speed factor and the delay at
+junctions, which the supply stage calibrates (``speed_factor``, the meso junction and
+signal penalties); copying it into every limit counts it twice. On the demo twin, whose
+limits are right, the absolute rule lowered 99 edges by a median 11 % (the true speed
+factor is 0.9) and travel times on the patched network came out 8 % longer under the
+true parameters. One network-wide ratio (0.89) still lowered 16 signal approaches, most
+to the 0.5 × floor: their off-peak 80th percentile includes the red phase (median ratio
+0.24 against 0.80 for the other edges), which meso's signal penalty already charges.
 """
 
 from __future__ import annotations
@@ -43,19 +45,23 @@ class SpeedUpdate:
     ----------
     speeds : one row per edge of the edge table, in its order: ``edge_id``,
         ``observations`` (off-peak traversals used), ``free_flow_speed_mps`` (the
-        percentile of those traversal speeds, NaN without any), ``relative_speed``
-        (free-flow speed ÷ old limit ÷ ``network_ratio``), ``old_speed_mps``,
-        ``new_speed_mps`` and ``updated`` (whether the edge took a new limit).
+        percentile of those traversal speeds, NaN without any), ``signalised``
+        (the edge ends at a traffic light), ``typical_ratio`` (the ratio its speed was
+        read against), ``relative_speed`` (free-flow speed ÷ old limit ÷
+        ``typical_ratio``), ``old_speed_mps``, ``new_speed_mps`` and ``updated``
+        (whether the edge took a new limit).
     percentile : the percentile of the off-peak speeds that was used.
     min_observations : the fewest off-peak traversals an edge needed to be updated.
-    network_ratio : the typical ratio of free-flow speed to limit that the speeds were
-        read against (1.0 for the absolute rule).
+    typical_ratios : kind of edge (``"signalised"``, ``"unsignalised"``) → the typical
+        ratio of free-flow speed to limit its edges were read against; NaN for a kind
+        with too few covered edges to tell (its edges keep their limits). Every ratio is
+        1.0 under the absolute rule.
     """
 
     speeds: pd.DataFrame
     percentile: float
     min_observations: int
-    network_ratio: float = 1.0
+    typical_ratios: dict[str, float]
 
     @property
     def new_speed_mps(self) -> dict[str, float]:
@@ -76,6 +82,7 @@ def free_flow_speed_limits(
     min_edge_time_s: float = 5.0,
     relative: bool = True,
     tolerance: float = 0.1,
+    min_kind_edges: int = 5,
 ) -> SpeedUpdate:
     """Return each edge's speed limit replaced by a percentile of its off-peak probe speeds.
 
@@ -99,12 +106,16 @@ def free_flow_speed_limits(
     posted limits are known to be badly wrong. Limits are lowered down to
     ``min_speed_ratio`` times the current one (None: no floor, as in the paper).
 
-    With ``relative`` (the default) the free-flow speed is first divided by the
-    network's typical ratio r = median over the edges with enough observations of
-    (free-flow speed ÷ limit): such an edge's new limit is limit × ratio ÷ r, and it
+    With ``relative`` (the default) the free-flow speed is first divided by the typical
+    ratio r of its kind = median over the edges of that kind with enough observations
+    of (free-flow speed ÷ limit): such an edge's new limit is limit × ratio ÷ r, and it
     keeps its limit unless that differs from it by more than ``tolerance`` (a share;
-    percentile noise on a well-observed edge is a few per cent). The absolute rule of
-    the paper, new limit = free-flow speed, is ``relative=False, tolerance=0``.
+    percentile noise on a well-observed edge is a few per cent). The kinds are the
+    edges that end at a traffic light (``edges["signalised"]``; without that column
+    every edge is of one kind) and the others: a signal approach's off-peak speeds
+    include the red phase, so only another approach tells whether its limit is wrong.
+    A kind with fewer than ``min_kind_edges`` such edges keeps its limits. The absolute
+    rule of the paper, new limit = free-flow speed, is ``relative=False, tolerance=0``.
 
     Edges that take less than ``min_edge_time_s`` to cross at their current limit keep
     it: probe timestamps (and SUMO meso's exit times) come in whole seconds, so on a
@@ -115,7 +126,9 @@ def free_flow_speed_limits(
     ----------
     trips : validated trips with ``edges`` and ``exit_times_s`` (one exit time per
         edge, seconds since that day's midnight).
-    edges : edge table indexed by ``edge_id`` with ``length_m`` and ``speed_limit_mps``.
+    edges : edge table indexed by ``edge_id`` with ``length_m`` and ``speed_limit_mps``,
+        and optionally ``signalised`` (bool, as :func:`calibration.network.read_network`
+        gives it).
     percentile : which percentile of the off-peak speeds becomes the limit, in [0, 100].
     min_observations : fewest off-peak traversals an edge needs to be updated.
     free_flow_intervals_s : ``(start_s, end_s)`` windows since midnight, start
@@ -126,6 +139,7 @@ def free_flow_speed_limits(
     min_edge_time_s : edges crossed faster than this at their current limit are not updated.
     relative : read the free-flow speeds against the network's typical ratio to the limits.
     tolerance : smallest relative change of a limit that is made, in [0, 1).
+    min_kind_edges : fewest covered edges of a kind for its typical ratio to be read.
 
     Returns
     -------
@@ -141,6 +155,9 @@ def free_flow_speed_limits(
     _require_columns(trips, ("trip_id", "edges", "exit_times_s"), "trips")
     _require_columns(edges, ("length_m", "speed_limit_mps"), "edges")
     _check_options(percentile, min_observations, free_flow_intervals_s, max_speed_ratio, tolerance)
+    if min_kind_edges < 1:
+        msg = f"min_kind_edges must be at least 1, got {min_kind_edges}."
+        raise InputError(msg)
 
     edge_ids = edges.index.astype(str)
     codes, offsets = _route_codes(trips["edges"], edge_ids)
@@ -176,8 +193,23 @@ def free_flow_speed_limits(
     timeable = lengths_m / np.maximum(old_mps, 1e-9) >= min_edge_time_s
     eligible = (observations >= min_observations) & timeable
     ratio = free_flow_mps / np.maximum(old_mps, 1e-9)
-    network_ratio = float(np.median(ratio[eligible])) if relative and eligible.any() else 1.0
-    target_mps = old_mps * ratio / network_ratio
+    signalised = (edges["signalised"].to_numpy(dtype=bool) if "signalised" in edges
+                  else np.zeros(len(edge_ids), dtype=bool))
+    typical_ratios: dict[str, float] = {}
+    typical = np.ones(len(edge_ids))
+    for kind, members in (("unsignalised", ~signalised), ("signalised", signalised)):
+        if not members.any():
+            continue
+        known = eligible & members
+        if not relative:
+            typical_ratios[kind] = 1.0
+        elif known.sum() >= min_kind_edges:
+            typical_ratios[kind] = float(np.median(ratio[known]))
+        else:
+            typical_ratios[kind] = float("nan")
+            eligible &= ~members
+        typical[members] = typical_ratios[kind]
+    target_mps = old_mps * ratio / typical
     capped_mps = target_mps if max_speed_ratio is None else np.minimum(target_mps, max_speed_ratio * old_mps)
     if min_speed_ratio is not None:
         capped_mps = np.maximum(capped_mps, min_speed_ratio * old_mps)
@@ -187,13 +219,15 @@ def free_flow_speed_limits(
         "edge_id": np.asarray(edge_ids, dtype=object),
         "observations": observations.astype(np.int64),
         "free_flow_speed_mps": free_flow_mps,
-        "relative_speed": ratio / network_ratio,
+        "signalised": signalised,
+        "typical_ratio": typical,
+        "relative_speed": ratio / typical,
         "old_speed_mps": old_mps,
         "new_speed_mps": np.where(updated, capped_mps, old_mps),
         "updated": updated,
     })
     return SpeedUpdate(speeds=speeds, percentile=float(percentile), min_observations=min_observations,
-                       network_ratio=network_ratio)
+                       typical_ratios=typical_ratios)
 
 
 def _in_intervals(time_of_day_s: np.ndarray, intervals_s: Sequence[tuple[float, float]]) -> np.ndarray:

@@ -51,8 +51,10 @@ def update_speed_limits(trips: pd.DataFrame, network: Network,
     update = network_update.free_flow_speed_limits(
         trips, network.edges, percentile=config.percentile, min_observations=config.min_observations,
         relative=config.relative, tolerance=config.tolerance)
-    get_run_logger().info("speed limits: %d of %d edges updated (typical free-flow speed %.2f × the limit)",
-                          int(update.speeds["updated"].sum()), len(update.speeds), update.network_ratio)
+    typical = ", ".join(f"{kind} {r:.2f}" if r == r else f"{kind} too few covered to read (kept)"
+                        for kind, r in update.typical_ratios.items())
+    get_run_logger().info("speed limits: %d of %d edges updated (typical free-flow speed ÷ limit: %s)",
+                          int(update.speeds["updated"].sum()), len(update.speeds), typical)
     return update
 
 

@@ -39,6 +39,7 @@ def test_osm_extract_becomes_a_geo_referenced_drivable_network(tmp_path):
     assert (network.edges["speed_limit_mps"] - 30 / 3.6).abs().max() < 0.1
     assert 13.52 < network.edges["lon"].mean() < 13.54
     assert "tlLogic" in net_file.read_text()  # the OSM signal became a SUMO traffic light
+    assert 1 <= network.edges["signalised"].sum() < len(network.edges)  # its approaches, and no other edge
     assert [p.name for p in net_file.parent.iterdir()] == ["city.net.xml"]  # nothing half-written
 
 

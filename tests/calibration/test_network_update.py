@@ -111,22 +111,22 @@ def test_relative_rule_changes_only_the_edges_that_stand_out(edges):
     for i in range(12):  # e1, e2, e3 driven at 9 m/s: 0.9 × their 10 m/s limit
         rows.append(trip(f"a{i}", 23 * H, ["e0", "e1", "e2", "e3", "e4"], [9.0, 9.0, 9.0]))
         rows.append(trip(f"b{i}", 23 * H, ["e0", "e3", "e4"], [9.0]))
-    table_rows = free_flow_speed_limits(pd.DataFrame(rows), edges)
-    assert table_rows.network_ratio == pytest.approx(0.9)
+    table_rows = free_flow_speed_limits(pd.DataFrame(rows), edges, min_kind_edges=3)
+    assert table_rows.typical_ratios == {"unsignalised": pytest.approx(0.9)}
     assert table_rows.new_speed_mps == {}  # every edge at the typical ratio keeps its limit
     # Now e2 is driven at 4.5 m/s, half the typical speed: only it changes, to 10 × 0.5.
     slow = [dict(r, exit_times_s=list(r["exit_times_s"])) for r in rows]
     for r in slow:
         if r["trip_id"].startswith("a"):
             r["exit_times_s"][2:] = [t + 100 / 4.5 - 100 / 9.0 for t in r["exit_times_s"][2:]]
-    result = free_flow_speed_limits(pd.DataFrame(slow), edges)
+    result = free_flow_speed_limits(pd.DataFrame(slow), edges, min_kind_edges=3)
     assert result.new_speed_mps == {"e2": pytest.approx(5.0, rel=1e-6)}
     table = result.speeds.set_index("edge_id")
     assert table.loc["e2", "relative_speed"] == pytest.approx(0.5, rel=1e-6)
     assert table.loc["e1", "relative_speed"] == pytest.approx(1.0)
     # The paper's rule copies the 0.9 into every covered edge.
     paper = free_flow_speed_limits(pd.DataFrame(rows), edges, **PAPER)
-    assert paper.network_ratio == 1.0
+    assert paper.typical_ratios == {"unsignalised": 1.0}
     assert paper.new_speed_mps == {"e1": pytest.approx(9.0), "e2": pytest.approx(9.0),
                                    "e3": pytest.approx(9.0)}
 
@@ -138,3 +138,44 @@ def test_tolerance_keeps_small_changes(edges):
                                   tolerance=0.05).new_speed_mps == {"e1": pytest.approx(9.2)}
     with pytest.raises(InputError, match="tolerance"):
         free_flow_speed_limits(pd.DataFrame(rows), edges, tolerance=1.0)
+
+
+def signal_approaches(n_each: int) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Seven edges driven at 0.9 × the limit and five signal approaches at 0.25 × (the red phase)."""
+    names = [f"u{k}" for k in range(7)] + [f"s{k}" for k in range(5)]
+    edges = pd.DataFrame({"length_m": 100.0, "speed_limit_mps": 10.0,
+                          "signalised": [n.startswith("s") for n in names]},
+                         index=pd.Index(["in", *names, "out"], name="edge_id").drop(["in", "out"]))
+    edges = pd.concat([pd.DataFrame({"length_m": 100.0, "speed_limit_mps": 10.0, "signalised": False},
+                                    index=pd.Index(["in", "out"], name="edge_id")), edges])
+    speeds = [9.0] * 7 + [2.5] * 5
+    rows = [trip(f"t{i}", 23 * H, ["in", *names, "out"], speeds) for i in range(n_each)]
+    return pd.DataFrame(rows), edges
+
+
+def test_signal_approaches_are_read_against_each_other():
+    """A red phase in the off-peak speeds is the signal's delay (meso's tls penalty), not a wrong limit."""
+    trips, edges = signal_approaches(10)
+    result = free_flow_speed_limits(trips, edges)
+    assert result.typical_ratios == {"unsignalised": pytest.approx(0.9), "signalised": pytest.approx(0.25)}
+    assert result.new_speed_mps == {}
+    table = result.speeds.set_index("edge_id")
+    assert table.loc["s0", "typical_ratio"] == pytest.approx(0.25)
+    assert table.loc["s0", "relative_speed"] == pytest.approx(1.0)
+    assert table.loc["s0", "signalised"] and not table.loc["u0", "signalised"]
+    # One network-wide ratio would have halved every approach's limit (the old behaviour).
+    pooled = free_flow_speed_limits(trips, edges.drop(columns="signalised"))
+    assert pooled.new_speed_mps == {f"s{k}": pytest.approx(5.0) for k in range(5)}
+
+
+def test_a_kind_too_thinly_covered_keeps_its_limits():
+    trips, edges = signal_approaches(10)
+    slow_u0 = trips.copy()
+    slow_u0["exit_times_s"] = [[t if j < 1 else t + 100 / 4.5 - 100 / 9.0 for j, t in enumerate(x)]
+                               for x in trips["exit_times_s"]]  # u0 at half the typical speed
+    result = free_flow_speed_limits(slow_u0, edges, min_kind_edges=6)
+    assert np.isnan(result.typical_ratios["signalised"])
+    assert result.typical_ratios["unsignalised"] == pytest.approx(0.9)
+    assert result.new_speed_mps == {"u0": pytest.approx(5.0, rel=1e-6)}  # the approaches keep theirs
+    with pytest.raises(InputError, match="min_kind_edges"):
+        free_flow_speed_limits(trips, edges, min_kind_edges=0)
