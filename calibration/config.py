@@ -82,6 +82,9 @@ class SupplyConfig(_Section):
     )
     initial: dict[str, float | str | bool] = Field(
         default_factory=dict, description="starting values; missing ones start at SUMO's defaults")
+    speed_factor_from_probes: bool = Field(
+        True, description="fix speed_factor at the probes' typical free-flow speed ÷ limit on unsignalised "
+                          "edges instead of calibrating it (false: SPSA calibrates it with the rest)")
     max_iter: int = Field(25, ge=1)
     replications: int = Field(1, ge=1, description="q gradient replications per iteration")
     # Small on purpose: near capacity the loss has a cliff on the congested side (one ±

@@ -52,16 +52,28 @@ class SpeedUpdate:
         (whether the edge took a new limit).
     percentile : the percentile of the off-peak speeds that was used.
     min_observations : the fewest off-peak traversals an edge needed to be updated.
-    typical_ratios : kind of edge (``"signalised"``, ``"unsignalised"``) → the typical
-        ratio of free-flow speed to limit its edges were read against; NaN for a kind
-        with too few covered edges to tell (its edges keep their limits). Every ratio is
-        1.0 under the absolute rule.
+    typical_ratios : kind of edge (``"signalised"``, ``"unsignalised"``) → the median
+        ratio of free-flow speed to limit over its covered edges, which the relative
+        rule reads its edges against (the absolute rule reads every edge against 1.0);
+        NaN for a kind with too few covered edges to tell (under the relative rule its
+        edges keep their limits). The unsignalised ratio is the drivers' speed factor as
+        the probes show it (:attr:`speed_factor`).
     """
 
     speeds: pd.DataFrame
     percentile: float
     min_observations: int
     typical_ratios: dict[str, float]
+
+    @property
+    def speed_factor(self) -> float:
+        """Return the probes' typical free-flow speed ÷ limit away from signals (NaN if unknown).
+
+        On the demo twin it is 0.90 where the drivers' true speedFactor is 0.9 (SUMO's
+        speed spread, speedDev 0.1, lifts the 80th percentile by about as much as
+        acceleration and give-way junctions lower it).
+        """
+        return float(self.typical_ratios.get("unsignalised", float("nan")))
 
     @property
     def new_speed_mps(self) -> dict[str, float]:
@@ -201,14 +213,11 @@ def free_flow_speed_limits(
         if not members.any():
             continue
         known = eligible & members
-        if not relative:
-            typical_ratios[kind] = 1.0
-        elif known.sum() >= min_kind_edges:
-            typical_ratios[kind] = float(np.median(ratio[known]))
-        else:
-            typical_ratios[kind] = float("nan")
-            eligible &= ~members
-        typical[members] = typical_ratios[kind]
+        typical_ratios[kind] = float(np.median(ratio[known])) if known.sum() >= min_kind_edges else float("nan")
+        if relative:
+            typical[members] = typical_ratios[kind]
+            if known.sum() < min_kind_edges:
+                eligible &= ~members
     target_mps = old_mps * ratio / typical
     capped_mps = target_mps if max_speed_ratio is None else np.minimum(target_mps, max_speed_ratio * old_mps)
     if min_speed_ratio is not None:

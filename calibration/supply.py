@@ -80,6 +80,28 @@ class SupplyProblem:
         return {**self.fixed, **param_space.from_unit(np.asarray(u), self.names)}
 
 
+def measured_speed_factor(
+    names: Sequence[str], probe_speed_factor: float,
+) -> tuple[tuple[str, ...], dict[str, float]]:
+    """Return the parameters left to SPSA and the speed factor fixed at the probes' measure.
+
+    The drivers' mean speed factor shows directly in the probes' free-flow speeds (the
+    typical ratio of an unsignalised edge's off-peak speed to its limit,
+    :attr:`calibration.network_update.SpeedUpdate.speed_factor`), whereas the trip
+    travel-time MSE hardly sees it: the MSE is made of the queued trips, and across run
+    seeds SPSA left it anywhere in 0.77-1.0 on the demo twin (truth 0.9), each interval's
+    mean travel time following it by ±10 %. Measured, it is fixed (clipped to its bounds)
+    and SPSA calibrates the rest. Without ``speed_factor`` in ``names`` or without a
+    measure (NaN: too few covered edges), everything stays with SPSA.
+    """
+    names = tuple(names)
+    if "speed_factor" not in names or not np.isfinite(probe_speed_factor):
+        return names, {}
+    spec = param_space.PARAMETER_SPACE["speed_factor"]
+    value = float(np.clip(probe_speed_factor, spec.lower, spec.upper))
+    return tuple(n for n in names if n != "speed_factor"), {"speed_factor": value}
+
+
 def observed_travel_times(probe_trips: pd.DataFrame, *, vehicle_id_column: str = "vehicle_id") -> pd.DataFrame:
     """Return ``vehicle_id``, ``depart_s``, ``observed_s`` (O_k) of the tagged probe trips."""
     missing = {vehicle_id_column, "depart_s", "arrival_s"} - set(probe_trips.columns)

@@ -34,20 +34,21 @@ def calibration_stages(config: RunConfig) -> dict:
     counts = inputs.load_counts(config.counts, network)
     demand = demand_stages(config, net_file, network, trips, counts)
     observed = supply.write_observed_task(demand["weekday"], demand["cleaned"].trips, out / "supply")
+    supply_config, measured = supply.plan_supply(config.supply, demand["speeds"])
     spsa = calibrate_supply.with_options(
         result_storage=storage_from_setting(config.cache_dir, config.result_storage_block),
         task_runner=evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers,
                                            dask_address=config.simulation.dask_address),
-    )(demand["network"], [demand["demand"]["routes"]], observed, config.supply, config.simulation, config.seed,
-      intervals_s=config.intervals_s)
-    supply_files = supply.write_supply(spsa, out / "supply")
+    )(demand["network"], [demand["demand"]["routes"]], observed, supply_config, config.simulation, config.seed,
+      fixed=measured, intervals_s=config.intervals_s)
+    supply_files = supply.write_supply(spsa, out / "supply", measured)
     # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
     upsampled = evaluation.build_baseline_demand(demand["counted"].trips, config.intervals_s,
                                                  demand["rates"], demand["weekday"].reference_date,
                                                  config.seed)
     baseline_files = evaluation.write_baseline_demand(upsampled, out / "baselines")
     cases = evaluation.plan_scenarios(demand["network"], demand["demand"], baseline_files, spsa, observed,
-                                      config.seed)
+                                      config.seed, measured)
     floor = evaluation.plan_floor(config.trips, net_file, observed, out / "evaluation")
     fits = evaluation.evaluate_scenarios({**cases, **floor}, counts=counts, intervals_s=config.intervals_s,
                                          simulation=config.simulation)
@@ -58,7 +59,7 @@ def calibration_stages(config: RunConfig) -> dict:
                                                   config.seed, config.simulation)
     report_file = evaluation.write_report_task(out / "report.html", fits, spsa, config, network,
                                                demand["zones"]["geoparquet"], demand["path_set"],
-                                               demand["counted"].trips, demand["systems"][1])
+                                               demand["counted"].trips, demand["systems"][1], measured)
     evaluation.publish_artifacts(fits, report_file, scenario_cfg)
     return run_folder.finish_run(config, network, trips, counts, {
         "network": demand["network"], "zones": demand["zones"], "demand": demand["demand"],

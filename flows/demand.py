@@ -30,7 +30,7 @@ def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, co
     demand_files = demand.write_demand(weekday, estimates, systems, out / "demand")
     return {"network": sim_net, "zones": zone_files, "demand": demand_files, "cleaned": cleaned,
             "counted": counted, "rates": rates, "path_set": path_set, "systems": systems,
-            "estimates": estimates, "weekday": weekday}
+            "estimates": estimates, "weekday": weekday, "speeds": speeds}
 
 
 @flow(name="trajcal-demand", log_prints=True)

@@ -216,8 +216,8 @@ def write_scenario_task(out_dir: Path, net_file: Path, route_file: Path, paramet
 def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPSAResult | None,
                       config: RunConfig, network: Network | None = None, zones_file: Path | None = None,
                       path_set: PathSet | None = None, trips: pd.DataFrame | None = None,
-                      system: IntervalSystem | None = None) -> Path:
-    """Write the one-file HTML report of the run; return its path."""
+                      system: IntervalSystem | None = None, measured: Mapping | None = None) -> Path:
+    """Write the one-file HTML report of the run; return its path (``measured``: parameters fixed by measurement)."""
     zones = None
     if zones_file is not None and Path(zones_file).exists():
         import geopandas
@@ -225,7 +225,8 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
         zones = geopandas.read_parquet(zones_file)
     path = report.write_report(
         Path(out_file), fits, spsa=spsa, config_yaml=dump_config(config), zones=zones, network=network,
-        path_set=path_set, trips=trips, system=system, title=f"trajcal calibration report: {config.city}")
+        path_set=path_set, trips=trips, system=system, title=f"trajcal calibration report: {config.city}",
+        fixed_parameters=measured)
     get_run_logger().info("report: %s", path)
     return path
 

@@ -13,7 +13,8 @@ from prefect.artifacts import create_progress_artifact, update_progress_artifact
 
 from calibration import io, supply
 from calibration import parameters as param_space
-from calibration.config import SimulationConfig
+from calibration.config import SimulationConfig, SupplyConfig
+from calibration.network_update import SpeedUpdate
 from calibration.simulation import sumo_version
 from calibration.demand import Demand
 from calibration.spsa import Evaluation, SPSAIteration, SPSAResult
@@ -101,15 +102,32 @@ def write_observed_task(weekday: Demand, trips: pd.DataFrame, out_dir: Path) -> 
 
 
 @task(cache_policy=NO_CACHE)
-def write_supply(result: SPSAResult, out_dir: Path) -> dict[str, Path]:
-    """Write the SPSA history table and the calibrated parameters."""
+def plan_supply(config: SupplyConfig, speeds: SpeedUpdate) -> tuple[SupplyConfig, dict]:
+    """Return the supply settings SPSA runs with and the parameters fixed by measurement."""
+    if not config.speed_factor_from_probes:
+        return config, {}
+    names, fixed = supply.measured_speed_factor(config.parameters, speeds.speed_factor)
+    logger = get_run_logger()
+    if fixed:
+        logger.info("speed_factor %.3f, measured from the probes' off-peak speeds away from signals; "
+                    "SPSA calibrates %s", fixed["speed_factor"], ", ".join(names))
+    elif "speed_factor" in config.parameters:
+        logger.warning("too few unsignalised edges have enough off-peak probe traversals to measure "
+                       "speed_factor; SPSA calibrates it (network_update.min_observations sets how many)")
+    return config.model_copy(update={"parameters": list(names)}), fixed
+
+
+@task(cache_policy=NO_CACHE)
+def write_supply(result: SPSAResult, out_dir: Path, fixed: dict | None = None) -> dict[str, Path]:
+    """Write the SPSA history table and the calibrated parameters (with those fixed by measurement)."""
     history = supply.history_table(result)
-    calibrated = param_space.from_unit(result.x, list(result.names))
+    calibrated = {**(fixed or {}), **param_space.from_unit(result.x, list(result.names))}
     return {
         "history": io.write_table(out_dir / "spsa_history.parquet", history),
         "history_csv": io.write_text(out_dir / "spsa_history.csv", history.to_csv(index=False)),
         "parameters": io.write_json(out_dir / "calibrated_parameters.json", {
             "parameters": calibrated, "iterations": result.nit, "evaluations": result.nfev,
             "status": result.message, "best_loss_s2": result.fun,
+            "measured": sorted(fixed or {}),
         }),
     }

@@ -11,6 +11,7 @@ import pytest
 from calibration._errors import InputError
 from calibration.evaluation import comparison_table, evaluate_scenario, interval_label, main_window
 from calibration.simulation import SimulationResult
+from calibration import supply
 from calibration.supply import UNFINISHED_PENALTY_S, travel_time_loss
 
 # Three one-hour intervals: warm-up, one main interval, cool-down; the day ends at 3 h,
@@ -185,3 +186,12 @@ def test_interval_mean_term_adds_each_main_intervals_squared_mean_error():
     assert weighted.interval_bias_s2 == pytest.approx((0.0 + 600.0**2) / 2)
     assert weighted.loss_s2 == pytest.approx(plain.mse_s2 + 10.0 * weighted.interval_bias_s2)
     assert weighted.mse_s2 == pytest.approx(plain.mse_s2)
+
+
+def test_measured_speed_factor_leaves_spsa_the_rest():
+    names = ["meso_tauff", "speed_factor", "min_gap"]
+    assert supply.measured_speed_factor(names, 0.9025) == (("meso_tauff", "min_gap"), {"speed_factor": 0.9025})
+    # clipped to speed_factor's bounds [0.7, 1.3]; no measure or not calibrated: SPSA keeps everything
+    assert supply.measured_speed_factor(names, 0.4)[1] == {"speed_factor": 0.7}
+    assert supply.measured_speed_factor(names, float("nan")) == (tuple(names), {})
+    assert supply.measured_speed_factor(["min_gap"], 0.9) == (("min_gap",), {})

@@ -125,8 +125,9 @@ def test_relative_rule_changes_only_the_edges_that_stand_out(edges):
     assert table.loc["e2", "relative_speed"] == pytest.approx(0.5, rel=1e-6)
     assert table.loc["e1", "relative_speed"] == pytest.approx(1.0)
     # The paper's rule copies the 0.9 into every covered edge.
-    paper = free_flow_speed_limits(pd.DataFrame(rows), edges, **PAPER)
-    assert paper.typical_ratios == {"unsignalised": 1.0}
+    paper = free_flow_speed_limits(pd.DataFrame(rows), edges, min_kind_edges=3, **PAPER)
+    assert paper.typical_ratios == {"unsignalised": pytest.approx(0.9)}  # measured, not applied
+    assert paper.speed_factor == pytest.approx(0.9)
     assert paper.new_speed_mps == {"e1": pytest.approx(9.0), "e2": pytest.approx(9.0),
                                    "e3": pytest.approx(9.0)}
 
