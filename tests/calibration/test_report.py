@@ -13,7 +13,8 @@ import pytest
 
 from calibration import assignment, paths, zoning
 from calibration.evaluation import evaluate_scenario
-from calibration.report import comparison_markdown, markdown_table, report_figures, write_report
+from calibration.report import (comparison_markdown, markdown_table, report_figures, spsa_parameter_table,
+                                write_report)
 from calibration.simulation import SimulationResult
 from calibration.spsa import Evaluation, spsa_minimize
 
@@ -125,6 +126,13 @@ def test_report_is_one_file_with_every_figure_and_the_tables(tmp_path, fits, sps
     # the SPSA history as a table, one row per iteration, with what the runs lost
     assert "<h3>Iterations</h3>" in text and "lowest throughput" in text and "runs stopped as gridlocked" in text
     assert "city: twin" in text
+
+
+def test_parameter_table_lists_the_measured_parameters_as_fixed(spsa_result):
+    table = spsa_parameter_table(spsa_result, {"min_gap": 2.7}).set_index("parameter")
+    assert list(table.index) == ["meso_tauff", "speed_factor", "min_gap"]
+    assert table.loc["min_gap", "bounds"] == "fixed" and table.loc["min_gap", "calibrated"] == 2.7
+    assert table.loc["min_gap", "SUMO"] == "minGap"
 
 
 def test_figures_only_for_the_inputs_given(fits):
