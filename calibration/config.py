@@ -102,10 +102,11 @@ class SupplyConfig(_Section):
         4, ge=1, description="gradient estimates at the start that size the step gain a (when a is None)")
     log_loss: bool = Field(True, description="step on the gradient of log L: robust to gridlocked runs")
     max_step: float = Field(0.1, gt=0, le=1, description="largest step of one coordinate (normalised)")
-    # Off by default: measured on the demo twin it narrowed the seed-to-seed spread of the
-    # intervals' mean travel times (worst of three seeds 12.9 % → 6.8 %) but on the
-    # length-biased twin left every interval 6-12 % short where the MSE alone came within
-    # 3.7 % (docs/benchmarks.md). SPSA's end point is noisy either way.
+    # Off by default. While most steps hit max_step (88-96 % on the demo twin) a step is
+    # ± the cap along the perturbation and only the sign of L+ − L− counts: on one seed
+    # λ = 0, 10, 40 and 200 gave the same run to the last digit (the side that jammed had
+    # the worse interval means too); on the others it helped one and not the other
+    # (docs/benchmarks.md, the seed table).
     interval_mean_weight: float = Field(
         0.0, ge=0, description="λ of the loss term λ × mean over main intervals of (their mean travel-time "
                                "error)²; 0 is the paper's loss, the MSE alone")
