@@ -14,7 +14,8 @@ limits are right, the absolute rule lowered 99 edges by a median 11 % (the true 
 factor is 0.9) and travel times on the patched network came out 8 % longer under the
 true parameters. One network-wide ratio (0.89) still lowered 16 signal approaches, most
 to the 0.5 × floor: their off-peak 80th percentile includes the red phase (median ratio
-0.24 against 0.80 for the other edges), which meso's signal penalty already charges.
+0.37 against 0.90 for the other edges), which meso's signal penalty already charges. Read
+against each other, 14 edges change, up and down.
 """
 
 from __future__ import annotations
@@ -69,9 +70,12 @@ class SpeedUpdate:
     def speed_factor(self) -> float:
         """Return the probes' typical free-flow speed ÷ limit away from signals (NaN if unknown).
 
-        On the demo twin it is 0.90 where the drivers' true speedFactor is 0.9 (SUMO's
-        speed spread, speedDev 0.1, lifts the 80th percentile by about as much as
-        acceleration and give-way junctions lower it).
+        On the demo twin it is 0.902 where the drivers' true speedFactor is 0.9: the
+        spread of the drivers' factors (speedDev 0.1) lifts the 80th percentile, and
+        whatever else slows a free-flowing car on an edge lowers it, by about as much.
+        On real trajectories the ratio carries everything but the signals that keeps free
+        traffic under the limit, which in meso (no junction delay off signals by default)
+        only the speed factor can stand for.
         """
         return float(self.typical_ratios.get("unsignalised", float("nan")))
 
