@@ -80,6 +80,20 @@ class SupplyProblem:
         return {**self.fixed, **param_space.from_unit(np.asarray(u), self.names)}
 
 
+def iteration_seed(seed: int, k: int) -> int:
+    """Return the SUMO seed of both runs of SPSA iteration ``k`` of a run with ``seed``.
+
+    The + and − runs share it (common random numbers: their difference is θ's, not two
+    random streams'); iterations do not. With one seed for the whole run, SPSA followed
+    that seed's loss, a step function near capacity — a long queue forms or it does not
+    as θ moves — and ended on its edge: on the length-biased demo twin every interval's
+    mean travel time came out 8-15 % short, at the very seed the run was scored with.
+    A new seed each iteration makes SPSA descend the loss averaged over seeds. Never
+    equal to ``seed``, which scores the calibrated scenario.
+    """
+    return seed * 1000 + k + 1
+
+
 def measured_speed_factor(
     names: Sequence[str], probe_speed_factor: float,
 ) -> tuple[tuple[str, ...], dict[str, float]]:

@@ -30,7 +30,8 @@ def calibrate_supply(
     evaluate_batch = supply.batch_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, intervals_s=intervals_s or (),
-        interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0)
+        interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0,
+        first_k=len(resume_from.history) if resume_from is not None else 0)
     return spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
         max_iter=config.max_iter, tol=config.tol, patience=config.patience, seed=seed, resume_from=resume_from,

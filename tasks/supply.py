@@ -49,14 +49,16 @@ def batch_evaluator(
     problem: supply.SupplyProblem, *, net_file: Path, route_files: Sequence[Path],
     observed_file: Path, seed: int, simulation: SimulationConfig,
     intervals_s: Sequence[tuple[float, float]] = (), interval_mean_weight: float = 0.0,
+    first_k: int = 0,
 ) -> Callable[[list[np.ndarray]], list[Evaluation]]:
     """Return SPSA's batch function: submit all 2q points at once, wait for all of them.
 
-    The + and − runs use the same SUMO seed (common random numbers), so their
-    difference reflects θ rather than the noise of two different random streams.
+    Iteration k's runs share the SUMO seed ``supply.iteration_seed(seed, k)`` (common
+    random numbers within the iteration, a new seed for the next). ``first_k`` is the
+    first iteration this evaluator serves (a resumed run's count).
     """
     version = sumo_version()
-    calls = {"k": 0}
+    calls = {"k": first_k}
 
     def evaluate_batch(points: list[np.ndarray]) -> list[Evaluation]:
         k = calls["k"]
@@ -64,7 +66,8 @@ def batch_evaluator(
         futures = [
             evaluate_theta.submit(
                 problem.values(u), Path(net_file), [Path(p) for p in route_files], Path(observed_file),
-                seed, simulation, version, label=f"k{k}-{'plus' if i % 2 == 0 else 'minus'}{i // 2}",
+                supply.iteration_seed(seed, k), simulation, version,
+                label=f"k{k}-{'plus' if i % 2 == 0 else 'minus'}{i // 2}",
                 intervals_s=[tuple(iv) for iv in intervals_s], interval_mean_weight=interval_mean_weight,
             )
             for i, u in enumerate(points)

@@ -195,3 +195,9 @@ def test_measured_speed_factor_leaves_spsa_the_rest():
     assert supply.measured_speed_factor(names, 0.4)[1] == {"speed_factor": 0.7}
     assert supply.measured_speed_factor(names, float("nan")) == (tuple(names), {})
     assert supply.measured_speed_factor(["min_gap"], 0.9) == (("min_gap",), {})
+
+
+def test_each_spsa_iteration_has_its_own_seed_never_the_scoring_one():
+    seeds = [supply.iteration_seed(seed, k) for seed in (0, 1, 2) for k in range(25)]
+    assert len(set(seeds)) == len(seeds)
+    assert all(supply.iteration_seed(seed, k) != seed for seed in (0, 1, 2) for k in range(25))
