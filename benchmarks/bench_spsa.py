@@ -205,7 +205,7 @@ def convergence(args, problem, case, observed, true_params, work) -> dict:
     calibrated, _ = run_prefect(problem, case, workers=2, iterations=args.iterations,
                                 cache=work / "cache-converge", seed=args.seed)
     converge_s = time.perf_counter() - t0
-    end_values = problem.values(calibrated.x)
+    end_values = problem.values(calibrated.calibrated)
     end, end_in_sample = mse(end_values), mse(end_values, args.seed)
     history = history_table(calibrated)
     history.to_csv(args.output.with_name("spsa_history.csv"), index=False)

@@ -100,6 +100,10 @@ class SupplyConfig(_Section):
     patience: int = Field(3, ge=1, description="iterations in a row the tol rule must hold to stop")
     gain_replications: int = Field(
         4, ge=1, description="gradient estimates at the start that size the step gain a (when a is None)")
+    verify_replications: int = Field(
+        2, ge=0, description="SUMO runs (fresh seeds) that re-score each final candidate — final iterate, "
+                             "best point, best iterate, second-half average — before the best is taken; "
+                             "0 takes the final iterate, as the paper")
     log_loss: bool = Field(True, description="step on the gradient of log L: robust to gridlocked runs")
     max_step: float = Field(0.1, gt=0, le=1, description="largest step of one coordinate (normalised)")
     # Off by default. While most steps hit max_step (88-96 % on the demo twin) a step is

@@ -255,7 +255,7 @@ def spsa_parameter_table(result: SPSAResult, fixed: Mapping[str, Any] | None = N
     """Return one row per calibrated parameter: SUMO name, unit, bounds, start, best and final value."""
     names = list(result.names)
     start = param_space.from_unit(np.asarray(result.history[0].theta), names) if result.history else {}
-    final = param_space.from_unit(np.asarray(result.x), names)
+    final = param_space.from_unit(np.asarray(result.calibrated), names)
     best = param_space.from_unit(np.asarray(result.x_best), names)
     rows = []
     for name in names:

@@ -23,6 +23,8 @@ from calibration._errors import EstimationError, InputError
 
 __all__ = [
     "Evaluation",
+    "final_candidates",
+    "with_verification",
     "SPSAIteration",
     "SPSAOptions",
     "SPSAResult",
@@ -106,6 +108,9 @@ class SPSAResult:
     continues); it has not itself been simulated. ``x_best`` is the iterate whose perturbed
     points had the lowest mean loss, and ``fun`` is that mean loss. ``status`` is 0 when
     the travel-time rule fired (``success``), 1 at ``max_iter``, 2 when ``callback`` stopped it.
+    After :func:`with_verification`, ``chosen`` names the candidate (see
+    :func:`final_candidates`) that re-simulated best, ``verification`` holds each
+    candidate's mean loss, and :attr:`calibrated` is that point; otherwise it is ``x``.
     """
 
     x: np.ndarray
@@ -119,6 +124,14 @@ class SPSAResult:
     history: tuple[SPSAIteration, ...]
     names: tuple[str, ...]
     options: SPSAOptions
+    x_chosen: np.ndarray | None = None
+    chosen: str = "final iterate"
+    verification: Mapping[str, float] = field(default_factory=dict)
+
+    @property
+    def calibrated(self) -> np.ndarray:
+        """Return the answer: the verified choice if there was one, else the final iterate."""
+        return self.x if self.x_chosen is None else self.x_chosen
 
     def history_frame(self, info: Mapping[str, str] | None = None) -> pd.DataFrame:
         """Return the convergence report: one row per iteration, theta columns named by ``names``.
@@ -479,3 +492,44 @@ def _frozen(array: np.ndarray) -> np.ndarray:
     copy = np.array(array, dtype=float)
     copy.setflags(write=False)
     return copy
+
+
+def final_candidates(result: SPSAResult) -> dict[str, np.ndarray]:
+    """Return the points worth re-simulating before one is taken as SPSA's answer.
+
+    ``final iterate`` is the paper's output (``result.x``). Near capacity the loss has a
+    cliff — a long queue forms or it does not — narrower than SPSA's steps, and the
+    iterates hop across it to the end: on the demo twin the final iterate landed on the
+    wrong side by the parity of the last step. So the choice also weighs ``best point``
+    (the perturbed point with the lowest loss), ``best iterate`` (``result.x_best``) and
+    ``second-half average`` (the mean iterate of the second half of the run). Points that
+    coincide are listed once, under the first name.
+    """
+    if not result.history:
+        return {"final iterate": _frozen(result.x)}
+    evaluated = [(loss, point) for rec in result.history
+                 for loss, point in zip(rec.loss_plus + rec.loss_minus, rec.theta_plus + rec.theta_minus, strict=True)]
+    half = [rec.theta for rec in result.history[len(result.history) // 2:]]
+    named = {
+        "final iterate": result.x,
+        "best point": min(evaluated, key=lambda pair: pair[0])[1],
+        "best iterate": result.x_best,
+        "second-half average": np.mean(half, axis=0),
+    }
+    candidates: dict[str, np.ndarray] = {}
+    for name, point in named.items():
+        if not any(np.allclose(point, seen) for seen in candidates.values()):
+            candidates[name] = _frozen(np.asarray(point, dtype=float))
+    return candidates
+
+
+def with_verification(result: SPSAResult, candidates: Mapping[str, np.ndarray],
+                      losses: Mapping[str, Sequence[float]]) -> SPSAResult:
+    """Return ``result`` with the candidate of lowest mean re-simulated loss as its answer."""
+    if not candidates or set(candidates) != set(losses) or not all(len(v) for v in losses.values()):
+        msg = f"need a non-empty loss list for every candidate; got {sorted(losses)} for {sorted(candidates)}."
+        raise InputError(msg)
+    means = {name: float(np.mean(values)) for name, values in losses.items()}
+    chosen = min(means, key=means.get)
+    return dataclasses.replace(result, x_chosen=_frozen(np.asarray(candidates[chosen], dtype=float)),
+                               chosen=chosen, verification=means)

@@ -94,6 +94,15 @@ def iteration_seed(seed: int, k: int) -> int:
     return seed * 1000 + k + 1
 
 
+def verification_seed(seed: int, r: int) -> int:
+    """Return the SUMO seed of the ``r``-th re-simulation of each final candidate.
+
+    Shared by all candidates (common random numbers: they are compared, not measured),
+    and apart from the iterations' seeds (:func:`iteration_seed`) and ``seed`` itself.
+    """
+    return 10**6 + seed * 1000 + r
+
+
 def measured_speed_factor(
     names: Sequence[str], probe_speed_factor: float,
 ) -> tuple[tuple[str, ...], dict[str, float]]:

@@ -8,7 +8,7 @@ from prefect import flow
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from calibration.config import SimulationConfig, SupplyConfig
-from calibration.spsa import SPSAResult, spsa_minimize
+from calibration.spsa import SPSAResult, final_candidates, spsa_minimize, with_verification
 from calibration.supply import SupplyProblem
 from tasks import supply
 
@@ -32,10 +32,18 @@ def calibrate_supply(
         seed=seed, simulation=simulation, intervals_s=intervals_s or (),
         interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0,
         first_k=len(resume_from.history) if resume_from is not None else 0)
-    return spsa_minimize(
+    result = spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
         max_iter=config.max_iter, tol=config.tol, patience=config.patience, seed=seed, resume_from=resume_from,
         log_loss=config.log_loss, max_step=config.max_step,
         gain_replications=config.gain_replications,
         callback=supply.progress_reporter(config.max_iter, problem.names),
     )
+    if config.verify_replications == 0:
+        return result
+    candidates = final_candidates(result)
+    losses = supply.verify_candidates(
+        problem, candidates, net_file=net_file, route_files=route_files, observed_file=observed_file,
+        seed=seed, simulation=simulation, replications=config.verify_replications,
+        intervals_s=intervals_s or (), interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0)
+    return with_verification(result, candidates, losses)

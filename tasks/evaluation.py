@@ -73,7 +73,7 @@ def plan_scenarios(net_file: Path, demand_files: Mapping[str, Path], baseline_fi
                    spsa: SPSAResult, observed_file: Path, seed: int,
                    fixed: Mapping[str, param_space.ParameterValue] | None = None) -> dict[str, ScenarioCase]:
     """Return the calibrated scenario and the paper's two baselines, all on the network SPSA used."""
-    calibrated = {**dict(fixed or {}), **param_space.from_unit(spsa.x, list(spsa.names))}
+    calibrated = {**dict(fixed or {}), **param_space.from_unit(spsa.calibrated, list(spsa.names))}
     raised = baselines.raised_capacity_parameters()
     net_file = Path(net_file)
     return {

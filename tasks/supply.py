@@ -77,6 +77,28 @@ def batch_evaluator(
     return evaluate_batch
 
 
+def verify_candidates(
+    problem: supply.SupplyProblem, candidates: dict[str, np.ndarray], *, net_file: Path,
+    route_files: Sequence[Path], observed_file: Path, seed: int, simulation: SimulationConfig,
+    replications: int, intervals_s: Sequence[tuple[float, float]] = (), interval_mean_weight: float = 0.0,
+) -> dict[str, list[float]]:
+    """Return each candidate's losses over ``replications`` fresh SUMO seeds, all runs submitted at once."""
+    version = sumo_version()
+    futures = {
+        name: [evaluate_theta.submit(
+            problem.values(u), Path(net_file), [Path(p) for p in route_files], Path(observed_file),
+            supply.verification_seed(seed, r), simulation, version,
+            label=f"verify-{name.replace(' ', '-')}-{r}",
+            intervals_s=[tuple(iv) for iv in intervals_s], interval_mean_weight=interval_mean_weight,
+        ) for r in range(replications)]
+        for name, u in candidates.items()
+    }
+    losses = {name: [f.result().loss for f in runs] for name, runs in futures.items()}
+    get_run_logger().info("final candidates, mean L over %d fresh seeds: %s", replications, ", ".join(
+        f"{name} {np.mean(values):,.0f} s²" for name, values in losses.items()))
+    return losses
+
+
 def progress_reporter(max_iter: int, names: Sequence[str]) -> Callable[[SPSAIteration], None]:
     """Return an SPSA callback that logs each iteration and moves a Prefect progress artifact."""
     artifact_id = create_progress_artifact(progress=0.0, key="spsa-progress",
@@ -124,7 +146,7 @@ def plan_supply(config: SupplyConfig, speeds: SpeedUpdate) -> tuple[SupplyConfig
 def write_supply(result: SPSAResult, out_dir: Path, fixed: dict | None = None) -> dict[str, Path]:
     """Write the SPSA history table and the calibrated parameters (with those fixed by measurement)."""
     history = supply.history_table(result)
-    calibrated = {**(fixed or {}), **param_space.from_unit(result.x, list(result.names))}
+    calibrated = {**(fixed or {}), **param_space.from_unit(result.calibrated, list(result.names))}
     return {
         "history": io.write_table(out_dir / "spsa_history.parquet", history),
         "history_csv": io.write_text(out_dir / "spsa_history.csv", history.to_csv(index=False)),
@@ -132,5 +154,6 @@ def write_supply(result: SPSAResult, out_dir: Path, fixed: dict | None = None) -
             "parameters": calibrated, "iterations": result.nit, "evaluations": result.nfev,
             "status": result.message, "best_loss_s2": result.fun,
             "measured": sorted(fixed or {}),
+            "chosen": result.chosen, "verification_loss_s2": dict(result.verification),
         }),
     }

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from calibration._errors import EstimationError, InputError
-from calibration.spsa import Evaluation, SPSAIteration, SPSAResult, spsa_minimize, spsa_points
+from calibration.spsa import (Evaluation, SPSAIteration, SPSAResult, final_candidates, spsa_minimize, spsa_points,
+                              with_verification)
 
 MINIMUM = np.array([0.3, 0.7, 0.45, 0.6])
 WEIGHTS = np.array([1.0, 2.0, 0.5, 1.5])
@@ -406,3 +407,31 @@ def test_history_frame_aggregates_the_evaluations_info() -> None:
     assert frame["throughput_min"].tolist() == pytest.approx([0.9, 0.9])
     assert frame["gridlocked_sum"].tolist() == [1.0, 1.0]
     assert frame["teleports_max"].isna().all()  # not in info: NaN, not an error
+
+
+def test_final_candidates_and_the_verified_choice():
+    target = np.array([0.3, 0.7])
+
+    def batch(points):
+        return [Evaluation(loss=float(np.sum((p - target) ** 2)) + 1e-3) for p in points]
+
+    result = spsa_minimize(batch, np.array([0.5, 0.5]), max_iter=6, tol=0.0, seed=0)
+    candidates = final_candidates(result)
+    assert list(candidates)[0] == "final iterate"
+    assert np.allclose(candidates["final iterate"], result.x)
+    evaluated = {tuple(p): loss for rec in result.history
+                 for p, loss in zip(rec.theta_plus + rec.theta_minus, rec.loss_plus + rec.loss_minus)}
+    if "best point" in candidates:
+        assert evaluated[tuple(candidates["best point"])] == min(evaluated.values())
+    half = np.mean([rec.theta for rec in result.history[3:]], axis=0)
+    assert any(np.allclose(half, point) for point in candidates.values())
+    # the choice is the lowest mean re-simulated loss; without one, the final iterate
+    assert result.chosen == "final iterate" and np.array_equal(result.calibrated, result.x)
+    losses = {name: [1.0, 3.0] for name in candidates}
+    losses[list(candidates)[-1]] = [0.5, 1.0]
+    chosen = with_verification(result, candidates, losses)
+    assert chosen.chosen == list(candidates)[-1] and chosen.verification[chosen.chosen] == 0.75
+    assert np.array_equal(chosen.calibrated, candidates[chosen.chosen])
+    assert np.array_equal(chosen.x, result.x)  # the final iterate stays where a resume continues
+    with pytest.raises(InputError, match="every candidate"):
+        with_verification(result, candidates, {"final iterate": [1.0]})

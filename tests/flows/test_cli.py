@@ -73,6 +73,12 @@ def _check_outputs(run: Path, log: str) -> None:
     html = (run / "report.html").read_text()
     assert html.count("<img") >= 9 and "Floor (typical day)" in html
     assert (run / "scenario" / "scenario.sumocfg").exists()
+    # speed_factor is measured from the probes, not calibrated, and the scenario drives with it
+    supply_result = json.loads((run / "supply" / "calibrated_parameters.json").read_text())
+    assert supply_result["measured"] == ["speed_factor"]
+    speed_factor = supply_result["parameters"]["speed_factor"]
+    assert 0.7 <= speed_factor <= 1.3 and speed_factor != 1.0
+    assert f'speedFactor="{speed_factor:g}"' in (run / "scenario" / "vtype.add.xml").read_text()
     assert "Floor (typical day)" in log and str(run / "report.html") in log
 
 

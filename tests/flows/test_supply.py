@@ -54,6 +54,11 @@ def test_spsa_on_sumo_moves_speed_factor_toward_truth(prefect_harness, adlershof
     true_u = (0.8 - 0.7) / 0.6
     assert abs(result.x[0] - true_u) < abs(start_u - true_u) - 0.1, frame
     assert frame["loss"].iloc[-1] < frame["loss"].iloc[0]
+    # the answer is the candidate that re-simulated best on fresh seeds (2 runs each)
+    assert result.chosen in result.verification
+    assert set(result.verification) <= {"final iterate", "best point", "best iterate", "second-half average"}
+    assert result.verification[result.chosen] == min(result.verification.values())
+    assert abs(result.calibrated[0] - true_u) < abs(start_u - true_u), frame
 
 
 def _sumo_pids(route_file: Path) -> list[int]:
