@@ -251,8 +251,17 @@ def spsa_history_table(result: SPSAResult) -> pd.DataFrame:
     return frame[[c for c in columns if c in frame.columns]].rename(columns=columns)
 
 
+def _verification_html(result: SPSAResult) -> str:
+    """Return the sentence saying which final candidate became the calibrated point, and why."""
+    if not result.verification:
+        return "<p>Calibrated: the final iterate (no re-simulation of the candidates).</p>"
+    scores = ", ".join(f"{html.escape(name)} {loss:,.0f} s²" for name, loss in result.verification.items())
+    return (f"<p>Calibrated: the <b>{html.escape(result.chosen)}</b>, the lowest mean loss of the final "
+            f"candidates re-simulated on fresh seeds ({scores}).</p>")
+
+
 def spsa_parameter_table(result: SPSAResult, fixed: Mapping[str, Any] | None = None) -> pd.DataFrame:
-    """Return one row per calibrated parameter: SUMO name, unit, bounds, start, best and final value."""
+    """Return one row per calibrated parameter: SUMO name, unit, bounds, start, best iterate, calibrated value."""
     names = list(result.names)
     start = param_space.from_unit(np.asarray(result.history[0].theta), names) if result.history else {}
     final = param_space.from_unit(np.asarray(result.calibrated), names)
@@ -541,6 +550,7 @@ def write_report(
         parts += ["<h2>Supply parameters (SPSA)</h2>",
                   f"<p>{html.escape(str(spsa.message))} {spsa.nit} iterations, {spsa.nfev} SUMO runs, "
                   f"best mean loss {spsa.fun:,.0f} s².</p>",
+                  _verification_html(spsa),
                   spsa_parameter_table(spsa, fixed_parameters).to_html(index=False, escape=True, border=0,
                                                                        classes="table",
                                                                        float_format=lambda v: f"{v:.4g}"),

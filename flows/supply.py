@@ -25,13 +25,16 @@ def calibrate_supply(
     """Return the SPSA result of calibrating ``config.parameters`` against observed trip times.
 
     ``intervals_s`` are the run's time-of-day intervals, for the loss's interval-mean term.
+    With ``config.verify_replications`` > 0 the result's ``calibrated`` point is the final
+    candidate that re-simulated best (``calibration.spsa.final_candidates``).
     """
     problem = SupplyProblem(tuple(config.parameters), initial=config.initial, fixed=fixed or {})
+    loss_terms = {"intervals_s": intervals_s or (),
+                  "interval_mean_weight": config.interval_mean_weight if intervals_s else 0.0}
     evaluate_batch = supply.batch_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
-        seed=seed, simulation=simulation, intervals_s=intervals_s or (),
-        interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0,
-        first_k=len(resume_from.history) if resume_from is not None else 0)
+        seed=seed, simulation=simulation, first_k=len(resume_from.history) if resume_from is not None else 0,
+        **loss_terms)
     result = spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
         max_iter=config.max_iter, tol=config.tol, patience=config.patience, seed=seed, resume_from=resume_from,
@@ -41,9 +44,9 @@ def calibrate_supply(
     )
     if config.verify_replications == 0:
         return result
+    # Near capacity the iterates hop across a cliff to the end: re-score the candidates.
     candidates = final_candidates(result)
     losses = supply.verify_candidates(
         problem, candidates, net_file=net_file, route_files=route_files, observed_file=observed_file,
-        seed=seed, simulation=simulation, replications=config.verify_replications,
-        intervals_s=intervals_s or (), interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0)
+        seed=seed, simulation=simulation, replications=config.verify_replications, **loss_terms)
     return with_verification(result, candidates, losses)

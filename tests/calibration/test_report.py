@@ -123,6 +123,7 @@ def test_report_is_one_file_with_every_figure_and_the_tables(tmp_path, fits, sps
     # SPSA parameters start → end with SUMO names and units, and the configuration
     assert "--meso-tauff" in text and "speedFactor" in text and "<td>s</td>" in text
     assert "calibrated" in text and "start" in text
+    assert "Calibrated: the final iterate" in text  # the fixture's SPSA result was not verified
     # the SPSA history as a table, one row per iteration, with what the runs lost
     assert "<h3>Iterations</h3>" in text and "lowest throughput" in text and "runs stopped as gridlocked" in text
     assert "city: twin" in text
@@ -133,6 +134,19 @@ def test_parameter_table_lists_the_measured_parameters_as_fixed(spsa_result):
     assert list(table.index) == ["meso_tauff", "speed_factor", "min_gap"]
     assert table.loc["min_gap", "bounds"] == "fixed" and table.loc["min_gap", "calibrated"] == 2.7
     assert table.loc["min_gap", "SUMO"] == "minGap"
+
+
+def test_report_names_the_verified_choice(tmp_path, fits, spsa_result):
+    from calibration.spsa import final_candidates, with_verification
+
+    candidates = final_candidates(spsa_result)
+    losses = {name: [100.0 + i] for i, name in enumerate(candidates)}
+    verified = with_verification(spsa_result, candidates, losses)
+    text = write_report(tmp_path / "r.html", fits, spsa=verified).read_text()
+    assert "Calibrated: the <b>final iterate</b>" in text and "final iterate 100 s²" in text
+    table = spsa_parameter_table(verified).set_index("parameter")
+    assert table.loc["speed_factor", "calibrated"] == pytest.approx(
+        0.7 + 0.6 * float(verified.calibrated[1]))
 
 
 def test_figures_only_for_the_inputs_given(fits):
