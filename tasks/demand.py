@@ -51,7 +51,7 @@ def update_speed_limits(trips: pd.DataFrame, network: Network,
     update = network_update.free_flow_speed_limits(
         trips, network.edges, percentile=config.percentile, min_observations=config.min_observations,
         relative=config.relative, tolerance=config.tolerance)
-    typical = ", ".join(f"{kind} {r:.2f}" if r == r else f"{kind} too few covered to read (kept)"
+    typical = ", ".join(f"{kind} {r:.2f}" if np.isfinite(r) else f"{kind} too few covered to read (kept)"
                         for kind, r in update.typical_ratios.items())
     get_run_logger().info("speed limits: %d of %d edges updated (typical free-flow speed ÷ limit: %s)",
                           int(update.speeds["updated"].sum()), len(update.speeds), typical)
