@@ -55,7 +55,9 @@ def test_one_spsa_iteration_on_two_dask_workers_then_from_cache(prefect_harness,
     supply = calibrate_supply.with_options(
         task_runner=evaluation_task_runner("dask", dask_address=cluster.scheduler_address),
         result_storage=tmp_path / "cache")
-    config = SupplyConfig(parameters=["speed_factor"], max_iter=1, tol=0.0, c=0.15, gain_replications=1)
+    # one iteration's fan-out; the final candidates' re-runs are the supply flow test's
+    config = SupplyConfig(parameters=["speed_factor"], max_iter=1, tol=0.0, c=0.15, gain_replications=1,
+                          verify_replications=0)
     client = distributed.Client(cluster.scheduler_address)
     try:
         with distributed.get_task_stream(client) as stream:

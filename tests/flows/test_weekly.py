@@ -77,14 +77,17 @@ def test_two_weeks_warm_start_and_a_bad_partition_keeps_last_week_current(prefec
     week2 = weekly_recalibration(config.model_copy(update={"week": "2024-W11"}))
     assert week2["current"]["week"] == "2024-W11" and _current(config) == "2024-W11"
     w11 = config.week_dir("2024-W11")
-    calibrated_w10 = json.loads((w10 / "supply" / "calibrated_parameters.json").read_text())["parameters"]
+    supply_w10 = json.loads((w10 / "supply" / "calibrated_parameters.json").read_text())
+    calibrated_w10 = supply_w10["parameters"]
     run_w11 = yaml.safe_load((w11 / "config.yaml").read_text())
     assert run_w11["supply"]["initial"] == calibrated_w10  # warm start
     assert run_w11["trips"] == str(w11 / "input" / "trips.parquet")
     assert json.loads((w11 / "week.json").read_text())["warm_start_from"] == "2024-W10"
-    # SPSA's first point is last week's result, in normalised units
+    # SPSA's first point is last week's result, in normalised units (the measured speed
+    # factor is measured again this week, not calibrated)
     history = pd.read_parquet(w11 / "supply" / "spsa_history.parquet")
-    names = list(calibrated_w10)
+    names = [name for name in calibrated_w10 if name not in supply_w10["measured"]]
+    assert names and "speed_factor" not in history.columns
     assert history.loc[0, names].to_numpy() == pytest.approx(param_space.to_unit(calibrated_w10, names))
 
     changes = json.loads((w11 / "changes.json").read_text())
