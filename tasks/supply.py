@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
+from prefect.futures import PrefectFuture
 from prefect.artifacts import create_progress_artifact, update_progress_artifact
 
 from calibration import io, supply
@@ -45,6 +46,22 @@ def write_observed(probe_trips: pd.DataFrame, out_file: Path) -> Path:
     return io.write_table(out_file, supply.observed_travel_times(probe_trips))
 
 
+def _submitter(
+    problem: supply.SupplyProblem, net_file: Path, route_files: Sequence[Path], observed_file: Path,
+    simulation: SimulationConfig, intervals_s: Sequence[tuple[float, float]], interval_mean_weight: float,
+) -> Callable[[np.ndarray, int, str], PrefectFuture]:
+    """Return ``submit(u, seed, label)``: one `evaluate_theta` run of point u, the rest of its inputs fixed."""
+    version = sumo_version()
+    inputs = (Path(net_file), [Path(p) for p in route_files], Path(observed_file))
+    loss_terms = {"intervals_s": [tuple(iv) for iv in intervals_s], "interval_mean_weight": interval_mean_weight}
+
+    def submit(u: np.ndarray, seed: int, label: str) -> PrefectFuture:
+        return evaluate_theta.submit(problem.values(u), *inputs, seed, simulation, version, label=label,
+                                     **loss_terms)
+
+    return submit
+
+
 def batch_evaluator(
     problem: supply.SupplyProblem, *, net_file: Path, route_files: Sequence[Path],
     observed_file: Path, seed: int, simulation: SimulationConfig,
@@ -57,21 +74,15 @@ def batch_evaluator(
     random numbers within the iteration, a new seed for the next). ``first_k`` is the
     first iteration this evaluator serves (a resumed run's count).
     """
-    version = sumo_version()
+    submit = _submitter(problem, net_file, route_files, observed_file, simulation, intervals_s,
+                        interval_mean_weight)
     calls = {"k": first_k}
 
     def evaluate_batch(points: list[np.ndarray]) -> list[Evaluation]:
         k = calls["k"]
         calls["k"] += 1
-        futures = [
-            evaluate_theta.submit(
-                problem.values(u), Path(net_file), [Path(p) for p in route_files], Path(observed_file),
-                supply.iteration_seed(seed, k), simulation, version,
-                label=f"k{k}-{'plus' if i % 2 == 0 else 'minus'}{i // 2}",
-                intervals_s=[tuple(iv) for iv in intervals_s], interval_mean_weight=interval_mean_weight,
-            )
-            for i, u in enumerate(points)
-        ]
+        futures = [submit(u, supply.iteration_seed(seed, k), f"k{k}-{'plus' if i % 2 == 0 else 'minus'}{i // 2}")
+                   for i, u in enumerate(points)]
         return [f.result() for f in futures]
 
     return evaluate_batch
@@ -83,16 +94,11 @@ def verify_candidates(
     replications: int, intervals_s: Sequence[tuple[float, float]] = (), interval_mean_weight: float = 0.0,
 ) -> dict[str, list[float]]:
     """Return each candidate's losses over ``replications`` fresh SUMO seeds, all runs submitted at once."""
-    version = sumo_version()
-    futures = {
-        name: [evaluate_theta.submit(
-            problem.values(u), Path(net_file), [Path(p) for p in route_files], Path(observed_file),
-            supply.verification_seed(seed, r), simulation, version,
-            label=f"verify-{name.replace(' ', '-')}-{r}",
-            intervals_s=[tuple(iv) for iv in intervals_s], interval_mean_weight=interval_mean_weight,
-        ) for r in range(replications)]
-        for name, u in candidates.items()
-    }
+    submit = _submitter(problem, net_file, route_files, observed_file, simulation, intervals_s,
+                        interval_mean_weight)
+    futures = {name: [submit(u, supply.verification_seed(seed, r), f"verify-{name.replace(' ', '-')}-{r}")
+                      for r in range(replications)]
+               for name, u in candidates.items()}
     losses = {name: [f.result().loss for f in runs] for name, runs in futures.items()}
     get_run_logger().info("final candidates, mean L over %d fresh seeds: %s", replications, ", ".join(
         f"{name} {np.mean(values):,.0f} s²" for name, values in losses.items()))
