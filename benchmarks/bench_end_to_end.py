@@ -23,6 +23,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAJCAL = [sys.executable, "-m", "flows.cli"]
+DEFAULT_OUTPUT = ROOT / "benchmarks" / "results" / "end_to_end.json"
 NAMES = {"Calibrated": "method", "Baseline 1": "baseline1", "Baseline 2": "baseline2", "Floor": "floor",
          "Floor (typical day)": "floor_typical_day"}
 
@@ -57,15 +58,21 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=None, help="folder for the twin (default: a temp dir)")
     parser.add_argument("--probe-length-bias", type=float, default=None,
                         help="build the twin with probes that over-represent long trips (trajcal twin option)")
-    parser.add_argument("--output", type=Path, default=ROOT / "benchmarks" / "results" / "end_to_end.json")
+    parser.add_argument("--probe-seed", type=int, default=None,
+                        help="draw other probes from the same demo city (trajcal twin option)")
+    parser.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
     args = parser.parse_args()
 
     work = args.work or Path(tempfile.mkdtemp(prefix="bench-e2e-"))
     env = dict(os.environ, PYTHONPATH=str(ROOT), PREFECT_HOME=str(work / "prefect-home"),
                PREFECT_SERVER_ANALYTICS_ENABLED="false")
     env.pop("PREFECT_API_URL", None)
-    bias = [] if args.probe_length_bias is None else ["--probe-length-bias", str(args.probe_length_bias)]
-    twin_s = _run(["twin", "--preset", "demo", "--out", str(work / "twin"), *bias], env)
+    twin_options = []
+    if args.probe_length_bias is not None:
+        twin_options += ["--probe-length-bias", str(args.probe_length_bias)]
+    if args.probe_seed is not None:
+        twin_options += ["--probe-seed", str(args.probe_seed)]
+    twin_s = _run(["twin", "--preset", "demo", "--out", str(work / "twin"), *twin_options], env)
     calibrate_s = _run(["calibrate", "--config", str(work / "twin" / "config.yaml")], env)
 
     run = work / "twin" / "run"
@@ -91,8 +98,9 @@ def main() -> None:
         "twin_s": twin_s,
         "calibrate_s": calibrate_s,
         "probe_length_bias": args.probe_length_bias or 0.0,
-        "command": "python benchmarks/bench_end_to_end.py"
-                   + (f" --probe-length-bias {args.probe_length_bias}" if args.probe_length_bias else ""),
+        "probe_seed": args.probe_seed,
+        "command": " ".join(["python benchmarks/bench_end_to_end.py", *twin_options]
+                            + ([f"--output {args.output}"] if args.output != DEFAULT_OUTPUT else [])),
     }
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(figures, indent=2) + "\n")

@@ -136,6 +136,10 @@ class TwinSpec(BaseModel):
     min_abnormal: int = Field(5, ge=0, description="at least this many abnormal probes")
     gps_noise_m: float = Field(5.0, ge=0, description="std. dev. of origin/destination points, m")
     seed: int = Field(DEMO_SEED, ge=0)
+    probe_seed: int | None = Field(
+        None, ge=0,
+        description="seed of the probe draw alone; None: ``seed``. Another value keeps the city, its "
+                    "days and counts and draws other probes (how much one sample sways a calibration)")
     true_parameters: dict[str, float | int | str | bool] = Field(
         default_factory=lambda: dict(TRUE_PARAMETERS))
     start_date: dt.date = Field(dt.date(2024, 3, 4), description="first weekday (a Monday)")
@@ -163,6 +167,10 @@ class TwinSpec(BaseModel):
     def demo(cls, **overrides: Any) -> TwinSpec:
         """Return the demo preset: a congested city, 5 weekdays (the defaults)."""
         return cls(**overrides)
+
+    def probe_draw_seed(self) -> int:
+        """Return the seed of the probe draw and of the abnormal probes."""
+        return self.seed if self.probe_seed is None else self.probe_seed
 
     def network_file(self) -> Path:
         """Return the network file (the bundled one when none is given)."""
@@ -479,7 +487,7 @@ def _gps_points(net: Network, edges: pd.Series, rng: np.random.Generator,
 
 def _make_abnormal(probes: pd.DataFrame, net: Network, spec: TwinSpec) -> pd.DataFrame:
     """Return the probes with a few trips' times stretched below 5 mph or squeezed above 100 mph."""
-    rng = np.random.default_rng([spec.seed, 3])
+    rng = np.random.default_rng([spec.probe_draw_seed(), 3])
     probes = probes.copy()
     probes["abnormal"] = ""
     n = min(len(probes), max(spec.min_abnormal, round(spec.abnormal_share * len(probes))))
@@ -659,7 +667,8 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
         entries["day"] = day
         link_tables.append(entries)
 
-        rng = np.random.default_rng([spec.seed, 2, day])
+        # The probe draw has a seed of its own so that one city can be sampled again.
+        rng = np.random.default_rng([spec.probe_draw_seed(), 2, day])
         eligible = (trips["arrived"] & (trips["depart_s"] < DAY_S)).to_numpy()
         chance = probe_probability(trips["route_length_m"].to_numpy(float), eligible, spec.penetration_rate,
                                    spec.probe_length_bias)

@@ -18,7 +18,8 @@ def _twin(args: argparse.Namespace) -> int:
 
     spec = twin.TwinSpec.small() if args.preset == "small" else twin.TwinSpec.demo()
     overrides = {k: v for k, v in {"trips_per_day": args.trips_per_day, "n_days": args.days,
-                                   "seed": args.seed, "probe_length_bias": args.probe_length_bias}.items()
+                                   "seed": args.seed, "probe_seed": args.probe_seed,
+                                   "probe_length_bias": args.probe_length_bias}.items()
                  if v is not None}
     spec = spec.model_copy(update=overrides) if overrides else spec
     out = Path(args.out)
@@ -102,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     twin.add_argument("--trips-per-day", type=int, help="full-scale trips on an average weekday")
     twin.add_argument("--days", type=int, help="weekdays to simulate")
     twin.add_argument("--seed", type=int)
+    twin.add_argument("--probe-seed", type=int,
+                      help="draw other probes from the same city (default: --seed)")
     twin.add_argument("--probe-length-bias", type=float,
                       help="probes over-represent long trips: chance ∝ (length/mean)^bias (default 0: uniform)")
     twin.add_argument("--city", default="adlershof-twin")

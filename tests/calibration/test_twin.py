@@ -236,3 +236,20 @@ def test_probe_probability_over_represents_long_trips_and_keeps_the_rate():
     # a rate so high that long trips are certain: capped at 1, the rest share the remainder
     capped = probe_probability(length, eligible, 0.6, 3.0)
     assert capped.max() == 1.0 and capped[eligible].mean() == pytest.approx(0.6)
+
+
+def test_probe_seed_draws_other_probes_from_the_same_city(twin, spec, tmp_path):
+    result, _ = twin
+    again = build_twin(spec.model_copy(update={"probe_seed": spec.seed + 1}), tmp_path)
+    # The same city: every vehicle drove the same trip on every day, and the counts agree.
+    columns = ["day", "vehicle_id", "path_id", "depart_s", "arrival_s", "arrived"]
+    pd.testing.assert_frame_equal(pd.read_parquet(result.out_dir / "truth/trips.parquet", columns=columns),
+                                  pd.read_parquet(tmp_path / "truth/trips.parquet", columns=columns))
+    pd.testing.assert_frame_equal(pd.read_parquet(result.out_dir / "input/counts.parquet"),
+                                  pd.read_parquet(tmp_path / "input/counts.parquet"))
+    # Other probes, at the same rate.
+    first = pd.read_parquet(result.out_dir / "input/trips.parquet")
+    other = pd.read_parquet(tmp_path / "input/trips.parquet")
+    shared = set(first["trip_id"]) & set(other["trip_id"])
+    assert len(shared) < 0.5 * len(first)
+    assert len(other) == pytest.approx(len(first), rel=0.15)
