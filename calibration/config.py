@@ -72,6 +72,20 @@ class FlowConfig(_Section):
     saturation_flow_vph_per_lane: float = Field(1800.0, gt=0)
 
 
+class DeparturesConfig(_Section):
+    """Stage 8: departure times within an interval (``calibration.departures``)."""
+
+    # The probes' own profile within an interval left the demo twin's AM bottleneck 3-7 %
+    # short in its peak hour (AM mean travel time 124 s against 134 s at the true
+    # parameters); weighted by the counts' windows, 130 s (docs/benchmarks.md).
+    follow_counts: bool = Field(
+        True, description="weight probe departures so that counted links follow their counts' time windows")
+    min_probe_entries: int = Field(
+        20, ge=1, description="a counted link's probe entries in an interval before its profile is read")
+    max_factor: float = Field(2.0, ge=1, description="a window's weight is clipped to [1/max_factor, max_factor]")
+    jitter_s: float = Field(300.0, ge=0, description="each drawn departure moves by up to this, s")
+
+
 class SupplyConfig(_Section):
     """Stage 9: SPSA over the supply parameters."""
 
@@ -160,6 +174,7 @@ class MethodSettings(_Section):
     zoning: ZoningConfig = ZoningConfig()
     paths: PathsConfig = PathsConfig()
     flow: FlowConfig = FlowConfig()
+    departures: DeparturesConfig = DeparturesConfig()
     supply: SupplyConfig = SupplyConfig()
     simulation: SimulationConfig = SimulationConfig()
 

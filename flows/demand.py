@@ -26,7 +26,8 @@ def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, co
     systems = demand.build_interval_systems(counted, path_set, counts, network, config.intervals_s,
                                             rates, config.flow)
     estimates = [demand.estimate_flows(system, config.flow) for system in systems]
-    weekday = demand.build_demand(systems, estimates, path_set, counted, config.intervals_s, config.seed)
+    weekday = demand.build_demand(systems, estimates, path_set, counted, counts, config.intervals_s,
+                                  config.departures, config.seed)
     demand_files = demand.write_demand(weekday, estimates, systems, out / "demand")
     return {"network": sim_net, "zones": zone_files, "demand": demand_files, "cleaned": cleaned,
             "counted": counted, "rates": rates, "path_set": path_set, "systems": systems,

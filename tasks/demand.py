@@ -14,8 +14,10 @@ import pandas as pd
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from calibration import assignment, cleaning, demand, flow_estimation, io, network_update, paths, rounding, zoning
-from calibration.config import CleaningConfig, FlowConfig, NetworkUpdateConfig, PathsConfig, ZoningConfig
+from calibration import (assignment, cleaning, demand, departures, flow_estimation, io, network_update, paths,
+                         rounding, zoning)
+from calibration.config import (CleaningConfig, DeparturesConfig, FlowConfig, NetworkUpdateConfig, PathsConfig,
+                                ZoningConfig)
 from calibration.network import Network, fill_trip_end_points, write_speed_patched_network
 from tasks.caching import COMPACT_PICKLE, CONTENT_INPUTS
 
@@ -153,12 +155,14 @@ def estimate_flows(system: assignment.IntervalSystem, config: FlowConfig) -> flo
 
 @task(cache_policy=CONTENT_INPUTS, persist_result=True)
 def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_estimation.FlowEstimate],
-                 path_set: paths.PathSet, cleaned: cleaning.CleaningResult,
-                 intervals_s: list[tuple[float, float]], seed: int) -> demand.Demand:
+                 path_set: paths.PathSet, cleaned: cleaning.CleaningResult, counts: pd.DataFrame,
+                 intervals_s: list[tuple[float, float]], config: DeparturesConfig, seed: int) -> demand.Demand:
     """Return the weekday's whole vehicles with departure times, plus the tagged probes.
 
     Departures follow the probes', each weighted for the trips cleaning dropped in its
-    half hour (``CleaningResult.departure_weights``).
+    half hour (``CleaningResult.departure_weights``) and, with ``config.follow_counts``,
+    for how far the probes under-represent its count window on the counted links it used
+    (``calibration.departures``).
     """
     rows = []
     for system, estimate in zip(systems, estimates, strict=True):
@@ -168,11 +172,23 @@ def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_
                                   "vehicles": rounded.vehicles}))
     path_vehicles = pd.concat(rows, ignore_index=True)
     trips = cleaned.trips
-    with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path),
-                              weight=cleaned.departure_weights(intervals_s))
-    result = demand.build_demand(path_vehicles, path_set.paths, with_paths, intervals_s=intervals_s, seed=seed)
-    get_run_logger().info("demand: %d vehicles, %d of them tagged probe trips of %s",
-                          len(result.vehicles), int(result.vehicles["is_probe"].sum()), result.reference_date)
+    weight = cleaned.departure_weights(intervals_s)
+    logger = get_run_logger()
+    if config.follow_counts:
+        factors = departures.window_factors(trips, counts, intervals_s, min_passages=config.min_probe_entries,
+                                            max_factor=config.max_factor)
+        per_trip = departures.count_profile_factors(trips, factors)
+        weight = weight * per_trip
+        moved = per_trip != 1.0
+        logger.info("departures: %d count windows on %d links weight %.0f %% of the probe trips "
+                    "(5-95 %%: %.2f-%.2f)", len(factors), factors["edge_id"].nunique() if len(factors) else 0,
+                    100 * moved.mean() if len(moved) else 0.0,
+                    *(np.quantile(per_trip[moved], [0.05, 0.95]) if moved.any() else (1.0, 1.0)))
+    with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path), weight=weight)
+    result = demand.build_demand(path_vehicles, path_set.paths, with_paths, intervals_s=intervals_s,
+                                 jitter_s=config.jitter_s, seed=seed)
+    logger.info("demand: %d vehicles, %d of them tagged probe trips of %s",
+                len(result.vehicles), int(result.vehicles["is_probe"].sum()), result.reference_date)
     return result
 
 

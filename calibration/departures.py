@@ -1,0 +1,149 @@
+"""Departure profile within an interval, read from the counts' time windows (stage 8).
+
+The QP fixes each path's vehicles per time-of-day interval; their departure times then
+follow the path's probes. Within a 3- or 4-hour interval the probes' profile carries the
+sampling noise of a few hundred trips per link and hour: on the demo twin the probes put
+3-7 % of a peak hour's traffic into its shoulders, and a bottleneck that runs at capacity
+for one hour then hardly queues (the AM peak's mean travel time 7 % short at the true
+parameters, though the interval's trips were right).
+
+Counts usually come in windows shorter than the interval (hourly on the twin). On a
+counted link the count of each window against the probes that entered the link in it
+says how far the probes under- or over-represent that window; a probe's departure is
+weighted by that factor (the geometric mean over the counted links it used), so the
+vehicles drawn from it follow the counts' profile on the counted links and, along their
+paths, on the links beyond. Interval totals and path flows stay the QP's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+
+from calibration._errors import InputError
+
+__all__ = ["count_profile_factors", "window_factors"]
+
+
+def window_factors(
+    trips: pd.DataFrame,
+    counts: pd.DataFrame,
+    intervals_s: Sequence[tuple[float, float]],
+    *,
+    min_passages: int = 20,
+    max_factor: float = 2.0,
+) -> pd.DataFrame:
+    """Return, per counted link and count window, how under-represented the probes are in it.
+
+    Parameters
+    ----------
+    trips : probe trips with ``depart_s``, ``edges`` and ``exit_times_s``.
+    counts : ``edge_id``, ``begin_s``, ``end_s``, ``count``; windows that lie inside one
+        interval are used, the others (a window across an interval boundary or one
+        covering its whole interval) carry no profile within an interval.
+    min_passages : a link's probe entries an interval needs before its profile is read.
+    max_factor : factors are clipped to ``[1 / max_factor, max_factor]``.
+
+    Returns
+    -------
+    DataFrame
+        ``edge_id``, ``interval``, ``begin_s``, ``end_s``, ``count_share`` (the window's
+        share of the link's counts in the interval), ``probe_share`` (its share of the
+        probes' entries) and ``factor`` = count_share ÷ probe_share (clipped).
+    """
+    if not max_factor >= 1:
+        msg = f"`max_factor` must be at least 1, got {max_factor!r}."
+        raise InputError(msg)
+    columns = ["edge_id", "interval", "begin_s", "end_s", "count_share", "probe_share", "factor"]
+    windows = _windows_inside_intervals(counts, intervals_s)
+    if windows.empty:
+        return pd.DataFrame(columns=columns)
+    entries = _entries(trips, set(windows["edge_id"]))
+    windows["probes"] = _entries_per_window(windows, entries)
+
+    by_link = windows.groupby(["edge_id", "interval"])
+    windows["n_windows"] = by_link["count"].transform("size")
+    windows["link_probes"] = by_link["probes"].transform("sum")
+    windows["link_count"] = by_link["count"].transform("sum")
+    windows = windows[(windows["n_windows"] > 1) & (windows["link_probes"] >= min_passages)
+                      & (windows["link_count"] > 0)].copy()
+    windows["count_share"] = windows["count"] / windows["link_count"]
+    windows["probe_share"] = windows["probes"] / windows["link_probes"]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = windows["count_share"] / windows["probe_share"]
+    # A window no probe entered has nothing to weight; it keeps factor 1.
+    windows["factor"] = np.where(windows["probes"] > 0, np.clip(ratio, 1 / max_factor, max_factor), 1.0)
+    return windows[columns].reset_index(drop=True)
+
+
+def count_profile_factors(trips: pd.DataFrame, factors: pd.DataFrame) -> np.ndarray:
+    """Return, per trip, the geometric mean of the window factors of its counted-link entries (1 if none)."""
+    out = np.ones(len(trips))
+    if factors.empty or trips.empty:
+        return out
+    entries = _entries(trips, set(factors["edge_id"]))
+    if entries.empty:
+        return out
+    log_factor = np.full(len(entries), np.nan)
+    for edge_id, windows in factors.groupby("edge_id", sort=False):
+        mask = (entries["edge_id"] == edge_id).to_numpy()
+        at = entries.loc[mask, "entry_s"].to_numpy(float)
+        begin, end = windows["begin_s"].to_numpy(float), windows["end_s"].to_numpy(float)
+        order = np.argsort(begin)
+        begin, end, value = begin[order], end[order], np.log(windows["factor"].to_numpy(float)[order])
+        pos = np.searchsorted(begin, at, side="right") - 1
+        inside = (pos >= 0) & (at < end[np.maximum(pos, 0)])
+        log_factor[np.flatnonzero(mask)[inside]] = value[pos[inside]]
+    used = np.isfinite(log_factor)
+    trip = entries["trip"].to_numpy()[used]
+    total = np.bincount(trip, weights=log_factor[used], minlength=len(trips))
+    n = np.bincount(trip, minlength=len(trips))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(n > 0, np.exp(total / np.maximum(n, 1)), 1.0)
+    return out
+
+
+def _windows_inside_intervals(counts: pd.DataFrame, intervals_s: Sequence[tuple[float, float]]) -> pd.DataFrame:
+    """Return the count windows that lie inside one interval, with that interval's index."""
+    missing = {"edge_id", "begin_s", "end_s", "count"} - set(counts.columns)
+    if missing:
+        msg = f"counts lack column(s) {sorted(missing)}; expected edge_id, begin_s, end_s, count."
+        raise InputError(msg)
+    windows = counts[["edge_id", "begin_s", "end_s", "count"]].copy()
+    windows["interval"] = -1
+    for k, (begin_s, end_s) in enumerate(intervals_s):
+        inside = (windows["begin_s"] >= begin_s) & (windows["end_s"] <= end_s)
+        windows.loc[inside & (windows["interval"] < 0), "interval"] = k
+    # Several days' counts of one window (or duplicates) add up.
+    windows = windows[windows["interval"] >= 0]
+    return (windows.groupby(["edge_id", "interval", "begin_s", "end_s"], as_index=False)["count"].sum()
+            .sort_values(["edge_id", "begin_s"], kind="stable").reset_index(drop=True))
+
+
+def _entries(trips: pd.DataFrame, edges: set) -> pd.DataFrame:
+    """Return ``trip`` (row position), ``edge_id``, ``entry_s`` for each entry of a trip onto one of ``edges``."""
+    rows_trip, rows_edge, rows_time = [], [], []
+    depart = trips["depart_s"].to_numpy(float)
+    for i, (route, exits) in enumerate(zip(trips["edges"], trips["exit_times_s"], strict=True)):
+        previous = depart[i]
+        for edge, exit_s in zip(route, exits, strict=False):
+            if edge in edges:
+                rows_trip.append(i)
+                rows_edge.append(edge)
+                rows_time.append(previous)
+            previous = exit_s
+    return pd.DataFrame({"trip": np.asarray(rows_trip, dtype=np.int64), "edge_id": rows_edge,
+                         "entry_s": np.asarray(rows_time, dtype=float)})
+
+
+def _entries_per_window(windows: pd.DataFrame, entries: pd.DataFrame) -> np.ndarray:
+    """Return, per window row, how many of ``entries`` onto its link fall inside it."""
+    out = np.zeros(len(windows), dtype=np.int64)
+    for edge_id, rows in windows.groupby("edge_id", sort=False):
+        at = np.sort(entries.loc[entries["edge_id"] == edge_id, "entry_s"].to_numpy(float))
+        lo = np.searchsorted(at, rows["begin_s"].to_numpy(float), side="left")
+        hi = np.searchsorted(at, rows["end_s"].to_numpy(float), side="left")
+        out[rows.index.to_numpy()] = hi - lo
+    return out

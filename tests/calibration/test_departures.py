@@ -1,0 +1,92 @@
+"""Known-answer tests for calibration.departures: count windows reweight the probes' departure profile."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from calibration._errors import InputError
+from calibration.demand import build_demand
+from calibration.departures import count_profile_factors, window_factors
+
+H = 3600.0
+INTERVALS = [(0.0, 7 * H), (7 * H, 10 * H)]
+
+
+def trips(departs_h: list[float], route: list[str] | None = None) -> pd.DataFrame:
+    """Probe trips on ``route`` (default a → b), each edge taking 60 s."""
+    route = route or ["a", "b"]
+    depart = np.asarray(departs_h) * H
+    return pd.DataFrame({
+        "trip_id": [f"t{i}" for i in range(len(depart))], "date": "d1", "depart_s": depart,
+        "edges": [route] * len(depart),
+        "exit_times_s": [list(d + 60.0 * np.arange(1, len(route) + 1)) for d in depart],
+    })
+
+
+def counts(edge: str, per_hour: dict[int, float]) -> pd.DataFrame:
+    return pd.DataFrame({"edge_id": edge, "begin_s": [h * H for h in per_hour], "end_s": [(h + 1) * H for h in per_hour],
+                         "count": list(per_hour.values()), "weight": 1.0})
+
+
+def test_a_window_the_probes_under_represent_weighs_more():
+    # 20 probes in each of 07-08 and 08-09 h, counts 100 and 300: shares 1/2 against 1/4 and 3/4.
+    probes = trips([7.5] * 20 + [8.5] * 20)
+    factors = window_factors(probes, counts("a", {7: 100.0, 8: 300.0}), INTERVALS)
+    assert factors["factor"].tolist() == pytest.approx([0.5, 1.5])
+    assert factors["interval"].tolist() == [1, 1]
+    assert factors["count_share"].tolist() == pytest.approx([0.25, 0.75])
+    assert factors["probe_share"].tolist() == pytest.approx([0.5, 0.5])
+    per_trip = count_profile_factors(probes, factors)
+    assert per_trip.tolist() == pytest.approx([0.5] * 20 + [1.5] * 20)
+
+
+def test_factors_are_clipped_and_thin_or_single_windows_carry_nothing():
+    probes = trips([7.5] * 30 + [8.5] * 2)
+    clipped = window_factors(probes, counts("a", {7: 10.0, 8: 90.0}), INTERVALS, max_factor=2.0)
+    # Unclipped 0.1 ÷ (30/32) = 0.107 and 0.9 ÷ (2/32) = 14.4.
+    assert clipped["factor"].tolist() == pytest.approx([0.5, 2.0])
+    assert window_factors(probes, counts("a", {7: 10.0, 8: 90.0}), INTERVALS, min_passages=40).empty
+    # One window in the interval says nothing about the profile within it.
+    assert window_factors(probes, counts("a", {8: 90.0}), INTERVALS).empty
+    # A window across the interval boundary (06:30-07:30) is not used.
+    across = pd.DataFrame({"edge_id": "a", "begin_s": [6.5 * H, 7.5 * H, 8.5 * H],
+                           "end_s": [7.5 * H, 8.5 * H, 9.5 * H], "count": [5.0, 5.0, 5.0]})
+    assert window_factors(probes, across, INTERVALS)["begin_s"].tolist() == [7.5 * H, 8.5 * H]
+
+
+def test_a_window_no_probe_entered_keeps_factor_one():
+    probes = trips([7.5] * 25)
+    factors = window_factors(probes, counts("a", {7: 50.0, 8: 50.0}), INTERVALS)
+    assert factors.set_index("begin_s")["factor"].to_dict() == pytest.approx({7 * H: 0.5, 8 * H: 1.0})
+
+
+def test_a_trip_takes_the_geometric_mean_of_its_counted_entries_and_others_keep_one():
+    probes = pd.concat([trips([7.5] * 20 + [8.5] * 20), trips([7.5], route=["x", "y"])], ignore_index=True)
+    factors = pd.DataFrame({"edge_id": ["a", "a", "b", "b"], "interval": 1,
+                            "begin_s": [7 * H, 8 * H, 7 * H, 8 * H], "end_s": [8 * H, 9 * H, 8 * H, 9 * H],
+                            "count_share": np.nan, "probe_share": np.nan, "factor": [0.5, 1.5, 2.0, 1.0]})
+    per_trip = count_profile_factors(probes, factors)
+    assert per_trip[0] == pytest.approx(1.0)  # sqrt(0.5 × 2.0)
+    assert per_trip[39] == pytest.approx(np.sqrt(1.5))
+    assert per_trip[40] == 1.0  # no counted link on x → y
+
+
+def test_the_drawn_vehicles_follow_the_counts_profile():
+    # Half the probes depart in each hour; the counts say a quarter and three quarters.
+    probes = trips([7.5] * 20 + [8.5] * 20).assign(path_id=0)
+    weight = count_profile_factors(probes, window_factors(probes, counts("a", {7: 100.0, 8: 300.0}), INTERVALS))
+    paths = pd.DataFrame({"path_id": [0], "origin_zone": [1], "destination_zone": [2], "edges": [["a", "b"]]})
+    vehicles = pd.DataFrame({"interval": [1], "path_id": [0], "vehicles": [20_000]})
+    drawn = build_demand(vehicles, paths, probes.assign(weight=weight), intervals_s=INTERVALS,
+                         reference_date=False, jitter_s=60.0, seed=1).vehicles
+    assert len(drawn) == 20_000
+    assert (drawn["depart_s"] >= 8 * H).mean() == pytest.approx(0.75, abs=0.01)
+
+
+def test_counts_without_their_columns_are_an_input_error():
+    with pytest.raises(InputError, match=r"counts lack column\(s\) \['count'\]"):
+        window_factors(trips([7.5]), pd.DataFrame({"edge_id": ["a"], "begin_s": [0.0], "end_s": [H]}), INTERVALS)
+    with pytest.raises(InputError, match="max_factor"):
+        window_factors(trips([7.5]), counts("a", {7: 1.0}), INTERVALS, max_factor=0.5)
