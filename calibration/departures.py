@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from calibration._errors import InputError
+from calibration.cleaning import _flat_values, _list_offsets
 
 __all__ = ["count_profile_factors", "window_factors"]
 
@@ -124,18 +125,24 @@ def _windows_inside_intervals(counts: pd.DataFrame, intervals_s: Sequence[tuple[
 
 def _entries(trips: pd.DataFrame, edges: set) -> pd.DataFrame:
     """Return ``trip`` (row position), ``edge_id``, ``entry_s`` for each entry of a trip onto one of ``edges``."""
-    rows_trip, rows_edge, rows_time = [], [], []
-    depart = trips["depart_s"].to_numpy(float)
-    for i, (route, exits) in enumerate(zip(trips["edges"], trips["exit_times_s"], strict=True)):
-        previous = depart[i]
-        for edge, exit_s in zip(route, exits, strict=False):
-            if edge in edges:
-                rows_trip.append(i)
-                rows_edge.append(edge)
-                rows_time.append(previous)
-            previous = exit_s
-    return pd.DataFrame({"trip": np.asarray(rows_trip, dtype=np.int64), "edge_id": rows_edge,
-                         "entry_s": np.asarray(rows_time, dtype=float)})
+    offsets = _list_offsets(trips["edges"])
+    n_edges = np.diff(offsets)
+    route = pd.Series(_flat_values(trips["edges"]), dtype=object)
+    depart_s = trips["depart_s"].to_numpy(float)
+    if "exit_times_s" in trips.columns:
+        exits = np.asarray(_flat_values(trips["exit_times_s"]), dtype=float)
+        if len(exits) != len(route):
+            msg = "trips need one exit time per edge (`exit_times_s` as long as `edges`)."
+            raise InputError(msg)
+        # An edge is entered when the one before it is left; the first at the departure.
+        entry_s = np.empty(len(exits))
+        entry_s[1:] = exits[:-1]
+        entry_s[offsets[:-1][n_edges > 0]] = depart_s[n_edges > 0]
+    else:  # without exit times a trip is placed in a count window by its departure
+        entry_s = np.repeat(depart_s, n_edges)
+    trip = np.repeat(np.arange(len(trips), dtype=np.int64), n_edges)
+    counted = route.isin(edges).to_numpy()
+    return pd.DataFrame({"trip": trip[counted], "edge_id": route.to_numpy()[counted], "entry_s": entry_s[counted]})
 
 
 def _entries_per_window(windows: pd.DataFrame, entries: pd.DataFrame) -> np.ndarray:

@@ -90,3 +90,12 @@ def test_counts_without_their_columns_are_an_input_error():
         window_factors(trips([7.5]), pd.DataFrame({"edge_id": ["a"], "begin_s": [0.0], "end_s": [H]}), INTERVALS)
     with pytest.raises(InputError, match="max_factor"):
         window_factors(trips([7.5]), counts("a", {7: 1.0}), INTERVALS, max_factor=0.5)
+
+
+def test_without_exit_times_a_trip_counts_in_the_window_of_its_departure():
+    probes = trips([7.99] * 20 + [8.5] * 20)
+    with_exits = window_factors(probes, counts("b", {7: 100.0, 8: 300.0}), INTERVALS)
+    without = window_factors(probes.drop(columns="exit_times_s"), counts("b", {7: 100.0, 8: 300.0}), INTERVALS)
+    # With exit times the 07:59 trips enter b after 08:00; without, they count at 07:59.
+    assert with_exits["probe_share"].tolist() == pytest.approx([0.0, 1.0])
+    assert without["probe_share"].tolist() == pytest.approx([0.5, 0.5])

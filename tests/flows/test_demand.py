@@ -37,3 +37,42 @@ def test_demand_flow_writes_a_route_file_sumo_runs_and_totals_near_truth(
     zones = gpd.read_parquet(out["zones"]["geoparquet"])
     assert zones.crs.to_epsg() == 4326 and zones.is_valid.all()
     assert gpd.read_file(out["zones"]["geojson"]).shape[0] == len(zones)
+
+
+def _hourly_profile_error(vehicles: pd.DataFrame, counts: pd.DataFrame, intervals_s) -> float:
+    """Mean |share of a counted link's vehicles in an hour − the counts' share| over the main intervals."""
+    errors = []
+    counted = set(counts["edge_id"])
+    uses = vehicles.explode("edges")
+    uses = uses[uses["edges"].isin(counted)].assign(hour=lambda d: (d["depart_s"] // 3600).astype(int))
+    for begin_s, end_s in intervals_s[1:-1]:
+        hours = range(int(begin_s // 3600), int(end_s // 3600))
+        inside = counts[(counts["begin_s"] >= begin_s) & (counts["end_s"] <= end_s)]
+        for edge_id, rows in inside.groupby("edge_id"):
+            want = rows.set_index((rows["begin_s"] // 3600).astype(int))["count"].reindex(hours, fill_value=0)
+            got = uses[uses["edges"] == edge_id]["hour"].value_counts().reindex(hours, fill_value=0)
+            if want.sum() > 0 and got.sum() > 0:
+                errors.extend((got / got.sum() - want / want.sum()).abs().tolist())
+    return float(sum(errors) / len(errors))
+
+
+def test_departures_follow_the_hourly_counts_on_the_counted_links(prefect_harness, small_twin, small_twin_config):
+    from flows.demand import estimate_demand
+
+    counts = pd.read_parquet(small_twin / "input" / "counts.parquet")
+    errors = {}
+    for follow in (False, True):
+        config = small_twin_config.model_copy(update={
+            "output_dir": small_twin_config.output_dir / f"follow_{follow}",
+            "departures": small_twin_config.departures.model_copy(update={"follow_counts": follow})})
+        out = estimate_demand(config)
+        vehicles = pd.read_parquet(out["demand"]["vehicles"])
+        errors[follow] = _hourly_profile_error(vehicles[~vehicles["is_probe"]], counts, config.intervals_s)
+        # The interval totals are the QP's either way.
+        if follow:
+            assert vehicles.groupby("interval").size().to_dict() == totals
+        totals = vehicles.groupby("interval").size().to_dict()
+    # Weighted by the count windows, the vehicles' hourly profile on the counted links moves towards the
+    # counts'. Only a little at the small preset (0.081 against 0.085): most of its paths have one or two
+    # probes, whose weights a path's fixed total normalises away; the demo twin moves more (benchmarks).
+    assert errors[True] < 0.97 * errors[False], errors
