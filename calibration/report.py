@@ -201,6 +201,51 @@ def plot_mse_by_interval(fits: Mapping[str, ScenarioFit]) -> Figure:
     return fig
 
 
+@_styled
+def plot_count_profiles(fits: Mapping[str, ScenarioFit], *, max_links: int = 12) -> Figure:
+    """Return each counted link's vehicles per hour: the counts against every scenario's simulation.
+
+    One panel per counted link (the busiest ``max_links``), hours on x; the title gives the
+    share of its windows with GEH < 5 in the first scenario that has it, Calibrated if present.
+    """
+    tables = [fit.counts.assign(scenario=name) for name, fit in fits.items() if len(fit.counts)]
+    table = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
+    observed = (table.drop_duplicates(["edge_id", "begin_s"]) if len(table) else table)
+    links = (observed.groupby("edge_id")["observed"].sum().sort_values(ascending=False).index[:max_links].tolist()
+             if len(observed) else [])
+    n_cols = min(4, max(len(links), 1))
+    n_rows = max(1, -(-len(links) // n_cols))
+    fig = _figure(4.2 * n_cols, 3.0 * n_rows + 0.6)
+    axes = np.atleast_1d(fig.subplots(n_rows, n_cols, squeeze=False).ravel())
+    headline = "Calibrated" if "Calibrated" in fits else next(iter(fits), None)
+    for ax, edge_id in zip(axes, links, strict=False):
+        mine = table[table["edge_id"] == edge_id]
+        obs = mine.drop_duplicates("begin_s").sort_values("begin_s")
+        hours = (obs["begin_s"] + obs["end_s"]) / 2 / 3600
+        ax.plot(hours, obs["observed_vph"], "o-", color="black", markersize=3, linewidth=1.5, label="counted")
+        for j, name in enumerate(fits):
+            rows = mine[mine["scenario"] == name].sort_values("begin_s")
+            if len(rows):
+                ax.plot((rows["begin_s"] + rows["end_s"]) / 2 / 3600, rows["simulated_vph"],
+                        color=_COLORS[j % len(_COLORS)], linewidth=1.2, label=name)
+        geh = mine.loc[mine["scenario"] == headline, "geh"].dropna()
+        share = f", GEH < 5 {np.mean(geh < 5):.0%}" if len(geh) else ""
+        ax.set_title(f"{edge_id}{share}", fontsize=9)
+        ax.set_xlim(0, 24)
+        ax.set_xticks(range(0, 25, 6))
+        ax.grid(alpha=0.3)
+    for ax in axes[len(links):]:
+        ax.set_visible(False)
+    for ax in axes[::n_cols]:
+        ax.set_ylabel("veh/h")
+    if links:
+        axes[0].legend(fontsize=7)
+        fig.suptitle("Counted links: vehicles per hour, counted and simulated (hour of day on x)")
+    else:
+        axes[0].text(0.5, 0.5, "no counted link", ha="center", va="center", transform=axes[0].transAxes)
+    return fig
+
+
 # --- SPSA -----------------------------------------------------------------------------------
 
 @_styled
@@ -473,8 +518,8 @@ def report_figures(
 ) -> list[ReportFigure]:
     """Return the report's figures as PNG: those whose inputs are given, in report order.
 
-    Per scenario its trip comparison; the MSE by interval when there are fits; the
-    SPSA history with ``spsa``; the zone map with ``zones`` and ``network``; the path
+    Per scenario its trip comparison; the MSE by interval when there are fits and the
+    counted links' hourly profiles when they have counts; the SPSA history with ``spsa``; the zone map with ``zones`` and ``network``; the path
     clusters with ``path_set``, ``trips`` and ``network``; G with ``system``.
     """
     figures: list[ReportFigure] = []
@@ -488,6 +533,9 @@ def report_figures(
     if fits:
         add("mse-by-interval", "Travel-time MSE and mean travel time by main time-of-day interval.",
             plot_mse_by_interval(fits))
+        if any(len(fit.counts) for fit in fits.values()):
+            add("count-profiles", "Counted links: vehicles per hour, counted against each scenario's "
+                "simulation, the busiest links first.", plot_count_profiles(fits))
     if spsa is not None and spsa.history:
         add("spsa-history", "SPSA: loss at the perturbed points, total travel time, and the parameters "
             "in normalised units, by iteration.", plot_spsa_history(spsa))

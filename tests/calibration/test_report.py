@@ -109,8 +109,8 @@ def test_report_is_one_file_with_every_figure_and_the_tables(tmp_path, fits, sps
     assert path.exists() and [p.name for p in out.iterdir()] == ["report.html"]  # nothing else, no .part
     text = path.read_text()
     images = re.findall(r'<img [^>]*src="data:image/png;base64,([^"]+)"', text)
-    # three scenarios' trip figures, MSE by interval, SPSA history, zones, path clusters, G
-    assert len(images) == len(re.findall("<img ", text)) == 8
+    # three scenarios' trip figures, MSE by interval, counted links, SPSA history, zones, path clusters, G
+    assert len(images) == len(re.findall("<img ", text)) == 9
     assert all(base64.b64decode(data)[:8] == b"\x89PNG\r\n\x1a\n" for data in images)
     assert "src=\"http" not in text and "<link" not in text  # self-contained
     # the comparison table, in the paper's shape
@@ -152,7 +152,7 @@ def test_report_names_the_verified_choice(tmp_path, fits, spsa_result):
 def test_figures_only_for_the_inputs_given(fits):
     figures = report_figures(fits)
     assert [f.key for f in figures] == ["trips-baseline-1", "trips-baseline-2", "trips-calibrated",
-                                        "mse-by-interval"]
+                                        "mse-by-interval", "count-profiles"]
 
 
 def test_markdown_table(fits):
