@@ -33,7 +33,7 @@ def window_factors(
     counts: pd.DataFrame,
     intervals_s: Sequence[tuple[float, float]],
     *,
-    min_passages: int = 20,
+    min_probe_entries: int = 20,
     max_factor: float = 2.0,
 ) -> pd.DataFrame:
     """Return, per counted link and count window, how under-represented the probes are in it.
@@ -44,7 +44,7 @@ def window_factors(
     counts : ``edge_id``, ``begin_s``, ``end_s``, ``count``; windows that lie inside one
         interval are used, the others (a window across an interval boundary or one
         covering its whole interval) carry no profile within an interval.
-    min_passages : a link's probe entries an interval needs before its profile is read.
+    min_probe_entries : a link's probe entries an interval needs before its profile is read.
     max_factor : factors are clipped to ``[1 / max_factor, max_factor]``.
 
     Returns
@@ -68,7 +68,7 @@ def window_factors(
     windows["n_windows"] = by_link["count"].transform("size")
     windows["link_probes"] = by_link["probes"].transform("sum")
     windows["link_count"] = by_link["count"].transform("sum")
-    windows = windows[(windows["n_windows"] > 1) & (windows["link_probes"] >= min_passages)
+    windows = windows[(windows["n_windows"] > 1) & (windows["link_probes"] >= min_probe_entries)
                       & (windows["link_count"] > 0)].copy()
     windows["count_share"] = windows["count"] / windows["link_count"]
     windows["probe_share"] = windows["probes"] / windows["link_probes"]
@@ -101,9 +101,7 @@ def count_profile_factors(trips: pd.DataFrame, factors: pd.DataFrame) -> np.ndar
     trip = entries["trip"].to_numpy()[used]
     total = np.bincount(trip, weights=log_factor[used], minlength=len(trips))
     n = np.bincount(trip, minlength=len(trips))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = np.where(n > 0, np.exp(total / np.maximum(n, 1)), 1.0)
-    return out
+    return np.where(n > 0, np.exp(total / np.maximum(n, 1)), 1.0)
 
 
 def _windows_inside_intervals(counts: pd.DataFrame, intervals_s: Sequence[tuple[float, float]]) -> pd.DataFrame:

@@ -175,7 +175,7 @@ def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_
     weight = cleaned.departure_weights(intervals_s)
     logger = get_run_logger()
     if config.follow_counts:
-        factors = departures.window_factors(trips, counts, intervals_s, min_passages=config.min_probe_entries,
+        factors = departures.window_factors(trips, counts, intervals_s, min_probe_entries=config.min_probe_entries,
                                             max_factor=config.max_factor)
         per_trip = departures.count_profile_factors(trips, factors)
         weight = weight * per_trip

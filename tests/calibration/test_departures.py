@@ -47,7 +47,7 @@ def test_factors_are_clipped_and_thin_or_single_windows_carry_nothing():
     clipped = window_factors(probes, counts("a", {7: 10.0, 8: 90.0}), INTERVALS, max_factor=2.0)
     # Unclipped 0.1 ÷ (30/32) = 0.107 and 0.9 ÷ (2/32) = 14.4.
     assert clipped["factor"].tolist() == pytest.approx([0.5, 2.0])
-    assert window_factors(probes, counts("a", {7: 10.0, 8: 90.0}), INTERVALS, min_passages=40).empty
+    assert window_factors(probes, counts("a", {7: 10.0, 8: 90.0}), INTERVALS, min_probe_entries=40).empty
     # One window in the interval says nothing about the profile within it.
     assert window_factors(probes, counts("a", {8: 90.0}), INTERVALS).empty
     # A window across the interval boundary (06:30-07:30) is not used.
