@@ -253,7 +253,8 @@ def plot_spsa_history(result: SPSAResult) -> Figure:
     """Return SPSA's history: L(θ ± c_k Δ_k), total travel time, and θ in normalised units.
 
     ``result`` is a ``calibration.spsa.SPSAResult``; the last point of the parameter
-    traces is the final iterate (never simulated itself).
+    traces is the final iterate (never simulated itself). When the final candidates were
+    re-simulated, the chosen point (``result.calibrated``) is drawn as diamonds after it.
     """
     frame = result.history_frame()
     fig = _figure(16, 4.6)
@@ -273,6 +274,11 @@ def plot_spsa_history(result: SPSAResult) -> Figure:
     steps = np.arange(len(theta))
     for j, name in enumerate(result.names):
         ax_theta.plot(steps, theta[:, j], marker=".", label=name, color=_COLORS[j % len(_COLORS)])
+    if result.x_chosen is not None:
+        chosen = np.asarray(result.calibrated, dtype=float)
+        for j in range(len(result.names)):
+            ax_theta.scatter([steps[-1] + 1], [chosen[j]], marker="D", s=40, color=_COLORS[j % len(_COLORS)],
+                             edgecolors="black", zorder=3, label=f"calibrated: {result.chosen}" if j == 0 else None)
     ax_theta.set_ylim(-0.05, 1.05)
     ax_theta.set_ylabel("θ, normalised to its bounds (0-1)")
     ax_theta.set_title("Parameter traces")
