@@ -110,6 +110,8 @@ def _windows_inside_intervals(counts: pd.DataFrame, intervals_s: Sequence[tuple[
     if missing:
         msg = f"counts lack column(s) {sorted(missing)}; expected edge_id, begin_s, end_s, count."
         raise InputError(msg)
+    if "weight" in counts.columns:  # a count its user gave no confidence says nothing about the profile
+        counts = counts[counts["weight"] > 0]
     windows = counts[["edge_id", "begin_s", "end_s", "count"]].copy()
     windows["interval"] = -1
     for k, (begin_s, end_s) in enumerate(intervals_s):

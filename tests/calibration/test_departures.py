@@ -56,6 +56,12 @@ def test_factors_are_clipped_and_thin_or_single_windows_carry_nothing():
     assert window_factors(probes, across, INTERVALS)["begin_s"].tolist() == [7.5 * H, 8.5 * H]
 
 
+def test_counts_of_weight_zero_are_left_out():
+    probes = trips([7.5] * 20 + [8.5] * 20)
+    weighted = counts("a", {7: 100.0, 8: 300.0}).assign(weight=[1.0, 0.0])
+    assert window_factors(probes, weighted, INTERVALS).empty  # one window left: no profile
+
+
 def test_a_window_no_probe_entered_keeps_factor_one():
     probes = trips([7.5] * 25)
     factors = window_factors(probes, counts("a", {7: 50.0, 8: 50.0}), INTERVALS)
