@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from calibration._errors import InputError
-from calibration.cleaning import _flat_values, _list_offsets
+from calibration.cleaning import _flat_values, _route_codes
 
 __all__ = ["count_profile_factors", "window_factors"]
 
@@ -125,13 +125,14 @@ def _windows_inside_intervals(counts: pd.DataFrame, intervals_s: Sequence[tuple[
 
 def _entries(trips: pd.DataFrame, edges: set) -> pd.DataFrame:
     """Return ``trip`` (row position), ``edge_id``, ``entry_s`` for each entry of a trip onto one of ``edges``."""
-    offsets = _list_offsets(trips["edges"])
+    counted = pd.Index(sorted(edges))
+    # Codes into the counted links (−1 elsewhere): no Python string per route item.
+    codes, offsets = _route_codes(trips["edges"], counted)
     n_edges = np.diff(offsets)
-    route = pd.Series(_flat_values(trips["edges"]), dtype=object)
     depart_s = trips["depart_s"].to_numpy(float)
     if "exit_times_s" in trips.columns:
         exits = np.asarray(_flat_values(trips["exit_times_s"]), dtype=float)
-        if len(exits) != len(route):
+        if len(exits) != len(codes):
             msg = "trips need one exit time per edge (`exit_times_s` as long as `edges`)."
             raise InputError(msg)
         # An edge is entered when the one before it is left; the first at the departure.
@@ -141,8 +142,8 @@ def _entries(trips: pd.DataFrame, edges: set) -> pd.DataFrame:
     else:  # without exit times a trip is placed in a count window by its departure
         entry_s = np.repeat(depart_s, n_edges)
     trip = np.repeat(np.arange(len(trips), dtype=np.int64), n_edges)
-    counted = route.isin(edges).to_numpy()
-    return pd.DataFrame({"trip": trip[counted], "edge_id": route.to_numpy()[counted], "entry_s": entry_s[counted]})
+    hit = codes >= 0
+    return pd.DataFrame({"trip": trip[hit], "edge_id": counted.to_numpy()[codes[hit]], "entry_s": entry_s[hit]})
 
 
 def _entries_per_window(windows: pd.DataFrame, entries: pd.DataFrame) -> np.ndarray:
