@@ -128,22 +128,20 @@ def _entries(trips: pd.DataFrame, edges: set) -> pd.DataFrame:
     counted = pd.Index(sorted(edges))
     # Codes into the counted links (−1 elsewhere): no Python string per route item.
     codes, offsets = _route_codes(trips["edges"], counted)
-    n_edges = np.diff(offsets)
-    depart_s = trips["depart_s"].to_numpy(float)
+    at = np.flatnonzero(codes >= 0)  # route positions on a counted link
+    trip = np.searchsorted(offsets, at, side="right") - 1
+    depart_s = trips["depart_s"].to_numpy(float)[trip]
     if "exit_times_s" in trips.columns:
         exits = np.asarray(_flat_values(trips["exit_times_s"]), dtype=float)
         if len(exits) != len(codes):
             msg = "trips need one exit time per edge (`exit_times_s` as long as `edges`)."
             raise InputError(msg)
         # An edge is entered when the one before it is left; the first at the departure.
-        entry_s = np.empty(len(exits))
-        entry_s[1:] = exits[:-1]
-        entry_s[offsets[:-1][n_edges > 0]] = depart_s[n_edges > 0]
+        entry_s = np.where(at == offsets[trip], depart_s, exits[np.maximum(at - 1, 0)])
     else:  # without exit times a trip is placed in a count window by its departure
-        entry_s = np.repeat(depart_s, n_edges)
-    trip = np.repeat(np.arange(len(trips), dtype=np.int64), n_edges)
-    hit = codes >= 0
-    return pd.DataFrame({"trip": trip[hit], "edge_id": counted.to_numpy()[codes[hit]], "entry_s": entry_s[hit]})
+        entry_s = depart_s
+    return pd.DataFrame({"trip": trip.astype(np.int64), "edge_id": counted.to_numpy()[codes[at]],
+                         "entry_s": entry_s})
 
 
 def _entries_per_window(windows: pd.DataFrame, entries: pd.DataFrame) -> np.ndarray:
