@@ -80,6 +80,16 @@ class SupplyProblem:
         return {**self.fixed, **param_space.from_unit(np.asarray(u), self.names)}
 
 
+def calibrated_values(result, fixed: Mapping[str, param_space.ParameterValue] | None = None,
+                      ) -> dict[str, param_space.ParameterValue]:
+    """Return every parameter of an SPSA ``result``'s answer, with those ``fixed`` by measurement.
+
+    The same merge as :meth:`SupplyProblem.values` at ``result.calibrated``, for the steps
+    after SPSA, which get the result and the measured parameters, not the problem.
+    """
+    return SupplyProblem(tuple(result.names), fixed=dict(fixed or {})).values(result.calibrated)
+
+
 def iteration_seed(seed: int, k: int) -> int:
     """Return the SUMO seed of both runs of SPSA iteration ``k`` of a run with ``seed``.
 

@@ -18,7 +18,7 @@ from prefect import get_run_logger, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 
-from calibration import baselines, io, report, scenario
+from calibration import baselines, io, report, scenario, supply
 from calibration.assignment import IntervalSystem
 from calibration import parameters as param_space
 from calibration.config import RunConfig, SimulationConfig, dump_config
@@ -73,7 +73,7 @@ def plan_scenarios(net_file: Path, demand_files: Mapping[str, Path], baseline_fi
                    spsa: SPSAResult, observed_file: Path, seed: int,
                    fixed: Mapping[str, param_space.ParameterValue] | None = None) -> dict[str, ScenarioCase]:
     """Return the calibrated scenario and the paper's two baselines, all on the network SPSA used."""
-    calibrated = {**dict(fixed or {}), **param_space.from_unit(spsa.calibrated, list(spsa.names))}
+    calibrated = supply.calibrated_values(spsa, fixed)
     raised = baselines.raised_capacity_parameters()
     net_file = Path(net_file)
     return {

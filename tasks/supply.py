@@ -13,7 +13,6 @@ from prefect.futures import PrefectFuture
 from prefect.artifacts import create_progress_artifact, update_progress_artifact
 
 from calibration import io, supply
-from calibration import parameters as param_space
 from calibration.config import SimulationConfig, SupplyConfig
 from calibration.network_update import SpeedUpdate
 from calibration.simulation import sumo_version
@@ -152,7 +151,7 @@ def plan_supply(config: SupplyConfig, speeds: SpeedUpdate) -> tuple[SupplyConfig
 def write_supply(result: SPSAResult, out_dir: Path, fixed: dict | None = None) -> dict[str, Path]:
     """Write the SPSA history table and the calibrated parameters (with those fixed by measurement)."""
     history = supply.history_table(result)
-    calibrated = {**(fixed or {}), **param_space.from_unit(result.calibrated, list(result.names))}
+    calibrated = supply.calibrated_values(result, fixed)
     return {
         "history": io.write_table(out_dir / "spsa_history.parquet", history),
         "history_csv": io.write_text(out_dir / "spsa_history.csv", history.to_csv(index=False)),

@@ -11,6 +11,7 @@ import pytest
 from calibration._errors import InputError
 from calibration.evaluation import comparison_table, evaluate_scenario, interval_label, main_window
 from calibration.simulation import SimulationResult
+from calibration.spsa import Evaluation
 from calibration import supply
 from calibration.supply import UNFINISHED_PENALTY_S, travel_time_loss
 
@@ -195,6 +196,20 @@ def test_measured_speed_factor_leaves_spsa_the_rest():
     assert supply.measured_speed_factor(names, 0.4)[1] == {"speed_factor": 0.7}
     assert supply.measured_speed_factor(names, float("nan")) == (tuple(names), {})
     assert supply.measured_speed_factor(["min_gap"], 0.9) == (("min_gap",), {})
+
+
+def test_calibrated_values_are_the_answer_with_the_measured_parameters():
+    from calibration.spsa import spsa_minimize
+
+    def batch(points):
+        return [Evaluation(loss=float(np.sum((p - 0.3) ** 2)) * 1e4, total_travel_time_s=1.0) for p in points]
+
+    result = spsa_minimize(batch, np.array([0.5, 0.5]), names=["meso_tauff", "min_gap"], max_iter=3, tol=0.0, seed=0)
+    values = supply.calibrated_values(result, {"speed_factor": 0.9})
+    assert values["speed_factor"] == 0.9 and set(values) == {"meso_tauff", "min_gap", "speed_factor"}
+    assert values == supply.SupplyProblem(("meso_tauff", "min_gap"), fixed={"speed_factor": 0.9}).values(result.x)
+    with pytest.raises(InputError, match="both calibrated and fixed"):
+        supply.calibrated_values(result, {"min_gap": 2.0})
 
 
 def test_each_spsa_iteration_has_its_own_seed_never_the_scoring_one():
