@@ -62,7 +62,8 @@ def window_factors(
     if windows.empty:
         return pd.DataFrame(columns=columns)
     entries = _entries(trips, set(windows["edge_id"]))
-    windows["probes"] = _entries_per_window(windows, entries)
+    window = _window_of(entries, windows)
+    windows["probes"] = np.bincount(window[window >= 0], minlength=len(windows))
 
     by_link = windows.groupby(["edge_id", "interval"])
     windows["n_windows"] = by_link["count"].transform("size")
@@ -87,19 +88,10 @@ def count_profile_factors(trips: pd.DataFrame, factors: pd.DataFrame) -> np.ndar
     entries = _entries(trips, set(factors["edge_id"]))
     if entries.empty:
         return out
-    log_factor = np.full(len(entries), np.nan)
-    for edge_id, windows in factors.groupby("edge_id", sort=False):
-        mask = (entries["edge_id"] == edge_id).to_numpy()
-        at = entries.loc[mask, "entry_s"].to_numpy(float)
-        begin, end = windows["begin_s"].to_numpy(float), windows["end_s"].to_numpy(float)
-        order = np.argsort(begin)
-        begin, end, value = begin[order], end[order], np.log(windows["factor"].to_numpy(float)[order])
-        pos = np.searchsorted(begin, at, side="right") - 1
-        inside = (pos >= 0) & (at < end[np.maximum(pos, 0)])
-        log_factor[np.flatnonzero(mask)[inside]] = value[pos[inside]]
-    used = np.isfinite(log_factor)
+    window = _window_of(entries, factors)
+    used = window >= 0
     trip = entries["trip"].to_numpy()[used]
-    total = np.bincount(trip, weights=log_factor[used], minlength=len(trips))
+    total = np.bincount(trip, weights=np.log(factors["factor"].to_numpy(float))[window[used]], minlength=len(trips))
     n = np.bincount(trip, minlength=len(trips))
     return np.where(n > 0, np.exp(total / np.maximum(n, 1)), 1.0)
 
@@ -144,12 +136,20 @@ def _entries(trips: pd.DataFrame, edges: set) -> pd.DataFrame:
                          "entry_s": entry_s})
 
 
-def _entries_per_window(windows: pd.DataFrame, entries: pd.DataFrame) -> np.ndarray:
-    """Return, per window row, how many of ``entries`` onto its link fall inside it."""
-    out = np.zeros(len(windows), dtype=np.int64)
-    for edge_id, rows in windows.groupby("edge_id", sort=False):
-        at = np.sort(entries.loc[entries["edge_id"] == edge_id, "entry_s"].to_numpy(float))
-        lo = np.searchsorted(at, rows["begin_s"].to_numpy(float), side="left")
-        hi = np.searchsorted(at, rows["end_s"].to_numpy(float), side="left")
-        out[rows.index.to_numpy()] = hi - lo
+def _window_of(entries: pd.DataFrame, windows: pd.DataFrame) -> np.ndarray:
+    """Return, per entry, the position in ``windows`` of the window on its link that holds it (−1 if none).
+
+    A window holds the entries in ``[begin_s, end_s)``; a link's windows do not overlap.
+    """
+    out = np.full(len(entries), -1, dtype=np.int64)
+    at_all = entries["entry_s"].to_numpy(float)
+    position = np.arange(len(windows))
+    for edge_id, rows in windows.assign(_position=position).groupby("edge_id", sort=False):
+        rows = rows.sort_values("begin_s", kind="stable")
+        mask = (entries["edge_id"] == edge_id).to_numpy()
+        at = at_all[mask]
+        begin, end = rows["begin_s"].to_numpy(float), rows["end_s"].to_numpy(float)
+        pos = np.searchsorted(begin, at, side="right") - 1
+        inside = (pos >= 0) & (at < end[np.maximum(pos, 0)])
+        out[np.flatnonzero(mask)[inside]] = rows["_position"].to_numpy()[pos[inside]]
     return out

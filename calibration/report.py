@@ -216,7 +216,7 @@ def plot_count_profiles(fits: Mapping[str, ScenarioFit], *, max_links: int = 12)
     n_cols = min(4, max(len(links), 1))
     n_rows = max(1, -(-len(links) // n_cols))
     fig = _figure(4.2 * n_cols, 3.0 * n_rows + 0.6)
-    axes = np.atleast_1d(fig.subplots(n_rows, n_cols, squeeze=False).ravel())
+    axes = fig.subplots(n_rows, n_cols, squeeze=False).ravel()
     headline = "Calibrated" if "Calibrated" in fits else next(iter(fits), None)
     for ax, edge_id in zip(axes, links, strict=False):
         mine = table[table["edge_id"] == edge_id]
@@ -525,8 +525,9 @@ def report_figures(
     """Return the report's figures as PNG: those whose inputs are given, in report order.
 
     Per scenario its trip comparison; the MSE by interval when there are fits and the
-    counted links' hourly profiles when they have counts; the SPSA history with ``spsa``; the zone map with ``zones`` and ``network``; the path
-    clusters with ``path_set``, ``trips`` and ``network``; G with ``system``.
+    counted links' hourly profiles when they have counts; the SPSA history with ``spsa``;
+    the zone map with ``zones`` and ``network``; the path clusters with ``path_set``,
+    ``trips`` and ``network``; G with ``system``.
     """
     figures: list[ReportFigure] = []
 

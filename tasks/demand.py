@@ -181,7 +181,7 @@ def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_
         weight = weight * per_trip
         moved = per_trip != 1.0
         logger.info("departures: %d count windows on %d links weight %.0f %% of the probe trips "
-                    "(5-95 %%: %.2f-%.2f)", len(factors), factors["edge_id"].nunique() if len(factors) else 0,
+                    "(5-95 %%: %.2f-%.2f)", len(factors), factors["edge_id"].nunique(),
                     100 * moved.mean() if len(moved) else 0.0,
                     *(np.quantile(per_trip[moved], [0.05, 0.95]) if moved.any() else (1.0, 1.0)))
     with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path), weight=weight)
