@@ -122,7 +122,10 @@ class TwinSpec(BaseModel):
 
     trips_per_day: float = Field(DEMO_TRIPS_PER_DAY, gt=0,
                                  description="expected full-scale trips of an average weekday")
-    n_days: int = Field(5, ge=1, le=60, description="simulated weekdays")
+    # Two weeks: a city has weeks of probe data (the weekly flow reads four), and on one
+    # week alone the probes' turn shares at the AM bottleneck were 3-14 % short on three
+    # draws in four, which took the AM peak's travel time 5-6 % short (docs/benchmarks.md).
+    n_days: int = Field(10, ge=1, le=60, description="simulated weekdays")
     penetration_rate: float = Field(0.075, gt=0, le=1, description="probe share of completed trips")
     probe_length_bias: float = Field(
         0.0, ge=0, le=3,
@@ -165,7 +168,7 @@ class TwinSpec(BaseModel):
 
     @classmethod
     def demo(cls, **overrides: Any) -> TwinSpec:
-        """Return the demo preset: a congested city, 5 weekdays (the defaults)."""
+        """Return the demo preset: a congested city, 10 weekdays (the defaults)."""
         return cls(**overrides)
 
     def probe_draw_seed(self) -> int:
