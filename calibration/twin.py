@@ -122,9 +122,10 @@ class TwinSpec(BaseModel):
 
     trips_per_day: float = Field(DEMO_TRIPS_PER_DAY, gt=0,
                                  description="expected full-scale trips of an average weekday")
-    # Two weeks: a city has weeks of probe data (the weekly flow reads four), and on one
-    # week alone the probes' turn shares at the AM bottleneck were 3-14 % short on three
-    # draws in four, which took the AM peak's travel time 5-6 % short (docs/benchmarks.md).
+    # Two weeks: a city has weeks of probe data (the weekly flow reads four). With one
+    # week the calibrated AM peak came out 5.5-5.8 % short on all four probe draws
+    # measured; with two, three of the four had every interval within 5 %
+    # (docs/benchmarks.md, "Two weeks of probes").
     n_days: int = Field(10, ge=1, le=60, description="simulated weekdays")
     penetration_rate: float = Field(0.075, gt=0, le=1, description="probe share of completed trips")
     probe_length_bias: float = Field(
