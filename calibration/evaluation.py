@@ -13,6 +13,10 @@ times, the link counts and the demand's vehicle table into a :class:`ScenarioFit
   (unfinished trips charged a lower bound, see ``calibration.supply.travel_time_loss``);
 * **link counts** — GEH of each counted link and window on hourly flows, and the
   share below 5 (practitioners ask for at least 85%);
+* **where the error sits** — per edge, the share of the compared trips that drove it and
+  their share of the squared travel-time error (:func:`edge_errors`): near capacity most
+  of the MSE is a few queues, and an uncounted edge at one of them is where a count
+  would tell the calibration most;
 
 each also by time-of-day interval, plus a per-trip table of simulated against
 observed route length, travel time and speed for the figures.
@@ -38,6 +42,7 @@ __all__ = [
     "GEH_TARGET_SHARE",
     "ScenarioFit",
     "comparison_table",
+    "edge_errors",
     "metrics_document",
     "evaluate_scenario",
     "interval_label",
@@ -102,6 +107,8 @@ class ScenarioFit:
     trips : one row per tagged probe trip: observed and simulated route length (summed
         edge lengths, ``sumo_route_length_m`` beside it), travel time and speed.
     counts : one row per counted link window: observed and simulated vehicles, GEH.
+    edges : one row per edge the compared trips drove, the edges whose trips carry most
+        of the squared error first (:func:`edge_errors`).
     trip_length_m : route length (summed edge lengths) of every full-scale trip that
         arrived, for the length distribution.
     summary : SUMO's run summary (``SimulationResult.summary``).
@@ -128,6 +135,7 @@ class ScenarioFit:
     trips: pd.DataFrame
     counts: pd.DataFrame
     trip_length_m: np.ndarray
+    edges: pd.DataFrame = field(default_factory=pd.DataFrame)
     summary: Mapping[str, float] = field(default_factory=dict)
 
     def as_row(self) -> dict[str, float]:
@@ -232,7 +240,55 @@ def evaluate_scenario(
         n_count_windows=len(count_table),
         by_interval=by_interval, trips=trips.drop(columns=["in_main"]), counts=count_table,
         trip_length_m=arrived_lengths, summary=summary,
+        edges=edge_errors(compared, demand.set_index("vehicle_id")["edges"], count_table["edge_id"]),
     )
+
+
+def edge_errors(trips: pd.DataFrame, routes: pd.Series, counted_edges: Sequence[str] = ()) -> pd.DataFrame:
+    """Return, per edge, how much of the travel-time error the trips that drove it carry.
+
+    Parameters
+    ----------
+    trips : the compared trips: ``vehicle_id``, ``observed_s``, ``simulated_s``.
+    routes : vehicle id → the edges of its observed route (an edge driven twice counts once).
+    counted_edges : the edges with link counts, flagged in the ``counted`` column.
+
+    Returns
+    -------
+    One row per edge: ``edge_id``, ``n_trips`` (compared trips that drove it),
+    ``trip_share`` (of all compared trips), ``error_share`` (their summed squared error
+    over all trips'), ``excess_share`` (``error_share − trip_share``: how much more of the
+    error than of the trips they carry), ``mse_s2`` and ``mean_error_s`` (simulated −
+    observed, negative where the model is too fast) of those trips, and ``counted``.
+    Sorted by ``excess_share``, largest first. The shares overlap (a trip drives many
+    edges), so they do not sum to one.
+    """
+    columns = ["edge_id", "n_trips", "trip_share", "error_share", "excess_share", "mse_s2",
+               "mean_error_s", "counted"]
+    error = trips["simulated_s"].to_numpy(float) - trips["observed_s"].to_numpy(float)
+    per_trip = pd.DataFrame({"edge_id": routes.reindex(trips["vehicle_id"].astype(str)).to_numpy(),
+                             "error_s": error, "trip": np.arange(len(trips))})
+    per_trip = per_trip[np.isfinite(per_trip["error_s"]) & per_trip["edge_id"].map(_is_route)]
+    total_sse = float(np.sum(per_trip["error_s"] ** 2))
+    if per_trip.empty or total_sse == 0.0:
+        return pd.DataFrame({c: pd.Series(dtype=object if c == "edge_id" else float) for c in columns})
+    n_total = len(per_trip)
+    driven = per_trip.explode("edge_id").drop_duplicates(["trip", "edge_id"])
+    driven = driven.assign(squared_s2=driven["error_s"] ** 2)
+    table = driven.groupby("edge_id", sort=False).agg(
+        n_trips=("trip", "size"), sse=("squared_s2", "sum"), mean_error_s=("error_s", "mean")).reset_index()
+    table["edge_id"] = table["edge_id"].astype(str)
+    table["trip_share"] = table["n_trips"] / n_total
+    table["error_share"] = table["sse"] / total_sse
+    table["excess_share"] = table["error_share"] - table["trip_share"]
+    table["mse_s2"] = table["sse"] / table["n_trips"]
+    table["counted"] = table["edge_id"].isin({str(e) for e in counted_edges})
+    table = table.sort_values(["excess_share", "edge_id"], ascending=[False, True], kind="stable")
+    return table[columns].reset_index(drop=True)
+
+
+def _is_route(edges: object) -> bool:
+    return isinstance(edges, (list, tuple, np.ndarray)) and len(edges) > 0
 
 
 def comparison_table(

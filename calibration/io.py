@@ -272,6 +272,25 @@ def write_taz_file(edge_zone: pd.Series, path: Path) -> Path:
     return write_text(path, "\n".join(lines) + "\n")
 
 
+def write_edge_lines(table: pd.DataFrame, shapes_lonlat: pd.Series, path: Path) -> Path:
+    """Write ``table`` (one row per edge, column ``edge_id``) as GeoJSON lines for QGIS.
+
+    ``shapes_lonlat`` maps an edge id to its shape as (lon, lat) points (the network's
+    ``shape_lonlat``); rows whose edge has no shape are left out.
+    """
+    import geopandas
+    from shapely.geometry import LineString
+
+    shapes = shapes_lonlat.reindex(table["edge_id"].astype(str))
+    keep = np.array([s is not None and not (isinstance(s, float) and np.isnan(s)) and len(s) >= 2
+                     for s in shapes], dtype=bool)
+    frame = geopandas.GeoDataFrame(table[keep].reset_index(drop=True),
+                                   geometry=[LineString(s) for s in shapes[keep]], crs="EPSG:4326")
+    with atomic_path(path) as tmp:
+        frame.to_file(tmp, driver="GeoJSON")
+    return Path(path)
+
+
 def write_zone_polygons(zones, path: Path) -> Path:
     """Write zone polygons (a GeoDataFrame in EPSG:4326) as GeoParquet or GeoJSON by suffix."""
     with atomic_path(path) as tmp:

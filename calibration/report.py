@@ -23,11 +23,13 @@ import numpy as np
 import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon as PolygonPatch
 
 from calibration import io
 from calibration import parameters as param_space
+from calibration.baselines import CALIBRATED as _CALIBRATED
 from calibration.evaluation import ScenarioFit, comparison_table, interval_label
 
 if TYPE_CHECKING:  # for the signatures only
@@ -44,7 +46,9 @@ __all__ = [
     "figure_png",
     "format_comparison",
     "markdown_table",
+    "edge_error_table",
     "plot_assignment_matrix",
+    "plot_edge_errors",
     "plot_mse_by_interval",
     "plot_path_clusters",
     "plot_spsa_history",
@@ -374,6 +378,62 @@ def plot_zones(polygons: geopandas.GeoDataFrame, network: Network) -> Figure:
 
 
 @_styled
+def plot_edge_errors(edges: pd.DataFrame, network: Network, name: str, *, top: int = 10) -> Figure:
+    """Return a map of where the travel-time error sits: the edges whose trips carry most of it.
+
+    ``edges`` is a fit's :func:`calibration.evaluation.edge_errors` table. Edges whose
+    trips carry more of the squared error than of the trips are drawn, line width by
+    that excess and colour by the trips' mean error (blue: the model too fast there,
+    red: too slow); the ``top`` largest are numbered as in the report's table, and
+    counted edges are ringed.
+    """
+    fig = _figure(10, 9)
+    ax = fig.subplots()
+    ax.add_collection(LineCollection(_edge_lines(network), colors="#cccccc", linewidths=0.5, zorder=1))
+    shown = edges[(edges["excess_share"] > 0) & edges["edge_id"].isin(network.edges.index)]
+    if len(shown):
+        shapes = network.edges["shape_lonlat"].reindex(shown["edge_id"])
+        lines = [np.asarray(s, dtype=float) for s in shapes]
+        limit = max(float(np.nanmax(np.abs(shown["mean_error_s"]))), 1.0)
+        widths = 1.0 + 7.0 * shown["excess_share"].to_numpy(float) / float(shown["excess_share"].max())
+        collection = LineCollection(lines, array=shown["mean_error_s"].to_numpy(float), cmap="RdBu_r",
+                                    norm=Normalize(-limit, limit), linewidths=widths, zorder=3)
+        ax.add_collection(collection)
+        fig.colorbar(collection, ax=ax, shrink=0.7,
+                     label="mean error of the trips that drove it, simulated − observed (s)")
+        for rank, (edge, line) in enumerate(zip(shown["edge_id"][:top], lines[:top], strict=False), start=1):
+            middle = line[len(line) // 2] if len(line) > 2 else line.mean(axis=0)
+            ax.annotate(str(rank), middle, ha="center", va="center", fontsize=9, fontweight="bold", zorder=5,
+                        bbox={"boxstyle": "circle,pad=0.2", "facecolor": "white", "edgecolor": "#333333"})
+    counted = edges.loc[edges["counted"].astype(bool), "edge_id"]
+    counted_lines = _edge_lines(network, counted)
+    if counted_lines:
+        middles = np.array([line[len(line) // 2] for line in counted_lines])
+        ax.scatter(middles[:, 0], middles[:, 1], s=120, facecolors="none", edgecolors="black", linewidths=1.5,
+                   zorder=4, label="counted link")
+        ax.legend(loc="lower right")
+    ax.autoscale_view()
+    _geo_aspect(ax, network)
+    ax.set_title(f"{name}: where the travel-time error sits\n"
+                 "edges whose trips carry more of the squared error than of the trips (width: how much more)")
+    return fig
+
+
+def edge_error_table(edges: pd.DataFrame, *, top: int = 10) -> pd.DataFrame:
+    """Return the ``top`` edges of a fit's edge-error table, formatted for the report."""
+    shown = edges[edges["excess_share"] > 0].head(top)
+    return pd.DataFrame({
+        "#": np.arange(1, len(shown) + 1),
+        "edge": shown["edge_id"].to_numpy(),
+        "counted": np.where(shown["counted"].astype(bool), "yes", "no"),
+        "trips through it": [f"{n:,} ({s:.1%})" for n, s in zip(shown["n_trips"], shown["trip_share"], strict=True)],
+        "their share of the squared error": [f"{v:.1%}" for v in shown["error_share"]],
+        "their MSE (s²)": [f"{v:,.0f}" for v in shown["mse_s2"]],
+        "their mean error (s)": [f"{v:+,.0f}" for v in shown["mean_error_s"]],
+    })
+
+
+@_styled
 def plot_path_clusters(path_set: PathSet, trips: pd.DataFrame, network: Network, od_id: int | None = None, *,
                        max_clusters: int = 6) -> Figure:
     """Return the observed route variants of one OD pair coloured by cluster, with the representatives.
@@ -526,7 +586,8 @@ def report_figures(
 
     Per scenario its trip comparison; the MSE by interval when there are fits and the
     counted links' hourly profiles when they have counts; the SPSA history with ``spsa``;
-    the zone map with ``zones`` and ``network``; the path clusters with ``path_set``,
+    the map of where the calibrated model's error sits with ``network``; the zone map
+    with ``zones`` and ``network``; the path clusters with ``path_set``,
     ``trips`` and ``network``; G with ``system``.
     """
     figures: list[ReportFigure] = []
@@ -546,6 +607,10 @@ def report_figures(
     if spsa is not None and spsa.history:
         add("spsa-history", "SPSA: loss at the perturbed points, total travel time, and the parameters "
             "in normalised units, by iteration.", plot_spsa_history(spsa))
+    if network is not None and _CALIBRATED in fits and len(fits[_CALIBRATED].edges):
+        add("edge-errors", f"{_CALIBRATED}: where the travel-time error sits — the edges whose trips carry "
+            "more of the squared error than of the trips, numbered as in the table of that name.",
+            plot_edge_errors(fits[_CALIBRATED].edges, network, _CALIBRATED))
     if zones is not None and network is not None:
         add("zones", "The zones (TAZ) over the network.", plot_zones(zones, network))
     if path_set is not None and trips is not None and network is not None and len(path_set.od_pairs):
@@ -601,6 +666,10 @@ def write_report(
         for name, fit in fits.items():
             parts.append(f"<h3>{html.escape(name)}</h3>")
             parts.append(_interval_html(fit.by_interval))
+    if _CALIBRATED in fits and len(fits[_CALIBRATED].edges):
+        parts += ["<h2>Where the travel-time error sits</h2>", _EDGE_ERRORS_TEXT,
+                  edge_error_table(fits[_CALIBRATED].edges).to_html(index=False, escape=True, border=0,
+                                                                    classes="table")]
     if spsa is not None:
         parts += ["<h2>Supply parameters (SPSA)</h2>",
                   f"<p>{html.escape(str(spsa.message))} {spsa.nit} iterations, {spsa.nfev} SUMO runs, "
@@ -636,6 +705,17 @@ def _interval_html(by_interval: pd.DataFrame) -> str:
     for column in ("MSE (s²)", "mean simulated (s)", "mean observed (s)"):
         frame[column] = [f"{v:,.0f}" if np.isfinite(v) else "–" for v in frame[column]]
     return frame.to_html(index=False, escape=True, border=0, classes="table")
+
+
+_EDGE_ERRORS_TEXT = (
+    "<p>Near capacity most of the travel-time error is a few queues that form in the model but not in "
+    "the observations, or the other way round. The edges below are those whose tagged trips carry the most "
+    "more of the calibrated model's squared error than of the trips (the shares overlap: a trip drives "
+    "many edges). A negative mean error means the model is too fast for the trips through the edge (a "
+    "queue it does not form, or forms at another time), a positive one too slow. An edge near the top "
+    "that is <b>not counted</b> is where a link count would tell the calibration the most: the probes "
+    "alone decide its demand. The full table, every scenario, is <code>evaluation/edge_errors.parquet</code>; "
+    "the calibrated one as a map layer, <code>evaluation/edge_errors.geojson</code>.</p>")
 
 
 def _slug(name: str) -> str:

@@ -53,7 +53,8 @@ def calibration_stages(config: RunConfig) -> dict:
     fits = evaluation.evaluate_scenarios({**cases, **floor}, counts=counts, intervals_s=config.intervals_s,
                                          simulation=config.simulation)
     fits, floor_by_day = evaluation.select_typical_day_floor(fits)
-    evaluation_files = evaluation.write_evaluation(fits, out / "evaluation", out / "metrics.json", floor_by_day)
+    evaluation_files = evaluation.write_evaluation(fits, out / "evaluation", out / "metrics.json", floor_by_day,
+                                                   network)
     scenario_cfg = evaluation.write_scenario_task(out / "scenario", demand["network"], demand["demand"]["routes"],
                                                   cases["Calibrated"].parameters, demand["zones"]["taz"],
                                                   config.seed, config.simulation)

@@ -175,8 +175,10 @@ def evaluate_scenarios(cases: Mapping[str, ScenarioCase], *, counts: pd.DataFram
 
 @task(cache_policy=NO_CACHE)
 def write_evaluation(fits: Mapping[str, ScenarioFit], out_dir: Path, metrics_file: Path | None = None,
-                     floor_by_day: Mapping[str, float] | None = None) -> dict[str, Path]:
-    """Write the comparison table (CSV, Parquet), the by-interval figures, each scenario's trips, metrics.json."""
+                     floor_by_day: Mapping[str, float] | None = None,
+                     network: Network | None = None) -> dict[str, Path]:
+    """Write the comparison table (CSV, Parquet), the by-interval figures, each scenario's trips and
+    edge errors, metrics.json, and (with ``network``) the calibrated model's edge errors as GeoJSON."""
     out_dir = Path(out_dir)
     written = {}
     if metrics_file is not None:
@@ -186,8 +188,13 @@ def write_evaluation(fits: Mapping[str, ScenarioFit], out_dir: Path, metrics_fil
     by_interval = pd.concat([fit.by_interval.assign(scenario=n) for n, fit in fits.items()], ignore_index=True)
     trips = pd.concat([fit.trips.assign(scenario=n) for n, fit in fits.items()], ignore_index=True)
     counts = pd.concat([fit.counts.assign(scenario=n) for n, fit in fits.items()], ignore_index=True)
+    edges = pd.concat([fit.edges.assign(scenario=n) for n, fit in fits.items()], ignore_index=True)
+    if network is not None and baselines.CALIBRATED in fits:
+        written["edge_errors_geojson"] = io.write_edge_lines(
+            fits[baselines.CALIBRATED].edges, network.edges["shape_lonlat"], out_dir / "edge_errors.geojson")
     return {
         **written,
+        "edge_errors": io.write_table(out_dir / "edge_errors.parquet", edges),
         "comparison": io.write_table(out_dir / "comparison.parquet", table),
         "comparison_csv": io.write_text(out_dir / "comparison.csv", table.to_csv(index=False)),
         "by_interval": io.write_table(out_dir / "by_interval.parquet", by_interval),
@@ -247,6 +254,12 @@ def publish_artifacts(fits: Mapping[str, ScenarioFit], report_file: Path | None 
             f"{fit.within_15pct:.0%} within 15% of the observed time; GEH < 5 on "
             f"{fit.geh_share_below_5:.0%} of {fit.n_count_windows} counted link windows.",
         ]
+        worst = fit.edges[fit.edges["excess_share"] > 0].head(1)
+        for row in worst.itertuples(index=False):
+            lines.append(f"- **Where the error sits**: the trips through edge `{row.edge_id}` "
+                         f"({'counted' if row.counted else 'not counted'}) carry {row.error_share:.0%} of the "
+                         f"squared error on {row.trip_share:.0%} of the trips, mean error {row.mean_error_s:+.0f} s "
+                         "(the report's table of that name lists the next ones).")
         if baselines.FLOOR in fits:
             floor = fits[baselines.FLOOR]
             lines.append(f"- **Floor** (truth re-simulated): MSE {floor.mse_s2:,.0f} s²; the calibrated MSE "

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from calibration._errors import InputError
-from calibration.evaluation import comparison_table, evaluate_scenario, interval_label, main_window
+from calibration.evaluation import comparison_table, edge_errors, evaluate_scenario, interval_label, main_window
 from calibration.simulation import SimulationResult
 from calibration.spsa import Evaluation
 from calibration import supply
@@ -141,6 +141,42 @@ def test_per_trip_table(fit):
     assert trips.loc["p1", "simulated_speed_mps"] == pytest.approx(300 / 120)
     assert not trips.loc["p3", "arrived"] and np.isnan(trips.loc["p3", "simulated_s"])
     assert sorted(fit.trip_length_m) == [100.0, 100.0, 200.0, 200.0, 300.0]
+
+
+def test_edge_errors_of_the_fit_are_over_the_compared_trips(fit):
+    # p1 (a, b) is 20 s slow, p2 (b) 20 s fast; p3 did not arrive, p4 is in the warm-up
+    edges = fit.edges.set_index("edge_id")
+    # a: half the squared error on half the trips, b: all of it on all: no excess, ties by edge id
+    assert list(fit.edges["edge_id"]) == ["a", "b"]
+    assert edges.loc["a", "n_trips"] == 1 and edges.loc["b", "n_trips"] == 2
+    assert edges.loc["a", "mean_error_s"] == pytest.approx(20.0) and edges.loc["b", "mean_error_s"] == 0.0
+    assert edges["counted"].all()
+
+
+def test_edge_errors_hand_computed():
+    # squared errors 900, 100, 0, 400: total 1,400 over four trips
+    trips = pd.DataFrame({"vehicle_id": ["t1", "t2", "t3", "t4", "t5"],
+                          "observed_s": [100.0, 100.0, 100.0, 100.0, 100.0],
+                          "simulated_s": [130.0, 90.0, 100.0, 80.0, 500.0]})
+    routes = pd.Series({"t1": ["x", "y"], "t2": ["y", "z"], "t3": ["z"], "t4": ["x", "x", "w"]})  # t5: no route
+    table = edge_errors(trips, routes, counted_edges=["z"])
+    assert list(table["edge_id"]) == ["x", "y", "w", "z"]  # by excess share
+    row = table.set_index("edge_id")
+    assert row.loc["x", "n_trips"] == 2  # t4 drives x twice: once
+    assert row.loc["x", "trip_share"] == 0.5
+    assert row.loc["x", "error_share"] == pytest.approx(1300 / 1400)
+    assert row.loc["x", "excess_share"] == pytest.approx(1300 / 1400 - 0.5)
+    assert row.loc["x", "mse_s2"] == pytest.approx(650.0) and row.loc["x", "mean_error_s"] == pytest.approx(5.0)
+    assert row.loc["y", "error_share"] == pytest.approx(1000 / 1400) and row.loc["y", "mean_error_s"] == 10.0
+    assert row.loc["w", "trip_share"] == 0.25 and row.loc["w", "mean_error_s"] == -20.0
+    assert row.loc["z", "excess_share"] == pytest.approx(100 / 1400 - 0.5) and row.loc["z", "mse_s2"] == 50.0
+    assert list(table["counted"]) == [False, False, False, True]
+
+
+def test_edge_errors_of_a_perfect_fit_are_empty():
+    trips = pd.DataFrame({"vehicle_id": ["t1"], "observed_s": [100.0], "simulated_s": [100.0]})
+    table = edge_errors(trips, pd.Series({"t1": ["x"]}))
+    assert table.empty and "excess_share" in table.columns
 
 
 def test_run_without_routes_has_no_geh():

@@ -13,8 +13,9 @@ import pytest
 
 from calibration import assignment, paths, zoning
 from calibration.evaluation import evaluate_scenario
-from calibration.report import (comparison_markdown, markdown_table, report_figures, spsa_parameter_table,
-                                write_report)
+from calibration.evaluation import edge_errors
+from calibration.report import (comparison_markdown, edge_error_table, markdown_table, plot_edge_errors,
+                                report_figures, spsa_parameter_table, write_report)
 from calibration.simulation import SimulationResult
 from calibration.spsa import Evaluation, spsa_minimize
 
@@ -109,8 +110,10 @@ def test_report_is_one_file_with_every_figure_and_the_tables(tmp_path, fits, sps
     assert path.exists() and [p.name for p in out.iterdir()] == ["report.html"]  # nothing else, no .part
     text = path.read_text()
     images = re.findall(r'<img [^>]*src="data:image/png;base64,([^"]+)"', text)
-    # three scenarios' trip figures, MSE by interval, counted links, SPSA history, zones, path clusters, G
-    assert len(images) == len(re.findall("<img ", text)) == 9
+    # three scenarios' trip figures, MSE by interval, counted links, where the error sits, SPSA history,
+    # zones, path clusters, G
+    assert len(images) == len(re.findall("<img ", text)) == 10
+    assert 'id="edge-errors"' in text
     assert all(base64.b64decode(data)[:8] == b"\x89PNG\r\n\x1a\n" for data in images)
     assert "src=\"http" not in text and "<link" not in text  # self-contained
     # the comparison table, in the paper's shape
@@ -127,6 +130,9 @@ def test_report_is_one_file_with_every_figure_and_the_tables(tmp_path, fits, sps
     # the SPSA history as a table, one row per iteration, with what the runs lost
     assert "<h3>Iterations</h3>" in text and "lowest throughput" in text and "runs stopped as gridlocked" in text
     assert "city: twin" in text
+    # where the calibrated model's error sits: its worst edge first
+    assert "<h2>Where the travel-time error sits</h2>" in text
+    assert f"<td>{fits['Calibrated'].edges['edge_id'].iloc[0]}</td>" in text
 
 
 def test_parameter_table_lists_the_measured_parameters_as_fixed(spsa_result):
@@ -147,6 +153,30 @@ def test_report_names_the_verified_choice(tmp_path, fits, spsa_result):
     table = spsa_parameter_table(verified).set_index("parameter")
     assert table.loc["speed_factor", "calibrated"] == pytest.approx(
         0.7 + 0.6 * float(verified.calibrated[1]))
+
+
+def test_edge_error_map_draws_the_edges_whose_trips_carry_the_error(adlershof):
+    drivable = [e for e in adlershof.edges.index if adlershof.successors.get(e)][:30]
+    rng = np.random.default_rng(0)
+    routes = pd.Series({f"t{i}": list(rng.choice(drivable, 4, replace=False)) for i in range(60)})
+    slow = routes.index[:8]  # the trips through the first eight routes are 90 s late
+    trips = pd.DataFrame({"vehicle_id": routes.index, "observed_s": 100.0,
+                          "simulated_s": np.where(routes.index.isin(slow), 190.0, 100.0 + rng.normal(0, 5, 60))})
+    table = edge_errors(trips, routes, counted_edges=drivable[:2])
+    excess = table[table["excess_share"] > 0]
+    fig = plot_edge_errors(table, adlershof, "Calibrated", top=5)
+    ax = fig.axes[0]
+    background, highlighted = ax.collections[0], ax.collections[1]
+    assert len(background.get_paths()) == len(adlershof.edges)
+    assert len(highlighted.get_paths()) == len(excess)
+    assert np.allclose(highlighted.get_array(), excess["mean_error_s"])
+    widths = np.asarray(highlighted.get_linewidths())
+    assert widths[0] == pytest.approx(8.0) and widths.min() >= 1.0  # the largest excess widest
+    assert [a.get_text() for a in ax.texts] == ["1", "2", "3", "4", "5"]
+    assert len(ax.collections[2].get_offsets()) == 2  # the two counted edges ringed
+    shown = edge_error_table(table, top=5)
+    assert list(shown["edge"]) == list(excess["edge_id"][:5])
+    assert shown["their mean error (s)"].iloc[0].startswith("+")
 
 
 def test_figures_only_for_the_inputs_given(fits):

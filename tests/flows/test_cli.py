@@ -16,6 +16,8 @@ import sys
 import time
 from pathlib import Path
 
+import geopandas
+import pandas as pd
 import pytest
 import yaml
 
@@ -71,7 +73,15 @@ def _check_outputs(run: Path, log: str) -> None:
     floor_days = metrics["typical_day_floor_mse_by_day"]
     assert scenarios["Floor (typical day)"]["mse_s2"] == pytest.approx(next(iter(floor_days.values())))
     html = (run / "report.html").read_text()
-    assert html.count("<img") >= 9 and "Floor (typical day)" in html
+    assert html.count("<img") >= 10 and "Floor (typical day)" in html and 'id="edge-errors"' in html
+    # where the error sits: every scenario's table, and the calibrated one as map lines for QGIS
+    edges = pd.read_parquet(run / "evaluation" / "edge_errors.parquet")
+    assert set(edges["scenario"]) == set(scenarios) and edges["n_trips"].gt(0).all()
+    calibrated_edges = edges[edges["scenario"] == "Calibrated"]
+    assert calibrated_edges["counted"].any() and calibrated_edges["excess_share"].is_monotonic_decreasing
+    lines = geopandas.read_file(run / "evaluation" / "edge_errors.geojson")
+    assert lines.crs.to_epsg() == 4326 and (lines.geom_type == "LineString").all()
+    assert list(lines["edge_id"]) == list(calibrated_edges["edge_id"])
     assert (run / "scenario" / "scenario.sumocfg").exists()
     # speed_factor is measured from the probes, not calibrated, and the scenario drives with it
     supply_result = json.loads((run / "supply" / "calibrated_parameters.json").read_text())
