@@ -46,6 +46,7 @@ __all__ = [
     "figure_png",
     "format_comparison",
     "markdown_table",
+    "edge_error_summary",
     "edge_error_table",
     "plot_assignment_matrix",
     "plot_edge_errors",
@@ -433,6 +434,14 @@ def edge_error_table(edges: pd.DataFrame, *, top: int = 10) -> pd.DataFrame:
     })
 
 
+def edge_error_summary(edges: pd.DataFrame, *, top: int = 3) -> list[str]:
+    """Return one sentence per edge of the ``top`` whose trips carry most of the error (for logs and artifacts)."""
+    return [f"trips through edge {row.edge_id} ({'counted' if row.counted else 'not counted'}) carry "
+            f"{row.error_share:.0%} of the squared error on {row.trip_share:.1%} of the trips, mean error "
+            f"{row.mean_error_s:+.0f} s"
+            for row in edges[edges["excess_share"] > 0].head(top).itertuples(index=False)]
+
+
 @_styled
 def plot_path_clusters(path_set: PathSet, trips: pd.DataFrame, network: Network, od_id: int | None = None, *,
                        max_clusters: int = 6) -> Figure:
@@ -709,9 +718,9 @@ def _interval_html(by_interval: pd.DataFrame) -> str:
 
 _EDGE_ERRORS_TEXT = (
     "<p>Near capacity most of the travel-time error is a few queues that form in the model but not in "
-    "the observations, or the other way round. The edges below are those whose tagged trips carry the most "
-    "more of the calibrated model's squared error than of the trips (the shares overlap: a trip drives "
-    "many edges). A negative mean error means the model is too fast for the trips through the edge (a "
+    "the observations, or the other way round. The edges below are those whose tagged trips carry a far "
+    "larger share of the calibrated model's squared error than of the trips, largest gap first (the "
+    "shares overlap: a trip drives many edges). A negative mean error means the model is too fast for the trips through the edge (a "
     "queue it does not form, or forms at another time), a positive one too slow. An edge near the top "
     "that is <b>not counted</b> is where a link count would tell the calibration the most: the probes "
     "alone decide its demand. The full table, every scenario, is <code>evaluation/edge_errors.parquet</code>; "

@@ -82,6 +82,18 @@ def _calibrate(args: argparse.Namespace) -> int:
 
         with pd.option_context("display.width", 160, "display.max_columns", 20):
             print("\n" + pd.read_csv(comparison).to_string(index=False))
+    edge_errors = outputs.get("evaluation", {}).get("edge_errors")
+    if edge_errors:
+        import pandas as pd
+
+        from calibration.baselines import CALIBRATED
+        from calibration.report import edge_error_summary
+
+        edges = pd.read_parquet(edge_errors)
+        summary = edge_error_summary(edges[edges["scenario"] == CALIBRATED])
+        if summary:
+            print(f"\nwhere the calibrated model's travel-time error sits ({edge_errors}):")
+            print("\n".join(f"  {line}" for line in summary))
     if outputs.get("scenario"):
         print(f"\ncalibrated SUMO scenario: {outputs['scenario']}  (sumo-gui -c {outputs['scenario']})")
     if outputs.get("report"):

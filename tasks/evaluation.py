@@ -254,12 +254,9 @@ def publish_artifacts(fits: Mapping[str, ScenarioFit], report_file: Path | None 
             f"{fit.within_15pct:.0%} within 15% of the observed time; GEH < 5 on "
             f"{fit.geh_share_below_5:.0%} of {fit.n_count_windows} counted link windows.",
         ]
-        worst = fit.edges[fit.edges["excess_share"] > 0].head(1)
-        for row in worst.itertuples(index=False):
-            lines.append(f"- **Where the error sits**: the trips through edge `{row.edge_id}` "
-                         f"({'counted' if row.counted else 'not counted'}) carry {row.error_share:.0%} of the "
-                         f"squared error on {row.trip_share:.0%} of the trips, mean error {row.mean_error_s:+.0f} s "
-                         "(the report's table of that name lists the next ones).")
+        for sentence in report.edge_error_summary(fit.edges, top=1):
+            lines.append(f"- **Where the error sits**: {sentence} (the report's table of that name lists "
+                         "the next ones).")
         if baselines.FLOOR in fits:
             floor = fits[baselines.FLOOR]
             lines.append(f"- **Floor** (truth re-simulated): MSE {floor.mse_s2:,.0f} s²; the calibrated MSE "

@@ -12,10 +12,9 @@ import pandas as pd
 import pytest
 
 from calibration import assignment, paths, zoning
-from calibration.evaluation import evaluate_scenario
-from calibration.evaluation import edge_errors
-from calibration.report import (comparison_markdown, edge_error_table, markdown_table, plot_edge_errors,
-                                report_figures, spsa_parameter_table, write_report)
+from calibration.evaluation import edge_errors, evaluate_scenario
+from calibration.report import (comparison_markdown, edge_error_summary, edge_error_table, markdown_table,
+                                plot_edge_errors, report_figures, spsa_parameter_table, write_report)
 from calibration.simulation import SimulationResult
 from calibration.spsa import Evaluation, spsa_minimize
 
@@ -177,6 +176,12 @@ def test_edge_error_map_draws_the_edges_whose_trips_carry_the_error(adlershof):
     shown = edge_error_table(table, top=5)
     assert list(shown["edge"]) == list(excess["edge_id"][:5])
     assert shown["their mean error (s)"].iloc[0].startswith("+")
+    first = excess.iloc[0]
+    assert edge_error_summary(table, top=2)[0] == (
+        f"trips through edge {first['edge_id']} ({'counted' if first['counted'] else 'not counted'}) carry "
+        f"{first['error_share']:.0%} of the squared error on {first['trip_share']:.1%} of the trips, "
+        f"mean error {first['mean_error_s']:+.0f} s")
+    assert len(edge_error_summary(table, top=2)) == 2
 
 
 def test_figures_only_for_the_inputs_given(fits):

@@ -90,6 +90,7 @@ def _check_outputs(run: Path, log: str) -> None:
     assert 0.7 <= speed_factor <= 1.3 and speed_factor != 1.0
     assert f'speedFactor="{speed_factor:g}"' in (run / "scenario" / "vtype.add.xml").read_text()
     assert "Floor (typical day)" in log and str(run / "report.html") in log
+    assert "where the calibrated model's travel-time error sits" in log and "of the squared error on" in log
 
 
 @pytest.fixture(scope="module")
