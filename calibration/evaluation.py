@@ -34,7 +34,7 @@ import pandas as pd
 
 from calibration import metrics
 from calibration._errors import InputError
-from calibration.simulation import SimulationResult, trip_time_s
+from calibration.simulation import SimulationResult
 from calibration.supply import travel_time_loss
 
 __all__ = [
@@ -360,7 +360,7 @@ def _trip_table(
     sim = sim_trips.reindex(ids)
     depart = obs["depart_s"].to_numpy(float)
     observed_s = obs["observed_s"].to_numpy(float)
-    simulated_s = trip_time_s(sim).to_numpy(float)
+    simulated_s = sim["travel_time_s"].to_numpy(float)
     simulated_length = _driven_length_m(sim, lengths)
     arrived = sim["arrived"].eq(True).to_numpy()  # NaN (not in the run) is not arrived
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -23,7 +23,7 @@ import pandas as pd
 
 from calibration import parameters as param_space
 from calibration._errors import InputError
-from calibration.simulation import SimulationResult, run_simulation, trip_time_s
+from calibration.simulation import SimulationResult, run_simulation
 from calibration.spsa import Evaluation
 
 MAIN_WINDOW_S = (7 * 3600.0, 22 * 3600.0)
@@ -200,7 +200,7 @@ def travel_time_loss(
                "the loss cannot be computed. Check the route file's tagged vehicles.")
         raise InputError(msg)
     trips = sim.trips.set_index("vehicle_id")
-    sim_tt = trip_time_s(trips).reindex(obs["vehicle_id"]).to_numpy(float)
+    sim_tt = trips["travel_time_s"].reindex(obs["vehicle_id"]).to_numpy(float)
     present = trips.index.intersection(obs["vehicle_id"])
     n_missing = len(obs) - len(present)
     if n_missing == len(obs):

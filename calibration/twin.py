@@ -678,13 +678,6 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
                                    spec.probe_length_bias)
         trips["is_probe"] = eligible & (rng.uniform(size=len(trips)) < chance)
         probes = trips[trips["is_probe"]].copy()
-        # A GPS trace starts when the trip does: a car waiting to get onto a full first
-        # edge (SUMO's depart delay) is already on its way, so the probe's trip starts at
-        # the scheduled departure and its travel time holds the wait. Starting it at
-        # SUMO's insertion instead hands the method a demand already metered by the
-        # queues, which then re-forms too little of them (measured: AM mean travel time
-        # 127 s against 135 s for the probes up-sampled at their scheduled times).
-        probes["depart_s"] = probes["scheduled_depart_s"]
         probes["trip_id"] = "d" + str(day) + "_" + probes["vehicle_id"]
         probes["origin_lon"], probes["origin_lat"] = _gps_points(
             net, probes["edges"].map(lambda v: v[0]), rng, spec.gps_noise_m)
@@ -713,7 +706,7 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
     # too, so the truth says which trips, as the city sees them, break the speed limits.
     observed = truth["observed_arrival_s"].fillna(truth["arrival_s"])
     truth["outside_speed_limits"] = truth["arrived"] & _outside_speed_limits(
-        truth["edges"], truth["scheduled_depart_s"], observed, net)
+        truth["edges"], truth["depart_s"], observed, net)
 
     entries = pd.concat(link_tables, ignore_index=True)
     entries["interval"] = (entries["entry_s"] // HOUR_S).astype(int)

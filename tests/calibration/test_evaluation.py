@@ -179,19 +179,6 @@ def test_edge_errors_of_a_perfect_fit_are_empty():
     assert table.empty and "excess_share" in table.columns
 
 
-def test_a_wait_to_enter_the_network_counts_in_the_simulated_trip_time():
-    # p1 waited 10 s for room on its first edge: 130 s from its scheduled departure, as a probe records it
-    sim = _sim()
-    trips = sim.trips.copy()
-    trips.loc[trips["vehicle_id"] == "p1", "depart_delay_s"] = 10.0
-    fit = evaluate_scenario(SimulationResult(trips=trips, summary=sim.summary), _observed(), _counts(),
-                            _vehicles(), INTERVALS, edge_length_m=LENGTHS)
-    assert fit.trips.set_index("vehicle_id").loc["p1", "simulated_s"] == 130.0
-    assert fit.mse_s2 == pytest.approx((30.0**2 + 20.0**2) / 2)
-    loss = travel_time_loss(SimulationResult(trips=trips, summary=sim.summary), _observed(), window_s=(3600.0, 7200.0))
-    assert loss.mean_simulated_s == pytest.approx((130.0 + 180.0 + 50.0 + UNFINISHED_PENALTY_S) / 3)  # p3 unfinished
-
-
 def test_run_without_routes_has_no_geh():
     sim = _sim()
     bare = SimulationResult(trips=sim.trips.drop(columns=["edges", "exit_times_s"]), summary=sim.summary)

@@ -64,20 +64,6 @@ def test_probe_share_is_the_penetration_rate(twin, truth):
     assert not truth.loc[~eligible, "is_probe"].any()
 
 
-def test_a_probe_trip_starts_at_its_scheduled_departure_and_holds_the_wait(twin, truth):
-    # a GPS trace starts when the trip does, also while the car waits for room on its first edge
-    result, _ = twin
-    trips = pd.read_parquet(result.trips_file).set_index("trip_id")
-    normal = truth[truth["is_probe"] & (truth["abnormal"] == "")].set_index("trip_id")
-    probe = trips.loc[normal.index]
-    assert np.allclose(probe["depart_s"], normal["scheduled_depart_s"])
-    assert np.allclose(normal["depart_s"] - normal["scheduled_depart_s"], normal["depart_delay_s"], atol=0.01)
-    waited = normal["depart_delay_s"] > 1.0
-    assert waited.any()
-    held = probe.loc[waited, "arrival_s"] - probe.loc[waited, "depart_s"]
-    assert np.allclose(held, normal.loc[waited, "travel_time_s"] + normal.loc[waited, "depart_delay_s"], atol=0.01)
-
-
 def test_origins_lie_near_the_first_edge(twin, network):
     trips = io.read_trips(twin[0].trips_file)
     first = trips["edges"].map(lambda e: e[0])
