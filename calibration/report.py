@@ -30,6 +30,8 @@ from matplotlib.patches import Polygon as PolygonPatch
 from calibration import io
 from calibration import parameters as param_space
 from calibration.baselines import CALIBRATED as _CALIBRATED
+from calibration.baselines import FLOOR as _FLOOR
+from calibration.baselines import TYPICAL_DAY_FLOOR as _TYPICAL_DAY_FLOOR
 from calibration.evaluation import ScenarioFit, comparison_table, interval_label
 
 if TYPE_CHECKING:  # for the signatures only
@@ -56,6 +58,7 @@ __all__ = [
     "plot_trip_comparison",
     "plot_zones",
     "report_figures",
+    "result_markdown",
     "spsa_history_table",
     "spsa_parameter_table",
     "write_report",
@@ -580,6 +583,36 @@ def comparison_markdown(fits: Mapping[str, ScenarioFit]) -> str:
 
 
 # --- the report -----------------------------------------------------------------------------
+
+def result_markdown(fits: Mapping[str, ScenarioFit], report_file: Path | None = None,
+                    scenario_config: Path | None = None) -> str:
+    """Return the run's key figures as markdown: the comparison, the calibrated fit, where its error sits."""
+    lines = ["## Calibration result", "", comparison_markdown(fits), ""]
+    if _CALIBRATED in fits:
+        fit = fits[_CALIBRATED]
+        lines += [
+            f"- **Calibrated**: {fit.throughput:.1%} of {fit.n_trips:,} trips complete; travel-time MSE "
+            f"{fit.mse_s2:,.0f} s² (RMSE {fit.rmse_s:.0f} s) over {fit.n_compared:,} tagged trips; "
+            f"{fit.within_15pct:.0%} within 15% of the observed time; GEH < 5 on "
+            f"{fit.geh_share_below_5:.0%} of {fit.n_count_windows} counted link windows.",
+        ]
+        for sentence in edge_error_summary(fit.edges, top=1):
+            lines.append(f"- **Where the error sits**: {sentence} (the report's table of that name lists "
+                         "the next ones).")
+        if _FLOOR in fits:
+            floor = fits[_FLOOR]
+            lines.append(f"- **Floor** (truth re-simulated): MSE {floor.mse_s2:,.0f} s²; the calibrated MSE "
+                         f"is {fit.mse_s2 / floor.mse_s2:.2f} × the floor.")
+        if _TYPICAL_DAY_FLOOR in fits:
+            typical = fits[_TYPICAL_DAY_FLOOR]
+            lines.append(f"- **Floor (typical day)** (another day's true demand): MSE {typical.mse_s2:,.0f} s²; "
+                         f"the calibrated MSE is {fit.mse_s2 / typical.mse_s2:.2f} × it.")
+    if report_file is not None:
+        lines.append(f"- Report: `{report_file}`")
+    if scenario_config is not None:
+        lines.append(f"- SUMO scenario: `sumo -c {scenario_config}` (or `sumo-gui -c`)")
+    return "\n".join(lines)
+
 
 def report_figures(
     fits: Mapping[str, ScenarioFit],

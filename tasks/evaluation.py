@@ -245,29 +245,5 @@ def publish_artifacts(fits: Mapping[str, ScenarioFit], report_file: Path | None 
     table = report.format_comparison(comparison_table(fits))
     create_table_artifact(table=table.to_dict(orient="records"), key="scenario-comparison",
                           description="Throughput and travel-time fit of the calibrated model and the baselines")
-    lines = ["## Calibration result", "", report.comparison_markdown(fits), ""]
-    if baselines.CALIBRATED in fits:
-        fit = fits[baselines.CALIBRATED]
-        lines += [
-            f"- **Calibrated**: {fit.throughput:.1%} of {fit.n_trips:,} trips complete; travel-time MSE "
-            f"{fit.mse_s2:,.0f} s² (RMSE {fit.rmse_s:.0f} s) over {fit.n_compared:,} tagged trips; "
-            f"{fit.within_15pct:.0%} within 15% of the observed time; GEH < 5 on "
-            f"{fit.geh_share_below_5:.0%} of {fit.n_count_windows} counted link windows.",
-        ]
-        for sentence in report.edge_error_summary(fit.edges, top=1):
-            lines.append(f"- **Where the error sits**: {sentence} (the report's table of that name lists "
-                         "the next ones).")
-        if baselines.FLOOR in fits:
-            floor = fits[baselines.FLOOR]
-            lines.append(f"- **Floor** (truth re-simulated): MSE {floor.mse_s2:,.0f} s²; the calibrated MSE "
-                         f"is {fit.mse_s2 / floor.mse_s2:.2f} × the floor.")
-        if baselines.TYPICAL_DAY_FLOOR in fits:
-            typical = fits[baselines.TYPICAL_DAY_FLOOR]
-            lines.append(f"- **Floor (typical day)** (another day's true demand): MSE {typical.mse_s2:,.0f} s²; "
-                         f"the calibrated MSE is {fit.mse_s2 / typical.mse_s2:.2f} × it.")
-    if report_file is not None:
-        lines.append(f"- Report: `{report_file}`")
-    if scenario_config is not None:
-        lines.append(f"- SUMO scenario: `sumo -c {scenario_config}` (or `sumo-gui -c`)")
-    create_markdown_artifact(markdown="\n".join(lines), key="calibration-summary",
-                             description="Key figures of the calibration run")
+    create_markdown_artifact(markdown=report.result_markdown(fits, report_file, scenario_config),
+                             key="calibration-summary", description="Key figures of the calibration run")

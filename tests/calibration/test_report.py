@@ -14,7 +14,8 @@ import pytest
 from calibration import assignment, paths, zoning
 from calibration.evaluation import edge_errors, evaluate_scenario
 from calibration.report import (comparison_markdown, edge_error_summary, edge_error_table, markdown_table,
-                                plot_edge_errors, report_figures, spsa_parameter_table, write_report)
+                                plot_edge_errors, report_figures, result_markdown, spsa_parameter_table,
+                                write_report)
 from calibration.simulation import SimulationResult
 from calibration.spsa import Evaluation, spsa_minimize
 
@@ -182,6 +183,17 @@ def test_edge_error_map_draws_the_edges_whose_trips_carry_the_error(adlershof):
         f"{first['error_share']:.0%} of the squared error on {first['trip_share']:.1%} of the trips, "
         f"mean error {first['mean_error_s']:+.0f} s")
     assert len(edge_error_summary(table, top=2)) == 2
+
+
+def test_result_markdown_names_the_fit_and_where_its_error_sits(fits, tmp_path):
+    text = result_markdown(fits, tmp_path / "report.html", tmp_path / "scenario.sumocfg")
+    calibrated = fits["Calibrated"]
+    assert text.startswith("## Calibration result\n") and comparison_markdown(fits) in text
+    assert f"travel-time MSE {calibrated.mse_s2:,.0f} s²" in text
+    worst = calibrated.edges.iloc[0]
+    assert f"- **Where the error sits**: trips through edge {worst['edge_id']} (not counted)" in text
+    assert f"`{tmp_path / 'report.html'}`" in text and f"sumo -c {tmp_path / 'scenario.sumocfg'}" in text
+    assert "Floor" not in text  # no floor scenario in these fits
 
 
 def test_figures_only_for_the_inputs_given(fits):
