@@ -1,17 +1,17 @@
-"""Why a probe trip must start at its scheduled departure: up-sampled probes, three ways.
+"""What a probe trip's start time does to the queues: up-sampled probes, three ways.
 
 On a twin built by ``trajcal twin``, the probe trips of all its days, each on its true
 route, are up-sampled to one weekday (every probe repeated 1/(penetration × days) times,
 stochastically rounded) and simulated with the twin's true supply parameters:
 
 * ``scheduled``: each copy departs at the trip's scheduled departure;
-* ``insertion``: at SUMO's insertion time instead — where a probe trip started when the
-  twin recorded it from the moment the vehicle entered the network, after any wait for
-  room on its first edge (SUMO's depart delay);
+* ``insertion``: at SUMO's insertion time instead — where the twin's probe trips start: it
+  records a trip from the moment the vehicle enters the network, after any wait for room
+  on its first edge (SUMO's depart delay);
 * ``scheduled_jitter``: scheduled, moved by up to ± ``--jitter-s`` (the method's default).
 
-Each demand is drawn ``--draws`` times. Against a true day, the mean travel time (SUMO's duration) of all trips per time-of-day
-interval shows how much queue each demand forms. Run::
+Each demand is drawn ``--draws`` times. Against a true day, the mean travel time (SUMO's
+duration) of all trips per time-of-day interval shows how much queue each demand forms. Run::
 
     .venv/bin/trajcal twin --out demo/twin --preset demo
     .venv/bin/python benchmarks/bench_probe_start.py --twin demo/twin

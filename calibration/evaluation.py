@@ -200,7 +200,8 @@ def evaluate_scenario(
     demand["inserted"] = inserted
     demand["completed"] = arrival <= horizon_s  # NaN (not arrived) compares False
 
-    trips = _trip_table(sim_trips, observed, demand, intervals_s, edge_length_m, window_s)
+    routes = demand.set_index("vehicle_id")["edges"]  # each vehicle's observed route, for lengths and edges
+    trips = _trip_table(sim_trips, observed, routes, intervals_s, edge_length_m, window_s)
     count_table = _count_table(sim.trips, counts, intervals_s)
     loss = travel_time_loss(sim, observed, window_s=window_s)
 
@@ -240,7 +241,7 @@ def evaluate_scenario(
         n_count_windows=len(count_table),
         by_interval=by_interval, trips=trips.drop(columns=["in_main"]), counts=count_table,
         trip_length_m=arrived_lengths, summary=summary,
-        edges=edge_errors(compared, demand.set_index("vehicle_id")["edges"], count_table["edge_id"]),
+        edges=edge_errors(compared, routes, count_table["edge_id"]),
     )
 
 
@@ -344,7 +345,7 @@ def metrics_document(fits: Mapping[str, ScenarioFit], **extra: object) -> dict:
 # count window (any length), where `metrics.link_hour_flows` counts whole periods.
 
 def _trip_table(
-    sim_trips: pd.DataFrame, observed: pd.DataFrame, demand: pd.DataFrame,
+    sim_trips: pd.DataFrame, observed: pd.DataFrame, routes: pd.Series,
     intervals_s: Sequence[tuple[float, float]], edge_length_m: Mapping[str, float] | pd.Series,
     window_s: tuple[float, float],
 ) -> pd.DataFrame:
@@ -356,7 +357,7 @@ def _trip_table(
                "route file carry them under the ids of the observed table?")
         raise InputError(msg)
     lengths = pd.Series(edge_length_m, dtype=float)
-    observed_length = _summed_length_m(demand.set_index("vehicle_id")["edges"].reindex(ids), lengths)
+    observed_length = _summed_length_m(routes.reindex(ids), lengths)
     sim = sim_trips.reindex(ids)
     depart = obs["depart_s"].to_numpy(float)
     observed_s = obs["observed_s"].to_numpy(float)

@@ -282,8 +282,7 @@ def write_edge_lines(table: pd.DataFrame, shapes_lonlat: pd.Series, path: Path) 
     from shapely.geometry import LineString
 
     shapes = shapes_lonlat.reindex(table["edge_id"].astype(str))
-    keep = np.array([s is not None and not (isinstance(s, float) and np.isnan(s)) and len(s) >= 2
-                     for s in shapes], dtype=bool)
+    keep = (shapes.notna() & shapes.map(lambda s: isinstance(s, (list, tuple, np.ndarray)) and len(s) >= 2)).to_numpy()
     frame = geopandas.GeoDataFrame(table[keep].reset_index(drop=True),
                                    geometry=[LineString(s) for s in shapes[keep]], crs="EPSG:4326")
     with atomic_path(path) as tmp:

@@ -394,7 +394,8 @@ def plot_edge_errors(edges: pd.DataFrame, network: Network, name: str, *, top: i
     fig = _figure(10, 9)
     ax = fig.subplots()
     ax.add_collection(LineCollection(_edge_lines(network), colors="#cccccc", linewidths=0.5, zorder=1))
-    shown = edges[(edges["excess_share"] > 0) & edges["edge_id"].isin(network.edges.index)]
+    shown = _over_represented(edges)
+    shown = shown[shown["edge_id"].isin(network.edges.index)]
     if len(shown):
         shapes = network.edges["shape_lonlat"].reindex(shown["edge_id"])
         lines = [np.asarray(s, dtype=float) for s in shapes]
@@ -425,7 +426,7 @@ def plot_edge_errors(edges: pd.DataFrame, network: Network, name: str, *, top: i
 
 def edge_error_table(edges: pd.DataFrame, *, top: int = 10) -> pd.DataFrame:
     """Return the ``top`` edges of a fit's edge-error table, formatted for the report."""
-    shown = edges[edges["excess_share"] > 0].head(top)
+    shown = _over_represented(edges).head(top)
     return pd.DataFrame({
         "#": np.arange(1, len(shown) + 1),
         "edge": shown["edge_id"].to_numpy(),
@@ -442,7 +443,12 @@ def edge_error_summary(edges: pd.DataFrame, *, top: int = 3) -> list[str]:
     return [f"trips through edge {row.edge_id} ({'counted' if row.counted else 'not counted'}) carry "
             f"{row.error_share:.0%} of the squared error on {row.trip_share:.1%} of the trips, mean error "
             f"{row.mean_error_s:+.0f} s"
-            for row in edges[edges["excess_share"] > 0].head(top).itertuples(index=False)]
+            for row in _over_represented(edges).head(top).itertuples(index=False)]
+
+
+def _over_represented(edges: pd.DataFrame) -> pd.DataFrame:
+    """Return the rows of an edge-error table whose trips carry more of the error than of the trips."""
+    return edges[edges["excess_share"] > 0]
 
 
 @_styled
@@ -753,8 +759,9 @@ _EDGE_ERRORS_TEXT = (
     "<p>Near capacity most of the travel-time error is a few queues that form in the model but not in "
     "the observations, or the other way round. The edges below are those whose tagged trips carry a far "
     "larger share of the calibrated model's squared error than of the trips, largest gap first (the "
-    "shares overlap: a trip drives many edges). A negative mean error means the model is too fast for the trips through the edge (a "
-    "queue it does not form, or forms at another time), a positive one too slow. An edge near the top "
+    "shares overlap: a trip drives many edges). A negative mean error means the model is too fast for "
+    "the trips through the edge (a queue it does not form, or forms at another time), a positive one too "
+    "slow. An edge near the top "
     "that is <b>not counted</b> is where a link count would tell the calibration the most: the probes "
     "alone decide its demand. The full table, every scenario, is <code>evaluation/edge_errors.parquet</code>; "
     "the calibrated one as a map layer, <code>evaluation/edge_errors.geojson</code>.</p>")

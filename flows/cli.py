@@ -76,23 +76,20 @@ def _calibrate(args: argparse.Namespace) -> int:
     result = calibrate(config)
     print(f"\ncalibration finished in {time.perf_counter() - start:.0f} s; outputs in {config.output_dir}")
     outputs = result.get("outputs", {}) if isinstance(result, dict) else {}
-    comparison = outputs.get("evaluation", {}).get("comparison_csv")
-    if comparison:
-        import pandas as pd
-
-        with pd.option_context("display.width", 160, "display.max_columns", 20):
-            print("\n" + pd.read_csv(comparison).to_string(index=False))
-    edge_errors = outputs.get("evaluation", {}).get("edge_errors")
-    if edge_errors:
+    written = outputs.get("evaluation", {})
+    if written:
         import pandas as pd
 
         from calibration.baselines import CALIBRATED
         from calibration.report import edge_error_summary
-
-        edges = pd.read_parquet(edge_errors)
+    if written.get("comparison_csv"):
+        with pd.option_context("display.width", 160, "display.max_columns", 20):
+            print("\n" + pd.read_csv(written["comparison_csv"]).to_string(index=False))
+    if written.get("edge_errors"):
+        edges = pd.read_parquet(written["edge_errors"])
         summary = edge_error_summary(edges[edges["scenario"] == CALIBRATED])
         if summary:
-            print(f"\nwhere the calibrated model's travel-time error sits ({edge_errors}):")
+            print(f"\nwhere the calibrated model's travel-time error sits ({written['edge_errors']}):")
             print("\n".join(f"  {line}" for line in summary))
     if outputs.get("scenario"):
         print(f"\ncalibrated SUMO scenario: {outputs['scenario']}  (sumo-gui -c {outputs['scenario']})")
