@@ -4,6 +4,8 @@ iteration takes both from the cache, as on the thread pool."""
 
 from __future__ import annotations
 
+import time
+
 import pandas as pd
 import pytest
 
@@ -37,13 +39,22 @@ def supply_case(adlershof_file, route_file_factory, tmp_path):
     return routes, io.write_table(tmp_path / "observed.parquet", observed)
 
 
-def _evaluation_states(flow_run_id) -> dict[str, str]:
+def _evaluation_states(flow_run_id, timeout_s: float = 30.0) -> dict[str, str]:
+    """Return task-run name → state name once the server has recorded every task run's final state.
+
+    A Dask worker's task states reach the server as events, recorded after the flow may
+    already have returned; reading at once can still show a finished run as ``Running``.
+    """
     from prefect import get_client
     from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
 
+    deadline = time.monotonic() + timeout_s
     with get_client(sync_client=True) as api:
-        tasks = api.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id])))
-    return {t.name: t.state.name for t in tasks}
+        while True:
+            tasks = api.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id])))
+            if all(t.state is not None and t.state.is_final() for t in tasks) or time.monotonic() > deadline:
+                return {t.name: t.state.name for t in tasks}
+            time.sleep(0.5)
 
 
 def test_one_spsa_iteration_on_two_dask_workers_then_from_cache(prefect_harness, cluster, adlershof_file,
