@@ -46,14 +46,16 @@ clean: clean-demo
 # Operations: a local Prefect server, a process work pool, two workers, the deployments.
 # See docs/operations.md. Everything listens on 127.0.0.1; the server's database, logs and
 # pid files stay in .prefect/ in the repository. Override any of these on the command line:
-#   make deploy TRAJCAL_CITY=my-city TRAJCAL_CITY_DIR=/data/my-city TRAJCAL_TIMEZONE=Europe/Paris
+#   make deploy TRAJCAL_CONFIG=/data/my-city/config.yaml TRAJCAL_TIMEZONE=Europe/Paris
 PREFECT_PORT        ?= 4200
 PREFECT_DIR         ?= $(CURDIR)/.prefect
 POOL                ?= trajcal-pool
-TRAJCAL_CITY        ?= adlershof-twin
 TRAJCAL_CITY_DIR    ?= $(CURDIR)/$(DEMO)/twin
+TRAJCAL_CONFIG      ?= $(TRAJCAL_CITY_DIR)/config.yaml
 TRAJCAL_TIMEZONE    ?= Europe/Berlin
 TRAJCAL_WEEKLY_CRON ?= 0 3 * * 1
+TRAJCAL_WEEKS       ?= 4
+TRAJCAL_WEEKDAYS    ?= mon,tue,wed,thu,fri
 OPS_API             := http://127.0.0.1:$(PREFECT_PORT)/api
 
 .PHONY: server pool workers deploy stop demo-partitions
@@ -62,10 +64,6 @@ OPS_API             := http://127.0.0.1:$(PREFECT_PORT)/api
 server pool workers deploy: export PREFECT_HOME = $(PREFECT_DIR)
 server pool workers deploy: export PREFECT_API_URL = $(OPS_API)
 server pool workers deploy: export PREFECT_SERVER_ANALYTICS_ENABLED = false
-deploy: export TRAJCAL_CITY := $(TRAJCAL_CITY)
-deploy: export override TRAJCAL_CITY_DIR := $(abspath $(TRAJCAL_CITY_DIR))
-deploy: export TRAJCAL_TIMEZONE := $(TRAJCAL_TIMEZONE)
-deploy: export TRAJCAL_WEEKLY_CRON := $(TRAJCAL_WEEKLY_CRON)
 
 ## Start the Prefect server in the background (UI and API at http://127.0.0.1:$(PREFECT_PORT)).
 server: $(STAMP)
@@ -75,6 +73,7 @@ server: $(STAMP)
 	else \
 	  setsid $(BIN)/prefect server start --host 127.0.0.1 --port $(PREFECT_PORT) \
 	    > $(PREFECT_DIR)/server.log 2>&1 < /dev/null & echo $$! > $(PREFECT_DIR)/server.pid; \
+	  echo $(PREFECT_PORT) > $(PREFECT_DIR)/server.port; \
 	fi
 	@for i in $$(seq 90); do \
 	  $(BIN)/python -c "import urllib.request as u; u.urlopen('$(OPS_API)/health', timeout=2)" 2>/dev/null \
@@ -97,12 +96,21 @@ workers: $(STAMP)
 	  echo "worker $$i started (log $(PREFECT_DIR)/worker-$$i.log)"; \
 	done
 
-## Register the deployments trajcal-calibrate and trajcal-weekly (deployments/prefect.yaml).
+## Register the deployments trajcal-calibrate and trajcal-weekly (deployments/prefect.yaml) for
+## the city of TRAJCAL_CONFIG: the form's defaults are that file's values.
 deploy: $(STAMP)
-	cd $(CURDIR) && $(BIN)/prefect --no-prompt deploy --all --prefect-file deployments/prefect.yaml
+	cd $(CURDIR) && $(BIN)/trajcal deploy --config "$(abspath $(TRAJCAL_CONFIG))" --timezone "$(TRAJCAL_TIMEZONE)" \
+	  --cron "$(TRAJCAL_WEEKLY_CRON)" --weeks $(TRAJCAL_WEEKS) --weekdays "$(TRAJCAL_WEEKDAYS)"
 
-## Stop the workers (SIGINT, as Ctrl-C does), then the server; SIGKILL what is left after 10 s.
+## Cancel the pool's running flow runs (their processes and SUMO runs end, the runs end Cancelled),
+## then stop the workers (SIGINT, as Ctrl-C does) and the server; SIGKILL what is left after 10 s.
+stop: export PREFECT_HOME = $(PREFECT_DIR)
 stop:
+	@if [ -f $(PREFECT_DIR)/server.pid ] && kill -0 $$(cat $(PREFECT_DIR)/server.pid) 2>/dev/null; then \
+	  port=$$(cat $(PREFECT_DIR)/server.port 2>/dev/null || echo $(PREFECT_PORT)); \
+	  PREFECT_API_URL=http://127.0.0.1:$$port/api $(BIN)/trajcal stop-runs --pool $(POOL) \
+	    || echo "could not cancel the pool's runs; stopping anyway"; \
+	fi
 	@stop_group() { \
 	  pids=""; \
 	  for name in "$$@"; do \
@@ -120,6 +128,4 @@ stop:
 
 ## Split the demo twin's trips into daily partitions, the feed the weekly deployment reads.
 demo-partitions: $(STAMP) $(DEMO)/twin/config.yaml
-	$(BIN)/python -c "import sys; from calibration import io, weekly; \
-	  print(len(weekly.write_partitions(io.read_trips(sys.argv[1]), sys.argv[2])), 'partitions')" \
-	  $(DEMO)/twin/input/trips.parquet $(DEMO)/twin/input/partitions
+	$(BIN)/trajcal partitions --config $(DEMO)/twin/config.yaml --replace --weeks 2 $(DEMO)/twin/input/trips.parquet

@@ -7,7 +7,8 @@ Relative paths in a YAML file are taken relative to that file's folder.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from collections.abc import Mapping
+from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -242,6 +243,9 @@ class RunConfig(MethodSettings):
         return self.result_storage or self.output_dir.parent / ".trajcal-cache"
 
 
+M = TypeVar("M", bound=BaseModel)
+
+
 def load_config(path: Path, overrides: dict[str, Any] | None = None) -> RunConfig:
     """Return the validated RunConfig of a YAML file; relative paths resolve against its folder."""
     path = Path(path)
@@ -263,10 +267,10 @@ def load_config(path: Path, overrides: dict[str, Any] | None = None) -> RunConfi
     return validate_config(raw, source=str(path))
 
 
-def validate_config(raw: dict[str, Any], *, source: str = "configuration") -> RunConfig:
-    """Return a RunConfig, turning pydantic's errors into one ConfigError naming each key."""
+def validate_config(raw: dict[str, Any], *, source: str = "configuration", model: type[M] = RunConfig) -> M:
+    """Return a RunConfig (or ``model``), turning pydantic's errors into one ConfigError naming each key."""
     try:
-        return RunConfig.model_validate(raw)
+        return model.model_validate(raw)
     except ValidationError as exc:
         lines = []
         for err in exc.errors():
@@ -277,6 +281,28 @@ def validate_config(raw: dict[str, Any], *, source: str = "configuration") -> Ru
                 lines.append(f"  {key}: {err['msg']}")
         msg = f"{source} is not a valid trajcal configuration:\n" + "\n".join(lines)
         raise ConfigError(msg) from None
+
+
+def merge_settings(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """Return ``base`` with ``overrides`` laid over it: sections merge key by key, other values replace."""
+    merged = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
+            merged[key] = merge_settings(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def with_overrides(config: M, overrides: Mapping[str, Any] | None, *, source: str = "overrides") -> M:
+    """Return ``config`` with a few settings changed, the rest kept (``{"supply": {"max_iter": 5}}``).
+
+    A misspelt or invalid key fails with a ConfigError naming it, as in a configuration file.
+    """
+    if not overrides:
+        return config
+    raw = merge_settings(config.model_dump(mode="json", exclude_unset=True), overrides)
+    return validate_config(raw, source=source, model=type(config))
 
 
 def dump_config(config: RunConfig) -> str:

@@ -66,6 +66,14 @@ class ParameterSpec:
         return int(round(value)) if self.integer else value
 
 
+    def format(self, value: ParameterValue) -> str:
+        """Return the value as a modeller reads it, with its unit: ``1.38 s``, ``0.9``, ``best``."""
+        if isinstance(value, bool) or self.categorical:
+            return str(value)
+        text = f"{int(value)}" if self.integer else f"{float(value):.3g}"
+        return f"{text} {self.unit}" if self.unit else text
+
+
 def _option(name, sumo, default, lower, upper, unit="", description="", integer=False):
     return ParameterSpec(name, sumo, "option", default, lower, upper, (), integer, unit, description)
 
@@ -187,3 +195,8 @@ def vtype_attributes(values: Mapping[str, ParameterValue]) -> dict[str, str]:
         for name, value in values.items()
         if PARAMETER_SPACE[name].kind == "vtype"
     }
+
+
+def format_values(values: Mapping[str, ParameterValue]) -> str:
+    """Return ``name=value unit`` pairs in physical units: ``meso_tauff=1.38 s, min_gap=2.31 m``."""
+    return ", ".join(f"{name}={PARAMETER_SPACE[name].format(value)}" for name, value in values.items())

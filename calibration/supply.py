@@ -90,6 +90,19 @@ def calibrated_values(result, fixed: Mapping[str, param_space.ParameterValue] | 
     return SupplyProblem(tuple(result.names), fixed=dict(fixed or {})).values(result.calibrated)
 
 
+def stop_reason(result, *, max_iter: int, tol: float | None = None, patience: int | None = None) -> str:
+    """Return why SPSA stopped, in a modeller's words: ``stopped after 9 of 25 iterations: …``."""
+    if result.status == 0:
+        rule = (f"total travel time changed by less than {tol:.2%} in {patience} iteration(s) in a row "
+                f"(supply.tol, supply.patience)") if tol is not None and patience is not None else result.message
+        why = f"converged: {rule}"
+    elif result.status == 1:
+        why = f"reached supply.max_iter ({max_iter})"
+    else:
+        why = result.message
+    return f"stopped after {result.nit} of {max_iter} iterations, {why}; lowest loss L = {result.fun:,.0f} s²"
+
+
 def iteration_seed(seed: int, k: int) -> int:
     """Return the SUMO seed of both runs of SPSA iteration ``k`` of a run with ``seed``.
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +26,8 @@ import yaml
 from pydantic import Field, field_validator
 
 from calibration import io
+from calibration import parameters as param_space
+from calibration.baselines import CALIBRATED
 from calibration._errors import InputError
 from calibration.config import MethodSettings, RunConfig, SupplyConfig
 
@@ -138,6 +139,62 @@ def write_partitions(trips: pd.DataFrame, out_dir: Path) -> list[Path]:
         written.append(io.write_trips(Path(out_dir) / partition_name(day) / "part.parquet",
                                       group.reset_index(drop=True)))
     return written
+
+
+def land_partitions(trips: pd.DataFrame, out_dir: Path, *, replace: bool = False) -> list[Path]:
+    """Write a day's (or several days') trips into their partitions; return the files written.
+
+    A day that already has a partition is an error naming it, unless ``replace``: a
+    feed delivered twice must not double a day's trips.
+    """
+    out_dir = Path(out_dir)
+    days = sorted(pd.to_datetime(trips["date"]).dt.date.unique())
+    there = [d for d in days if any((out_dir / partition_name(d)).glob("*.parquet"))]
+    if there and not replace:
+        names = ", ".join(partition_name(d) for d in there)
+        msg = (f"{out_dir}: {names} already hold trips; pass --replace to overwrite them "
+               f"(a day's trips delivered twice would count twice).")
+        raise InputError(msg)
+    for day in there:
+        for old in (out_dir / partition_name(day)).glob("*.parquet"):
+            old.unlink()
+    return write_partitions(trips, out_dir)
+
+
+def feed_coverage(partitions_dir: Path, weekdays: Sequence[str] = WEEKDAYS[:5]) -> dict[str, Any]:
+    """Return which days the partitions hold: the days, the complete ISO weeks of ``weekdays``, the latest week."""
+    partitions_dir = Path(partitions_dir)
+    days = sorted(dt.date.fromisoformat(p.name.removeprefix("date="))
+                  for p in partitions_dir.glob("date=*") if any(p.glob("*.parquet")))
+    wanted = {WEEKDAYS.index(d) for d in weekdays}
+    by_week: dict[str, set[int]] = {}
+    for day in days:
+        by_week.setdefault(iso_week(day), set()).add(day.weekday())
+    complete = [w for w, present in sorted(by_week.items()) if wanted <= present]
+    return {"days": days, "weeks": sorted(by_week), "complete_weeks": complete,
+            "latest_week": max(by_week) if by_week else None}
+
+
+def feed_advice(coverage: dict[str, Any], *, weeks: int, weekdays: Sequence[str]) -> str | None:
+    """Return what to set for a weekly run on a feed shorter than ``weeks`` weeks of ``weekdays``, or None."""
+    latest = coverage["latest_week"]
+    if latest is None:
+        return None
+    # The run of week W reads the weeks ending with W: count those that are there, from W back.
+    present = set(coverage["weeks"])
+    run_of = 0
+    while run_of < weeks and shift_week(latest, -run_of) in present:
+        run_of += 1
+    n_missing = len(set(window_days(latest, max(run_of, 1), weekdays)) - set(coverage["days"]))
+    if run_of >= weeks and not n_missing:
+        return None
+    settings = {"week": latest, "weeks": max(run_of, 1)} | ({"max_missing_days": n_missing} if n_missing else {})
+    why = [f"{run_of} of the {weeks} week(s) a run reads end with {latest}"] if run_of < weeks else []
+    if n_missing:
+        why.append(f"{n_missing} of their {', '.join(weekdays)} have no partition")
+    given = ", ".join(f"{k}: {v}" for k, v in settings.items())
+    return (f"the feed is shorter than the weekly run's settings ({'; '.join(why)}): set {given} "
+            f"(or limit weekdays to the days there are), or deploy with fewer TRAJCAL_WEEKS.")
 
 
 @dataclass(frozen=True)
@@ -257,6 +314,14 @@ def week_run_config(config: WeeklyConfig, week: str, trips_file: Path,
 
 # --- what changed since last week ---------------------------------------------------------
 
+FIT_LABELS = {
+    "travel_time_mse_s2": "travel-time MSE (s²)", "travel_time_rmse_s": "travel-time RMSE (s)",
+    "travel_time_mape_pct": "travel-time MAPE (%)", "trips_within_15pct_pct": "trips within 15 % (%)",
+    "throughput_pct": "throughput (%)", "geh_below_5_pct": "counted link windows with GEH < 5 (%)",
+    "spsa_iterations": "SPSA iterations", "spsa_status": "SPSA stopped because",
+    "observed_trips": "observed trips", "days": "days of trips",
+}
+
 @dataclass(frozen=True)
 class WeekSummary:
     """What a week's calibration gave: parameters, vehicles per interval, fit."""
@@ -279,14 +344,25 @@ def read_week_summary(week_dir: Path) -> WeekSummary:
         {"interval": i, "begin_h": float(b), "end_h": float(e), "vehicles": int(per_interval.get(i, 0))}
         for i, (b, e) in enumerate(run["intervals_h"])
     ])
-    loss = supply.get("best_loss_s2")
+    # The evaluated model's figures, as the report and the comparison table give them (SPSA's own
+    # lowest loss is a perturbed point's, on one seed: it is not the model that was written).
+    metrics_file = week_dir / "metrics.json"
+    metrics = json.loads(metrics_file.read_text()) if metrics_file.exists() else {}
+    calibrated = metrics.get("scenarios", {}).get(CALIBRATED, {})
     fit = {
-        "travel_time_mse_s2": loss,
-        "travel_time_rmse_s": math.sqrt(loss) if loss is not None else None,
-        "iterations": supply.get("iterations"), "status": supply.get("status"),
+        "travel_time_mse_s2": calibrated.get("mse_s2"), "travel_time_rmse_s": calibrated.get("rmse_s"),
+        "travel_time_mape_pct": _pct_of(calibrated.get("mape")),
+        "trips_within_15pct_pct": _pct_of(calibrated.get("within_15pct")),
+        "throughput_pct": _pct_of(calibrated.get("throughput")),
+        "geh_below_5_pct": _pct_of(calibrated.get("geh_share_below_5")),
+        "spsa_iterations": supply.get("iterations"), "spsa_status": supply.get("status"),
         "observed_trips": manifest["trips"]["observed"], "days": manifest["trips"]["days"],
     }
     return WeekSummary(week_dir.name, supply["parameters"], demand, fit)
+
+
+def _pct_of(share: float | None) -> float | None:
+    return None if share is None else 100.0 * share
 
 
 def _change(new: Any, old: Any) -> dict[str, Any]:
@@ -336,6 +412,11 @@ def _cell(value: Any) -> str:
     return str(value).replace("|", "\\|")  # a status message must not split the table
 
 
+def _with_unit(name: str) -> str:
+    spec = param_space.PARAMETER_SPACE.get(name)
+    return f"{name} ({spec.unit})" if spec is not None and spec.unit else name
+
+
 def _pct(value: Any) -> str:
     return "–" if value is None else f"{value:+.1f}%"
 
@@ -361,10 +442,11 @@ def changes_markdown(changes: dict[str, Any], city: str) -> str:
                 lines.append(f"| {name} | {_cell(r['last_week'])} | {_cell(r['this_week'])} | {change} |")
         lines.append("")
 
-    table("Supply parameters", "parameter", list(changes["parameters"].items()))
+    table("Supply parameters", "parameter", [(_with_unit(n), r) for n, r in changes["parameters"].items()])
     table("Demand: vehicles per interval", "interval",
           [(f"{r['begin_h']:g}-{r['end_h']:g} h", r) for r in changes["demand"]])
-    table("Fit to observed travel times", "measure", list(changes["fit"].items()))
+    table("Fit of the calibrated model (as in the report)", "measure",
+          [(FIT_LABELS.get(k, k), r) for k, r in changes["fit"].items()])
     return "\n".join(lines)
 
 

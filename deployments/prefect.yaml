@@ -1,14 +1,14 @@
-# trajcal's Prefect deployments. Register them from the repository root with `make deploy`
-# (it runs `prefect --no-prompt deploy --all --prefect-file deployments/prefect.yaml`).
+# trajcal's Prefect deployments: how they run. What they run on — each deployment's
+# parameters, the form's defaults — comes from the city's configuration file:
 #
-# {{ $NAME }} is read from the environment when the deployments are registered; `make deploy`
-# sets the defaults:
-#   TRAJCAL_CITY      city name (runs, tags, folders)            adlershof-twin
-#   TRAJCAL_CITY_DIR  the city's folder, absolute                <repo>/demo/twin
-#                     input/trips.parquet, input/counts.parquet, input/network.net.xml,
-#                     input/partitions/date=YYYY-MM-DD/*.parquet (the weekly feed)
-#   TRAJCAL_TIMEZONE  the city's IANA time zone                  Europe/Berlin
-#   TRAJCAL_WEEKLY_CRON  when the weekly run starts, local time  0 3 * * 1 (Monday 03:00)
+#   make deploy TRAJCAL_CONFIG=/data/lyon/config.yaml TRAJCAL_TIMEZONE=Europe/Paris
+#
+# runs `trajcal deploy --config …` (flows/deploy.py), which reads the file and registers
+# both deployments with `prefect deploy --name <deployment> --params <the city's values>`.
+# {{ $NAME }} is read from the environment `trajcal deploy` sets:
+#   TRAJCAL_CITY         the city's name, from its file (`city`)
+#   TRAJCAL_TIMEZONE     the city's IANA time zone            (--timezone, default Europe/Berlin)
+#   TRAJCAL_WEEKLY_CRON  when the weekly run starts, local    (--cron, default 0 3 * * 1: Monday 03:00)
 #
 # No pull section: Prefect's default pull step starts every run in the folder `prefect deploy`
 # ran in (the repository root), where the entrypoints resolve.
@@ -26,15 +26,6 @@ deployments:
     concurrency_limit:
       limit: 1
       collision_strategy: ENQUEUE
-    # The form's defaults; "Custom run" in the UI edits any of them.
-    parameters:
-      config:
-        trips: "{{ $TRAJCAL_CITY_DIR }}/input/trips.parquet"
-        counts: "{{ $TRAJCAL_CITY_DIR }}/input/counts.parquet"
-        network: "{{ $TRAJCAL_CITY_DIR }}/input/network.net.xml"
-        output_dir: "{{ $TRAJCAL_CITY_DIR }}/run"
-        result_storage: "{{ $TRAJCAL_CITY_DIR }}/.trajcal-cache"
-        city: "{{ $TRAJCAL_CITY }}"
 
   - name: trajcal-weekly
     description: Recalibrate the city every week on its latest trips, warm-started from last week.
@@ -49,13 +40,3 @@ deployments:
       - cron: "{{ $TRAJCAL_WEEKLY_CRON }}"
         timezone: "{{ $TRAJCAL_TIMEZONE }}"
         active: true
-    parameters:
-      config:
-        city: "{{ $TRAJCAL_CITY }}"
-        timezone: "{{ $TRAJCAL_TIMEZONE }}"
-        partitions_dir: "{{ $TRAJCAL_CITY_DIR }}/input/partitions"
-        counts: "{{ $TRAJCAL_CITY_DIR }}/input/counts.parquet"
-        network: "{{ $TRAJCAL_CITY_DIR }}/input/network.net.xml"
-        root_dir: "{{ $TRAJCAL_CITY_DIR }}/weeks"
-        result_storage: "{{ $TRAJCAL_CITY_DIR }}/.trajcal-cache"
-        weeks: 4

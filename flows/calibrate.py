@@ -3,28 +3,35 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from prefect import flow
 
 from calibration.config import RunConfig
 from flows.demand import demand_stages
 from flows.supply import calibrate_supply
-from tasks import evaluation, inputs, run_folder, supply
-from tasks.caching import storage_from_setting
-from tasks.runners import evaluation_task_runner
+from tasks import evaluation, inputs, run_folder, run_states, supply
+from tasks.caching import results_in, storage_from_setting
+from tasks.runners import evaluation_task_runner, evaluations_on
 
 
 @flow(name="trajcal-calibrate", log_prints=True)
-def calibrate(config: RunConfig) -> dict:
-    """Calibrate a city's SUMO meso model from its probe trajectories and link counts."""
+def calibrate(config: RunConfig, overrides: dict[str, Any] | None = None) -> dict:
+    """Calibrate a city's SUMO meso model from its probe trajectories and link counts.
+
+    ``overrides`` changes a few settings of ``config`` and keeps the rest, e.g.
+    ``{"penetration_rate": 0.15}`` or ``{"supply": {"max_iter": 5}}``.
+    """
+    run_states.close_earlier_attempts()
+    if overrides:
+        config = run_folder.apply_overrides(config, overrides)
     # Results and cache records go where the configuration says, for this run and the next.
-    stages = calibration_stages.with_options(result_storage=storage_from_setting(config.cache_dir, config.result_storage_block))
-    return stages(config)
+    with results_in(storage_from_setting(config.cache_dir, config.result_storage_block)):
+        return calibration_stages(config)
 
 
-@flow(name="trajcal-stages", log_prints=True)
 def calibration_stages(config: RunConfig) -> dict:
-    """Run the demand stages, then SPSA on the supply parameters; return what was written."""
+    """Run the demand stages, then SPSA on the supply parameters, inside the calling flow; return what was written."""
     out = Path(config.output_dir)
     run_folder.start_run(config)
     net_gz = inputs.build_network(config.network)
@@ -35,12 +42,11 @@ def calibration_stages(config: RunConfig) -> dict:
     demand = demand_stages(config, net_file, network, trips, counts)
     observed = supply.write_observed_task(demand["weekday"], demand["cleaned"].trips, out / "supply")
     supply_config, measured = supply.plan_supply(config.supply, demand["speeds"])
-    spsa = calibrate_supply.with_options(
-        result_storage=storage_from_setting(config.cache_dir, config.result_storage_block),
-        task_runner=evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers,
-                                           dask_address=config.simulation.dask_address),
-    )(demand["network"], [demand["demand"]["routes"]], observed, supply_config, config.simulation, config.seed,
-      fixed=measured, intervals_s=config.intervals_s)
+    # SPSA's evaluations on the runner the configuration names, as task runs of this flow.
+    with evaluations_on(evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers,
+                                               dask_address=config.simulation.dask_address)):
+        spsa = calibrate_supply.fn(demand["network"], [demand["demand"]["routes"]], observed, supply_config,
+                                   config.simulation, config.seed, fixed=measured, intervals_s=config.intervals_s)
     supply_files = supply.write_supply(spsa, out / "supply", measured)
     # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
     upsampled = evaluation.build_baseline_demand(demand["counted"].trips, config.intervals_s,

@@ -98,6 +98,58 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _deploy(args: argparse.Namespace) -> int:
+    from flows.deploy import register
+
+    weekdays = [d.strip() for d in args.weekdays.split(",") if d.strip()]
+    parameters = register(Path(args.config), timezone=args.timezone, cron=args.cron, weeks=args.weeks,
+                          weekdays=weekdays, max_missing_days=args.max_missing_days)
+    for name, values in parameters.items():
+        config = values["config"]
+        print(f"deployment {name}/{name}: city {config['city']}, form defaults from {Path(args.config).resolve()}")
+    weekly = parameters["trajcal-weekly"]["config"]
+    print(f"  weekly: cron '{args.cron}' in {args.timezone}, {weekly['weeks']} week(s) of "
+          f"{','.join(weekly['weekdays'])} from {weekly['partitions_dir']}")
+    return 0
+
+
+def _stop_runs(args: argparse.Namespace) -> int:
+    from flows.stop import stop_runs
+
+    for flow_run in stop_runs(args.pool, wait_s=args.wait_s):
+        print(f"flow run {flow_run.name} ({flow_run.id}): {flow_run.state.name}")
+    return 0
+
+
+def _partitions(args: argparse.Namespace) -> int:
+    import pandas as pd
+
+    from calibration import io, network, weekly
+    from calibration.config import load_config
+
+    config = load_config(Path(args.config)) if args.config else None
+    if args.out is None and config is None:
+        raise TrajcalError("trajcal partitions needs --out (the partitions folder) or --config (the city's file).")
+    out = Path(args.out) if args.out else Path(config.trips).parent / "partitions"
+    known = None
+    if config is not None and not str(config.network).endswith((".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")):
+        known = set(network.read_network(config.network).edges.index)
+    trips = pd.concat([io.read_trips(Path(f), known_edges=known) for f in args.trips], ignore_index=True)
+    written = weekly.land_partitions(trips, out, replace=args.replace)
+    counts = trips.groupby("date").size()
+    for file, (day, n) in zip(written, counts.items(), strict=True):
+        print(f"  {weekly.partition_name(day)}: {n:,} trips ({file})")
+    weekdays = [d.strip() for d in args.weekdays.split(",") if d.strip()]
+    coverage = weekly.feed_coverage(out, weekdays)
+    complete = coverage["complete_weeks"]
+    print(f"{out}: {len(coverage['days'])} day(s) in {len(coverage['weeks'])} ISO week(s); "
+          f"{len(complete)} with every one of {','.join(weekdays)} ({', '.join(complete) or 'none'})")
+    advice = weekly.feed_advice(coverage, weeks=args.weeks, weekdays=weekdays)
+    if advice:
+        print(f"  {advice}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser of the ``trajcal`` command."""
     parser = argparse.ArgumentParser(
@@ -128,6 +180,30 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--config", required=True, help="YAML run configuration")
     cal.add_argument("--output", help="override the configuration's output_dir")
     cal.set_defaults(func=_calibrate)
+
+    deploy = sub.add_parser("deploy", help="register the Prefect deployments of a city, their defaults from its file")
+    deploy.add_argument("--config", required=True, help="the city's YAML run configuration")
+    deploy.add_argument("--timezone", default="Europe/Berlin", help="the city's IANA time zone")
+    deploy.add_argument("--cron", default="0 3 * * 1", help="when the weekly run starts, local time")
+    deploy.add_argument("--weeks", type=int, default=4, help="weeks of trips each weekly run reads")
+    deploy.add_argument("--weekdays", default="mon,tue,wed,thu,fri", help="days that make a typical weekday")
+    deploy.add_argument("--max-missing-days", type=int, default=0, help="days without a partition a week tolerates")
+    deploy.set_defaults(func=_deploy)
+
+    part = sub.add_parser("partitions", help="land a daily trip feed in the weekly run's date partitions")
+    part.add_argument("trips", nargs="+", help="Parquet file(s) of map-matched trips (the trip contract), any days")
+    part.add_argument("--config", help="the city's YAML: partitions go to partitions/ beside its trips file, "
+                                       "and the trips are checked against its network")
+    part.add_argument("--out", help="the partitions folder (default: from --config)")
+    part.add_argument("--replace", action="store_true", help="overwrite days that already have a partition")
+    part.add_argument("--weeks", type=int, default=4, help="weeks the weekly run reads (to say whether there are enough)")
+    part.add_argument("--weekdays", default="mon,tue,wed,thu,fri", help="days the weekly run reads")
+    part.set_defaults(func=_partitions)
+
+    stop = sub.add_parser("stop-runs", help="cancel the running flow runs of a work pool and end their processes")
+    stop.add_argument("--pool", default="trajcal-pool")
+    stop.add_argument("--wait-s", type=float, default=30.0, help="how long the workers get to cancel a run")
+    stop.set_defaults(func=_stop_runs)
     return parser
 
 

@@ -35,13 +35,14 @@ def calibrate_supply(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, first_k=len(resume_from.history) if resume_from is not None else 0,
         **loss_terms)
+    progress = supply.progress_reporter(config.max_iter, problem.names, tol=config.tol, patience=config.patience)
     result = spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
         max_iter=config.max_iter, tol=config.tol, patience=config.patience, seed=seed, resume_from=resume_from,
         log_loss=config.log_loss, max_step=config.max_step,
-        gain_replications=config.gain_replications,
-        callback=supply.progress_reporter(config.max_iter, problem.names),
+        gain_replications=config.gain_replications, callback=progress,
     )
+    progress.finish(result)
     if config.verify_replications == 0:
         return result
     # Near capacity the iterates hop across a cliff to the end: re-score the candidates.

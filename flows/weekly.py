@@ -2,22 +2,31 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from prefect import flow
 from prefect.runtime import flow_run
 
 from calibration.weekly import WeeklyConfig
 from flows.calibrate import calibrate
-from tasks import weekly
+from tasks import run_folder, run_states, weekly
 
 
 @flow(name="trajcal-weekly", flow_run_name="weekly-{config.city}", log_prints=True)
-def weekly_recalibration(config: WeeklyConfig) -> dict:
-    """Recalibrate a city on its latest weeks of trips; on success it becomes the current calibration."""
+def weekly_recalibration(config: WeeklyConfig, overrides: dict[str, Any] | None = None) -> dict:
+    """Recalibrate a city on its latest weeks of trips; on success it becomes the current calibration.
+
+    ``overrides`` changes a few settings of ``config`` and keeps the rest, e.g. ``{"weeks": 2}``.
+    """
+    run_states.close_earlier_attempts()
+    if overrides:
+        config = run_folder.apply_overrides(config, overrides)
     # The scheduled time, not the clock: a run retried on Tuesday still calibrates Monday's week.
     week = weekly.resolve_week(config, flow_run.scheduled_start_time)
     trips_file = weekly.gather_trips(config, week)
     run_config = weekly.plan_week(config, week, trips_file)
-    calibrate(run_config)
+    # The week's stages run as tasks of this flow: its run page shows them.
+    calibrate.fn(run_config)
     changes = weekly.write_changes(config, week)
     current = weekly.publish_week(config, week)
     return {"week": week, "output_dir": str(config.week_dir(week)), "changes": changes, "current": current}

@@ -16,6 +16,8 @@ import hashlib
 import io
 import os
 import pickle
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -27,7 +29,8 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 from prefect.cache_policies import CachePolicy
-from prefect.context import TaskRunContext
+from prefect.context import FlowRunContext, TaskRunContext
+from prefect.results import resolve_result_storage
 from prefect.serializers import Serializer
 from prefect.utilities.hashing import hash_objects
 from pydantic import BaseModel, Field
@@ -282,3 +285,19 @@ def storage_from_setting(cache_dir: Path, block: str | None = None) -> Path | st
     cache_dir = Path(cache_dir).resolve()
     cache_dir.mkdir(parents=True, exist_ok=True)
     return cache_dir
+
+
+@contextmanager
+def results_in(storage: Path | str) -> Iterator[None]:
+    """Store the results and cache records of the calling flow's tasks in ``storage`` from here on.
+
+    What a flow's ``result_storage`` option does, chosen at run time from the run's
+    configuration and without a subflow: the tasks stay on the run page the user opened.
+    """
+    context = FlowRunContext.get()
+    if context is None:
+        msg = "results_in is used inside a flow run"
+        raise RuntimeError(msg)
+    store = context.result_store.model_copy(update={"result_storage": resolve_result_storage(storage, _sync=True)})
+    with context.model_copy(update={"result_store": store}):
+        yield

@@ -4,15 +4,28 @@ from __future__ import annotations
 
 import datetime as dt
 from pathlib import Path
+from typing import Any, TypeVar
 
 import pandas as pd
-from prefect import task
+from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
 from calibration import io
-from calibration.config import RunConfig, dump_config
+from calibration.config import MethodSettings, RunConfig, dump_config, with_overrides
 from calibration.network import Network
 from tasks.caching import code_version
+
+C = TypeVar("C", bound=MethodSettings)
+
+
+@task(cache_policy=NO_CACHE)
+def apply_overrides(config: C, overrides: dict[str, Any]) -> C:
+    """Return the configuration with the run's overrides laid over it (sections merge key by key)."""
+    changed = with_overrides(config, overrides, source="the run's overrides")
+    before, after = config.model_dump(mode="json"), changed.model_dump(mode="json")
+    get_run_logger().info("overrides: %s", "; ".join(
+        f"{key} {before[key]} → {after[key]}" for key in overrides if before.get(key) != after.get(key)) or "none")
+    return changed
 
 
 @task(cache_policy=NO_CACHE)

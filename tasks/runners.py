@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Literal
 
+from prefect.context import FlowRunContext
 from prefect.task_runners import TaskRunner, ThreadPoolTaskRunner
 
 from calibration._errors import ConfigError
@@ -36,3 +39,18 @@ def evaluation_task_runner(kind: TaskRunnerKind = "threads", *, workers: int = 2
         return DaskTaskRunner(address=dask_address)
     msg = f"unknown task_runner {kind!r}; choose 'threads' or 'dask'."
     raise ConfigError(msg)
+
+
+@contextmanager
+def evaluations_on(runner: TaskRunner) -> Iterator[TaskRunner]:
+    """Submit the calling flow's tasks to ``runner`` inside the block (started here, shut down after).
+
+    A flow's ``task_runner`` chosen at run time from the configuration, without a
+    subflow: SPSA's evaluations stay on the run page the user opened.
+    """
+    context = FlowRunContext.get()
+    if context is None:
+        msg = "evaluations_on is used inside a flow run"
+        raise RuntimeError(msg)
+    with runner as started, context.model_copy(update={"task_runner": started}):
+        yield started

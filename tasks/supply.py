@@ -13,6 +13,7 @@ from prefect.futures import PrefectFuture
 from prefect.artifacts import create_progress_artifact, update_progress_artifact
 
 from calibration import io, supply
+from calibration import parameters as param_space
 from calibration.config import SimulationConfig, SupplyConfig
 from calibration.network_update import SpeedUpdate
 from calibration.simulation import sumo_version
@@ -104,23 +105,43 @@ def verify_candidates(
     return losses
 
 
-def progress_reporter(max_iter: int, names: Sequence[str]) -> Callable[[SPSAIteration], None]:
-    """Return an SPSA callback that logs each iteration and moves a Prefect progress artifact."""
-    artifact_id = create_progress_artifact(progress=0.0, key="spsa-progress",
-                                           description="SPSA supply calibration")
-    logger = get_run_logger()
+class SPSAProgress:
+    """An SPSA callback: logs each iteration, parameters in their units, and moves a Prefect progress artifact.
 
-    def report(record: SPSAIteration) -> None:
-        done = min(100.0, 100.0 * (record.k + 1) / max_iter)
-        update_progress_artifact(artifact_id, progress=done)
-        theta = ", ".join(f"{n}={v:.3f}" for n, v in zip(names, record.theta_next, strict=True))
-        logger.info(
-            "SPSA iteration %d/%d: L+ = %.0f s², L− = %.0f s², step %.3f → %s",
-            record.k + 1, max_iter, record.loss_plus[0], record.loss_minus[0],
+    ``finish(result)`` ends the bar at 100 % and says why SPSA stopped: early, when the
+    travel-time rule fired, or at ``max_iter``.
+    """
+
+    def __init__(self, max_iter: int, names: Sequence[str], *, tol: float | None = None,
+                 patience: int | None = None) -> None:
+        self.max_iter, self.names, self.tol, self.patience = max_iter, tuple(names), tol, patience
+        self.artifact_id = create_progress_artifact(progress=0.0, key="spsa-progress",
+                                                    description="SPSA supply calibration")
+        self.logger = get_run_logger()
+
+    def __call__(self, record: SPSAIteration) -> None:
+        done = min(100.0, 100.0 * (record.k + 1) / self.max_iter)
+        update_progress_artifact(self.artifact_id, progress=done)
+        theta = param_space.format_values(param_space.from_unit(np.asarray(record.theta_next), self.names))
+        self.logger.info(
+            "SPSA iteration %d/%d: L+ = %.0f s², L− = %.0f s², step %.3f of a range → %s",
+            record.k + 1, self.max_iter, record.loss_plus[0], record.loss_minus[0],
             float(np.max(np.abs(record.step))), theta,
         )
 
-    return report
+    def finish(self, result: SPSAResult) -> str:
+        """Move the bar to 100 %, log why SPSA stopped and return that sentence."""
+        reason = supply.stop_reason(result, max_iter=self.max_iter, tol=self.tol, patience=self.patience)
+        update_progress_artifact(self.artifact_id, progress=100.0,
+                                 description=f"SPSA supply calibration: {reason}")
+        self.logger.info("SPSA %s", reason)
+        return reason
+
+
+def progress_reporter(max_iter: int, names: Sequence[str], *, tol: float | None = None,
+                      patience: int | None = None) -> SPSAProgress:
+    """Return the SPSA callback that logs each iteration and moves the progress artifact."""
+    return SPSAProgress(max_iter, names, tol=tol, patience=patience)
 
 
 @task(cache_policy=NO_CACHE)

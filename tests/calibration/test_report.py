@@ -233,3 +233,18 @@ def test_typical_day_floor_is_the_median_day_and_metrics_are_plain_json(fits):
     assert row["mse_s2"] == pytest.approx(fits["Calibrated"].mse_s2)
     assert len(row["by_interval"]) == len(fits["Calibrated"].by_interval)
     assert back["typical_day_floor_mse_by_day"] == {"1": 10.0}
+
+
+def test_the_interval_chart_keeps_its_legend_off_the_bars_and_the_artifact_table_leads_with_the_fit(fits):
+    from calibration.evaluation import comparison_table
+    from calibration.report import artifact_table, plot_mse_by_interval
+
+    fig = plot_mse_by_interval(fits)
+    # one legend for both panels, below them: none inside an axes, over bars or observed markers
+    assert all(ax.get_legend() is None for ax in fig.axes)
+    (legend,) = fig.legends
+    labels = [t.get_text() for t in legend.get_texts()]
+    assert "observed" in labels and len(labels) == len(fits) + 1
+    table = artifact_table(comparison_table(fits))
+    assert list(table.columns[:4]) == ["Scenario", "MSE (travel time, s²)", "RMSE (s)", "MAPE"]
+    assert set(table.columns) == set(comparison_table(fits).columns)

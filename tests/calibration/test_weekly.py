@@ -146,3 +146,40 @@ def test_changes_compare_parameters_demand_and_fit():
     assert first["previous_week"] is None and first["demand"][1] == {
         "interval": 1, "begin_h": 7.0, "end_h": 19.0, "this_week": 1100}
     assert "First calibration" in weekly.changes_markdown(first, "c")
+
+
+def test_a_daily_feed_lands_in_its_partitions_once_and_the_coverage_says_what_to_set(trips_frame, tmp_path):
+    folder = tmp_path / "partitions"
+    written = weekly.land_partitions(trips_frame, folder)
+    assert [p.parent.name for p in written] == ["date=2026-11-02", "date=2026-11-03", "date=2026-11-04"]
+    # a day delivered twice is refused, naming it, unless replaced
+    with pytest.raises(InputError, match=r"date=2026-11-02.*--replace"):
+        weekly.land_partitions(trips_frame[trips_frame["date"] == dt.date(2026, 11, 2)], folder)
+    weekly.land_partitions(trips_frame[trips_frame["date"] == dt.date(2026, 11, 2)].head(3), folder, replace=True)
+    assert len(io.read_trips(folder / "date=2026-11-02" / "part.parquet")) == 3
+    coverage = weekly.feed_coverage(folder)
+    assert coverage["weeks"] == ["2026-W45"] and coverage["complete_weeks"] == []
+    # Monday to Wednesday of one week, against the default 4 weeks of Monday to Friday
+    advice = weekly.feed_advice(coverage, weeks=4, weekdays=weekly.WEEKDAYS[:5])
+    assert "week: 2026-W45, weeks: 1, max_missing_days: 2" in advice
+    assert weekly.feed_advice(coverage, weeks=1, weekdays=["mon", "tue", "wed"]) is None
+
+
+def test_the_week_summary_quotes_the_evaluated_model_not_spsas_loss(tmp_path):
+    week = tmp_path / "2024-W10"
+    (week / "supply").mkdir(parents=True)
+    (week / "demand").mkdir()
+    io.write_json(week / "supply" / "calibrated_parameters.json", {
+        "parameters": {"meso_tauff": 1.38, "min_gap": 2.3}, "iterations": 9, "status": "Maximum number of iterations reached.",
+        "best_loss_s2": 351.9})
+    io.write_json(week / "metrics.json", {"scenarios": {"Calibrated": {
+        "mse_s2": 366.0, "rmse_s": 19.13, "mape": 0.11, "within_15pct": 0.7, "throughput": 1.0,
+        "geh_share_below_5": 0.98}}})
+    io.write_json(week / "manifest.json", {"trips": {"observed": 1000, "days": 5}})
+    (week / "config.yaml").write_text("intervals_h: [[0, 7], [7, 24]]\n")
+    io.write_table(week / "demand" / "vehicles.parquet", pd.DataFrame({"interval": [0, 1, 1]}))
+    summary = weekly.read_week_summary(week)
+    assert summary.fit["travel_time_mse_s2"] == 366.0 and summary.fit["trips_within_15pct_pct"] == pytest.approx(70)
+    text = weekly.changes_markdown(weekly.compare_weeks(summary, None), "c")
+    assert "| travel-time MSE (s²) | 366 |" in text and "351" not in text
+    assert "| meso_tauff (s) | 1.38 |" in text and "| min_gap (m) | 2.3 |" in text
