@@ -6,7 +6,9 @@
   (``raised_capacity_parameters``).
 * **Baseline 2** — the same up-sampled demand with the calibrated parameters.
 * **Floor** — where a truth exists (the twin city): the true demand with the true
-  parameters, simulated with another seed. Under congestion trip travel times are
+  parameters, simulated with another seed and the way the truth was (its trucks, which
+  the true route files define, its rerouting drivers, micro if the truth was micro),
+  not with trajcal's model. Under congestion trip travel times are
   noisy; this is the MSE a perfect calibration would still show, and the figure to
   judge the calibrated one against (not zero).
 * **Floor (typical day)** — the same, but with the true demand of *another* twin day
@@ -150,19 +152,21 @@ def simulate_and_evaluate(
     timeout_s: float = 3600.0,
     time_to_teleport_s: float = 300.0,
     work_dir: Path | None = None,
+    microscopic: bool = False,
 ) -> tuple[ScenarioFit, SimulationResult]:
     """Return the fit of one full-weekday SUMO meso run of ``route_file``, and the run itself.
 
     ``vehicles`` is the demand's vehicle table; None reads it from ``route_file``.
     The run keeps routes (for GEH) and otherwise uses the options of the SPSA runs, so
-    the calibrated scenario's ``loss_s2`` is L(θ) at the calibrated θ.
+    the calibrated scenario's ``loss_s2`` is L(θ) at the calibrated θ. ``microscopic``
+    runs SUMO micro instead (a floor of a twin whose truth was micro).
     """
     if vehicles is None:
         vehicles = read_route_vehicles(route_file)
     sim = run_simulation(
         net_file, [route_file], parameters=parameters, additional_files=additional_files,
         seed=seed, timeout_s=timeout_s, time_to_teleport_s=time_to_teleport_s,
-        record_routes=True, work_dir=work_dir,
+        record_routes=True, work_dir=work_dir, microscopic=microscopic,
     )
     fit = evaluate_scenario(sim, observed, counts, vehicles, intervals_s, edge_length_m=edge_length_m)
     return fit, sim
@@ -176,11 +180,13 @@ class TwinFloorCase:
 
     Attributes
     ----------
-    route_file : the true demand of the tagged trips' day (``truth/routes/day{d}.rou.xml``).
-    parameters : the true supply parameters.
+    route_file : the true demand of the tagged trips' day (``truth/routes/day{d}.rou.xml``);
+        it defines the truth's other vehicle types (trucks) itself.
+    parameters : the true supply parameters (the rerouting device among them).
     seed : a SUMO seed the twin's own run of that day did not use.
     observed : the observed table re-keyed to the vehicle ids of ``route_file``.
     day : the twin day (0-based).
+    microscopic : the truth was simulated with SUMO micro; so is the floor.
     """
 
     route_file: Path
@@ -188,6 +194,7 @@ class TwinFloorCase:
     seed: int
     observed: pd.DataFrame
     day: int
+    microscopic: bool = False
 
 
 def twin_truth_dir(trips_file: Path) -> Path | None:
@@ -231,6 +238,7 @@ def twin_floor_case(truth_dir: Path, observed: pd.DataFrame, *, seed: int | None
         seed=twin_seed + 1 if seed is None else seed,
         observed=matched[["vehicle_id", "depart_s", "observed_s"]].reset_index(drop=True),
         day=day,
+        microscopic=bool(meta.get("truth", {}).get("microscopic", False)),
     )
 
 
@@ -246,17 +254,18 @@ def floor_fit(
     seed: int,
     timeout_s: float = 3600.0,
     time_to_teleport_s: float = 300.0,
+    microscopic: bool = False,
 ) -> ScenarioFit:
     """Return the floor: the fit of the true demand ``route_file`` with the true ``parameters``.
 
     ``observed`` must be keyed by the vehicle ids of ``route_file`` (see
     :func:`twin_floor_case`), and ``seed`` differ from the one the observations were
-    simulated with.
+    simulated with; ``microscopic`` as the truth was (``TwinFloorCase.microscopic``).
     """
     fit, _ = simulate_and_evaluate(
         net_file, route_file, parameters, observed=observed, counts=counts, vehicles=None,
         intervals_s=intervals_s, edge_length_m=edge_length_m, seed=seed, timeout_s=timeout_s,
-        time_to_teleport_s=time_to_teleport_s,
+        time_to_teleport_s=time_to_teleport_s, microscopic=microscopic,
     )
     return fit
 
@@ -270,15 +279,18 @@ def typical_day_route_files(truth_dir: Path, case: TwinFloorCase, out_dir: Path)
     vehicle of the reference day comes in with its true route and departure and its own
     id — the tagged trips, which ``case.observed`` scores, and the probes cleaning kept
     out of the travel-time comparison, which the method's demand carries as vehicles too.
-    The others are renamed ``d<day>_<id>`` to keep ids unique. Returns day →
-    ``floor_day<day>.rou.xml``.
+    The others are renamed ``d<day>_<id>`` to keep ids unique; the vehicle types the
+    true route files define (the truth's trucks) open each file, so trucks stay trucks.
+    Returns day → ``floor_day<day>.rou.xml``.
     """
     truth_dir, out_dir = Path(truth_dir), Path(out_dir)
     n_days = len(json.loads((truth_dir / "parameters.json").read_text())["dates"])
     truth = pd.read_parquet(truth_dir / "trips.parquet", columns=["day", "vehicle_id", "is_probe"])
     tagged = set(case.observed["vehicle_id"])
     probes = set(truth.loc[(truth["day"] == case.day) & truth["is_probe"], "vehicle_id"]) | tagged
-    reference = [v for v in ET.parse(case.route_file).getroot().iter("vehicle") if v.get("id") in probes]
+    reference_root = ET.parse(case.route_file).getroot()
+    reference = [v for v in reference_root.iter("vehicle") if v.get("id") in probes]
+    vehicle_types = {t.get("id"): t for t in reference_root.iter("vType")}
     missing = tagged - {v.get("id") for v in reference}
     if missing:
         msg = (f"{case.route_file}: {len(missing)} of the {len(tagged)} tagged trips "
@@ -293,12 +305,15 @@ def typical_day_route_files(truth_dir: Path, case: TwinFloorCase, out_dir: Path)
             msg = f"{day_file}: no true route file for twin day {day}."
             raise InputError(msg)
         day_probes = set(truth.loc[(truth["day"] == day) & truth["is_probe"], "vehicle_id"])
-        vehicles = [v for v in ET.parse(day_file).getroot().iter("vehicle") if v.get("id") not in day_probes]
+        day_root = ET.parse(day_file).getroot()
+        vehicles = [v for v in day_root.iter("vehicle") if v.get("id") not in day_probes]
+        types = vehicle_types | {t.get("id"): t for t in day_root.iter("vType")}
         for vehicle in vehicles:
             vehicle.set("id", f"d{day}_{vehicle.get('id')}")
         root = ET.Element("routes")
         root.append(ET.Comment(f" true demand of twin day {day} with the {len(reference)} probe trips "
                                f"of day {case.day} ({len(tagged)} of them tagged) "))
+        root.extend(types.values())
         root.extend(sorted(vehicles + reference, key=lambda v: float(v.get("depart"))))
         ET.indent(root, space="    ")
         out_file = out_dir / f"floor_day{day}.rou.xml"

@@ -4,6 +4,12 @@ Every run is a SUMO process of its own (the ``sumo`` binary of the eclipse-sumo
 wheel), so a crash or a hang costs that run only and two runs can go side by side.
 The default vehicle type is redefined in a generated additional file, so route files
 carry vehicles only and the vehicle-type parameters come from ``parameters``.
+
+Two settings of a run are not parameters of the calibrated space and are explicit
+arguments instead: ``microscopic`` (SUMO's car-following model in place of meso, for a
+twin city's truth) and the vehicle types a route file defines itself (a twin's
+trucks, ``<vType>`` elements beside the vehicles; every other vehicle is the default
+type that ``parameters`` describe).
 """
 
 from __future__ import annotations
@@ -73,11 +79,14 @@ class SimulationResult:
     summary : loaded, inserted, arrived, running, waiting, teleports, mean figures and
         ``wall_time_s``.
     command : the SUMO command line, for a user who wants to re-run it.
+    teleports : one row per teleport (``vehicle_id``, ``time_s``, ``reason``) when the run
+        logged them (``run_simulation(log_teleports=True)``), else None.
     """
 
     trips: pd.DataFrame
     summary: dict[str, float]
     command: list[str] = field(default_factory=list)
+    teleports: pd.DataFrame | None = None
 
     @property
     def throughput(self) -> float:
@@ -110,14 +119,16 @@ def build_command(
     time_to_teleport_s: float,
     extra_options: Sequence[str],
     max_teleports: int | None = None,
+    microscopic: bool = False,
+    warnings: bool = False,
 ) -> list[str]:
-    """Return the SUMO command line of one meso run writing its outputs to ``out_dir``."""
+    """Return the SUMO command line of one run (meso, or micro) writing its outputs to ``out_dir``."""
     command = [
         sumo_binary(),
         "--net-file", str(net_file),
         "--route-files", ",".join(str(p) for p in route_files),
         "--additional-files", ",".join(str(p) for p in additional_files),
-        "--mesosim", "true",
+        "--mesosim", "false" if microscopic else "true",
         "--begin", f"{begin_s:g}",
         "--seed", str(int(seed)),
         "--time-to-teleport", f"{time_to_teleport_s:g}",
@@ -126,7 +137,7 @@ def build_command(
         "--statistic-output", str(out_dir / "statistics.xml"),
         "--duration-log.statistics", "true",
         "--step-log.period", "600",
-        "--no-warnings", "true",
+        "--no-warnings", "false" if warnings else "true",
         "--error-log", str(out_dir / "sumo.log"),
     ]
     if end_s is not None:
@@ -161,6 +172,8 @@ def run_simulation(
     work_dir: Path | None = None,
     keep_outputs: bool = False,
     progress: Callable[[float], None] | None = None,
+    microscopic: bool = False,
+    log_teleports: bool = False,
 ) -> SimulationResult:
     """Return the trip results of one SUMO meso run of ``route_files`` on ``net_file``.
 
@@ -168,6 +181,11 @@ def run_simulation(
     ----------
     parameters : supply parameters by trajcal name (see ``calibration.parameters``);
         missing ones take SUMO's defaults.
+    microscopic : simulate with SUMO's microscopic model (``--mesosim false``) instead
+        of meso; the meso options of ``parameters`` then have no effect. Not part of the
+        calibrated space: a twin city's truth may be simulated this way.
+    log_teleports : keep SUMO's warnings in its log and read each teleport from it
+        (``SimulationResult.teleports``: who, when, why).
     end_s : stop the simulation here; None runs until every vehicle has left.
     max_teleports : SUMO stops the run (``--max-num-teleports``) once more vehicles than
         this were teleported out of jams: a gridlocked run otherwise simulates for
@@ -201,7 +219,8 @@ def run_simulation(
             [vtype_file, *[Path(p) for p in additional_files]], out_dir,
             values=values, begin_s=begin_s, end_s=end_s, seed=seed,
             record_routes=record_routes, time_to_teleport_s=time_to_teleport_s,
-            extra_options=extra_options, max_teleports=max_teleports,
+            extra_options=extra_options, max_teleports=max_teleports, microscopic=microscopic,
+            warnings=log_teleports,
         )
         wall_time_s, output = _run(command, out_dir, timeout_s=timeout_s, progress=progress)
         trips = read_tripinfo(out_dir / "tripinfo.xml")
@@ -213,7 +232,8 @@ def run_simulation(
         summary["wall_time_s"] = wall_time_s
         summary["gridlocked"] = float("Too many teleports" in output)
         summary["total_travel_time_s"] = float(trips["travel_time_s"].sum())
-        return SimulationResult(trips=trips, summary=summary, command=command)
+        teleports = read_teleports(out_dir / "sumo.log") if log_teleports else None
+        return SimulationResult(trips=trips, summary=summary, command=command, teleports=teleports)
     finally:
         if owned and not keep_outputs:
             shutil.rmtree(out_dir, ignore_errors=True)
@@ -276,7 +296,11 @@ def _float(value: str | None) -> float:
 
 
 def read_tripinfo(path: Path) -> pd.DataFrame:
-    """Return one row per vehicle from a SUMO tripinfo file (unfinished trips included)."""
+    """Return one row per vehicle from a SUMO tripinfo file (unfinished trips included).
+
+    Beside the times: ``vehicle_type`` (the vType id) and ``reroute_count`` (how often the
+    vehicle's rerouting device changed its route; 0 without one).
+    """
     rows = []
     for _, elem in ET.iterparse(path, events=("end",)):
         if elem.tag != "tripinfo":
@@ -294,11 +318,23 @@ def read_tripinfo(path: Path) -> pd.DataFrame:
             _float(a.get("timeLoss")),
             _float(a.get("departDelay")),
             arrived,
+            a.get("vType", ""),
+            int(a.get("rerouteNo", 0) or 0),
         ))
         elem.clear()
     columns = ["vehicle_id", "depart_s", "arrival_s", "travel_time_s", "route_length_m",
-               "time_loss_s", "depart_delay_s", "arrived"]
+               "time_loss_s", "depart_delay_s", "arrived", "vehicle_type", "reroute_count"]
     return pd.DataFrame(rows, columns=columns)
+
+
+_TELEPORT = re.compile(r"Teleporting vehicle '(?P<id>[^']+)'; (?P<reason>[^,]+),.*?time=(?P<time>[0-9.]+)")
+
+
+def read_teleports(path: Path) -> pd.DataFrame:
+    """Return ``vehicle_id``, ``time_s`` and ``reason`` of each teleport SUMO's log warns of."""
+    text = Path(path).read_text(errors="replace") if Path(path).exists() else ""
+    rows = [(m["id"], float(m["time"]), m["reason"].strip()) for m in _TELEPORT.finditer(text)]
+    return pd.DataFrame(rows, columns=["vehicle_id", "time_s", "reason"])
 
 
 def read_vehroutes(path: Path) -> pd.DataFrame:

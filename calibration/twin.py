@@ -10,6 +10,13 @@ defaults. The city then sees what a real one would: a Bernoulli sample of probe
 trips (with a few abnormal ones, as real probe data has), hourly counts on a
 dozen busy main-road links, and the network. The truth is kept beside it.
 
+The truth lies outside trajcal's model class by default (:func:`outside_model_class`
+says why): drivers reroute en route, minor links cost time, speeds spread, a share of
+the trips are trucks (a second, longer and slower vehicle type), and the truth may be
+simulated with SUMO's microscopic model instead of meso. trajcal calibrates one vehicle
+type in meso, so no point of its parameter space reproduces this truth, as none
+reproduces a real city's.
+
 Layout written by `build_twin`::
 
     out_dir/input/   trips.parquet, counts.parquet, network.net.xml
@@ -24,7 +31,7 @@ import datetime as dt
 import shutil
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,13 +61,15 @@ CONGESTION_INTERVALS_H: tuple[tuple[int, int], ...] = (
 )
 AM_PEAK, MIDDAY, PM_PEAK = 1, 2, 3  # indices into CONGESTION_INTERVALS_H
 
-# True supply parameters: all differ from SUMO 1.28's defaults (tauff 1.13, taufj 1.13,
-# taujf 1.73, taujj 1.4, tls penalty 0, speedFactor 1.0, minGap 2.5) and lie inside
-# PARAMETER_SPACE, so a calibration that starts from the defaults has somewhere to go.
-# The signal penalty is the one that shapes congestion: it both delays every crossing
-# and scales a signal's flow by its green share (1 - penalty × red share); at 0 the
-# network never congests, at 0.8 it gridlocks before both peaks congest.
-TRUE_PARAMETERS: dict[str, param_space.ParameterValue] = {
+# --- the truth ---------------------------------------------------------------------------
+# True supply parameters of the passenger cars: the seven trajcal calibrates by default
+# all differ from SUMO 1.28's defaults (tauff 1.13, taufj 1.13, taujf 1.73, taujj 1.4, tls
+# penalty 0, speedFactor 1.0, minGap 2.5) and lie inside PARAMETER_SPACE, so a calibration
+# that starts from the defaults has somewhere to go. The signal penalty is the one that
+# shapes congestion: it both delays every crossing and scales a signal's flow by its
+# green share (1 - penalty × red share); at 0 the network never congests, at 0.8 it
+# gridlocks before both peaks congest.
+MODEL_CLASS_PARAMETERS: dict[str, param_space.ParameterValue] = {
     "meso_tauff": 1.4,
     "meso_taufj": 1.4,
     "meso_taujf": 2.1,
@@ -69,6 +78,27 @@ TRUE_PARAMETERS: dict[str, param_space.ParameterValue] = {
     "speed_factor": 0.9,
     "min_gap": 3.0,
 }
+# What a real city adds and the default calibration leaves at SUMO's defaults: drivers
+# who reroute en route on the current travel times (30 %, every 5 minutes), a fixed time
+# penalty on minor links, and a wider spread of the drivers' speed factors.
+TRUE_PARAMETERS: dict[str, param_space.ParameterValue] = MODEL_CLASS_PARAMETERS | {
+    "meso_minor_penalty": 0.5,
+    "speed_dev": 0.2,
+    "rerouting_probability": 0.3,
+    "rerouting_period": 300.0,
+}
+CAR_TYPE = "DEFAULT_VEHTYPE"  # SUMO's default type, the one the adapter redefines from θ
+TRUCK_TYPE = "truck"
+# The trucks: a second vehicle type, twice a car's length (outside the length bounds of
+# PARAMETER_SPACE) and slower (top speed 80 km/h, 80 % of the limit, slow to accelerate).
+TRUCK_ATTRIBUTES: dict[str, float | str] = {
+    "vClass": "truck", "guiShape": "truck", "length": 12.0, "minGap": 3.0,
+    "maxSpeed": round(80 / 3.6, 2), "speedFactor": 0.8, "speedDev": 0.05, "accel": 0.8,
+    "decel": 4.0,
+}
+_TRUCK_KEYS = {"vClass", "guiShape", "color", "length", "width", "minGap", "maxSpeed", "speedFactor",
+               "speedDev", "accel", "decel", "emergencyDecel", "sigma", "tau", "carFollowModel"}
+TRUCK_SHARE = 0.08  # of the trips, on every path and at every hour
 
 # Hourly departure profiles of the three trip purposes (relative weights, hour 0..23)
 # and each purpose's share of the day. Commuting is home→work in the morning and back
@@ -87,7 +117,7 @@ _PROFILE_WORK_TO_HOME = np.array([
     0.5, 0.3,
 ])
 _PROFILE_OTHER = np.array([
-    0.6, 0.3, 0.2, 0.2, 0.3, 0.8, 2.5, 12, 14, 12, 4.5, 4.5, 4.5, 4.5, 4.5, 6.5, 9.5, 10.5, 8.5,
+    0.6, 0.3, 0.2, 0.2, 0.3, 0.8, 2.5, 12, 14, 12, 4.5, 4.5, 4.5, 4.5, 4.5, 7, 11.5, 13, 9.5,
     4, 3, 2, 1.2, 0.8,
 ])
 _PURPOSE_SHARE = {"home_to_work": 0.08, "work_to_home": 0.08, "other": 0.84}
@@ -110,6 +140,7 @@ _COUNT_SPACING_M = 300.0  # first try; halved until enough count links are found
 # one peak's bottleneck much closer to the other's cliff (see docs/benchmarks.md).
 DEMO_TRIPS_PER_DAY = 48_000.0
 DEMO_SEED = 2
+JAM_TRIPS_PER_DAY = 54_000.0
 
 
 class TwinSpec(BaseModel):
@@ -144,8 +175,17 @@ class TwinSpec(BaseModel):
         None, ge=0,
         description="seed of the probe draw alone; None: ``seed``. Another value keeps the city, its "
                     "days and counts and draws other probes (how much one sample sways a calibration)")
+    # --- the truth: what SUMO simulates the city with (outside the model class by default)
     true_parameters: dict[str, float | int | str | bool] = Field(
-        default_factory=lambda: dict(TRUE_PARAMETERS))
+        default_factory=lambda: dict(TRUE_PARAMETERS),
+        description="supply parameters of the cars, by trajcal name (calibration.parameters)")
+    truck_share: float = Field(TRUCK_SHARE, ge=0, lt=1,
+                               description="share of the trips driven by trucks, a second vehicle type")
+    truck_attributes: dict[str, float | str] = Field(
+        default_factory=lambda: dict(TRUCK_ATTRIBUTES), description="SUMO vType attributes of the trucks")
+    microscopic: bool = Field(
+        False, description="simulate the truth with SUMO's microscopic model instead of meso "
+                           "(the strongest test of a meso calibration; minutes per day, not seconds)")
     start_date: dt.date = Field(dt.date(2024, 3, 4), description="first weekday (a Monday)")
     network: Path | None = Field(None, description="SUMO network; None: bundled Berlin-Adlershof")
     timeout_s: float = Field(600.0, gt=0, description="wall-clock limit of each day's SUMO run")
@@ -156,21 +196,61 @@ class TwinSpec(BaseModel):
         param_space.check_values(value)
         return value
 
+    @field_validator("truck_attributes")
+    @classmethod
+    def _check_truck(cls, value: dict[str, Any]) -> dict[str, Any]:
+        unknown = sorted(set(value) - _TRUCK_KEYS)
+        if unknown:
+            msg = f"truck_attributes: unknown vType attribute(s) {unknown}; known: {sorted(_TRUCK_KEYS)}."
+            raise ValueError(msg)
+        for key in ("length", "maxSpeed", "speedFactor", "accel", "decel"):
+            if key in value and not float(value[key]) > 0:
+                msg = f"truck_attributes: {key} must be positive, got {value[key]!r}."
+                raise ValueError(msg)
+        return value
+
     @classmethod
     def small(cls, **overrides: Any) -> TwinSpec:
         """Return the test preset: 6,000 trips a day for 2 days, free-flowing (seconds of SUMO).
 
         The probe share is twice the demo's so that each time-of-day interval of two days
-        still holds a hundred-odd probe trips.
+        still holds a hundred-odd probe trips. Its truth is inside the model class (the
+        seven calibrated parameters, cars only, meso): the tests of the method's mechanics
+        need a truth the method can represent. The truth options are tested on it with
+        overrides (``truck_share``, ``true_parameters``, ``microscopic``).
         """
         values = {"trips_per_day": 6_000.0, "n_days": 2, "n_zones": 8, "access_edges_per_zone": 3,
-                  "penetration_rate": 0.15, "timeout_s": 120.0}
+                  "penetration_rate": 0.15, "timeout_s": 120.0,
+                  "true_parameters": dict(MODEL_CLASS_PARAMETERS), "truck_share": 0.0}
         return cls(**(values | overrides))
 
     @classmethod
     def demo(cls, **overrides: Any) -> TwinSpec:
         """Return the demo preset: a congested city, 10 weekdays (the defaults)."""
         return cls(**overrides)
+
+    @classmethod
+    def jam(cls, **overrides: Any) -> TwinSpec:
+        """Return the jam preset: the demo city with more demand, queues in both peaks.
+
+        Its peaks hold the trips a GPS trace sees stuck in queues (≥ 5 % of the probe
+        trips below 5 mph from their scheduled departure, a mean insertion wait ≥ 30 s)
+        and still clear (every trip arrives, few teleports); see JAM_TRIPS_PER_DAY.
+        """
+        return cls(**({"trips_per_day": JAM_TRIPS_PER_DAY} | overrides))
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> TwinSpec:
+        """Return the preset ``name`` (``small``, ``demo`` or ``jam``) with ``overrides``."""
+        presets = {"small": cls.small, "demo": cls.demo, "jam": cls.jam}
+        if name not in presets:
+            msg = f"unknown twin preset {name!r}; known presets: {', '.join(presets)}."
+            raise ValueError(msg)
+        return presets[name](**overrides)
+
+    def vehicle_types(self) -> dict[str, dict[str, float | str]]:
+        """Return the vehicle types the route files define themselves (the trucks, if any)."""
+        return {TRUCK_TYPE: dict(self.truck_attributes)} if self.truck_share > 0 else {}
 
     def probe_draw_seed(self) -> int:
         """Return the seed of the probe draw and of the abnormal probes."""
@@ -188,6 +268,31 @@ class TwinSpec(BaseModel):
                 dates.append(day)
             day += dt.timedelta(days=1)
         return dates
+
+
+def outside_model_class(spec: TwinSpec) -> list[str]:
+    """Return why the twin's truth is no point of trajcal's parameter space (empty: it is one).
+
+    trajcal simulates one vehicle type, SUMO's default, in meso, with its attributes and
+    the meso options taken from θ ∈ ``PARAMETER_SPACE`` (``calibration.simulation``). A
+    truth with a second vehicle type, or simulated in micro, is no such run for any θ.
+    """
+    reasons = []
+    if spec.truck_share > 0:
+        reasons.append(f"{spec.truck_share:.0%} of the trips are trucks, a second vehicle type "
+                       "(θ describes one, the cars)")
+        length = float(spec.truck_attributes.get("length", 0.0))
+        bounds = param_space.PARAMETER_SPACE["length"]
+        if not bounds.lower <= length <= bounds.upper:
+            reasons.append(f"the trucks' length {length:g} m is outside the parameter space's bounds "
+                           f"[{bounds.lower:g}, {bounds.upper:g}] m")
+        vtype_names = {p.sumo for p in param_space.PARAMETER_SPACE.values() if p.kind == "vtype"}
+        beyond = sorted(set(spec.truck_attributes) - vtype_names - {"vClass", "guiShape", "color"})
+        if beyond:
+            reasons.append(f"the trucks' {', '.join(beyond)} are no parameters of the space")
+    if spec.microscopic:
+        reasons.append("simulated with SUMO's microscopic model (trajcal calibrates meso)")
+    return reasons
 
 
 @dataclass(frozen=True)
@@ -408,15 +513,30 @@ def _draw_day(city: _City, spec: TwinSpec, day: int) -> pd.DataFrame:
     order = np.lexsort((path, depart))
     vehicles = pd.DataFrame({"path_index": path[order], "scheduled_depart_s": depart[order]})
     vehicles.insert(0, "vehicle_id", [f"v{i:06d}" for i in range(len(vehicles))])
+    # Trucks from a stream of their own: the cars' draw is the same whatever the share.
+    truck = np.random.default_rng([spec.seed, 4, day]).uniform(size=len(vehicles)) < spec.truck_share
+    vehicles["vehicle_type"] = np.where(truck, TRUCK_TYPE, CAR_TYPE)
     return vehicles
 
 
-def write_route_file(path: Path, vehicles: pd.DataFrame, path_edges: Sequence[str]) -> Path:
-    """Write a SUMO route file: one untyped vehicle per row with its route, by departure."""
+def write_route_file(path: Path, vehicles: pd.DataFrame, path_edges: Sequence[str],
+                     vehicle_types: Mapping[str, Mapping[str, float | str]] | None = None) -> Path:
+    """Write a SUMO route file: one vehicle per row with its route, by departure.
+
+    A vehicle of ``CAR_TYPE`` (or without a ``vehicle_type`` column) is left untyped, the
+    default type that a run's parameters redefine; the others carry ``type=`` and their
+    ``<vType>`` (from ``vehicle_types``) opens the file, so it loads on its own.
+    """
     lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<routes>"]
-    for vid, p, depart in zip(vehicles["vehicle_id"], vehicles["path_index"],
-                              vehicles["scheduled_depart_s"], strict=True):
-        lines.append(f'    <vehicle id="{vid}" depart="{depart:.2f}">'
+    for type_id, attributes in (vehicle_types or {}).items():
+        text = " ".join(f'{k}="{v:g}"' if isinstance(v, float) else f'{k}="{v}"'
+                        for k, v in attributes.items())
+        lines.append(f'    <vType id="{type_id}" {text}/>')
+    types = vehicles["vehicle_type"] if "vehicle_type" in vehicles else pd.Series(CAR_TYPE, vehicles.index)
+    for vid, p, depart, vtype in zip(vehicles["vehicle_id"], vehicles["path_index"],
+                                     vehicles["scheduled_depart_s"], types, strict=True):
+        typed = "" if vtype == CAR_TYPE else f' type="{vtype}"'
+        lines.append(f'    <vehicle id="{vid}"{typed} depart="{depart:.2f}">'
                      f'<route edges="{path_edges[p]}"/></vehicle>')
     lines.append("</routes>\n")
     return io.write_text(path, "\n".join(lines))
@@ -547,20 +667,43 @@ def _choose_count_links(net: Network, entries: pd.DataFrame, n_links: int) -> li
 # --- congestion ------------------------------------------------------------------------------
 
 def congestion_report(trips: pd.DataFrame) -> dict[str, Any]:
-    """Return time loss, travel time, trips and throughput by time-of-day interval and hour.
+    """Return time loss, insertion delay, slow trips, teleports and throughput by interval and hour.
 
     ``trips`` is the truth trip table (all days); a trip belongs to the interval of its
     scheduled departure. Means are over arrived trips; ``trips_per_day`` over the days.
+    Per interval (and over the day):
+
+    * ``mean_time_loss_s`` — SUMO's time loss on the road (insertion wait excluded);
+    * ``mean_depart_delay_s`` — the wait to get onto the first edge (SUMO's departDelay);
+      ``mean_delay_from_schedule_s`` the two together, the delay a GPS trace records;
+    * ``mean_travel_time_s`` — from insertion; ``mean_travel_time_from_schedule_s`` from
+      the scheduled departure, as a GPS trace records a trip (insertion wait included);
+    * ``slow_trip_share`` / ``slow_probe_share`` — arrived trips / normal probe trips whose
+      speed from the scheduled departure (route length over arrival − scheduled departure)
+      is below 5 mph, the queued trips the paper's cleaning rule would drop;
+    * ``teleports`` per day of the interval's trips, ``throughput``.
     """
     n_days = trips["day"].nunique()
+    probe = trips["is_probe"] if "is_probe" in trips else pd.Series(False, index=trips.index)
+    if "abnormal" in trips:
+        probe = probe & trips["abnormal"].fillna("").eq("")
+    slow = trips["schedule_speed_mps"] < SLOW_LIMIT_MPS
 
     def figures(group: pd.DataFrame) -> dict[str, float]:
         arrived = group[group["arrived"]]
+        probes = arrived[probe[arrived.index]]
         return {
             "trips_per_day": len(group) / n_days,
             "mean_time_loss_s": float(arrived["time_loss_s"].mean()),
-            "mean_travel_time_s": float(arrived["travel_time_s"].mean()),
             "mean_depart_delay_s": float(arrived["depart_delay_s"].mean()),
+            "mean_delay_from_schedule_s": float((arrived["time_loss_s"] + arrived["depart_delay_s"]).mean()),
+            "mean_travel_time_s": float(arrived["travel_time_s"].mean()),
+            "mean_travel_time_from_schedule_s": float(
+                (arrived["arrival_s"] - arrived["scheduled_depart_s"]).mean()),
+            "slow_trip_share": float(slow[arrived.index].mean()) if len(arrived) else float("nan"),
+            "slow_probe_share": float(slow[probes.index].mean()) if len(probes) else float("nan"),
+            "n_probes": int(len(probes)),
+            "teleports": float(group["teleports"].sum()) / n_days,
             "throughput": float(group["arrived"].mean()) if len(group) else float("nan"),
         }
 
@@ -571,10 +714,16 @@ def congestion_report(trips: pd.DataFrame) -> dict[str, Any]:
         intervals.append({"begin_h": begin_h, "end_h": end_h} | figures(in_interval))
     hourly = [{"hour": int(h)} | figures(group) for h, group in trips.groupby(hour)]
     midday = intervals[MIDDAY]["mean_time_loss_s"]
+    midday_from_schedule = intervals[MIDDAY]["mean_delay_from_schedule_s"]
     return {
         "intervals": intervals,
         "ratio_am_peak_to_midday": intervals[AM_PEAK]["mean_time_loss_s"] / midday,
         "ratio_pm_peak_to_midday": intervals[PM_PEAK]["mean_time_loss_s"] / midday,
+        "ratio_am_peak_to_midday_from_schedule": (
+            intervals[AM_PEAK]["mean_delay_from_schedule_s"] / midday_from_schedule),
+        "ratio_pm_peak_to_midday_from_schedule": (
+            intervals[PM_PEAK]["mean_delay_from_schedule_s"] / midday_from_schedule),
+        "day": figures(trips),
         "throughput": float(trips["arrived"].mean()),
         "hourly": hourly,
     }
@@ -629,7 +778,7 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
         vehicles = _draw_day(city, spec, day)
         plans.append(vehicles)
         route_files.append(write_route_file(truth_dir / "routes" / f"day{day}.rou.xml",
-                                            vehicles, path_edges))
+                                            vehicles, path_edges, spec.vehicle_types()))
 
     def simulate(day: int) -> tuple[pd.DataFrame, dict[str, float]]:
         label = f"day {day + 1}/{spec.n_days} ({dates[day]}, {len(plans[day]):,} trips)"
@@ -642,10 +791,13 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
 
         result = run_simulation(network_file, [route_files[day]], parameters=spec.true_parameters,
                                 seed=spec.seed * 1000 + day, timeout_s=spec.timeout_s,
-                                progress=on_step)
+                                progress=on_step, microscopic=spec.microscopic, log_teleports=True)
         say(f"{label}: done in {result.summary['wall_time_s']:.1f} s, "
             f"throughput {result.throughput:.2%}")
-        return result.trips, result.summary
+        teleports = result.teleports.groupby("vehicle_id").size().rename("teleports")
+        trips = result.trips.drop(columns="vehicle_type").merge(teleports, on="vehicle_id", how="left")
+        trips["teleports"] = trips["teleports"].fillna(0).astype(int)
+        return trips, result.summary
 
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         futures = [pool.submit(simulate, day) for day in range(spec.n_days)]
@@ -666,6 +818,10 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
         trips["path_id"] = path["path_id"].to_numpy()
         trips["origin_zone"] = path["origin_zone"].to_numpy()
         trips["destination_zone"] = path["destination_zone"].to_numpy()
+        trips["teleports"] = trips["teleports"].fillna(0).astype(int)
+        trips["reroute_count"] = trips["reroute_count"].fillna(0).astype(int)
+        trips["rerouted"] = _rerouted(trips["edges"], path["edges"])
+        trips["schedule_speed_mps"] = _schedule_speed_mps(trips, net)
 
         entries = _entries(trips)
         entries["day"] = day
@@ -692,6 +848,9 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
             "teleports": summary.get("teleports", 0.0), "wall_time_s": summary["wall_time_s"],
             "mean_time_loss_s": float(trips.loc[trips["arrived"], "time_loss_s"].mean()),
             "interval_time_loss_s": [i["mean_time_loss_s"] for i in day_congestion["intervals"]],
+            "mean_depart_delay_s": day_congestion["day"]["mean_depart_delay_s"],
+            "slow_trip_share": day_congestion["day"]["slow_trip_share"],
+            "rerouted_share": float(trips.loc[trips["arrived"], "rerouted"].mean()),
             "ratio_am_peak_to_midday": day_congestion["ratio_am_peak_to_midday"],
             "ratio_pm_peak_to_midday": day_congestion["ratio_pm_peak_to_midday"],
         })
@@ -738,7 +897,8 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
     columns = ["day", "date", "vehicle_id", "path_id", "origin_zone", "destination_zone",
                "scheduled_depart_s", "depart_s", "arrival_s", "travel_time_s", "time_loss_s",
                "depart_delay_s", "route_length_m", "arrived", "is_probe", "trip_id", "abnormal",
-               "outside_speed_limits"]
+               "outside_speed_limits", "vehicle_type", "reroute_count", "rerouted", "teleports",
+               "schedule_speed_mps"]
     io.write_table(truth_dir / "trips.parquet", truth[columns])
 
     congestion = congestion_report(truth) | {"days": day_summaries}
@@ -746,6 +906,13 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
     io.write_json(truth_dir / "parameters.json", {
         "true_parameters": spec.true_parameters,
         "sumo_defaults": param_space.defaults(list(spec.true_parameters)),
+        # How the truth was simulated beyond θ: what a floor must replay it with.
+        "truth": {
+            "vehicle_types": spec.vehicle_types(),
+            "truck_share": spec.truck_share,
+            "microscopic": spec.microscopic,
+            "outside_model_class": outside_model_class(spec),
+        },
         "spec": spec.model_dump(mode="json"),
         "network": str(source),
         "sumo_version": sumo_version(),
@@ -770,6 +937,20 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
         n_vehicles=len(truth), n_probes=len(probes),
         n_abnormal=int((probes["abnormal"] != "").sum()), wall_time_s=wall_time_s,
     )
+
+
+def _rerouted(driven: pd.Series, planned: pd.Series) -> np.ndarray:
+    """Return whether each trip drove another route than its planned path (False if it never drove)."""
+    return np.array([isinstance(d, list) and tuple(d) != tuple(p)
+                     for d, p in zip(driven, planned, strict=True)], dtype=bool)
+
+
+def _schedule_speed_mps(trips: pd.DataFrame, net: Network) -> pd.Series:
+    """Return each arrived trip's speed from its scheduled departure: route length / (arrival − schedule)."""
+    length = net.edges["length_m"].to_dict()
+    metres = trips["edges"].map(lambda e: sum(length[x] for x in e) if isinstance(e, list) else np.nan)
+    duration = (trips["arrival_s"] - trips["scheduled_depart_s"]).clip(lower=1e-9)
+    return (metres / duration).where(trips["arrived"])
 
 
 def _outside_speed_limits(edges: pd.Series, depart_s: pd.Series, arrival_s: pd.Series,

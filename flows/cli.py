@@ -16,12 +16,13 @@ def _twin(args: argparse.Namespace) -> int:
     from calibration.config import RunConfig, dump_config
     from calibration.io import write_text
 
-    spec = twin.TwinSpec.small() if args.preset == "small" else twin.TwinSpec.demo()
     overrides = {k: v for k, v in {"trips_per_day": args.trips_per_day, "n_days": args.days,
                                    "seed": args.seed, "probe_seed": args.probe_seed,
-                                   "probe_length_bias": args.probe_length_bias}.items()
+                                   "probe_length_bias": args.probe_length_bias,
+                                   "truck_share": args.truck_share,
+                                   "microscopic": args.microscopic or None}.items()
                  if v is not None}
-    spec = spec.model_copy(update=overrides) if overrides else spec
+    spec = twin.TwinSpec.preset(args.preset, **overrides)
     out = Path(args.out)
     start = time.perf_counter()
     result = twin.build_twin(spec, out, workers=args.workers,
@@ -38,9 +39,12 @@ def _twin(args: argparse.Namespace) -> int:
     print(f"  inputs: {out / 'input'}   truth: {out / 'truth'}   config: {out / 'config.yaml'}")
     print(f"  {result.n_vehicles} vehicles simulated, {result.n_probes} probe trips "
           f"({result.n_abnormal} abnormal)")
+    reasons = twin.outside_model_class(spec)
+    print("  truth outside the model class: " + ("; ".join(reasons) if reasons else "no (one vehicle type, meso)"))
     for row in result.congestion.get("intervals", []):
         print(f"  {row['begin_h']:>2}-{row['end_h']:<2} h: {row['trips_per_day']:8.0f} trips/day, "
-              f"mean time loss {row['mean_time_loss_s']:6.1f} s")
+              f"mean time loss {row['mean_time_loss_s']:6.1f} s, insertion delay "
+              f"{row['mean_depart_delay_s']:5.1f} s, below 5 mph {row['slow_trip_share']:5.1%}")
     return 0
 
 
@@ -108,7 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     twin = sub.add_parser("twin", help="build a twin city with known truth on the bundled Adlershof network")
     twin.add_argument("--out", required=True, help="folder to write input/, truth/ and config.yaml into")
-    twin.add_argument("--preset", choices=["small", "demo"], default="demo")
+    twin.add_argument("--preset", choices=["small", "demo", "jam"], default="demo",
+                      help="small: seconds, for tests; demo: congested peaks; jam: queues in both peaks")
     twin.add_argument("--trips-per-day", type=int, help="full-scale trips on an average weekday")
     twin.add_argument("--days", type=int, help="weekdays to simulate")
     twin.add_argument("--seed", type=int)
@@ -116,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="draw other probes from the same city (default: --seed)")
     twin.add_argument("--probe-length-bias", type=float,
                       help="probes over-represent long trips: chance ∝ (length/mean)^bias (default 0: uniform)")
+    twin.add_argument("--truck-share", type=float, help="share of the trips driven by trucks (demo: 0.08)")
+    twin.add_argument("--microscopic", action="store_true",
+                      help="simulate the truth with SUMO's microscopic model (minutes per day)")
     twin.add_argument("--city", default="adlershof-twin")
     twin.add_argument("--workers", type=int, default=2, help="days simulated side by side")
     twin.set_defaults(func=_twin)

@@ -46,6 +46,7 @@ class ScenarioCase:
     observed_file: Path
     seed: int
     additional_files: tuple[Path, ...] = field(default_factory=tuple)
+    microscopic: bool = False  # SUMO micro: a floor of a twin whose truth was micro
 
 
 @task(cache_policy=CONTENT_INPUTS, persist_result=True)
@@ -101,12 +102,13 @@ def plan_floor(trips_file: Path, net_file: Path, observed_file: Path, out_dir: P
     out_dir = Path(out_dir)
     case = baselines.twin_floor_case(truth_dir, pd.read_parquet(observed_file))
     observed = io.write_table(out_dir / "floor_observed_travel_times.parquet", case.observed)
-    get_run_logger().info("floor: twin day %d, true parameters, seed %d", case.day, case.seed)
+    get_run_logger().info("floor: twin day %d, true parameters, seed %d%s", case.day, case.seed,
+                          ", SUMO micro as the truth" if case.microscopic else "")
     cases = {baselines.FLOOR: ScenarioCase(Path(net_file), case.route_file, None, case.parameters, observed,
-                                           case.seed)}
+                                           case.seed, microscopic=case.microscopic)}
     for day, routes in baselines.typical_day_route_files(truth_dir, case, out_dir).items():
         cases[f"{baselines.TYPICAL_DAY_FLOOR} d{day}"] = ScenarioCase(
-            Path(net_file), routes, None, case.parameters, observed, case.seed)
+            Path(net_file), routes, None, case.parameters, observed, case.seed, microscopic=case.microscopic)
     return cases
 
 
@@ -138,7 +140,7 @@ def simulate_scenario(name: str, case: ScenarioCase, counts: pd.DataFrame,
         counts=counts, vehicles=vehicles, intervals_s=intervals_s,
         edge_length_m=read_network(case.net_file).edges["length_m"], seed=case.seed,
         additional_files=case.additional_files, timeout_s=simulation.timeout_s,
-        time_to_teleport_s=simulation.time_to_teleport_s,
+        time_to_teleport_s=simulation.time_to_teleport_s, microscopic=case.microscopic,
     )
     get_run_logger().info("%s: throughput %.1f%%, MSE %.0f s², MAPE %.1f%%, GEH<5 %.0f%%", name,
                           100 * fit.throughput, fit.mse_s2, 100 * fit.mape, 100 * fit.geh_share_below_5)

@@ -48,3 +48,20 @@ def test_other_days_carry_every_probe_of_the_reference_day(truth, tmp_path):
 def test_a_tagged_trip_missing_from_the_reference_routes_is_an_error(truth, tmp_path):
     with pytest.raises(InputError, match="1 of the 2 tagged trips"):
         typical_day_route_files(truth, case(truth, ["p1", "ghost"]), tmp_path / "out")
+
+
+def test_the_true_vehicle_types_open_every_typical_day_file(truth, tmp_path):
+    for day in (0, 1):
+        path = truth / "routes" / f"day{day}.rou.xml"
+        root = ET.parse(path).getroot()
+        root.insert(0, ET.Element("vType", id="truck", length="12"))
+        for vehicle in root.iter("vehicle"):
+            if vehicle.get("id") in {"p2", "w2"}:
+                vehicle.set("type", "truck")
+        ET.ElementTree(root).write(path)
+    files = typical_day_route_files(truth, case(truth, ["p1"]), tmp_path / "out")
+    root = ET.parse(files[1]).getroot()
+    assert [(t.get("id"), t.get("length")) for t in root.iter("vType")] == [("truck", "12")]
+    assert list(root).index(next(root.iter("vType"))) < list(root).index(next(root.iter("vehicle")))
+    assert {v.get("id"): v.get("type") for v in root.iter("vehicle")} == {
+        "d1_w1": None, "p1": None, "d1_w2": "truck", "p2": "truck"}
