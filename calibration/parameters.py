@@ -5,6 +5,13 @@ says where SUMO takes it: a command-line option or an attribute of the default
 vehicle type. SPSA works on the normalised vector u ∈ [0, 1]^p; `to_unit` and
 `from_unit` map between the two. Categorical parameters (junction control, depart
 lane and speed) are laid on [0, 1] in equal bins so that SPSA can move them too.
+
+Every name, default and bound was checked against ``sumo --help`` and
+``sumo --save-template`` of SUMO 1.28 (the eclipse-sumo wheel), and every parameter
+changes a meso run (tests/calibration/test_parameters.py) except the depart lane and
+speed: SUMO meso queues a vehicle on an edge, not a lane, and gives it the segment's
+speed, so both leave every trip as it was (measured, every choice). They stay in the
+space because the paper names them; the screening (``calibration.screening``) drops them.
 """
 
 from __future__ import annotations
@@ -32,6 +39,11 @@ class ParameterSpec:
     choices : the values of a categorical parameter, in order.
     integer : round to a whole number before handing to SUMO.
     unit : for reports.
+    unlimited : SUMO's value for "no limit" (``--max-depart-delay -1``: wait forever), taken
+        at the top of the range: u = 1 maps to it, so the value grows with u up to no limit.
+    requires : values of other parameters without which this one cannot change a run (the
+        rerouting period needs vehicles with a rerouting device); the screening moves it
+        from a point where they hold.
     """
 
     name: str
@@ -44,6 +56,8 @@ class ParameterSpec:
     integer: bool = False
     unit: str = ""
     description: str = ""
+    unlimited: ParameterValue | None = None
+    requires: tuple[tuple[str, ParameterValue], ...] = ()
 
     @property
     def categorical(self) -> bool:
@@ -54,6 +68,8 @@ class ParameterSpec:
         if self.categorical:
             index = self.choices.index(value)
             return (index + 0.5) / len(self.choices)
+        if self.unlimited is not None and value == self.unlimited:
+            return 1.0
         return (float(value) - self.lower) / (self.upper - self.lower)
 
     def from_unit(self, u: float) -> ParameterValue:
@@ -62,12 +78,16 @@ class ParameterSpec:
         if self.categorical:
             index = min(int(u * len(self.choices)), len(self.choices) - 1)
             return self.choices[index]
+        if self.unlimited is not None and u >= 1.0:
+            return self.unlimited
         value = self.lower + u * (self.upper - self.lower)
         return int(round(value)) if self.integer else value
 
 
-def _option(name, sumo, default, lower, upper, unit="", description="", integer=False):
-    return ParameterSpec(name, sumo, "option", default, lower, upper, (), integer, unit, description)
+def _option(name, sumo, default, lower, upper, unit="", description="", integer=False, unlimited=None,
+            requires=()):
+    return ParameterSpec(name, sumo, "option", default, lower, upper, (), integer, unit, description,
+                         unlimited, tuple(requires))
 
 
 def _vtype(name, sumo, default, lower, upper, unit="", description=""):
@@ -80,6 +100,7 @@ def _choice(name, sumo, default, choices, kind="option", description=""):
 
 # Defaults are SUMO 1.28's; bounds are what a meso model of an urban network can
 # plausibly take (narrow enough that no corner of Θ gridlocks a city for hours).
+_REROUTING = (("rerouting_probability", 0.5),)
 PARAMETER_SPACE: dict[str, ParameterSpec] = {
     spec.name: spec
     for spec in [
@@ -87,33 +108,53 @@ PARAMETER_SPACE: dict[str, ParameterSpec] = {
         _option("meso_taufj", "--meso-taufj", 1.13, 0.8, 2.5, "s", "headway factor free→jam"),
         _option("meso_taujf", "--meso-taujf", 1.73, 1.0, 3.5, "s", "headway factor jam→free"),
         _option("meso_taujj", "--meso-taujj", 1.4, 0.8, 3.0, "s", "headway factor jam→jam"),
-        _option(
-            "meso_jam_threshold", "--meso-jam-threshold", -1.0, -1.0, 0.9, "",
-            "occupancy share at which a segment counts as jammed (<0: speed-dependent)",
-        ),
+        # SUMO's speed-dependent rule (a negative value): a segment jams above the vehicles
+        # that enter it at free-flow headway while the first crosses it, times 1/|value|.
+        # A fixed occupancy share (a positive value) is another rule, with a cliff at 0+
+        # where every segment jams (measured: 0.05 → mean trip 277 s against 165 s at -1),
+        # so the range stays on the speed-dependent side.
+        _option("meso_jam_threshold", "--meso-jam-threshold", -1.0, -2.0, -0.25, "",
+                "jam threshold, speed-dependent (SUMO's rule scaled by 1/|value|; -1 is SUMO's)"),
         _option("meso_tls_penalty", "--meso-tls-penalty", 0.0, 0.0, 2.0, "",
                 "scale of the travel-time penalty at signals (without junction control)"),
+        _option("meso_tls_flow_penalty", "--meso-tls-flow-penalty", 0.0, 0.0, 1.5, "",
+                "scale of the headway penalty at signals by their green share (1: a signal's flow "
+                "is its green share of the link's)"),
         _option("meso_minor_penalty", "--meso-minor-penalty", 0.0, 0.0, 10.0, "s",
                 "fixed time penalty on a minor link"),
         _choice("meso_junction_control", "--meso-junction-control", False, (False, True),
                 description="simulate signals and priorities explicitly"),
-        _option("max_depart_delay", "--max-depart-delay", -1.0, -1.0, 7200.0, "s",
-                "how long a vehicle waits to enter before it is dropped (<0: forever)"),
-        _choice("depart_lane", "--default.departlane", "best",
-                ("random", "free", "best", "first")),
-        _choice("depart_speed", "--default.departspeed", "0", ("0", "random", "avg", "max")),
+        _choice("meso_junction_control_limited", "--meso-junction-control.limited", False, (False, True),
+                description="simulate signals and priorities explicitly where the link beyond is saturated"),
+        _option("max_depart_delay", "--max-depart-delay", -1.0, 300.0, 7200.0, "s",
+                "how long a vehicle waits to enter before it is dropped (the top of the range, "
+                "-1, is forever: SUMO's default)", unlimited=-1.0),
+        _choice("depart_lane", "--default.departlane", "best_prob",
+                ("random", "free", "allowed", "best", "best_prob", "first"),
+                description="lane a vehicle enters on (no effect in meso)"),
+        _choice("depart_speed", "--default.departspeed", "avg", ("0", "random", "avg", "max"),
+                description="speed a vehicle enters at (no effect in meso)"),
         _vtype("speed_factor", "speedFactor", 1.0, 0.7, 1.3, "", "mean ratio of speed to limit"),
         _vtype("speed_dev", "speedDev", 0.1, 0.0, 0.3, "", "spread of the speed factor"),
         _vtype("min_gap", "minGap", 2.5, 1.0, 5.0, "m", "gap to the leader at standstill"),
         _vtype("length", "length", 5.0, 4.0, 7.5, "m", "vehicle length"),
+        # A vehicle with a rerouting device takes the fastest route when it enters, and
+        # again every period on the way (SUMO's default period 0: on entering only).
         _option("rerouting_probability", "--device.rerouting.probability", 0.0, 0.0, 1.0, "",
-                "share of vehicles that reroute en route"),
-        _option("rerouting_period", "--device.rerouting.period", 300.0, 60.0, 1800.0, "s",
-                "how often an equipped vehicle reroutes"),
+                "share of vehicles that reroute (on entering, and en route every period)"),
+        _option("rerouting_period", "--device.rerouting.period", 0.0, 60.0, 1800.0, "s",
+                "how often an equipped vehicle reroutes en route (the top of the range, 0, is "
+                "never: SUMO's default)", unlimited=0.0, requires=_REROUTING),
         _option("rerouting_adaptation_steps", "--device.rerouting.adaptation-steps", 180, 10, 360,
-                "", "steps of the moving average of edge speeds", integer=True),
+                "", "steps of the moving average of edge speeds", integer=True, requires=_REROUTING),
     ]
 }
+
+#: What SPSA calibrates when neither the configuration nor a screening chooses: the
+#: meso headways, the signal penalty and the vehicle type (the paper's demo set).
+DEFAULT_PARAMETERS: tuple[str, ...] = (
+    "meso_tauff", "meso_taufj", "meso_taujf", "meso_taujj", "meso_tls_penalty", "speed_factor", "min_gap",
+)
 
 
 def check_names(names: Sequence[str]) -> None:
@@ -153,10 +194,13 @@ def check_values(values: Mapping[str, ParameterValue]) -> None:
             if value not in spec.choices:
                 msg = f"parameter {name}={value!r} is not one of {list(spec.choices)}."
                 raise ConfigError(msg)
+        elif spec.unlimited is not None and value == spec.unlimited:
+            continue
         elif not spec.lower <= float(value) <= spec.upper:
+            unlimited = f" (or {spec.unlimited!r}, no limit)" if spec.unlimited is not None else ""
             msg = (
                 f"parameter {name}={value!r} is outside its bounds "
-                f"[{spec.lower}, {spec.upper}] {spec.unit}."
+                f"[{spec.lower}, {spec.upper}] {spec.unit}{unlimited}."
             )
             raise ConfigError(msg)
 
