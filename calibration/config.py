@@ -86,14 +86,49 @@ class DeparturesConfig(_Section):
     jitter_s: float = Field(300.0, ge=0, description="each drawn departure moves by up to this, s")
 
 
+class ScreeningConfig(_Section):
+    """Stage 9, first step: which parameters SPSA calibrates, chosen per city (``calibration.screening``)."""
+
+    enabled: bool = Field(True, description="screen the parameters when supply.parameters is not given "
+                                            "(false: SPSA calibrates the paper's seven)")
+    method: Literal["oat", "morris"] = Field(
+        "oat", description="oat: each parameter moved alone from SPSA's start (p + 1 runs); morris: "
+                           "elementary effects on random trajectories (trajectories × (p + 1) runs)")
+    parameters: list[str] | None = Field(
+        None, description="the parameters screened; None: the whole parameter space")
+    step: float = Field(0.25, gt=0, le=1, description="OAT: each move, a share of the parameter's range")
+    trajectories: int = Field(4, ge=1, description="Morris: random trajectories")
+    levels: int = Field(4, ge=2, description="Morris: grid levels (even)")
+    noise_replicates: int = Field(
+        2, ge=1, description="runs at the start point with other SUMO seeds that measure the seed noise")
+    keep_ratio: float = Field(
+        2.0, ge=0, description="keep a parameter whose effect exceeds keep_ratio × √2 × the seed noise")
+
+    @field_validator("parameters")
+    @classmethod
+    def _known(cls, names: list[str] | None) -> list[str] | None:
+        if names is not None:
+            param_space.check_names(names)
+        return names
+
+    @field_validator("levels")
+    @classmethod
+    def _even(cls, levels: int) -> int:
+        if levels % 2:
+            msg = f"Morris needs an even number of levels (got {levels}); 4 is usual"
+            raise ValueError(msg)
+        return levels
+
+
 class SupplyConfig(_Section):
     """Stage 9: SPSA over the supply parameters."""
 
-    parameters: list[str] = Field(
-        default_factory=lambda: ["meso_tauff", "meso_taufj", "meso_taujf", "meso_taujj",
-                                 "meso_tls_penalty", "speed_factor", "min_gap"],
-        description="names from calibration.parameters.PARAMETER_SPACE to calibrate",
+    parameters: list[str] | None = Field(
+        None,
+        description="names from calibration.parameters.PARAMETER_SPACE to calibrate, skipping the screening; "
+                    "None: the screening (supply.screening) chooses them per city",
     )
+    screening: ScreeningConfig = ScreeningConfig()
     initial: dict[str, float | str | bool] = Field(
         default_factory=dict, description="starting values; missing ones start at SUMO's defaults")
     speed_factor_from_probes: bool = Field(
@@ -131,9 +166,23 @@ class SupplyConfig(_Section):
 
     @field_validator("parameters")
     @classmethod
-    def _known(cls, names: list[str]) -> list[str]:
-        param_space.check_names(names)
+    def _known(cls, names: list[str] | None) -> list[str] | None:
+        if names is not None:
+            param_space.check_names(names)
         return names
+
+    @property
+    def screened(self) -> bool:
+        """Whether the screening chooses the parameters (none listed, screening enabled)."""
+        return self.parameters is None and self.screening.enabled
+
+    def calibrated_names(self) -> list[str]:
+        """Return the parameters listed, else those the screening may choose from, else the paper's seven."""
+        if self.parameters is not None:
+            return list(self.parameters)
+        if self.screening.enabled:
+            return list(self.screening.parameters or param_space.PARAMETER_SPACE)
+        return list(param_space.DEFAULT_PARAMETERS)
 
 
 class SimulationConfig(_Section):

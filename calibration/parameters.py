@@ -231,3 +231,25 @@ def vtype_attributes(values: Mapping[str, ParameterValue]) -> dict[str, str]:
         for name, value in values.items()
         if PARAMETER_SPACE[name].kind == "vtype"
     }
+
+
+def screening_contexts(
+    names: Sequence[str], start: Mapping[str, ParameterValue],
+) -> dict[str, dict[str, float]]:
+    """Return, per parameter that needs another one switched on, the normalised values to screen it at.
+
+    A parameter's ``requires`` count when the parameter required is screened too and is
+    off at ``start`` (0 or False: no rerouting device): it is then moved from ``start``
+    with the required value set (``calibration.screening.oat_design``'s contexts).
+    """
+    check_names(names)
+    contexts: dict[str, dict[str, float]] = {}
+    for name in names:
+        needed = {
+            other: PARAMETER_SPACE[other].to_unit(value)
+            for other, value in PARAMETER_SPACE[name].requires
+            if other in names and not start.get(other, PARAMETER_SPACE[other].default)
+        }
+        if needed:
+            contexts[name] = needed
+    return contexts

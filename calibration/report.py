@@ -40,6 +40,7 @@ if TYPE_CHECKING:  # for the signatures only
     from calibration.assignment import IntervalSystem
     from calibration.network import Network
     from calibration.paths import PathSet
+    from calibration.screening import ScreeningResult
     from calibration.spsa import SPSAResult
 
 __all__ = [
@@ -54,11 +55,13 @@ __all__ = [
     "plot_edge_errors",
     "plot_mse_by_interval",
     "plot_path_clusters",
+    "plot_screening",
     "plot_spsa_history",
     "plot_trip_comparison",
     "plot_zones",
     "report_figures",
     "result_markdown",
+    "screening_table",
     "spsa_history_table",
     "spsa_parameter_table",
     "write_report",
@@ -340,6 +343,58 @@ def spsa_parameter_table(result: SPSAResult, fixed: Mapping[str, Any] | None = N
                      "SUMO default": spec.default, "start": value, "best iterate": value,
                      "calibrated": value, "description": spec.description})
     return pd.DataFrame(rows)
+
+
+# --- parameter screening --------------------------------------------------------------------
+
+def screening_table(result: ScreeningResult) -> pd.DataFrame:
+    """Return one row per screened parameter, largest effect first: where it moved, its effect, kept or not."""
+    frame = result.report()
+    design = result.design
+    start = param_space.from_unit(design.points[0], result.names)
+    moved_to = {}
+    if design.method == "oat":
+        moved_to = {result.names[m.index]: param_space.PARAMETER_SPACE[result.names[m.index]].from_unit(
+            design.points[m.end, m.index]) for m in design.moves}
+    rows = []
+    for row in frame.itertuples(index=False):
+        spec = param_space.PARAMETER_SPACE[row.parameter]
+        rows.append({
+            "parameter": row.parameter, "SUMO": spec.sumo, "unit": spec.unit or "–",
+            "start": start[row.parameter],
+            "moved to": moved_to.get(row.parameter, "grid") if design.method == "oat" else
+            f"±{design.step:.2f} of range",
+            "effect (s²)": row.effect_s2, "|effect| (s²)": row.abs_effect_s2,
+            **({"σ (s²)": row.sigma_s2} if design.method == "morris" else {}),
+            "effect ÷ threshold": row.effect_to_threshold, "kept": "yes" if row.kept else "no",
+        })
+    return pd.DataFrame(rows)
+
+
+@_styled
+def plot_screening(result: ScreeningResult) -> Figure:
+    """Return the screening's bar chart: each parameter's effect on the loss against the keep threshold."""
+    frame = result.report().iloc[::-1]  # largest at the top
+    fig = _figure(10, 0.32 * len(frame) + 1.8)
+    ax = fig.subplots()
+    # log scale: a move that gridlocks is orders of magnitude above the rest; zero sits at the left edge
+    positive = frame["abs_effect_s2"][frame["abs_effect_s2"] > 0]
+    floor = 0.3 * min(positive.min() if len(positive) else 1.0, result.threshold_s2 or 1.0)
+    values = np.maximum(np.nan_to_num(frame["abs_effect_s2"].to_numpy(), nan=0.0), floor)
+    colors = [_COLORS[0] if kept else "#bbbbbb" for kept in frame["kept"]]
+    ax.barh(frame["parameter"], values, color=colors, left=0)
+    if result.threshold_s2 > 0:
+        ax.axvline(result.threshold_s2, color=_COLORS[3], linestyle="--",
+                   label=f"threshold {result.threshold_s2:,.0f} s² ({result.keep_ratio:g} × √2 × seed noise)")
+        ax.legend(loc="lower right")
+    ax.set_xscale("log")
+    ax.set_xlim(left=floor)
+    label = "|ΔL|" if result.method == "oat" else "μ* = mean |ΔL|"
+    ax.set_xlabel(f"effect on the loss, {label} (s², log scale); blue: kept for SPSA")
+    ax.grid(alpha=0.3, axis="x")
+    ax.set_title(f"Parameter screening ({result.method}, {result.nfev} SUMO runs): "
+                 f"{len(result.kept)} of {len(result.names)} kept")
+    return fig
 
 
 # --- demand-side maps -----------------------------------------------------------------------
@@ -629,6 +684,7 @@ def report_figures(
     path_set: PathSet | None = None,
     trips: pd.DataFrame | None = None,
     system: IntervalSystem | None = None,
+    screening: ScreeningResult | None = None,
 ) -> list[ReportFigure]:
     """Return the report's figures as PNG: those whose inputs are given, in report order.
 
@@ -652,6 +708,10 @@ def report_figures(
         if any(len(fit.counts) for fit in fits.values()):
             add("count-profiles", "Counted links: vehicles per hour, counted against each scenario's "
                 "simulation, the busiest links first.", plot_count_profiles(fits))
+    if screening is not None:
+        add("screening", "Parameter screening: each parameter's effect on the loss when moved alone "
+            "(or its Morris μ*), against the seed-noise threshold; SPSA calibrates the blue ones.",
+            plot_screening(screening))
     if spsa is not None and spsa.history:
         add("spsa-history", "SPSA: loss at the perturbed points, total travel time, and the parameters "
             "in normalised units, by iteration.", plot_spsa_history(spsa))
@@ -686,6 +746,7 @@ def write_report(
     system: IntervalSystem | None = None,
     title: str = "trajcal calibration report",
     figures: Sequence[ReportFigure] | None = None,
+    screening: ScreeningResult | None = None,
 ) -> Path:
     """Write the run's report as ONE self-contained HTML file (atomically); return its path.
 
@@ -696,7 +757,7 @@ def write_report(
     table = format_comparison(comparison_table(fits)) if fits else pd.DataFrame()
     if figures is None:
         figures = report_figures(fits, spsa=spsa, zones=zones, network=network, path_set=path_set,
-                                 trips=trips, system=system)
+                                 trips=trips, system=system, screening=screening)
     parts = [
         "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
         f"<title>{html.escape(title)}</title>", f"<style>{_CSS}</style></head><body>",
@@ -718,6 +779,15 @@ def write_report(
         parts += ["<h2>Where the travel-time error sits</h2>", _EDGE_ERRORS_TEXT,
                   edge_error_table(fits[_CALIBRATED].edges).to_html(index=False, escape=True, border=0,
                                                                     classes="table")]
+    if screening is not None:
+        parts += ["<h2>Parameter screening</h2>",
+                  f"<p>{html.escape(screening.message)} {screening.nfev} SUMO runs "
+                  f"({screening.method}, {screening.wall_time_s:,.0f} s); loss at the start "
+                  f"{screening.base_loss_s2:,.0f} s², seed noise {screening.noise_s2:,.0f} s² "
+                  f"(standard deviation over {len(screening.design.noise_rows)} seeds). SPSA calibrates: "
+                  f"<b>{html.escape(', '.join(screening.kept))}</b>.</p>",
+                  screening_table(screening).to_html(index=False, escape=True, border=0, classes="table",
+                                                     float_format=lambda v: f"{v:.4g}")]
     if spsa is not None:
         parts += ["<h2>Supply parameters (SPSA)</h2>",
                   f"<p>{html.escape(str(spsa.message))} {spsa.nit} iterations, {spsa.nfev} SUMO runs, "

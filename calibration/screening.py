@@ -34,6 +34,8 @@ so they can run side by side) — a city's loss in SUMO, or an analytic function
 
 from __future__ import annotations
 
+import dataclasses
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -211,7 +213,9 @@ class ScreeningResult:
     nfev : runs evaluated (the screening's cost).
     fallback : True when no effect exceeded the threshold and the largest was kept.
     message : one sentence on the outcome.
-    losses : every run's loss, in design order; ``design`` the runs.
+    losses : every run's loss, in design order; ``design`` the runs; ``info`` each run's
+        ``Evaluation.info`` when the batch function gave Evaluations.
+    wall_time_s : how long the batch of runs took.
     """
 
     names: tuple[str, ...]
@@ -229,6 +233,7 @@ class ScreeningResult:
     losses: np.ndarray
     design: ScreeningDesign
     info: tuple[Mapping, ...] = field(default_factory=tuple)
+    wall_time_s: float = float("nan")
 
     @property
     def method(self) -> str:
@@ -324,8 +329,10 @@ def screen_parameters(
     else:
         msg = f"unknown screening method {method!r}; choose 'oat' or 'morris'."
         raise InputError(msg)
+    start = time.perf_counter()
     outcomes = evaluate_batch(list(design.points), [int(r) for r in design.replicates])
+    wall_time_s = time.perf_counter() - start
     # an Evaluation (calibration.spsa) carries its run's info beside the loss; a number is a loss
     losses = [float(getattr(o, "loss", o)) for o in outcomes]
     info = [dict(getattr(o, "info", None) or {}) for o in outcomes]
-    return screen(design, losses, keep_ratio=keep_ratio, info=info)
+    return dataclasses.replace(screen(design, losses, keep_ratio=keep_ratio, info=info), wall_time_s=wall_time_s)

@@ -258,3 +258,13 @@ def evaluate_parameters(
     info = {**loss.as_dict(), "gridlocked": sim.summary["gridlocked"], "wall_time_s": sim.summary["wall_time_s"],
             "eval_s": time.perf_counter() - start}
     return Evaluation(loss=loss.loss_s2, total_travel_time_s=loss.total_travel_time_s, info=info)
+
+
+def screening_seed(seed: int, r: int) -> int:
+    """Return the SUMO seed of replicate ``r`` of a run's parameter screening (0: every design run).
+
+    The design's runs share replicate 0's seed (common random numbers: an effect is the
+    parameter's); the noise replicates at the start point take the next ones. Apart from
+    SPSA's (:func:`iteration_seed`, :func:`verification_seed`) and ``seed`` itself.
+    """
+    return 2 * 10**6 + seed * 1000 + r

@@ -240,7 +240,8 @@ def warm_started(supply: SupplyConfig, previous: dict[str, Any] | None) -> Suppl
     """Return ``supply`` starting SPSA from last week's values of the parameters it calibrates."""
     if not previous:
         return supply
-    start = {**supply.initial, **{k: v for k, v in previous.items() if k in supply.parameters}}
+    names = supply.calibrated_names()
+    start = {**supply.initial, **{k: v for k, v in previous.items() if k in names}}
     return SupplyConfig.model_validate({**supply.model_dump(), "initial": start})
 
 

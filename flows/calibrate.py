@@ -8,7 +8,7 @@ from prefect import flow
 
 from calibration.config import RunConfig
 from flows.demand import demand_stages
-from flows.supply import calibrate_supply
+from flows.supply import calibrate_supply, screen_supply
 from tasks import evaluation, inputs, run_folder, supply
 from tasks.caching import storage_from_setting
 from tasks.runners import evaluation_task_runner
@@ -35,13 +35,23 @@ def calibration_stages(config: RunConfig) -> dict:
     demand = demand_stages(config, net_file, network, trips, counts)
     observed = supply.write_observed_task(demand["weekday"], demand["cleaned"].trips, out / "supply")
     supply_config, measured = supply.plan_supply(config.supply, demand["speeds"])
+    runs = {"result_storage": storage_from_setting(config.cache_dir, config.result_storage_block)}
+    screening, screening_files = None, {}
+    if supply_config.screened:
+        # Which parameters SPSA calibrates, chosen on this city's demand (supply.screening).
+        screening = screen_supply.with_options(**runs, task_runner=evaluation_task_runner(
+            config.simulation.task_runner, workers=config.simulation.workers,
+            dask_address=config.simulation.dask_address),
+        )(demand["network"], [demand["demand"]["routes"]], observed, supply_config, config.simulation, config.seed,
+          fixed=measured, intervals_s=config.intervals_s)
+        supply_config, screening_files = supply.apply_screening(supply_config, screening, out / "supply")
     spsa = calibrate_supply.with_options(
-        result_storage=storage_from_setting(config.cache_dir, config.result_storage_block),
+        **runs,
         task_runner=evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers,
                                            dask_address=config.simulation.dask_address),
     )(demand["network"], [demand["demand"]["routes"]], observed, supply_config, config.simulation, config.seed,
       fixed=measured, intervals_s=config.intervals_s)
-    supply_files = supply.write_supply(spsa, out / "supply", measured)
+    supply_files = {**screening_files, **supply.write_supply(spsa, out / "supply", measured)}
     # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
     upsampled = evaluation.build_baseline_demand(demand["counted"].trips, config.intervals_s,
                                                  demand["rates"], demand["weekday"].reference_date,
@@ -60,7 +70,8 @@ def calibration_stages(config: RunConfig) -> dict:
                                                   config.seed, config.simulation)
     report_file = evaluation.write_report_task(out / "report.html", fits, spsa, config, network,
                                                demand["zones"]["geoparquet"], demand["path_set"],
-                                               demand["counted"].trips, demand["systems"][1], measured)
+                                               demand["counted"].trips, demand["systems"][1], measured,
+                                               screening)
     evaluation.publish_artifacts(fits, report_file, scenario_cfg)
     return run_folder.finish_run(config, network, trips, counts, {
         "network": demand["network"], "zones": demand["zones"], "demand": demand["demand"],

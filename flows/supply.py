@@ -1,4 +1,4 @@
-"""The supply flow: SPSA over SUMO meso parameters, its ± evaluations side by side."""
+"""The supply flows: the parameter screening, then SPSA over SUMO meso parameters, their runs side by side."""
 
 from __future__ import annotations
 
@@ -8,6 +8,8 @@ from prefect import flow
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from calibration.config import SimulationConfig, SupplyConfig
+from calibration.parameters import DEFAULT_PARAMETERS, PARAMETER_SPACE, screening_contexts
+from calibration.screening import ScreeningResult, screen_parameters
 from calibration.spsa import SPSAResult, final_candidates, spsa_minimize, with_verification
 from calibration.supply import SupplyProblem
 from tasks import supply
@@ -28,7 +30,9 @@ def calibrate_supply(
     With ``config.verify_replications`` > 0 the result's ``calibrated`` point is the final
     candidate that re-simulated best (``calibration.spsa.final_candidates``).
     """
-    problem = SupplyProblem(tuple(config.parameters), initial=config.initial, fixed=fixed or {})
+    # The screening is a step of the calibration flow; called alone with none listed, the paper's seven.
+    names = config.parameters if config.parameters is not None else DEFAULT_PARAMETERS
+    problem = SupplyProblem(tuple(names), initial=config.initial, fixed=fixed or {})
     loss_terms = {"intervals_s": intervals_s or (),
                   "interval_mean_weight": config.interval_mean_weight if intervals_s else 0.0}
     evaluate_batch = supply.batch_evaluator(
@@ -50,3 +54,28 @@ def calibrate_supply(
         problem, candidates, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, replications=config.verify_replications, **loss_terms)
     return with_verification(result, candidates, losses)
+
+
+@flow(name="trajcal-screening", log_prints=True, task_runner=ThreadPoolTaskRunner(max_workers=2))
+def screen_supply(
+    net_file: Path, route_files: list[Path], observed_file: Path,
+    config: SupplyConfig = SupplyConfig(), simulation: SimulationConfig = SimulationConfig(),
+    seed: int = 0, fixed: dict | None = None, intervals_s: list[tuple[float, float]] | None = None,
+) -> ScreeningResult:
+    """Return the screening of ``config.screening.parameters`` (all when None) from SPSA's start point.
+
+    Every run is SPSA's evaluation with SPSA's loss, all submitted at once; ``fixed`` are
+    the parameters fixed by measurement, held at their values.
+    """
+    screening = config.screening
+    names = tuple(screening.parameters or PARAMETER_SPACE)
+    problem = SupplyProblem(names, initial=config.initial, fixed=fixed or {})
+    evaluate_batch = supply.screening_evaluator(
+        problem, net_file=net_file, route_files=route_files, observed_file=observed_file, seed=seed,
+        simulation=simulation, intervals_s=intervals_s or (),
+        interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0)
+    return screen_parameters(
+        evaluate_batch, problem.x0, names=names, method=screening.method, step=screening.step,
+        trajectories=screening.trajectories, levels=screening.levels,
+        noise_replicates=screening.noise_replicates, keep_ratio=screening.keep_ratio,
+        contexts=screening_contexts(names, problem.values(problem.x0)), random_state=seed)

@@ -1,4 +1,4 @@
-"""Tasks of the supply stage: one SUMO evaluation of θ, fanned out 2q at a time."""
+"""Tasks of the supply stage: one SUMO evaluation of θ, fanned out 2q at a time; the screening before SPSA."""
 
 from __future__ import annotations
 
@@ -10,13 +10,14 @@ import pandas as pd
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 from prefect.futures import PrefectFuture
-from prefect.artifacts import create_progress_artifact, update_progress_artifact
+from prefect.artifacts import create_progress_artifact, create_table_artifact, update_progress_artifact
 
-from calibration import io, supply
+from calibration import io, report, supply
 from calibration.config import SimulationConfig, SupplyConfig
 from calibration.network_update import SpeedUpdate
 from calibration.simulation import sumo_version
 from calibration.demand import Demand
+from calibration.screening import ScreeningResult
 from calibration.spsa import Evaluation, SPSAIteration, SPSAResult
 from tasks.caching import CONTENT_INPUTS
 
@@ -133,17 +134,26 @@ def write_observed_task(weekday: Demand, trips: pd.DataFrame, out_dir: Path) -> 
 
 @task(cache_policy=NO_CACHE)
 def plan_supply(config: SupplyConfig, speeds: SpeedUpdate) -> tuple[SupplyConfig, dict]:
-    """Return the supply settings SPSA runs with and the parameters fixed by measurement."""
-    if not config.speed_factor_from_probes:
-        return config, {}
-    names, fixed = supply.measured_speed_factor(config.parameters, speeds.speed_factor)
+    """Return the supply settings SPSA (or the screening before it) runs with and the parameters fixed by measurement.
+
+    With ``config.screened`` the names go to ``config.screening.parameters`` (what is
+    screened) and ``parameters`` stays None until the screening has chosen.
+    """
+    names = config.calibrated_names()
+    fixed: dict = {}
     logger = get_run_logger()
-    if fixed:
-        logger.info("speed_factor %.3f, measured from the probes' off-peak speeds away from signals; "
-                    "SPSA calibrates %s", fixed["speed_factor"], ", ".join(names))
-    elif "speed_factor" in config.parameters:
-        logger.warning("too few unsignalised edges have enough off-peak probe traversals to measure "
-                       "speed_factor; SPSA calibrates it (network_update.min_observations sets how many)")
+    if config.speed_factor_from_probes:
+        names, fixed = supply.measured_speed_factor(names, speeds.speed_factor)
+        if fixed:
+            logger.info("speed_factor %.3f, measured from the probes' off-peak speeds away from signals; "
+                        "%s %s", fixed["speed_factor"], "screened:" if config.screened else "SPSA calibrates",
+                        ", ".join(names))
+        elif "speed_factor" in names:
+            logger.warning("too few unsignalised edges have enough off-peak probe traversals to measure "
+                           "speed_factor; SPSA calibrates it (network_update.min_observations sets how many)")
+    if config.screened:
+        screening = config.screening.model_copy(update={"parameters": list(names)})
+        return config.model_copy(update={"screening": screening}), fixed
     return config.model_copy(update={"parameters": list(names)}), fixed
 
 
@@ -162,3 +172,54 @@ def write_supply(result: SPSAResult, out_dir: Path, fixed: dict | None = None) -
             "chosen": result.chosen, "verification_loss_s2": dict(result.verification),
         }),
     }
+
+
+# --- the parameter screening before SPSA ------------------------------------------------------
+
+def screening_evaluator(
+    problem: supply.SupplyProblem, *, net_file: Path, route_files: Sequence[Path], observed_file: Path,
+    seed: int, simulation: SimulationConfig, intervals_s: Sequence[tuple[float, float]] = (),
+    interval_mean_weight: float = 0.0,
+) -> Callable[[list[np.ndarray], list[int]], list[Evaluation]]:
+    """Return the screening's batch function: every run submitted at once, SPSA's evaluation task and loss.
+
+    Replicate r runs with ``supply.screening_seed(seed, r)``. Each run is an `evaluate_theta`
+    (cached under θ, inputs, seed and SUMO version), so a re-run takes the screening from the cache.
+    """
+    submit = _submitter(problem, net_file, route_files, observed_file, simulation, intervals_s,
+                        interval_mean_weight)
+    logger = get_run_logger()
+
+    def evaluate_batch(points: list[np.ndarray], replicates: list[int]) -> list[Evaluation]:
+        logger.info("parameter screening: %d SUMO runs over %d parameters (%d at a time)", len(points),
+                    len(problem.names), simulation.workers)
+        futures = [submit(u, supply.screening_seed(seed, r), f"screen-{i}-r{r}")
+                   for i, (u, r) in enumerate(zip(points, replicates, strict=True))]
+        return [f.result() for f in futures]
+
+    return evaluate_batch
+
+
+@task(cache_policy=NO_CACHE)
+def apply_screening(config: SupplyConfig, result: ScreeningResult, out_dir: Path) -> tuple[SupplyConfig, dict]:
+    """Return the supply settings with the parameters the screening kept; write its table; publish it."""
+    table = result.report()
+    files = {
+        "screening": io.write_table(out_dir / "screening.parquet", table),
+        "screening_csv": io.write_text(out_dir / "screening.csv", table.to_csv(index=False)),
+        "screening_json": io.write_json(out_dir / "screening.json", {
+            "method": result.method, "kept": list(result.kept), "dropped": list(result.dropped),
+            "sumo_runs": result.nfev, "wall_time_s": result.wall_time_s, "noise_s2": result.noise_s2,
+            "threshold_s2": result.threshold_s2, "keep_ratio": result.keep_ratio,
+            "base_loss_s2": result.base_loss_s2, "fallback": result.fallback, "message": result.message,
+            "parameters": table.to_dict(orient="records"),
+        }),
+    }
+    create_table_artifact(table=report.screening_table(result).to_dict(orient="records"), key="parameter-screening",
+                          description=f"Parameter screening ({result.method}, {result.nfev} SUMO runs): "
+                                      f"{result.message}")
+    logger = get_run_logger()
+    (logger.warning if result.fallback else logger.info)(
+        "parameter screening (%s, %d SUMO runs, %.0f s): %s SPSA calibrates %s; dropped %s", result.method,
+        result.nfev, result.wall_time_s, result.message, ", ".join(result.kept), ", ".join(result.dropped) or "none")
+    return config.model_copy(update={"parameters": list(result.kept)}), files

@@ -233,3 +233,24 @@ def test_typical_day_floor_is_the_median_day_and_metrics_are_plain_json(fits):
     assert row["mse_s2"] == pytest.approx(fits["Calibrated"].mse_s2)
     assert len(row["by_interval"]) == len(fits["Calibrated"].by_interval)
     assert back["typical_day_floor_mse_by_day"] == {"1": 10.0}
+
+
+def test_report_shows_the_screening_table_and_bar_chart(tmp_path, fits):
+    from calibration.parameters import PARAMETER_SPACE
+    from calibration.report import plot_screening, screening_table
+    from calibration.screening import screen_parameters
+
+    names = ["meso_tls_penalty", "min_gap", "depart_speed"]
+    x0 = np.array([PARAMETER_SPACE[n].to_unit(PARAMETER_SPACE[n].default) for n in names])
+    shift = {0: 0.0, 1: 5.0, 2: -5.0}
+    result = screen_parameters(lambda pts, reps: [1000 + 800 * u[0] + 2 * u[1] + shift[r] for u, r in zip(pts, reps)],
+                               x0, names=names)
+    table = screening_table(result).set_index("parameter")
+    assert list(table.index) == names and list(table["kept"]) == ["yes", "no", "no"]
+    assert table.loc["meso_tls_penalty", "SUMO"] == "--meso-tls-penalty"
+    assert table.loc["meso_tls_penalty", "start"] == 0.0 and table.loc["meso_tls_penalty", "moved to"] == 0.5
+    assert table.loc["meso_tls_penalty", "effect (s²)"] == pytest.approx(200.0)
+    assert plot_screening(result).axes[0].get_xscale() == "log"
+    text = write_report(tmp_path / "r.html", fits, screening=result).read_text()
+    assert "<h2>Parameter screening</h2>" in text and 'id="screening"' in text
+    assert "SPSA calibrates: <b>meso_tls_penalty</b>" in text and "6 SUMO runs" in text

@@ -153,7 +153,7 @@ def _config(small_twin: Path, out: Path) -> dict:
         "network": str(small_twin / "input" / "network.net.xml"), "output_dir": str(out / "run"),
         "result_storage": str(out / "cache"), "city": "twin-small",
         "penetration_rate": spec["penetration_rate"], "seed": spec["seed"],
-        "supply": {"max_iter": 1}, "zoning": {"n_zones": 8},
+        "supply": {"max_iter": 1, "screening": {"enabled": False}}, "zoning": {"n_zones": 8},
     }
 
 

@@ -73,7 +73,13 @@ def _check_outputs(run: Path, log: str) -> None:
     floor_days = metrics["typical_day_floor_mse_by_day"]
     assert scenarios["Floor (typical day)"]["mse_s2"] == pytest.approx(next(iter(floor_days.values())))
     html = (run / "report.html").read_text()
-    assert html.count("<img") >= 10 and "Floor (typical day)" in html and 'id="edge-errors"' in html
+    # the screening chose what SPSA calibrates: the signal penalty moves the loss, the rerouting
+    # period without rerouting devices cannot
+    screening = json.loads((run / "supply" / "screening.json").read_text())
+    assert screening["sumo_runs"] == 5 and "meso_tls_penalty" in screening["kept"], screening
+    assert "rerouting_period" in screening["dropped"]
+    assert "<h2>Parameter screening</h2>" in html and 'id="screening"' in html
+    assert html.count("<img") >= 11 and "Floor (typical day)" in html and 'id="edge-errors"' in html
     # where the error sits: every scenario's table, and the calibrated one as map lines for QGIS
     edges = pd.read_parquet(run / "evaluation" / "edge_errors.parquet")
     assert set(edges["scenario"]) == set(scenarios) and edges["n_trips"].gt(0).all()
@@ -104,6 +110,10 @@ def twin_config(tmp_path_factory) -> Path:
     raw = yaml.safe_load(config.read_text())
     raw["supply"]["max_iter"] = 3
     raw["supply"]["tol"] = 0.0
+    # the screening as the default runs it, over four parameters (speed_factor is measured): 5 runs
+    assert raw["supply"]["parameters"] is None and raw["supply"]["screening"]["enabled"]
+    raw["supply"]["screening"] |= {"parameters": ["meso_tls_penalty", "speed_factor", "min_gap", "rerouting_period"],
+                                   "noise_replicates": 1}
     config.write_text(yaml.safe_dump(raw))
     return config
 
@@ -126,6 +136,7 @@ def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_con
     resumed_log = _calibrate(twin_config, tmp_path)
     resumed = _states(resumed_log)
     assert resumed["evaluate-k0-plus0"] == "Cached" and resumed["evaluate-k0-minus0"] == "Cached", resumed
+    assert resumed["evaluate-screen-0-r0"] == "Cached" and resumed["evaluate-screen-4-r1"] == "Cached", resumed
     for k in (1, 2):
         assert resumed[f"evaluate-k{k}-plus0"] == "Completed", resumed
     for name in ("build_network", "load_trips", "clean_trips", "fit_zones", "build_path_set", "build_demand"):

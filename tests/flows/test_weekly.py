@@ -39,7 +39,8 @@ def weekly_case(small_twin, tmp_path):
         city="twin-small", partitions_dir=partitions, counts=small_twin / "input" / "counts.parquet",
         network=small_twin / "input" / "network.net.xml", root_dir=tmp_path / "weeks", weeks=1,
         weekdays=["mon", "tue"], penetration_rate=spec["penetration_rate"], seed=spec["seed"],
-        supply={"max_iter": 1}, zoning={"n_zones": 8},  # one SPSA iteration, no BIC search: seconds
+        # one SPSA iteration over the paper's seven (no screening), no BIC search: seconds
+        supply={"max_iter": 1, "screening": {"enabled": False}}, zoning={"n_zones": 8},
     )
     return config, partitions, next_week
 
