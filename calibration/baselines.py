@@ -214,8 +214,9 @@ def twin_floor_case(truth_dir: Path, observed: pd.DataFrame, *, seed: int | None
     truth = pd.read_parquet(truth_dir / "trips.parquet", columns=["day", "vehicle_id", "trip_id"])
     truth = truth[truth["trip_id"].notna()]
     trip_id = observed["vehicle_id"].astype(str).str.removeprefix(PROBE_PREFIX)
+    slow = observed["slow"].to_numpy(bool) if "slow" in observed.columns else False
     matched = pd.DataFrame({"trip_id": trip_id.to_numpy(), "depart_s": observed["depart_s"].to_numpy(),
-                            "observed_s": observed["observed_s"].to_numpy()}).merge(truth, on="trip_id")
+                            "observed_s": observed["observed_s"].to_numpy(), "slow": slow}).merge(truth, on="trip_id")
     if matched.empty:
         msg = f"none of the tagged trips is a probe of the twin in {truth_dir}; no floor can be built."
         raise InputError(msg)
@@ -229,7 +230,7 @@ def twin_floor_case(truth_dir: Path, observed: pd.DataFrame, *, seed: int | None
         route_file=truth_dir / "routes" / f"day{day}.rou.xml",
         parameters=dict(meta["true_parameters"]),
         seed=twin_seed + 1 if seed is None else seed,
-        observed=matched[["vehicle_id", "depart_s", "observed_s"]].reset_index(drop=True),
+        observed=matched[["vehicle_id", "depart_s", "observed_s", "slow"]].reset_index(drop=True),
         day=day,
     )
 

@@ -1,9 +1,18 @@
-"""Drop abnormal trips: empty, unknown or disconnected routes and implausible average speeds.
+"""Drop what is physically implausible: undrivable routes, broken time stamps, jumps, > 100 mph.
 
-Stage 2 of the method. The paper removes trips whose average speed is below 5 mph
-(parking search, idling off-street) or above 100 mph (GPS drift). A trip must also
-be drivable on the network the later stages use: every edge known, every consecutive
-pair of edges joined by a junction connection.
+Stage 2 of the method. A trip must be drivable on the network the later stages use
+(every edge known, every consecutive pair of edges joined by a junction connection), its
+time stamps must be consistent (arrival after departure, the edges left in order and
+within the trip), it must not jump (a long edge passed faster than ``max_speed_mph``: a
+teleport-like gap in the trace), and its average speed must not exceed ``max_speed_mph``
+(GPS drift). These are data errors, and the trips are dropped.
+
+The paper also removes trips below 5 mph (parking search, idling off-street). In a
+congested city most trips that slow are the queues themselves: a drivable route with
+consistent time stamps at 3 mph is a car in a jam. Such trips are flagged ``too_slow``
+and returned in :attr:`CleaningResult.slow`, not thrown away: they count as demand
+(:meth:`CleaningResult.for_demand`) and, by default, in the travel-time comparison and
+SPSA's loss (``cleaning.score_slow_trips``; the paper's rule keeps them out).
 """
 
 from __future__ import annotations
@@ -25,8 +34,19 @@ MPS_PER_MPH = 0.44704
 DEPARTURE_BIN_S = 1800.0
 """Width of the time-of-day bins in which :meth:`CleaningResult.departure_weights` counts drops."""
 
-DROP_REASONS = ("empty_route", "unknown_edge", "disconnected", "too_slow", "too_fast")
+DROP_REASONS = ("empty_route", "unknown_edge", "disconnected", "broken_times", "jump", "too_fast", "too_slow")
 """Why a trip is dropped, in the order the checks run; a trip gets the first that applies."""
+
+IMPLAUSIBLE_REASONS = DROP_REASONS[:-1]
+"""The reasons that are data errors; ``too_slow`` is not one of them (see the module docstring)."""
+
+TIME_TOLERANCE_S = 1.0
+"""How far an edge's exit time may lie outside the trip, or before the previous edge's, in
+seconds: SUMO and map matchers round times to the step."""
+
+JUMP_MIN_LENGTH_M = 100.0
+"""Shortest edge on which a pass above ``max_speed_mph`` counts as a jump: a short edge's
+exit times are too close for a speed to mean anything."""
 
 
 @dataclass(frozen=True)
@@ -48,20 +68,25 @@ class CleaningResult:
     def for_demand(self) -> CleaningResult:
         """Return the trips that count as demand: the kept ones and the too-slow ones, in input order.
 
-        A trip below the speed rule has a drivable route and was a vehicle on it; its
-        travel time is what is implausible (a parking search, a car that idled). In a
-        congested city most such probes are stuck in the worst queues, on the paths that
-        lead into them: on the demo twin 3-6 % of the probes of the peak hours, and with
-        them dropped the estimated demand no longer formed those queues (simulated with
-        the true parameters, 0.1 % of its AM trips were that slow against 1.3 % in a true
-        day). So they count in the zones, paths, G and x̃, and stay out of the travel-time
-        comparison, which takes :attr:`trips`.
+        A trip below the speed rule has a drivable route and consistent time stamps: it
+        was a vehicle on that route. In a congested city most such probes are stuck in the
+        worst queues, on the paths that lead into them: on the demo twin 3-6 % of the
+        probes of the peak hours, and with them dropped the estimated demand no longer
+        formed those queues (simulated with the true parameters, 0.1 % of its AM trips
+        were that slow against 1.3 % in a true day). So they count in the zones, paths, G
+        and x̃, and (unless the paper's rule is chosen) in the travel-time comparison;
+        the free-flow speeds of the network update read :attr:`trips` only.
         """
         if self.slow is None or self.slow.empty:
             return self
         trips = pd.concat([self.trips, self.slow]).sort_index(kind="stable")
         dropped = self.dropped[self.dropped["reason"] != "too_slow"].reset_index(drop=True)
         return CleaningResult(trips=trips, dropped=dropped, slow=self.slow.iloc[:0])
+
+    @property
+    def n_implausible(self) -> int:
+        """Return how many trips were dropped as data errors (every reason but ``too_slow``)."""
+        return int(self.dropped["reason"].isin(IMPLAUSIBLE_REASONS).sum())
 
     def summary(self) -> pd.Series:
         """Return the number of dropped trips per reason (every reason, zeros included)."""
@@ -145,10 +170,14 @@ def clean_trips(
     2. ``unknown_edge``: an edge is not in ``edges``.
     3. ``disconnected``: some consecutive pair ``(e_i, e_i+1)`` has ``e_i+1`` not in
        ``successors[e_i]``.
-    4. ``too_slow`` / ``too_fast``: the average speed is below ``min_speed_mph`` or
-       above ``max_speed_mph`` (the bounds themselves are kept). A trip whose
-       ``arrival_s`` is not after its ``depart_s`` has no finite speed and counts as
-       ``too_fast``.
+    4. ``broken_times``: ``arrival_s`` is not after ``depart_s``, or (with
+       ``exit_times_s``) an edge is left before the previous one, before the departure or
+       after the arrival (by more than :data:`TIME_TOLERANCE_S`).
+    5. ``jump``: (with ``exit_times_s``) an edge of at least :data:`JUMP_MIN_LENGTH_M`
+       after the first is passed faster than ``max_speed_mph``.
+    6. ``too_fast`` / ``too_slow``: the average speed is above ``max_speed_mph`` or below
+       ``min_speed_mph`` (the bounds themselves are kept). The too-slow trips are
+       plausible (a queue) and come back in :attr:`CleaningResult.slow`.
 
     The average speed is the route length over ``arrival_s - depart_s``, where the route
     length is the sum of the full lengths of its edges. SUMO's own ``routeLength``
@@ -225,15 +254,16 @@ def clean_trips(
     known = codes >= 0
     route_length_m = np.bincount(trip_of[known], weights=lengths_m[codes[known]], minlength=n_trips)
     duration_s = arrival_s - depart_s
+    for trip in np.flatnonzero(routable & (duration_s <= 0)).tolist():
+        dropped[trip] = ("broken_times", f"arrival_s {arrival_s[trip]:g} is not after depart_s {depart_s[trip]:g}")
+        routable[trip] = False
+    if "exit_times_s" in trips.columns:
+        _check_exit_times(trips, routable, offsets, codes, lengths_m, depart_s, arrival_s,
+                          max_speed_mph * MPS_PER_MPH, dropped)
     with np.errstate(divide="ignore", invalid="ignore"):
         speed_mph = np.where(duration_s > 0, route_length_m / duration_s, np.inf) / MPS_PER_MPH
     implausible = routable & ((speed_mph < min_speed_mph) | (speed_mph > max_speed_mph))
     for trip in np.flatnonzero(implausible).tolist():
-        if duration_s[trip] <= 0:
-            dropped[trip] = ("too_fast",
-                             f"arrival_s {arrival_s[trip]:g} is not after depart_s {depart_s[trip]:g}, "
-                             f"so the average speed is infinite")
-            continue
         slow = speed_mph[trip] < min_speed_mph
         dropped[trip] = ("too_slow" if slow else "too_fast",
                          f"average speed {speed_mph[trip]:.1f} mph ({route_length_m[trip]:.0f} m in "
@@ -251,6 +281,57 @@ def clean_trips(
     }, columns=["trip_id", "depart_s", "reason", "detail"])
     too_slow = np.array([r for r in rows if dropped[r][0] == "too_slow"], dtype=np.int64)
     return CleaningResult(trips=trips.loc[kept], dropped=table, slow=trips.iloc[too_slow])
+
+
+def _check_exit_times(
+    trips: pd.DataFrame, routable: np.ndarray, offsets: np.ndarray, codes: np.ndarray,
+    lengths_m: np.ndarray, depart_s: np.ndarray, arrival_s: np.ndarray, max_speed_mps: float,
+    dropped: dict[int, tuple[str, str]],
+) -> None:
+    """Flag ``broken_times`` and ``jump`` from the edges' exit times (trips without them pass).
+
+    Broken: an edge left more than :data:`TIME_TOLERANCE_S` before the one before it, before
+    the departure or after the arrival. A jump: an edge of at least
+    :data:`JUMP_MIN_LENGTH_M` (not the first, whose start position a trace does not give)
+    left faster than ``max_speed_mps`` after the one before. Trips found are marked not
+    ``routable`` in place and get their reason in ``dropped``.
+    """
+    exits_col = trips["exit_times_s"]
+    n_exits = np.diff(_list_offsets(exits_col))
+    has = routable & (n_exits == np.diff(offsets)) & (n_exits > 0)
+    if not has.any():
+        return
+    flat = np.asarray(_flat_values(exits_col), dtype=float)
+    exit_offsets = _list_offsets(exits_col)
+    trip_of = np.repeat(np.arange(len(trips)), n_exits)
+    use = has[trip_of]
+    first = np.zeros(len(flat), dtype=bool)
+    first[exit_offsets[:-1][n_exits > 0]] = True
+    previous = np.empty_like(flat)
+    previous[1:] = flat[:-1]
+    previous[first] = depart_s[trip_of[first]]
+    step_s = flat - previous
+    back = use & ((step_s < -TIME_TOLERANCE_S) | (flat > arrival_s[trip_of] + TIME_TOLERANCE_S))
+    for trip, at in _first_per_trip(trip_of[back], np.flatnonzero(back)).items():
+        position = at - exit_offsets[trip]
+        before = "the departure" if position == 0 else f"edge {position - 1}"
+        dropped[trip] = ("broken_times", f"edge {position} is left at {flat[at]:g} s, "
+                         f"{-step_s[at]:.0f} s before {before}" if step_s[at] < -TIME_TOLERANCE_S else
+                         f"edge {position} is left at {flat[at]:g} s, after the arrival {arrival_s[trip]:g} s")
+        routable[trip] = False
+        has[trip] = False
+    # the route position of each exit time (the lists are as long as the routes where ``has``)
+    route_at = offsets[trip_of] + np.arange(len(flat)) - exit_offsets[trip_of]
+    code = np.where(has[trip_of], codes[np.clip(route_at, 0, max(len(codes) - 1, 0))], -1)
+    edge_length = np.where(code >= 0, lengths_m[np.maximum(code, 0)], 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        jumped = (has[trip_of] & ~first & (edge_length >= JUMP_MIN_LENGTH_M)
+                  & (edge_length > max_speed_mps * np.maximum(step_s, 0.0)))
+    for trip, at in _first_per_trip(trip_of[jumped], np.flatnonzero(jumped)).items():
+        position = at - exit_offsets[trip]
+        dropped[trip] = ("jump", f"edge {position} ({edge_length[at]:.0f} m) is passed in {max(step_s[at], 0):.1f} s, "
+                         f"faster than {max_speed_mps / MPS_PER_MPH:g} mph")
+        routable[trip] = False
 
 
 def _successor_keys(successors: Mapping[str, Iterable[str]], edge_ids: pd.Index) -> np.ndarray:

@@ -29,11 +29,24 @@ class _Section(BaseModel):
 class CleaningConfig(_Section):
     """Stage 2: abnormal-trip removal."""
 
-    min_speed_mph: float = Field(5.0, gt=0, description="drop trips slower than this on average")
+    min_speed_mph: float = Field(5.0, gt=0, description="trips slower than this on average are flagged slow "
+                                                         "(a queue, not a data error: see score_slow_trips)")
     max_speed_mph: float = Field(100.0, gt=0, description="drop trips faster than this on average")
     slow_trips_in_demand: bool = Field(
-        True, description="trips below min_speed_mph still count as demand on their routes (they stay out "
-                          "of the travel-time comparison); false drops them everywhere, as the paper does")
+        True, description="trips below min_speed_mph count as demand on their routes; false drops them "
+                          "everywhere, as the paper does")
+    score_slow_trips: bool = Field(
+        True, description="trips below min_speed_mph count in SPSA's loss (every tagged trip is scored; the "
+                          "comparison shows the paper's rule in rows of its own); false: the paper's rule, "
+                          "SPSA's loss leaves them out")
+
+    @model_validator(mode="after")
+    def _slow_trips_scored_only_as_demand(self) -> CleaningConfig:
+        if self.score_slow_trips and not self.slow_trips_in_demand:
+            msg = ("cleaning.score_slow_trips needs cleaning.slow_trips_in_demand: a trip that is not in the "
+                   "demand cannot be scored; set score_slow_trips: false too (the paper's rule)")
+            raise ValueError(msg)
+        return self
 
 
 class NetworkUpdateConfig(_Section):

@@ -8,9 +8,12 @@ times, the link counts and the demand's vehicle table into a :class:`ScenarioFit
   end of the simulated day (the last interval's end plus ``grace_s``), with the
   shares SUMO loaded and inserted beside it;
 * **travel time** — over the tagged probe trips that depart in the main intervals
-  (all but the first and last) and arrive: MSE (the paper's), RMSE, MAPE and the
-  share within 15% of the observed time; ``loss_s2`` is SPSA's L(θ) of the same run
-  (unfinished trips charged a lower bound, see ``calibration.supply.travel_time_loss``);
+  (all but the first and last) and arrive, every one of them, the trips below cleaning's
+  speed rule (the queues) too: MSE (the paper's), RMSE, MAPE and the share within 15% of
+  the observed time; a simulated trip runs from its scheduled departure to its arrival, a
+  wait to get onto the network included, as a probe's trace does; beside it the MSE under
+  the paper's rule (the slow trips left out); ``loss_s2`` is SPSA's L(θ) of the same run
+  (unfinished trips charged a flat penalty, see ``calibration.supply.travel_time_loss``);
 * **link counts** — GEH of each counted link and window on hourly flows, and the
   share below 5 (practitioners ask for at least 85%);
 * **where the error sits** — per edge, the share of the compared trips that drove it and
@@ -34,12 +37,13 @@ import pandas as pd
 
 from calibration import metrics
 from calibration._errors import InputError
-from calibration.simulation import SimulationResult
+from calibration.simulation import SimulationResult, trip_time_s
 from calibration.supply import travel_time_loss
 
 __all__ = [
     "DEFAULT_DESCRIPTIONS",
     "GEH_TARGET_SHARE",
+    "PAPER_RULE_SUFFIX",
     "ScenarioFit",
     "comparison_table",
     "edge_errors",
@@ -62,6 +66,10 @@ DEFAULT_DESCRIPTIONS: dict[str, tuple[str, str]] = {
     "Floor": ("True demand", "True parameters, another seed"),
     "Floor (typical day)": ("True demand of another day", "True parameters, another seed"),
 }
+
+
+PAPER_RULE_SUFFIX = "(paper's rule)"
+"""Appended to a scenario's name in the comparison rows that leave the trips below the speed rule out."""
 
 
 def interval_label(begin_s: float, end_s: float) -> str:
@@ -99,6 +107,8 @@ class ScenarioFit:
     n_tagged : tagged probe trips departing in the main intervals.
     n_compared : those of them that arrived (the trips the travel-time figures are over).
     mse_s2, rmse_s, mape, within_15pct : travel-time fit over the ``n_compared`` trips.
+    n_slow : those of them below cleaning's speed rule (``slow`` in ``observed``).
+    mse_s2_paper_rule : the MSE over the compared trips without the slow ones (the paper's rule).
     loss_s2 : SPSA's loss L(θ) of this run (unfinished tagged trips charged a lower bound).
     mean_simulated_s, mean_observed_s : mean travel times over the ``n_compared`` trips.
     geh_share_below_5 : share of counted link windows with GEH < 5 (NaN without routes).
@@ -137,6 +147,8 @@ class ScenarioFit:
     trip_length_m: np.ndarray
     edges: pd.DataFrame = field(default_factory=pd.DataFrame)
     summary: Mapping[str, float] = field(default_factory=dict)
+    n_slow: int = 0
+    mse_s2_paper_rule: float = float("nan")
 
     def as_row(self) -> dict[str, float]:
         """Return the scalar figures as one flat row (for tables, logs and artifacts)."""
@@ -148,6 +160,7 @@ class ScenarioFit:
             "within_15pct": self.within_15pct, "loss_s2": self.loss_s2,
             "mean_simulated_s": self.mean_simulated_s, "mean_observed_s": self.mean_observed_s,
             "geh_share_below_5": self.geh_share_below_5, "n_count_windows": self.n_count_windows,
+            "n_slow": self.n_slow, "mse_s2_paper_rule": self.mse_s2_paper_rule,
         }
 
 
@@ -166,8 +179,8 @@ def evaluate_scenario(
     Parameters
     ----------
     sim : the SUMO run; GEH needs its routes (``run_simulation(record_routes=True)``).
-    observed : ``vehicle_id``, ``depart_s``, ``observed_s`` of the tagged probe trips
-        (``calibration.supply.observed_travel_times``).
+    observed : ``vehicle_id``, ``depart_s``, ``observed_s`` and optional ``slow`` of the
+        tagged probe trips (``calibration.supply.observed_travel_times``).
     counts : ``edge_id``, ``begin_s``, ``end_s``, ``count`` and optional ``weight``;
         windows of weight 0 are left out.
     vehicles : the demand's full-scale vehicles: ``vehicle_id``, ``depart_s``, ``edges``
@@ -223,6 +236,7 @@ def evaluate_scenario(
 
     compared = trips[trips["in_main"] & trips["arrived"]]
     figures = _travel_time_figures(compared)
+    paper_rule = _travel_time_figures(compared[~compared["slow"]])
     summary = dict(sim.summary)
     arrived_lengths = _driven_length_m(sim.trips[sim.trips["arrived"]], pd.Series(edge_length_m, dtype=float))
     return ScenarioFit(
@@ -242,6 +256,7 @@ def evaluate_scenario(
         by_interval=by_interval, trips=trips.drop(columns=["in_main"]), counts=count_table,
         trip_length_m=arrived_lengths, summary=summary,
         edges=edge_errors(compared, routes, count_table["edge_id"]),
+        n_slow=int(compared["slow"].sum()), mse_s2_paper_rule=paper_rule["mse_s2"],
     )
 
 
@@ -302,6 +317,10 @@ def comparison_table(
     capacity, system throughput (share of full-scale trips completed) and the travel
     time MSE (s²). ``descriptions`` maps a scenario name to its (network flow,
     capacity) text; the standard names take theirs from ``DEFAULT_DESCRIPTIONS``.
+
+    The rows score every tagged trip. Where some were below cleaning's speed rule, rows
+    of the paper's rule follow (``<scenario> (paper's rule)``: the slow trips left out;
+    only the MSE and the trips compared differ).
     """
     described = {**DEFAULT_DESCRIPTIONS, **(descriptions or {})}
     rows = []
@@ -315,6 +334,15 @@ def comparison_table(
             "Loss L(θ) (s²)": fit.loss_s2, "Trips compared": fit.n_compared,
             "Full-scale trips": fit.n_trips, "Teleports": fit.teleports,
         })
+    if any(fit.n_slow for fit in fits.values()):
+        for name, fit in fits.items():
+            flow, capacity = described.get(name, ("", ""))
+            rows.append({
+                "Scenario": f"{name} {PAPER_RULE_SUFFIX}", "Network flow": flow,
+                "Link and node capacity": capacity, "System throughput (trips)": fit.throughput,
+                "MSE (travel time, s²)": fit.mse_s2_paper_rule, "Trips compared": fit.n_compared - fit.n_slow,
+                "Full-scale trips": fit.n_trips,
+            })
     return pd.DataFrame(rows)
 
 
@@ -350,7 +378,8 @@ def _trip_table(
     window_s: tuple[float, float],
 ) -> pd.DataFrame:
     """Return one row per tagged trip: observed against simulated length, time and speed."""
-    obs = observed[["vehicle_id", "depart_s", "observed_s"]].drop_duplicates("vehicle_id")
+    obs = observed[["vehicle_id", "depart_s", "observed_s"]].assign(
+        slow=observed["slow"].astype(bool) if "slow" in observed.columns else False).drop_duplicates("vehicle_id")
     ids = obs["vehicle_id"].astype(str)
     if len(obs) and not (sim_trips.index.get_indexer(ids.to_numpy(object)) >= 0).any():
         msg = ("none of the tagged probe vehicles is in the simulation's output: does the "
@@ -361,7 +390,7 @@ def _trip_table(
     sim = sim_trips.reindex(ids)
     depart = obs["depart_s"].to_numpy(float)
     observed_s = obs["observed_s"].to_numpy(float)
-    simulated_s = sim["travel_time_s"].to_numpy(float)
+    simulated_s = trip_time_s(sim).to_numpy(float)
     simulated_length = _driven_length_m(sim, lengths)
     arrived = sim["arrived"].eq(True).to_numpy()  # NaN (not in the run) is not arrived
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -377,6 +406,7 @@ def _trip_table(
             "observed_speed_mps": observed_length / observed_s,
             "simulated_speed_mps": simulated_length / simulated_s,
             "arrived": arrived,
+            "slow": obs["slow"].to_numpy(bool),
             "in_main": (depart >= window_s[0]) & (depart < window_s[1]),
         })
     return table

@@ -602,6 +602,10 @@ def result_markdown(fits: Mapping[str, ScenarioFit], report_file: Path | None = 
             f"{fit.within_15pct:.0%} within 15% of the observed time; GEH < 5 on "
             f"{fit.geh_share_below_5:.0%} of {fit.n_count_windows} counted link windows.",
         ]
+        if fit.n_slow:
+            lines.append(f"- **Every tagged trip is scored**: {fit.n_slow:,} of them averaged below the speed "
+                         f"rule (queued, not data errors); the paper's rule, without them, gives "
+                         f"{fit.mse_s2_paper_rule:,.0f} s².")
         for sentence in edge_error_summary(fit.edges, top=1):
             lines.append(f"- **Where the error sits**: {sentence} (the report's table of that name lists "
                          "the next ones).")

@@ -86,6 +86,17 @@ class SimulationResult:
         return self.summary.get("arrived", 0) / loaded if loaded else float("nan")
 
 
+def trip_time_s(trips: pd.DataFrame) -> pd.Series:
+    """Return each simulated trip's time as a probe records it: intended departure to arrival.
+
+    SUMO's ``duration`` starts when a vehicle enters the network; one that waited for room
+    on its first edge (``depart_delay_s``) was already on its way, and a GPS trace starts
+    when the trip does, so the wait counts. NaN for a trip that did not arrive.
+    """
+    delay = trips["depart_delay_s"].fillna(0.0) if "depart_delay_s" in trips.columns else 0.0
+    return trips["travel_time_s"] + delay
+
+
 def write_vtype_file(path: Path, values: Mapping[str, param_space.ParameterValue]) -> Path:
     """Write an additional file that redefines SUMO's default passenger vehicle type."""
     attributes = {"id": "DEFAULT_VEHTYPE", "vClass": "passenger"}

@@ -23,7 +23,7 @@ import pandas as pd
 
 from calibration import parameters as param_space
 from calibration._errors import InputError
-from calibration.simulation import SimulationResult, run_simulation
+from calibration.simulation import SimulationResult, run_simulation, trip_time_s
 from calibration.spsa import Evaluation
 
 MAIN_WINDOW_S = (7 * 3600.0, 22 * 3600.0)
@@ -136,7 +136,13 @@ def measured_speed_factor(
 
 
 def observed_travel_times(probe_trips: pd.DataFrame, *, vehicle_id_column: str = "vehicle_id") -> pd.DataFrame:
-    """Return ``vehicle_id``, ``depart_s``, ``observed_s`` (O_k) of the tagged probe trips."""
+    """Return ``vehicle_id``, ``depart_s``, ``observed_s`` (O_k) and ``slow`` of the tagged probe trips.
+
+    ``depart_s`` is when the trip started (the car ready to leave, a wait to get onto the
+    road included) and ``observed_s`` runs from there to the arrival. ``slow`` flags the
+    trips below cleaning's speed rule (from the input's ``slow`` column, else False): they
+    are scored unless the paper's rule is chosen (``travel_time_loss(score_slow=False)``).
+    """
     missing = {vehicle_id_column, "depart_s", "arrival_s"} - set(probe_trips.columns)
     if missing:
         msg = f"probe trips lack column(s) {sorted(missing)} needed for the travel-time loss."
@@ -145,6 +151,8 @@ def observed_travel_times(probe_trips: pd.DataFrame, *, vehicle_id_column: str =
         "vehicle_id": probe_trips[vehicle_id_column].astype(str).to_numpy(),
         "depart_s": probe_trips["depart_s"].to_numpy(float),
         "observed_s": (probe_trips["arrival_s"] - probe_trips["depart_s"]).to_numpy(float),
+        "slow": (probe_trips["slow"].fillna(False).astype(bool).to_numpy() if "slow" in probe_trips.columns
+                 else np.zeros(len(probe_trips), dtype=bool)),
     })
     return out
 
@@ -177,8 +185,15 @@ def travel_time_loss(
     unfinished_penalty_s: float = UNFINISHED_PENALTY_S,
     intervals_s: Sequence[tuple[float, float]] = (),
     interval_mean_weight: float = 0.0,
+    score_slow: bool = True,
 ) -> LossBreakdown:
     """Return the travel-time MSE of the tagged trips departing in ``window_s``, and L(θ).
+
+    A simulated trip's time runs from its scheduled departure to its arrival (SUMO's
+    duration plus its depart delay, :func:`calibration.simulation.trip_time_s`), as a
+    probe's does. Every tagged trip counts, the ones below cleaning's speed rule too (the
+    queues the model must form); ``score_slow=False`` is the paper's rule, which leaves
+    the trips flagged ``slow`` in ``observed`` out.
 
     A tagged vehicle that does not arrive (or was never loaded, in a run SUMO stopped
     as gridlocked) is charged ``unfinished_penalty_s`` of error, so that parameters
@@ -195,12 +210,14 @@ def travel_time_loss(
     interval, the short evening one too, is fitted first.
     """
     obs = observed[(observed["depart_s"] >= window_s[0]) & (observed["depart_s"] < window_s[1])]
+    if not score_slow and "slow" in obs.columns:
+        obs = obs[~obs["slow"].astype(bool)]
     if obs.empty:
         msg = (f"no tagged probe trip departs in the main window {window_s[0]:.0f}-{window_s[1]:.0f} s; "
                "the loss cannot be computed. Check the route file's tagged vehicles.")
         raise InputError(msg)
     trips = sim.trips.set_index("vehicle_id")
-    sim_tt = trips["travel_time_s"].reindex(obs["vehicle_id"]).to_numpy(float)
+    sim_tt = trip_time_s(trips).reindex(obs["vehicle_id"]).to_numpy(float)
     present = trips.index.intersection(obs["vehicle_id"])
     n_missing = len(obs) - len(present)
     if n_missing == len(obs):
@@ -246,6 +263,7 @@ def evaluate_parameters(
     window_s: tuple[float, float] = MAIN_WINDOW_S,
     intervals_s: Sequence[tuple[float, float]] = (),
     interval_mean_weight: float = 0.0,
+    score_slow: bool = True,
 ) -> Evaluation:
     """Return L(θ) of one full-weekday SUMO meso run with parameters ``values`` (see `travel_time_loss`)."""
     start = time.perf_counter()
@@ -254,7 +272,7 @@ def evaluate_parameters(
         time_to_teleport_s=time_to_teleport_s, max_teleports=max_teleports, record_routes=False,
     )
     loss = travel_time_loss(sim, observed, window_s=window_s, intervals_s=intervals_s,
-                            interval_mean_weight=interval_mean_weight)
+                            interval_mean_weight=interval_mean_weight, score_slow=score_slow)
     info = {**loss.as_dict(), "gridlocked": sim.summary["gridlocked"], "wall_time_s": sim.summary["wall_time_s"],
             "eval_s": time.perf_counter() - start}
     return Evaluation(loss=loss.loss_s2, total_travel_time_s=loss.total_travel_time_s, info=info)

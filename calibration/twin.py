@@ -490,7 +490,12 @@ def _gps_points(net: Network, edges: pd.Series, rng: np.random.Generator,
 
 
 def _make_abnormal(probes: pd.DataFrame, net: Network, spec: TwinSpec) -> pd.DataFrame:
-    """Return the probes with a few trips' times stretched below 5 mph or squeezed above 100 mph."""
+    """Return the probes with a few data errors: GPS drift above 100 mph or a clock that runs back.
+
+    Both are what cleaning drops as physically implausible. A trip that is merely slow is
+    not made here: below 5 mph with a drivable route and consistent time stamps is what a
+    queue looks like, and cleaning keeps it (see ``calibration.cleaning``).
+    """
     rng = np.random.default_rng([spec.probe_draw_seed(), 3])
     probes = probes.copy()
     probes["abnormal"] = ""
@@ -498,23 +503,28 @@ def _make_abnormal(probes: pd.DataFrame, net: Network, spec: TwinSpec) -> pd.Dat
     if n == 0:
         return probes
     chosen = rng.choice(len(probes), size=n, replace=False)
-    kinds = np.where(rng.permutation(n) % 2 == 0, "slow", "fast")
+    kinds = np.where(rng.permutation(n) % 2 == 0, "clock", "fast")
     length = net.edges["length_m"]
     for i, kind in zip(chosen, kinds, strict=True):
         row = probes.iloc[i]
+        j = probes.index[i]
+        exits = [float(t) for t in row["exit_times_s"]]
+        if kind == "clock" and len(exits) >= 2:
+            # the logger's clock jumps back a minute: one edge is left before the one before it
+            at = int(rng.integers(1, len(exits)))
+            exits[at - 1] = exits[at] + 60.0
+            probes.at[j, "exit_times_s"] = exits
+            probes.at[j, "abnormal"] = kind
+            continue
         edge_sum = float(length[row["edges"]].sum())
         duration = float(row["arrival_s"] - row["depart_s"])
-        if kind == "slow":  # parking search: crawl well below 5 mph on any length measure
-            target_s = max(edge_sum, row["route_length_m"]) / rng.uniform(0.8, 1.8)
-        else:  # GPS drift: well above 100 mph on any length measure
-            target_s = min(edge_sum, row["route_length_m"]) / rng.uniform(55.0, 75.0)
+        # GPS drift: well above 100 mph on any length measure
+        target_s = min(edge_sum, row["route_length_m"]) / rng.uniform(55.0, 75.0)
         factor = target_s / max(duration, 0.1)
         depart = float(row["depart_s"])
-        exits = [depart + (t - depart) * factor for t in row["exit_times_s"]]
-        j = probes.index[i]
-        probes.at[j, "exit_times_s"] = exits
+        probes.at[j, "exit_times_s"] = [depart + (t - depart) * factor for t in exits]
         probes.at[j, "arrival_s"] = depart + duration * factor
-        probes.at[j, "abnormal"] = kind
+        probes.at[j, "abnormal"] = "fast"
     return probes
 
 
@@ -678,6 +688,13 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
                                    spec.probe_length_bias)
         trips["is_probe"] = eligible & (rng.uniform(size=len(trips)) < chance)
         probes = trips[trips["is_probe"]].copy()
+        # A GPS trace starts when the trip does: a car waiting to get onto a full first
+        # edge (SUMO's depart delay) is already on its way, so the probe's trip starts at
+        # the scheduled departure and its travel time holds the wait. Starting it at
+        # SUMO's insertion instead hands the method a demand already metered by the
+        # queues, which then re-forms too little of them (measured: AM mean travel time
+        # 127 s against 135 s for the probes up-sampled at their scheduled times).
+        probes["depart_s"] = probes["scheduled_depart_s"]
         probes["trip_id"] = "d" + str(day) + "_" + probes["vehicle_id"]
         probes["origin_lon"], probes["origin_lat"] = _gps_points(
             net, probes["edges"].map(lambda v: v[0]), rng, spec.gps_noise_m)
@@ -706,7 +723,7 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
     # too, so the truth says which trips, as the city sees them, break the speed limits.
     observed = truth["observed_arrival_s"].fillna(truth["arrival_s"])
     truth["outside_speed_limits"] = truth["arrived"] & _outside_speed_limits(
-        truth["edges"], truth["depart_s"], observed, net)
+        truth["edges"], truth["scheduled_depart_s"], observed, net)
 
     entries = pd.concat(link_tables, ignore_index=True)
     entries["interval"] = (entries["entry_s"] // HOUR_S).astype(int)

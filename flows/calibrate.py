@@ -33,14 +33,16 @@ def calibration_stages(config: RunConfig) -> dict:
     trips = inputs.load_trips(config.trips, network)
     counts = inputs.load_counts(config.counts, network)
     demand = demand_stages(config, net_file, network, trips, counts)
-    observed = supply.write_observed_task(demand["weekday"], demand["cleaned"].trips, out / "supply")
+    # Every tagged trip is scored, the ones below the speed rule (the queues) flagged.
+    slow_ids = demand["cleaned"].slow["trip_id"].tolist() if demand["cleaned"].slow is not None else []
+    observed = supply.write_observed_task(demand["weekday"], demand["counted"].trips, out / "supply", slow_ids)
     supply_config, measured = supply.plan_supply(config.supply, demand["speeds"])
     spsa = calibrate_supply.with_options(
         result_storage=storage_from_setting(config.cache_dir, config.result_storage_block),
         task_runner=evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers,
                                            dask_address=config.simulation.dask_address),
     )(demand["network"], [demand["demand"]["routes"]], observed, supply_config, config.simulation, config.seed,
-      fixed=measured, intervals_s=config.intervals_s)
+      fixed=measured, intervals_s=config.intervals_s, score_slow=config.cleaning.score_slow_trips)
     supply_files = supply.write_supply(spsa, out / "supply", measured)
     # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
     upsampled = evaluation.build_baseline_demand(demand["counted"].trips, config.intervals_s,

@@ -20,17 +20,19 @@ def calibrate_supply(
     net_file: Path, route_files: list[Path], observed_file: Path,
     config: SupplyConfig = SupplyConfig(), simulation: SimulationConfig = SimulationConfig(),
     seed: int = 0, fixed: dict | None = None, resume_from: SPSAResult | None = None,
-    intervals_s: list[tuple[float, float]] | None = None,
+    intervals_s: list[tuple[float, float]] | None = None, score_slow: bool = True,
 ) -> SPSAResult:
     """Return the SPSA result of calibrating ``config.parameters`` against observed trip times.
 
-    ``intervals_s`` are the run's time-of-day intervals, for the loss's interval-mean term.
+    ``intervals_s`` are the run's time-of-day intervals, for the loss's interval-mean term;
+    ``score_slow`` False leaves the tagged trips below the speed rule out of the loss (the paper's rule).
     With ``config.verify_replications`` > 0 the result's ``calibrated`` point is the final
     candidate that re-simulated best (``calibration.spsa.final_candidates``).
     """
     problem = SupplyProblem(tuple(config.parameters), initial=config.initial, fixed=fixed or {})
     loss_terms = {"intervals_s": intervals_s or (),
-                  "interval_mean_weight": config.interval_mean_weight if intervals_s else 0.0}
+                  "interval_mean_weight": config.interval_mean_weight if intervals_s else 0.0,
+                  "score_slow": score_slow}
     evaluate_batch = supply.batch_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, first_k=len(resume_from.history) if resume_from is not None else 0,

@@ -28,11 +28,17 @@ def clean_trips(trips: pd.DataFrame, network: Network, config: CleaningConfig) -
     """Return the trips kept and those dropped (too slow, too fast, disconnected)."""
     result = cleaning.clean_trips(trips, network.edges, network.successors,
                                   min_speed_mph=config.min_speed_mph, max_speed_mph=config.max_speed_mph)
-    summary = ", ".join(f"{n} {reason}" for reason, n in result.summary().items() if n) or "none"
-    slow = (f"; the {len(result.slow)} too_slow still count as demand" if config.slow_trips_in_demand
-            and result.slow is not None and len(result.slow) else "")
-    get_run_logger().info("cleaning: kept %d of %d trips; dropped: %s%s", len(result.trips), len(trips), summary,
-                          slow)
+    implausible = ", ".join(f"{n} {reason}" for reason, n in result.summary().items()
+                            if n and reason in cleaning.IMPLAUSIBLE_REASONS) or "none"
+    n_slow = len(result.slow) if result.slow is not None else 0
+    if not config.slow_trips_in_demand:
+        use = "dropped everywhere (the paper's rule)"
+    elif config.score_slow_trips:
+        use = "kept as congestion: demand and scored"
+    else:
+        use = "kept as demand, out of SPSA's loss (the paper's rule)"
+    get_run_logger().info("cleaning: %d of %d trips dropped as physically implausible (%s); %d below %g mph %s",
+                          result.n_implausible, len(trips), implausible, n_slow, config.min_speed_mph, use)
     return result
 
 

@@ -29,6 +29,7 @@ def evaluate_theta(
     values: dict, net_file: Path, route_files: list[Path], observed_file: Path, seed: int,
     simulation: SimulationConfig, sumo: str, label: str = "theta",
     intervals_s: list[tuple[float, float]] | None = None, interval_mean_weight: float = 0.0,
+    score_slow: bool = True,
 ) -> Evaluation:
     """Return L(θ) from one full-weekday SUMO meso run (cached under θ, inputs, seed, SUMO version)."""
     observed = pd.read_parquet(observed_file)
@@ -36,7 +37,7 @@ def evaluate_theta(
         values, net_file=net_file, route_files=route_files, observed=observed, seed=seed,
         timeout_s=simulation.timeout_s, time_to_teleport_s=simulation.time_to_teleport_s,
         max_teleports=simulation.max_teleports, intervals_s=intervals_s or (),
-        interval_mean_weight=interval_mean_weight,
+        interval_mean_weight=interval_mean_weight, score_slow=score_slow,
     )
 
 
@@ -48,11 +49,13 @@ def write_observed(probe_trips: pd.DataFrame, out_file: Path) -> Path:
 def _submitter(
     problem: supply.SupplyProblem, net_file: Path, route_files: Sequence[Path], observed_file: Path,
     simulation: SimulationConfig, intervals_s: Sequence[tuple[float, float]], interval_mean_weight: float,
+    score_slow: bool = True,
 ) -> Callable[[np.ndarray, int, str], PrefectFuture]:
     """Return ``submit(u, seed, label)``: one `evaluate_theta` run of point u, the rest of its inputs fixed."""
     version = sumo_version()
     inputs = (Path(net_file), [Path(p) for p in route_files], Path(observed_file))
-    loss_terms = {"intervals_s": [tuple(iv) for iv in intervals_s], "interval_mean_weight": interval_mean_weight}
+    loss_terms = {"intervals_s": [tuple(iv) for iv in intervals_s], "interval_mean_weight": interval_mean_weight,
+                  "score_slow": score_slow}
 
     def submit(u: np.ndarray, seed: int, label: str) -> PrefectFuture:
         return evaluate_theta.submit(problem.values(u), *inputs, seed, simulation, version, label=label,
@@ -65,7 +68,7 @@ def batch_evaluator(
     problem: supply.SupplyProblem, *, net_file: Path, route_files: Sequence[Path],
     observed_file: Path, seed: int, simulation: SimulationConfig,
     intervals_s: Sequence[tuple[float, float]] = (), interval_mean_weight: float = 0.0,
-    first_k: int = 0,
+    first_k: int = 0, score_slow: bool = True,
 ) -> Callable[[list[np.ndarray]], list[Evaluation]]:
     """Return SPSA's batch function: submit all 2q points at once, wait for all of them.
 
@@ -74,7 +77,7 @@ def batch_evaluator(
     first iteration this evaluator serves (a resumed run's count).
     """
     submit = _submitter(problem, net_file, route_files, observed_file, simulation, intervals_s,
-                        interval_mean_weight)
+                        interval_mean_weight, score_slow)
     calls = {"k": first_k}
 
     def evaluate_batch(points: list[np.ndarray]) -> list[Evaluation]:
@@ -91,10 +94,11 @@ def verify_candidates(
     problem: supply.SupplyProblem, candidates: dict[str, np.ndarray], *, net_file: Path,
     route_files: Sequence[Path], observed_file: Path, seed: int, simulation: SimulationConfig,
     replications: int, intervals_s: Sequence[tuple[float, float]] = (), interval_mean_weight: float = 0.0,
+    score_slow: bool = True,
 ) -> dict[str, list[float]]:
     """Return each candidate's losses over ``replications`` fresh SUMO seeds, all runs submitted at once."""
     submit = _submitter(problem, net_file, route_files, observed_file, simulation, intervals_s,
-                        interval_mean_weight)
+                        interval_mean_weight, score_slow)
     futures = {name: [submit(u, supply.verification_seed(seed, r), f"verify-{name.replace(' ', '-')}-{r}")
                       for r in range(replications)]
                for name, u in candidates.items()}
@@ -124,10 +128,19 @@ def progress_reporter(max_iter: int, names: Sequence[str]) -> Callable[[SPSAIter
 
 
 @task(cache_policy=NO_CACHE)
-def write_observed_task(weekday: Demand, trips: pd.DataFrame, out_dir: Path) -> Path:
-    """Write O_k of the tagged probe trips that replay in the demand (vehicle id → observed time)."""
+def write_observed_task(weekday: Demand, trips: pd.DataFrame, out_dir: Path,
+                        slow_trip_ids: Sequence[str] = ()) -> Path:
+    """Write O_k of the tagged probe trips that replay in the demand (vehicle id → observed time).
+
+    ``trips`` are the trips to score; those in ``slow_trip_ids`` (below cleaning's speed
+    rule) are flagged ``slow``, for the paper's rule and its row of the comparison.
+    """
     tagged = weekday.vehicles[weekday.vehicles["is_probe"]][["vehicle_id", "trip_id"]]
     probes = tagged.merge(trips[["trip_id", "depart_s", "arrival_s"]], on="trip_id")
+    probes["slow"] = probes["trip_id"].isin(set(slow_trip_ids))
+    get_run_logger().info("scoring %d tagged probe trips, %d of them below the speed rule (congestion: %s)",
+                          len(probes), int(probes["slow"].sum()),
+                          "scored" if len(probes) and probes["slow"].any() else "none")
     return write_observed(probes, out_dir / "observed_travel_times.parquet")
 
 

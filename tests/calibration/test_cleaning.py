@@ -48,7 +48,7 @@ def test_each_reason_drops_the_right_trip(network):
     assert result.trips.index.tolist() == [0, 1, 8]
     reasons = dict(zip(result.dropped["trip_id"], result.dropped["reason"], strict=True))
     assert reasons == {
-        "slow": "too_slow", "fast": "too_fast", "instant": "too_fast",
+        "slow": "too_slow", "fast": "too_fast", "instant": "broken_times",
         "gap": "disconnected", "unknown": "unknown_edge", "empty": "empty_route",
     }
     details = dict(zip(result.dropped["trip_id"], result.dropped["detail"], strict=True))
@@ -56,8 +56,11 @@ def test_each_reason_drops_the_right_trip(network):
     assert "'a' to 'c'" in details["gap"]
     assert "2.2 mph" in details["slow"]
     assert result.summary().to_dict() == {
-        "empty_route": 1, "unknown_edge": 1, "disconnected": 1, "too_slow": 1, "too_fast": 2,
+        "empty_route": 1, "unknown_edge": 1, "disconnected": 1, "broken_times": 1, "jump": 0,
+        "too_fast": 1, "too_slow": 1,
     }
+    assert result.n_implausible == 5  # the slow trip is not a data error
+    assert result.slow["trip_id"].tolist() == ["slow"]
 
 
 def test_bounds_are_options(network):
@@ -127,3 +130,29 @@ def test_slow_trips_count_as_demand_but_keep_out_of_travel_times(network):
     assert counted.trips["trip_id"].tolist() == ["ok", "crawl", "ok2"]  # input order
     assert counted.dropped["reason"].tolist() == ["disconnected"]
     assert counted.slow.empty and counted.for_demand() is counted
+
+
+def test_broken_time_stamps_and_jumps_are_dropped_but_a_slow_consistent_trip_is_not(network):
+    edges, successors = network
+    trips = make_trips([
+        ("queued", ["a", "b", "c"], 600.0),     # 300 m in 10 min = 1.1 mph: a queue, consistent
+        ("back", ["a", "b", "c"], 60.0),        # edge 1 left before edge 0
+        ("late", ["a", "b"], 60.0),             # edge 1 left after the arrival
+        ("jump", ["a", "b", "c"], 60.0),        # edge 1 (100 m) passed in 1 s = 224 mph
+        ("ok", ["a", "b", "c"], 60.0),
+        ("no_exits", ["a", "b"], 30.0),
+    ])
+    t0 = 28_800.0
+    trips["exit_times_s"] = [
+        [t0 + 500, t0 + 550, t0 + 600], [t0 + 30, t0 + 20, t0 + 60], [t0 + 30, t0 + 90],
+        [t0 + 30, t0 + 31, t0 + 60], [t0 + 20, t0 + 40, t0 + 60], None,
+    ]
+    result = clean_trips(trips, edges, successors)
+    reasons = dict(zip(result.dropped["trip_id"], result.dropped["reason"], strict=True))
+    assert reasons == {"queued": "too_slow", "back": "broken_times", "late": "broken_times", "jump": "jump"}
+    assert result.n_implausible == 3
+    details = dict(zip(result.dropped["trip_id"], result.dropped["detail"], strict=True))
+    assert "10 s before edge 0" in details["back"] and "after the arrival" in details["late"]
+    assert "224 mph" not in details["jump"] and "1.0 s" in details["jump"]
+    assert result.trips["trip_id"].tolist() == ["ok", "no_exits"]
+    assert result.for_demand().trips["trip_id"].tolist() == ["queued", "ok", "no_exits"]

@@ -179,6 +179,59 @@ def test_edge_errors_of_a_perfect_fit_are_empty():
     assert table.empty and "excess_share" in table.columns
 
 
+def test_a_wait_to_enter_the_network_counts_in_the_simulated_trip_time():
+    # p1 waited 10 s for room on its first edge: 130 s from its scheduled departure, as a probe records it
+    sim = _sim()
+    trips = sim.trips.copy()
+    trips.loc[trips["vehicle_id"] == "p1", "depart_delay_s"] = 10.0
+    fit = evaluate_scenario(SimulationResult(trips=trips, summary=sim.summary), _observed(), _counts(),
+                            _vehicles(), INTERVALS, edge_length_m=LENGTHS)
+    assert fit.trips.set_index("vehicle_id").loc["p1", "simulated_s"] == 130.0
+    assert fit.mse_s2 == pytest.approx((30.0**2 + 20.0**2) / 2)
+    loss = travel_time_loss(SimulationResult(trips=trips, summary=sim.summary), _observed(), window_s=(3600.0, 7200.0))
+    assert loss.mean_simulated_s == pytest.approx((130.0 + 180.0 + 50.0 + UNFINISHED_PENALTY_S) / 3)  # p3 unfinished
+
+
+def test_a_scheduled_departure_with_a_wait_is_scored_from_the_schedule_on_constructed_trips():
+    # p2 was scheduled at 5,000 s and waited 60 s for room on its first edge; SUMO's duration
+    # (180 s) starts at the insertion, the probe's 240 s at the schedule: no error once the wait counts
+    sim = _sim()
+    trips = sim.trips.copy()
+    at = trips["vehicle_id"] == "p2"
+    trips.loc[at, ["depart_s", "arrival_s", "depart_delay_s"]] = [5060.0, 5240.0, 60.0]
+    observed = _observed()
+    observed.loc[observed["vehicle_id"] == "p2", "observed_s"] = 240.0
+    run = SimulationResult(trips=trips, summary=sim.summary)
+    fit = evaluate_scenario(run, observed, _counts(), _vehicles(), INTERVALS, edge_length_m=LENGTHS)
+    table = fit.trips.set_index("vehicle_id")
+    assert table.loc["p2", "simulated_s"] == 240.0 and table.loc["p2", "observed_s"] == 240.0
+    assert fit.mse_s2 == pytest.approx(20.0**2 / 2)  # p1's 20 s only
+    assert travel_time_loss(run, observed, window_s=(3600.0, 7200.0)).mse_s2 == pytest.approx(
+        (20.0**2 + 0.0 + UNFINISHED_PENALTY_S**2) / 3)
+
+
+def test_a_slow_trip_is_scored_and_the_papers_rule_has_its_own_row():
+    # p2 crawled (flagged slow by cleaning): it counts in the MSE, the loss and the table's
+    # first rows; the paper's rule leaves it out in rows of their own and, if chosen, in the loss
+    observed = _observed().assign(slow=[False, True, False, False], observed_s=[100.0, 150.0, 50.0, 80.0])
+    fit = evaluate_scenario(_sim(), observed, _counts(), _vehicles(), INTERVALS, edge_length_m=LENGTHS)
+    assert fit.n_compared == 2 and fit.n_slow == 1
+    assert fit.mse_s2 == pytest.approx((20.0**2 + 30.0**2) / 2)
+    assert fit.mse_s2_paper_rule == pytest.approx(20.0**2)
+    window = (3600.0, 7200.0)
+    assert travel_time_loss(_sim(), observed, window_s=window).n_trips == 3
+    paper = travel_time_loss(_sim(), observed, window_s=window, score_slow=False)
+    assert paper.n_trips == 2 and paper.mse_s2 == pytest.approx((20.0**2 + UNFINISHED_PENALTY_S**2) / 2)
+    table = comparison_table({"Calibrated": fit, "Baseline 1": fit})
+    assert table["Scenario"].tolist() == ["Calibrated", "Baseline 1", "Calibrated (paper's rule)",
+                                          "Baseline 1 (paper's rule)"]
+    assert table["MSE (travel time, s²)"].tolist() == pytest.approx([650.0, 650.0, 400.0, 400.0])
+    assert table["Trips compared"].tolist() == [2, 2, 1, 1]
+    assert supply.observed_travel_times(pd.DataFrame({
+        "vehicle_id": ["a", "b"], "depart_s": [0.0, 10.0], "arrival_s": [5.0, 20.0], "slow": [True, False],
+    }))["slow"].tolist() == [True, False]
+
+
 def test_run_without_routes_has_no_geh():
     sim = _sim()
     bare = SimulationResult(trips=sim.trips.drop(columns=["edges", "exit_times_s"]), summary=sim.summary)

@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 
 from calibration import io
+from calibration.cleaning import IMPLAUSIBLE_REASONS, clean_trips
 from calibration.network import read_network
 from calibration.simulation import sumo_binary
 from calibration.twin import FAST_LIMIT_MPS, SLOW_LIMIT_MPS, TwinSpec, build_twin
@@ -64,6 +65,20 @@ def test_probe_share_is_the_penetration_rate(twin, truth):
     assert not truth.loc[~eligible, "is_probe"].any()
 
 
+def test_a_probe_trip_starts_at_its_scheduled_departure_and_holds_the_wait(twin, truth):
+    # a GPS trace starts when the trip does, also while the car waits for room on its first edge
+    result, _ = twin
+    trips = pd.read_parquet(result.trips_file).set_index("trip_id")
+    normal = truth[truth["is_probe"] & (truth["abnormal"] == "")].set_index("trip_id")
+    probe = trips.loc[normal.index]
+    assert np.allclose(probe["depart_s"], normal["scheduled_depart_s"])
+    assert np.allclose(normal["depart_s"] - normal["scheduled_depart_s"], normal["depart_delay_s"], atol=0.01)
+    waited = normal["depart_delay_s"] > 1.0
+    assert waited.any()
+    held = probe.loc[waited, "arrival_s"] - probe.loc[waited, "depart_s"]
+    assert np.allclose(held, normal.loc[waited, "travel_time_s"] + normal.loc[waited, "depart_delay_s"], atol=0.01)
+
+
 def test_origins_lie_near_the_first_edge(twin, network):
     trips = io.read_trips(twin[0].trips_file)
     first = trips["edges"].map(lambda e: e[0])
@@ -74,30 +89,35 @@ def test_origins_lie_near_the_first_edge(twin, network):
     assert np.quantile(metres, 0.95) < network.edges["length_m"].max()
 
 
-def test_abnormal_trips_are_beyond_the_limits(twin, truth, network):
+def test_abnormal_trips_are_data_errors_cleaning_drops(twin, truth, network):
     result, _ = twin
     trips = io.read_trips(result.trips_file).merge(
         truth[["trip_id", "abnormal", "route_length_m"]], on="trip_id")
     abnormal = trips[trips["abnormal"] != ""]
     assert len(abnormal) == result.n_abnormal >= result.spec.min_abnormal
-    assert set(abnormal["abnormal"]) == {"slow", "fast"}
-    edge_sum = abnormal["edges"].map(lambda e: network.edges.loc[e, "length_m"].sum())
-    duration = abnormal["arrival_s"] - abnormal["depart_s"]
-    for length in (edge_sum, abnormal["route_length_m"]):
-        speed = length / duration
-        assert (speed[abnormal["abnormal"] == "slow"] < SLOW_LIMIT_MPS).all()
-        assert (speed[abnormal["abnormal"] == "fast"] > FAST_LIMIT_MPS).all()
-    # Exit times move with the trip: still increasing, the last one is the arrival.
-    assert abnormal["exit_times_s"].map(lambda t: bool(np.all(np.diff(t) >= 0))).all()
-    assert np.allclose(abnormal["exit_times_s"].map(lambda t: t[-1]), abnormal["arrival_s"])
-    # The truth marks every probe the 5/100 mph rule drops, abnormal or merely congested.
+    assert set(abnormal["abnormal"]) == {"clock", "fast"}
+    fast = abnormal[abnormal["abnormal"] == "fast"]
+    edge_sum = fast["edges"].map(lambda e: network.edges.loc[e, "length_m"].sum())
+    for length in (edge_sum, fast["route_length_m"]):
+        assert (length / (fast["arrival_s"] - fast["depart_s"]) > FAST_LIMIT_MPS).all()
+    # GPS drift moves the exit times with the trip; a clock that runs back leaves one edge too late
+    assert fast["exit_times_s"].map(lambda t: bool(np.all(np.diff(t) >= 0))).all()
+    assert np.allclose(fast["exit_times_s"].map(lambda t: t[-1]), fast["arrival_s"])
+    clock = abnormal[abnormal["abnormal"] == "clock"]
+    assert clock["exit_times_s"].map(lambda t: bool(np.any(np.diff(t) < -1.0))).all()
+    # cleaning drops exactly the abnormal trips as implausible; the slow ones it keeps are queued
+    cleaned = clean_trips(trips, network.edges, network.successors)
+    implausible = cleaned.dropped[cleaned.dropped["reason"].isin(IMPLAUSIBLE_REASONS)]
+    assert set(implausible["trip_id"]) == set(abnormal["trip_id"])
+    assert set(cleaned.slow["trip_id"]).isdisjoint(abnormal["trip_id"])
+    # The truth marks every probe the 5/100 mph rule flags, abnormal or merely congested.
     observed = io.read_trips(result.trips_file)
     speed = (observed["edges"].map(lambda e: network.edges.loc[e, "length_m"].sum())
              / (observed["arrival_s"] - observed["depart_s"]).clip(lower=1e-9))
     outside = (speed < SLOW_LIMIT_MPS) | (speed > FAST_LIMIT_MPS)
     marked = observed[["trip_id"]].merge(truth[["trip_id", "outside_speed_limits"]], on="trip_id")
     assert (marked["outside_speed_limits"].to_numpy() == outside.to_numpy()).all()
-    assert truth.loc[truth["abnormal"] != "", "outside_speed_limits"].all()
+    assert truth.loc[truth["abnormal"] == "fast", "outside_speed_limits"].all()
 
 
 def test_counts_are_the_true_entry_counts(twin):
@@ -123,11 +143,13 @@ def test_counts_are_the_true_entry_counts(twin):
 
     # The probes' own (unaltered) entries never exceed the true counts.
     probes = io.read_trips(result.trips_file)
-    probes = probes[~probes["trip_id"].isin(
-        pd.read_parquet(result.truth_dir / "trips.parquet").query("abnormal != ''")["trip_id"])]
+    true_trips = pd.read_parquet(result.truth_dir / "trips.parquet")
+    probes = probes[~probes["trip_id"].isin(true_trips.query("abnormal != ''")["trip_id"])]
+    # a probe's trip starts at its scheduled departure; it entered its first edge at the insertion
+    inserted = probes["trip_id"].map(true_trips.dropna(subset=["trip_id"]).set_index("trip_id")["depart_s"])
     for edge, group in counts.groupby("edge_id"):
         entries = []
-        for edges, exits, depart in zip(probes["edges"], probes["exit_times_s"], probes["depart_s"],
+        for edges, exits, depart in zip(probes["edges"], probes["exit_times_s"], inserted,
                                         strict=True):
             entry = [depart, *exits[:-1]]
             entries += [entry[i] for i, e in enumerate(edges) if e == edge]
