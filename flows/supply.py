@@ -22,11 +22,12 @@ def calibrate_supply(
     net_file: Path, route_files: list[Path], observed_file: Path,
     config: SupplyConfig = SupplyConfig(), simulation: SimulationConfig = SimulationConfig(),
     seed: int = 0, fixed: dict | None = None, resume_from: SPSAResult | None = None,
-    intervals_s: list[tuple[float, float]] | None = None,
+    intervals_s: list[tuple[float, float]] | None = None, score_slow: bool = True,
 ) -> SPSAResult:
     """Return the SPSA result of calibrating ``config.parameters`` against observed trip times.
 
-    ``intervals_s`` are the run's time-of-day intervals, for the loss's interval-mean term.
+    ``intervals_s`` are the run's time-of-day intervals, for the loss's interval-mean term;
+    ``score_slow`` False leaves the tagged trips below the speed rule out of the loss (the paper's rule).
     With ``config.verify_replications`` > 0 the result's ``calibrated`` point is the final
     candidate that re-simulated best (``calibration.spsa.final_candidates``).
     """
@@ -34,7 +35,8 @@ def calibrate_supply(
     names = config.parameters if config.parameters is not None else DEFAULT_PARAMETERS
     problem = SupplyProblem(tuple(names), initial=config.initial, fixed=fixed or {})
     loss_terms = {"intervals_s": intervals_s or (),
-                  "interval_mean_weight": config.interval_mean_weight if intervals_s else 0.0}
+                  "interval_mean_weight": config.interval_mean_weight if intervals_s else 0.0,
+                  "score_slow": score_slow}
     evaluate_batch = supply.batch_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, first_k=len(resume_from.history) if resume_from is not None else 0,
@@ -61,11 +63,13 @@ def screen_supply(
     net_file: Path, route_files: list[Path], observed_file: Path,
     config: SupplyConfig = SupplyConfig(), simulation: SimulationConfig = SimulationConfig(),
     seed: int = 0, fixed: dict | None = None, intervals_s: list[tuple[float, float]] | None = None,
+    score_slow: bool = True,
 ) -> ScreeningResult:
     """Return the screening of ``config.screening.parameters`` (all when None) from SPSA's start point.
 
-    Every run is SPSA's evaluation with SPSA's loss, all submitted at once; ``fixed`` are
-    the parameters fixed by measurement, held at their values.
+    Every run is SPSA's evaluation with SPSA's loss (the same ``intervals_s`` and
+    ``score_slow`` as :func:`calibrate_supply`), all submitted at once; ``fixed`` are the
+    parameters fixed by measurement, held at their values.
     """
     screening = config.screening
     names = tuple(screening.parameters or PARAMETER_SPACE)
@@ -73,7 +77,7 @@ def screen_supply(
     evaluate_batch = supply.screening_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file, seed=seed,
         simulation=simulation, intervals_s=intervals_s or (),
-        interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0)
+        interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0, score_slow=score_slow)
     return screen_parameters(
         evaluate_batch, problem.x0, names=names, method=screening.method, step=screening.step,
         trajectories=screening.trajectories, levels=screening.levels,
