@@ -15,6 +15,14 @@ class ConfigError(InputError):
     """The run configuration is invalid."""
 
 
+class EnvironmentProblem(TrajcalError, OSError):
+    """A folder trajcal must write to is missing, read-only, a file, or out of space."""
+
+
+class DiskFullError(EnvironmentProblem):
+    """A write failed because the disk (or quota) of its folder is full."""
+
+
 class SimulationError(TrajcalError, RuntimeError):
     """A SUMO run failed, crashed or timed out."""
 

@@ -35,6 +35,14 @@ class CleaningConfig(_Section):
         True, description="trips below min_speed_mph still count as demand on their routes (they stay out "
                           "of the travel-time comparison); false drops them everywhere, as the paper does")
 
+    @model_validator(mode="after")
+    def _range(self) -> CleaningConfig:
+        if self.min_speed_mph >= self.max_speed_mph:
+            msg = (f"min_speed_mph ({self.min_speed_mph:g}) must be below max_speed_mph "
+                   f"({self.max_speed_mph:g})")
+            raise ValueError(msg)
+        return self
+
 
 class NetworkUpdateConfig(_Section):
     """Stage 1: speed limits from observed free-flow speeds."""
@@ -53,6 +61,14 @@ class ZoningConfig(_Section):
     n_zones: int | None = Field(None, ge=1, description="fixed number of zones; None chooses by BIC")
     n_zones_min: int = Field(4, ge=1)
     n_zones_max: int = Field(60, ge=1)
+
+    @model_validator(mode="after")
+    def _range(self) -> ZoningConfig:
+        if self.n_zones_min > self.n_zones_max:
+            msg = (f"n_zones_min ({self.n_zones_min}) is greater than n_zones_max ({self.n_zones_max}): "
+                   f"BIC chooses the number of zones between the two")
+            raise ValueError(msg)
+        return self
 
 
 class PathsConfig(_Section):
@@ -140,7 +156,9 @@ class SimulationConfig(_Section):
     """SUMO settings shared by every run."""
 
     timeout_s: float = Field(1800.0, gt=0, description="wall-clock limit of one SUMO run")
-    time_to_teleport_s: float = Field(300.0, description="SUMO --time-to-teleport")
+    # SUMO reads 0 or less as "never teleport": a gridlock would then run until timeout_s,
+    # and max_teleports could not see it.
+    time_to_teleport_s: float = Field(300.0, gt=0, description="SUMO --time-to-teleport, s")
     max_teleports: int | None = Field(
         MAX_TELEPORTS, ge=0,
         description="SPSA runs stop as gridlocked past this many teleports (None: never)")
@@ -272,10 +290,11 @@ def validate_config(raw: dict[str, Any], *, source: str = "configuration") -> Ru
         for err in exc.errors():
             key = ".".join(str(p) for p in err["loc"]) or "(top level)"
             if err["type"] == "extra_forbidden":
-                lines.append(f"  {key}: unknown key (check its spelling; see README for the keys)")
+                lines.append(f"{key}: unknown key (check its spelling; see README for the keys)")
             else:
-                lines.append(f"  {key}: {err['msg']}")
-        msg = f"{source} is not a valid trajcal configuration:\n" + "\n".join(lines)
+                lines.append(f"{key}: {err['msg']}")
+        # One line, so that it stands as the command's last line.
+        msg = f"{source} is not a valid trajcal configuration: " + "; ".join(lines)
         raise ConfigError(msg) from None
 
 

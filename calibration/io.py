@@ -8,8 +8,10 @@ writes under a temporary name and renames, so a failed step leaves nothing half-
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -21,7 +23,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from calibration._errors import InputError
+from calibration._errors import DiskFullError, InputError
 
 TRIP_SCHEMA = pa.schema([
     ("trip_id", pa.string()),
@@ -51,12 +53,48 @@ COUNT_OPTIONAL = pa.schema([("weight", pa.float64())])
 _UMASK = os.umask(0o022)  # read the process umask (os.umask can only read it by setting it)
 os.umask(_UMASK)
 
+# Below this many free bytes a failed write is taken for a full disk: pyarrow, GDAL and SUMO
+# report one in words of their own, without errno 28.
+_NEARLY_FULL_BYTES = 256 * 1024
+
+
+def is_disk_full(exc: BaseException, folder: Path) -> bool:
+    """Whether ``exc``, raised while writing into ``folder``, comes from a full disk or quota."""
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    if "No space left on device" in str(exc):
+        return True
+    try:
+        return shutil.disk_usage(folder).free < _NEARLY_FULL_BYTES
+    except OSError:
+        return False
+
+
+def disk_full_error(folder: Path, exc: BaseException | None = None) -> DiskFullError:
+    """Return the error that says which folder's disk is full and how to go on."""
+    try:
+        free = f" ({shutil.disk_usage(folder).free / 1e6:.1f} MB free)"
+    except OSError:
+        free = ""
+    msg = (f"no space left on the disk of {folder}{free}: free some space there (or point the "
+           f"configuration elsewhere) and run the same command again; finished steps are kept.")
+    return DiskFullError(msg)
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it to ``path`` only if the block succeeds."""
+    """Yield a temporary path beside ``path``; rename it to ``path`` only if the block succeeds.
+
+    A write that fails on a full disk raises DiskFullError naming the folder.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    try:
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    except OSError as exc:
+        if is_disk_full(exc, path.parent):
+            raise disk_full_error(path.parent, exc) from exc
+        raise
     os.close(fd)
     tmp = Path(tmp_name)
     # mkstemp makes the file owner-only (0600); give it the mode a plain open() would.
@@ -64,6 +102,12 @@ def atomic_path(path: Path) -> Iterator[Path]:
     try:
         yield tmp
         tmp.replace(path)
+    except DiskFullError:
+        raise
+    except Exception as exc:
+        if is_disk_full(exc, path.parent):
+            raise disk_full_error(path.parent, exc) from exc
+        raise
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -177,12 +221,24 @@ def _row_error(path: Path, df: pd.DataFrame, bad: pd.Series, what: str, id_colum
     raise InputError(msg)
 
 
-def read_trips(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
+DAY_S = 86_400.0
+# A trip may arrive after midnight, never a day after it.
+LATEST_ARRIVAL_S = 2 * DAY_S
+# Exit times are SUMO's or a map matcher's, written with rounding; a step back smaller than this is not one.
+_EXIT_TIME_TOLERANCE_S = 1e-3
+
+
+def read_trips(path: Path, known_edges: set[str] | None = None, *,
+               lonlat_bounds: tuple[float, float, float, float] | None = None) -> pd.DataFrame:
     """Return the map-matched trips of ``path``, validated against the trip contract.
 
     Raises InputError for a missing or mistyped column, an empty table, a duplicate or
-    empty trip id, a null value, arrival before departure, an empty route, an edge id
-    not in ``known_edges`` (when given), or ``exit_times_s`` of the wrong length.
+    empty trip id, a null value, a time that is not finite or not within the day
+    (departure in [0, 86400) s, arrival before 172800 s), arrival before departure, an
+    empty route, an edge id not in ``known_edges`` (when given), ``exit_times_s`` of the
+    wrong length, not finite or decreasing, or end points off Earth or, with
+    ``lonlat_bounds`` (min lon, min lat, max lon, max lat), away from the network.
+    Slow trips are not rejected: a slow trip with a drivable route is congestion.
 
     ``edges`` and ``exit_times_s`` are Arrow-backed list columns (``pd.ArrowDtype``): a
     row's value is a Python list, and the stages read the columns through Arrow.
@@ -200,9 +256,16 @@ def read_trips(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
         _row_error(path, df, df[column].isna(), f"column {column!r} has missing values", "trip_id")
     _row_error(path, df, df["trip_id"].str.len() == 0, "empty trip_id", None)
     _row_error(path, df, df["trip_id"].duplicated(keep="first"), "duplicate trip_id", "trip_id")
+    for column in ("depart_s", "arrival_s"):
+        _row_error(path, df, ~np.isfinite(df[column]),
+                   f"column {column!r} must hold finite seconds since midnight", "trip_id")
     _row_error(path, df, df["arrival_s"] < df["depart_s"], "arrival_s before depart_s", "trip_id")
-    _row_error(path, df, (df["depart_s"] < 0) | (df["depart_s"] >= 86_400),
+    _row_error(path, df, (df["depart_s"] < 0) | (df["depart_s"] >= DAY_S),
                "depart_s outside [0, 86400) seconds since midnight", "trip_id")
+    _row_error(path, df, df["arrival_s"] >= LATEST_ARRIVAL_S,
+               "arrival_s at or after 172800 s (a trip arrives at the latest the next day; times are "
+               "seconds since the trip's own midnight)", "trip_id")
+    _check_end_points(path, df, lonlat_bounds)
     edges = table.column("edges")
     n_edges = pc.list_value_length(edges).to_numpy().astype(np.int64)
     _row_error(path, df, pd.Series(n_edges == 0), "empty 'edges' list", "trip_id")
@@ -225,7 +288,52 @@ def read_trips(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame:
         n_exits = pc.list_value_length(table.column("exit_times_s")).to_numpy().astype(np.int64)
         _row_error(path, df, pd.Series(n_exits != n_edges),
                    "'exit_times_s' must hold one time per edge", "trip_id")
+        _check_exit_times(path, df, table.column("exit_times_s"), n_exits)
     return df
+
+
+def _check_exit_times(path: Path, df: pd.DataFrame, exits: pa.ChunkedArray, n_exits: np.ndarray) -> None:
+    """Raise unless every trip's exit times are finite, within the day and never go back."""
+    flat = pc.list_flatten(exits).to_numpy(zero_copy_only=False).astype(float)
+    row_of = np.repeat(np.arange(len(n_exits)), n_exits)
+    bad = np.zeros(len(df), dtype=bool)
+    bad[row_of[~np.isfinite(flat) | (flat < 0) | (flat >= LATEST_ARRIVAL_S)]] = True
+    _row_error(path, df, pd.Series(bad),
+               "'exit_times_s' must hold finite seconds since midnight, before 172800 s", "trip_id")
+    # A step back within one trip (the first exit of each trip starts afresh).
+    step_back = np.diff(flat) < -_EXIT_TIME_TOLERANCE_S
+    same_trip = row_of[1:] == row_of[:-1]
+    bad = np.zeros(len(df), dtype=bool)
+    bad[row_of[1:][step_back & same_trip]] = True
+    _row_error(path, df, pd.Series(bad),
+               "'exit_times_s' decrease along the route (one time per edge, in driving order)", "trip_id")
+
+
+# How far a trip's end point may lie outside the network's bounding box, in degrees (~10 km).
+LONLAT_MARGIN_DEG = 0.1
+
+
+def _check_end_points(path: Path, df: pd.DataFrame,
+                      lonlat_bounds: tuple[float, float, float, float] | None) -> None:
+    """Raise for a recorded origin or destination off Earth or far from the network."""
+    for end in ("origin", "destination"):
+        lon_col, lat_col = f"{end}_lon", f"{end}_lat"
+        if lon_col in df.columns:
+            _row_error(path, df, ~np.isfinite(df[lon_col]) | (df[lon_col].abs() > 180),
+                       f"column {lon_col!r} must be a longitude in [-180, 180] degrees (EPSG:4326)", "trip_id")
+        if lat_col in df.columns:
+            _row_error(path, df, ~np.isfinite(df[lat_col]) | (df[lat_col].abs() > 90),
+                       f"column {lat_col!r} must be a latitude in [-90, 90] degrees (EPSG:4326)", "trip_id")
+        if lonlat_bounds is None or lon_col not in df.columns or lat_col not in df.columns:
+            continue
+        min_lon, min_lat, max_lon, max_lat = lonlat_bounds
+        m = LONLAT_MARGIN_DEG
+        far = ((df[lon_col] < min_lon - m) | (df[lon_col] > max_lon + m)
+               | (df[lat_col] < min_lat - m) | (df[lat_col] > max_lat + m))
+        _row_error(path, df, far,
+                   f"{lon_col}/{lat_col} lie more than {m:g}° outside the network "
+                   f"(lon {min_lon:.3f} to {max_lon:.3f}, lat {min_lat:.3f} to {max_lat:.3f}); "
+                   f"are longitude and latitude swapped, or the trips of another city?", "trip_id")
 
 
 def _arrow_list_dtype(arrow_type: pa.DataType) -> pd.ArrowDtype | None:
@@ -246,6 +354,9 @@ def read_counts(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame
     df = table.to_pandas()
     for column in df.columns:
         _row_error(path, df, df[column].isna(), f"column {column!r} has missing values", "edge_id")
+    for column in ("begin_s", "end_s", "count") + (("weight",) if "weight" in df.columns else ()):
+        _row_error(path, df, ~np.isfinite(df[column]), f"column {column!r} must hold finite numbers",
+                   "edge_id")
     _row_error(path, df, df["end_s"] <= df["begin_s"], "end_s not after begin_s", "edge_id")
     _row_error(path, df, (df["begin_s"] < 0) | (df["end_s"] > 86_400),
                "window outside the day [0, 86400] s", "edge_id")
@@ -257,6 +368,15 @@ def read_counts(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame
     if known_edges is not None:
         _row_error(path, df, ~df["edge_id"].isin(known_edges),
                    "edge_id is not a drivable edge of the network", "edge_id")
+    # Two windows of one edge that overlap would count its vehicles twice.
+    order = df.sort_values(["edge_id", "begin_s", "end_s"], kind="stable")
+    latest_end = order.groupby("edge_id", sort=False)["end_s"].cummax()
+    previous_end = latest_end.groupby(order["edge_id"], sort=False).shift()
+    overlap = pd.Series(False, index=df.index)
+    overlap[order.index[(order["begin_s"] < previous_end).to_numpy()]] = True
+    _row_error(path, df, overlap.reset_index(drop=True),
+               "count window overlaps an earlier window of the same edge_id (give each edge "
+               "non-overlapping windows, e.g. hourly)", "edge_id")
     return df
 
 

@@ -17,6 +17,7 @@ import pandas as pd
 
 from calibration._errors import InputError
 from calibration.cleaning import _first_and_last
+from calibration.io import atomic_path
 from calibration.simulation import sumo_binary, sumo_home
 
 VCLASS = "passenger"
@@ -52,19 +53,121 @@ def bundled_network() -> Path:
     return sumo_home() / "tools" / "game" / "DRT" / "osm.net.xml"
 
 
+OSM_SUFFIXES = (".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")
+# sumolib holds a network in about 15 × its XML size of memory (Adlershof: 5.4 MB of XML,
+# ~80 MB); a file that would not fit is refused before it is read.
+_MEMORY_PER_XML_BYTE = 15
+
+
+def is_osm_file(path: Path) -> bool:
+    """Whether ``path`` names an OpenStreetMap extract (by its suffix)."""
+    return str(path).endswith(OSM_SUFFIXES)
+
+
+def sniff_network(path: Path) -> str:
+    """Return the root element of a network file, checked without reading it whole.
+
+    Raises InputError unless ``path`` is a readable (optionally gzipped) XML file whose
+    root element is ``<net>`` (a SUMO network) or ``<osm>`` (an OSM extract, by its
+    suffix), and small enough to be read into the memory this machine has free.
+    """
+    path = Path(path)
+    kind, root = ("OpenStreetMap", "osm") if is_osm_file(path) else ("SUMO network", "net")
+    if not path.exists():
+        msg = f"network file {path} does not exist."
+        raise InputError(msg)
+    if not path.is_file():
+        msg = f"network file {path} is not a file (expected a SUMO .net.xml or an OSM extract)."
+        raise InputError(msg)
+    with open(path, "rb") as fh:
+        gzipped = fh.read(2) == b"\x1f\x8b"
+    xml_bytes = _xml_size(path, gzipped)
+    found = _root_element(path, gzipped, kind)
+    if found != root:
+        hint = " (an OpenStreetMap extract needs the suffix .osm or .osm.gz)" if found == "osm" else ""
+        msg = (f"{path} is not a {kind} file: its root element is <{found}>, expected <{root}>{hint}. "
+               f"Give the network as a SUMO .net.xml (netconvert's output) or an OSM extract.")
+        raise InputError(msg)
+    available = _available_memory_bytes()
+    if kind == "SUMO network" and available is not None and xml_bytes * _MEMORY_PER_XML_BYTE > available:
+        msg = (f"{path} holds {xml_bytes / 1e9:.1f} GB of network XML; reading it needs about "
+               f"{xml_bytes * _MEMORY_PER_XML_BYTE / 1e9:.0f} GB of memory and {available / 1e9:.1f} GB "
+               f"are free. Cut the network to the study area (netconvert --keep-edges.in-boundary).")
+        raise InputError(msg)
+    return found
+
+
+def network_xml_bytes(path: Path) -> int:
+    """Return the size of a network file's XML, uncompressed (from the gzip trailer if gzipped)."""
+    with open(path, "rb") as fh:
+        gzipped = fh.read(2) == b"\x1f\x8b"
+    return _xml_size(Path(path), gzipped)
+
+
+def _xml_size(path: Path, gzipped: bool) -> int:
+    size = path.stat().st_size
+    if not gzipped or size < 4:
+        return size
+    # The last 4 bytes of a gzip member: the uncompressed size modulo 2**32.
+    with open(path, "rb") as fh:
+        fh.seek(-4, 2)
+        isize = int.from_bytes(fh.read(4), "little")
+    # A ratio below 1 means the size wrapped past 4 GiB; XML compresses ~10 ×.
+    return isize if isize >= size else size * 10
+
+
+def _root_element(path: Path, gzipped: bool, kind: str) -> str:
+    """Return the name of the first element of an XML file, reading at most a few MB."""
+    parser = ET.XMLPullParser(events=("start",))
+    try:
+        with (gzip.open if gzipped else open)(path, "rb") as fh:
+            for _ in range(64):  # 64 × 64 KiB: far more than any prolog
+                chunk = fh.read(65536)
+                if not chunk:
+                    break
+                parser.feed(chunk)
+                for _, elem in parser.read_events():
+                    return elem.tag.rsplit("}", 1)[-1]
+    except (ET.ParseError, OSError, EOFError, UnicodeDecodeError) as exc:
+        msg = f"{path} is not a {kind} file: it is not readable XML ({exc})."
+        raise InputError(msg) from exc
+    msg = f"{path} is not a {kind} file: no XML element in its first 4 MB."
+    raise InputError(msg)
+
+
+def _available_memory_bytes() -> int | None:
+    """Return MemAvailable of /proc/meminfo, or None where there is none."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
 def read_network(net_file: Path) -> Network:
-    """Return the drivable part of a SUMO network (gzipped or not) as a Network."""
+    """Return the drivable part of a SUMO network (gzipped or not) as a Network.
+
+    The file is sniffed first (``sniff_network``): a file that is not a SUMO network is
+    refused before it is parsed.
+    """
+    net_file = Path(net_file)
+    sniff_network(net_file)
+    try:
+        return _read_network(net_file)
+    except InputError:
+        raise
+    except Exception as exc:  # sumolib raises bare SAX/Expat errors, KeyErrors on a missing element
+        msg = f"{net_file} is not a readable SUMO network: {type(exc).__name__}: {exc}"
+        raise InputError(msg) from exc
+
+
+def _read_network(net_file: Path) -> Network:
     import sumolib
 
-    net_file = Path(net_file)
-    if not net_file.exists():
-        msg = f"network file {net_file} does not exist."
-        raise InputError(msg)
-    try:
-        net = sumolib.net.readNet(str(net_file), withInternal=False)
-    except Exception as exc:  # sumolib raises bare SAX/Expat errors
-        msg = f"{net_file} is not a readable SUMO network: {exc}"
-        raise InputError(msg) from exc
+    net = sumolib.net.readNet(str(net_file), withInternal=False)
     has_geo = bool(net.hasGeoProj())
     rows = []
     successors: dict[str, set[str]] = {}
@@ -186,11 +289,8 @@ def write_speed_patched_network(net_file: Path, new_speed_mps: dict[str, float],
             continue
         for lane in edge.iter("lane"):
             lane.set("speed", f"{speed:.2f}")
-    out_file.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_file.with_name(out_file.name + ".part")
-    with (gzip.open if out_file.suffix == ".gz" else open)(tmp, "wb") as fh:
+    with atomic_path(out_file) as tmp, (gzip.open if out_file.suffix == ".gz" else open)(tmp, "wb") as fh:
         tree.write(fh, encoding="utf-8", xml_declaration=True)
-    tmp.replace(out_file)
     return out_file
 
 

@@ -14,8 +14,10 @@ trips as ``run_simulation`` with the same parameters, additional files and seed.
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
+import tempfile
 import time
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
@@ -25,12 +27,13 @@ import pandas as pd
 
 from calibration import io
 from calibration import parameters as param_space
-from calibration._errors import InputError, SimulationError
+from calibration._errors import DiskFullError, InputError, SimulationError
 from calibration.simulation import (
     SimulationResult,
     read_statistics,
     read_tripinfo,
     read_vehroutes,
+    end_with_parent,
     sumo_binary,
     write_vtype_file,
 )
@@ -66,7 +69,8 @@ def write_scenario(
 
     Parameters
     ----------
-    out_dir : the folder (created; files of the same name in it are replaced).
+    out_dir : the folder; written beside it under a temporary name and renamed, so it is
+        complete or absent (a folder there before is replaced whole).
     parameters : supply parameters by trajcal name; options go into the configuration,
         vehicle-type attributes into ``vtype.add.xml``.
     additional_files : further SUMO additional files, copied in under their own names.
@@ -100,7 +104,45 @@ def write_scenario(
         raise InputError(msg)
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    # Built in a folder of its own beside the target and renamed whole: a failed or killed
+    # write leaves the previous scenario (or none), never a network without its sumocfg.
+    building = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".part", dir=out_dir.parent))
+    os.chmod(building, 0o777 & ~io._UMASK)  # mkdtemp's folder is owner-only
+    try:
+        _write_scenario_files(building, Path(net_file), Path(route_file), values, additional_files, taz_file,
+                              extra_names, begin_s=begin_s, end_s=end_s, seed=seed,
+                              time_to_teleport_s=time_to_teleport_s, record_routes=record_routes)
+        _replace_folder(building, out_dir)
+    except DiskFullError:
+        raise io.disk_full_error(out_dir.parent) from None
+    except SimulationError as exc:
+        if io.is_disk_full(exc, out_dir.parent):
+            raise io.disk_full_error(out_dir.parent, exc) from exc
+        raise
+    finally:
+        shutil.rmtree(building, ignore_errors=True)
+    return out_dir / CONFIG_NAME
+
+
+def _replace_folder(new: Path, target: Path) -> None:
+    """Put the folder ``new`` in the place of ``target`` (which may exist)."""
+    if not target.exists():
+        new.rename(target)
+        return
+    old = target.with_name(f".{target.name}.old-{os.getpid()}")
+    shutil.rmtree(old, ignore_errors=True)
+    target.rename(old)
+    new.rename(target)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _write_scenario_files(
+    out_dir: Path, net_file: Path, route_file: Path, values: dict, additional_files: Sequence[Path],
+    taz_file: Path | None, extra_names: list[str], *, begin_s: float, end_s: float | None, seed: int,
+    time_to_teleport_s: float, record_routes: bool,
+) -> None:
+    """Write the scenario's files and its sumocfg into ``out_dir``."""
     net_name = NETWORK_NAME + (".gz" if Path(net_file).suffix == ".gz" else "")
     _copy(Path(net_file), out_dir / net_name)
     _copy(Path(route_file), out_dir / ROUTES_NAME)
@@ -146,7 +188,6 @@ def write_scenario(
                f"{(done.stderr or done.stdout)[-3000:]}\n--- command ---\n{' '.join(command)}")
         raise SimulationError(msg)
     partial.replace(config)
-    return config
 
 
 def run_scenario(config: Path, *, timeout_s: float = 3600.0) -> SimulationResult:
@@ -176,7 +217,8 @@ def run_scenario(config: Path, *, timeout_s: float = 3600.0) -> SimulationResult
         # A session of its own, so that a timeout kills SUMO and nothing else; the step
         # log (stdout) of a whole day is long and says nothing the outputs do not.
         done = subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                              timeout=timeout_s, check=False, start_new_session=True)
+                              timeout=timeout_s, check=False, start_new_session=True,
+                              preexec_fn=end_with_parent)
     except subprocess.TimeoutExpired:
         msg = f"SUMO ran past its timeout of {timeout_s:g} s and was killed. Command: {' '.join(command)}"
         raise SimulationError(msg) from None

@@ -60,6 +60,51 @@ def sumo_version() -> str:
     return out.stdout.splitlines()[0].strip() if out.stdout else "unknown"
 
 
+WORK_DIR_PREFIX = "trajcal-sumo-"
+
+
+def end_with_parent() -> None:
+    """In a child process before it runs (``preexec_fn``): die by SIGKILL when the parent dies.
+
+    Linux's parent-death signal; the parent is the thread that started the child, and a
+    SUMO run's thread waits for it to the end. Elsewhere a no-op.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def sweep_stale_work_dirs(tmp_dir: Path | None = None) -> list[Path]:
+    """Remove the temporary SUMO folders of trajcal processes that no longer run; return them.
+
+    A run killed outright cannot remove its own; each folder carries its process id.
+    """
+    removed = []
+    for folder in Path(tmp_dir or tempfile.gettempdir()).glob(f"{WORK_DIR_PREFIX}*"):
+        pid, dash, _ = folder.name[len(WORK_DIR_PREFIX):].partition("-")
+        if not (dash and pid.isdigit()) or _alive(int(pid)):
+            continue
+        shutil.rmtree(folder, ignore_errors=True)
+        removed.append(folder)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 @dataclass(frozen=True)
 class SimulationResult:
     """What one SUMO run gives back.
@@ -192,7 +237,7 @@ def run_simulation(
             raise SimulationError(msg)
 
     owned = work_dir is None
-    out_dir = Path(tempfile.mkdtemp(prefix="trajcal-sumo-")) if owned else Path(work_dir)
+    out_dir = Path(tempfile.mkdtemp(prefix=f"{WORK_DIR_PREFIX}{os.getpid()}-")) if owned else Path(work_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     try:
         vtype_file = write_vtype_file(out_dir / "vtype.add.xml", values)
@@ -228,9 +273,11 @@ def _run(
 ) -> tuple[float, str]:
     """Run SUMO, return its wall time and the end of its output; raise SimulationError on failure or timeout."""
     start = time.perf_counter()
-    # A session of its own, so that a timeout kills SUMO and nothing else.
+    # A session of its own, so that a timeout kills SUMO and nothing else; and it ends
+    # with trajcal, whatever kills trajcal.
     proc = subprocess.Popen(
         command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+        preexec_fn=end_with_parent,
     )
     tail: list[bytes] = []
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import sys
 import time
@@ -51,27 +52,42 @@ def _load(args: argparse.Namespace):
     return load_config(Path(args.config), overrides)
 
 
-def _validate(args: argparse.Namespace) -> int:
-    from calibration import io, network
+def _check(config):
+    """Return the run's inputs checked before anything is written (one path for validate and calibrate)."""
+    from calibration import preflight
 
+    checked = preflight.check_run(config)
+    for warning in checked.warnings:
+        print(f"trajcal: warning: {warning}", file=sys.stderr)
+    return checked
+
+
+def _validate(args: argparse.Namespace) -> int:
     config = _load(args)
-    net = network.read_network(config.network) if not str(config.network).endswith(
-        (".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")) else None
-    known = set(net.edges.index) if net is not None else None
-    trips = io.read_trips(config.trips, known_edges=known)
-    counts = io.read_counts(config.counts, known_edges=known)
+    checked = _check(config)
+    trips, counts, net = checked.trips, checked.counts, checked.network
     print(f"configuration {args.config}: valid")
     print(f"  trips:  {len(trips)} on {trips['date'].nunique()} days ({config.trips})")
     print(f"  counts: {len(counts)} rows on {counts['edge_id'].nunique()} links ({config.counts})")
     if net is not None:
         print(f"  network: {len(net.edges)} drivable edges ({config.network})")
+    if checked.warnings:
+        print(f"  {len(checked.warnings)} warning(s) above: the inputs can run, but look at them first")
     return 0
 
 
 def _calibrate(args: argparse.Namespace) -> int:
+    config = _load(args)
+    # Every check before the first write: nothing exists yet when an input is wrong.
+    _check(config)
+    from calibration import simulation
+    from flows import _lifetime
     from flows.calibrate import calibrate
 
-    config = _load(args)
+    if not args.debug:
+        _lifetime.quiet_prefect_tracebacks()
+    simulation.sweep_stale_work_dirs()
+    _lifetime.start_temporary_server()
     start = time.perf_counter()
     result = calibrate(config)
     print(f"\ncalibration finished in {time.perf_counter() - start:.0f} s; outputs in {config.output_dir}")
@@ -104,6 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="trajcal",
         description="Calibrate a SUMO mesoscopic model from probe-vehicle trajectories and link counts.",
     )
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of an error (and Prefect's) instead of one line")
     sub = parser.add_subparsers(dest="command", required=True)
 
     twin = sub.add_parser("twin", help="build a twin city with known truth on the bundled Adlershof network")
@@ -132,7 +150,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the ``trajcal`` command; errors trajcal raises on purpose print without a traceback."""
+    """Run the ``trajcal`` command; return its exit code (2: an input, configuration or environment error).
+
+    Such an error ends the command with one line, its message, as the last line on
+    stderr; the traceback only with ``--debug`` (and in the Prefect logs).
+    """
     args = build_parser().parse_args(argv)
     # Prefect's temporary (ephemeral) server prints harmless tracebacks as it shuts down;
     # keep them out of a modeller's terminal unless asked for.
@@ -143,8 +165,38 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except TrajcalError as exc:
-        print(f"trajcal: error: {exc}", file=sys.stderr)
-        return 2
+        if args.debug:
+            raise
+        return _error(str(exc))
+    except OSError as exc:
+        # A folder or file the operating system refused: not trajcal's bug, the user's to fix.
+        if args.debug:
+            raise
+        return _error(_os_error_message(exc))
+    except KeyboardInterrupt:
+        print("trajcal: interrupted", file=sys.stderr)
+        return 130
+
+
+def _error(message: str) -> int:
+    """Print an error as the command's last stderr line (details of a long message above it)."""
+    first, *details = message.strip().splitlines() or [""]
+    if details:
+        print("\n".join(details), file=sys.stderr)
+        first = f"{first} (details above)"
+    print(f"trajcal: error: {first}", file=sys.stderr, flush=True)
+    return 2
+
+
+def _os_error_message(exc: OSError) -> str:
+    from calibration.io import disk_full_error, is_disk_full
+
+    where = exc.filename or ""
+    if where and is_disk_full(exc, Path(where).parent):
+        return str(disk_full_error(Path(where).parent))
+    if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+        return "no space left on device (errno 28); free some space and run the same command again."
+    return f"{exc.strerror or exc}: {where}" if where else str(exc)
 
 
 if __name__ == "__main__":

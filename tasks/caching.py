@@ -26,8 +26,10 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
+from prefect._internal.compatibility.async_dispatch import async_dispatch
 from prefect.cache_policies import CachePolicy
 from prefect.context import TaskRunContext
+from prefect.filesystems import LocalFileSystem
 from prefect.serializers import Serializer
 from prefect.utilities.hashing import hash_objects
 from pydantic import BaseModel, Field
@@ -269,16 +271,47 @@ class CompactPickleSerializer(Serializer):
 COMPACT_PICKLE = CompactPickleSerializer()
 
 
-def storage_from_setting(cache_dir: Path, block: str | None = None) -> Path | str:
+class AtomicLocalFileSystem(LocalFileSystem):
+    """Prefect's local file system, each record written under a temporary name and renamed.
+
+    Prefect's own writes the record in place: a run killed or a disk filled while it
+    writes leaves a truncated or zero-byte record, which a later run reads as a miss
+    (or fails on). Here a record is whole or absent, and a full disk is an error naming
+    the cache folder.
+    """
+
+    _block_type_name = "trajcal atomic local file system"
+    _block_type_slug = "trajcal-atomic-local-file-system"
+
+    def _write_atomically(self, path: str, content: bytes) -> str:
+        from calibration.io import atomic_path
+
+        target = self._resolve_path(path)
+        if target.exists() and not target.is_file():
+            msg = f"Path {target} already exists and is not a file."
+            raise ValueError(msg)
+        with atomic_path(target) as tmp:
+            tmp.write_bytes(content)
+        return str(target)
+
+    async def awrite_path(self, path: str, content: bytes) -> str:
+        return self._write_atomically(path, content)
+
+    @async_dispatch(awrite_path)
+    def write_path(self, path: str, content: bytes) -> str:
+        return self._write_atomically(path, content)
+
+
+def storage_from_setting(cache_dir: Path, block: str | None = None) -> AtomicLocalFileSystem | str:
     """Return the Prefect storage block ``block`` (or TRAJCAL_RESULT_STORAGE), else the folder ``cache_dir``.
 
     A block name (``"s3-bucket/city-cache"``) lets a team keep results in any Prefect
-    storage block; unset, results and cache records stay in a local folder (Prefect
-    takes a ``Path`` as a local file system).
+    storage block; unset, results and cache records stay in a local folder, written
+    atomically (``AtomicLocalFileSystem``).
     """
     block = block or os.environ.get("TRAJCAL_RESULT_STORAGE")
     if block:
         return block
     cache_dir = Path(cache_dir).resolve()
     cache_dir.mkdir(parents=True, exist_ok=True)
-    return cache_dir
+    return AtomicLocalFileSystem(basepath=str(cache_dir))
