@@ -8,6 +8,7 @@ names; nothing is written.
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -60,7 +61,7 @@ def check_run(config: RunConfig) -> CheckedInputs:
     net = None
     network.sniff_network(config.network)
     if not network.is_osm_file(config.network):
-        net = network.read_network(config.network)
+        net = _read_network(Path(config.network).resolve(), *_stamp(config.network))
     known = set(net.edges.index) if net is not None else None
     bounds = _lonlat_bounds(net) if net is not None and net.has_geo else None
     trips = io.read_trips(config.trips, known_edges=known, lonlat_bounds=bounds)
@@ -75,6 +76,17 @@ def check_run(config: RunConfig) -> CheckedInputs:
     penetration = check_penetration(trips, counts, config.penetration_rates(), config.intervals_s)
     return CheckedInputs(network=net, trips=trips, counts=counts, needed_bytes=needed,
                          penetration=penetration, warnings=list(penetration.warnings))
+
+
+def _stamp(path: Path) -> tuple[int, int]:
+    stat = Path(path).stat()
+    return stat.st_size, stat.st_mtime_ns
+
+
+@functools.lru_cache(maxsize=2)
+def _read_network(path: Path, size: int, mtime_ns: int) -> network.Network:
+    """Read a network once per process while it is unchanged (size and mtime are the key)."""
+    return network.read_network(path)
 
 
 def _lonlat_bounds(net: network.Network) -> tuple[float, float, float, float]:
