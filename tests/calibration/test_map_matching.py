@@ -1,0 +1,181 @@
+"""Map matching on constructed traces with known routes: straight, a U-turn, a parallel service road, a gap."""
+
+from __future__ import annotations
+
+import datetime as dt
+import subprocess
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from calibration import map_matching as mm
+from calibration import twin_gps
+from calibration.network import bundled_network
+from calibration.simulation import sumo_binary
+
+DAY = dt.date(2024, 3, 4)
+QUIET = dict(outlier_share=0.0, dropout_share=0.0, gap_share=0.0)
+
+
+@pytest.fixture(scope="module")
+def graph() -> mm.MatchGraph:
+    return mm.build_graph(bundled_network())
+
+
+def _trip(graph: mm.MatchGraph, edges: list[str], *, speed_mps: float = 10.0, t0: float = 30_000.0) -> pd.DataFrame:
+    lengths = np.array([graph.shape_length_m[graph.index[e]] for e in edges])
+    exits = t0 + np.cumsum(lengths) / speed_mps
+    return pd.DataFrame({"trip_id": ["t"], "date": [DAY], "depart_s": [t0], "arrival_s": [exits[-1]],
+                         "edges": [edges], "exit_times_s": [list(exits)]})
+
+
+def _shortest(graph: mm.MatchGraph, a: str, b: str) -> list[str]:
+    path, _ = graph.net.getShortestPath(graph.net.getEdge(a), graph.net.getEdge(b), vClass="passenger")
+    return [e.getID() for e in path]
+
+
+def _match(graph, trip, tmp_path, *, noise_m=5.0, interval_s=5.0, keep=None, seed=0, **settings):
+    spec = twin_gps.GpsTraceSpec(interval_s=interval_s, noise_m=noise_m, seed=seed, **QUIET)
+    points = twin_gps.synthesize_gps(trip, graph, spec)
+    if keep is not None:
+        points = points[keep(points)].reset_index(drop=True)
+    result = mm.match_trips(points, graph.net_file, mm.MatchSettings(gps_error_m=max(noise_m, 5.0), **settings),
+                            cache_dir=tmp_path / "table", graph=graph)
+    return result, points
+
+
+def _long_route(graph: mm.MatchGraph, min_m: float) -> list[str]:
+    """A shortest path of at least min_m between two edges of the network (deterministic)."""
+    ids = sorted(graph.edge_ids)
+    for a in ids[::7]:
+        for b in ids[::-11]:
+            if a == b:
+                continue
+            path, cost = graph.net.getShortestPath(graph.net.getEdge(a), graph.net.getEdge(b), vClass="passenger")
+            if path and min_m <= cost <= 2 * min_m and len(path) >= 5:
+                return [e.getID() for e in path]
+    raise AssertionError("no long route found")
+
+
+def test_a_noisy_trace_gives_back_its_route_and_exit_times(graph, tmp_path):
+    route = _long_route(graph, 1200.0)
+    trip = _trip(graph, route)
+    result, points = _match(graph, trip, tmp_path, noise_m=10.0)
+    matched = result.trips.iloc[0]
+    assert list(matched["edges"]) == route
+    assert matched["depart_s"] == points["time_s"].iloc[0] and matched["arrival_s"] == points["time_s"].iloc[-1]
+    exits = np.asarray(matched["exit_times_s"])
+    assert (np.diff(exits) >= 0).all() and exits[-1] == matched["arrival_s"]
+    # each edge left within a few seconds of when it truly was (10 m/s, 10 m noise)
+    assert np.median(np.abs(exits - np.asarray(trip["exit_times_s"].iloc[0]))) < 3.0
+    quality = result.quality.iloc[0]
+    assert quality["status"] == "matched" and quality["matched_share"] == 1.0
+    assert quality["mean_distance_m"] < 20
+
+
+def _u_turn_route(graph: mm.MatchGraph) -> list[str]:
+    """Out along a street of at least 300 m, a U-turn SUMO allows, and back the same way."""
+    for e in sorted(graph.edge_ids):
+        i = graph.index[e]
+        back = [b for b in graph.successors[e]
+                if graph.from_node[graph.index[b]] == graph.to_node[i]
+                and graph.to_node[graph.index[b]] == graph.from_node[i]]
+        if not back:
+            continue
+        out = [e]
+        while sum(graph.shape_length_m[graph.index[x]] for x in out) < 300:
+            preds = [p for p, succ in graph.successors.items() if out[0] in succ and p not in out
+                     and graph.from_node[graph.index[p]] != graph.to_node[graph.index[out[0]]]]
+            if not preds:
+                break
+            out.insert(0, sorted(preds)[0])
+        if sum(graph.shape_length_m[graph.index[x]] for x in out) < 300:
+            continue
+        reverse = []
+        for x in reversed(out):
+            j = graph.index[x]
+            rev = [r for r in graph.edge_ids if graph.from_node[graph.index[r]] == graph.to_node[j]
+                   and graph.to_node[graph.index[r]] == graph.from_node[j]]
+            if not rev:
+                break
+            reverse.append(rev[0])
+        route = out + reverse
+        if len(reverse) == len(out) and mm.repair_route(graph, route).inserted == 0 and all(
+                b in graph.successors[a] for a, b in zip(route, route[1:], strict=False)):
+            return route
+    raise AssertionError("no U-turn street found")
+
+
+def test_a_u_turn_is_kept(graph, tmp_path):
+    route = _u_turn_route(graph)
+    result, _ = _match(graph, _trip(graph, route), tmp_path, noise_m=5.0)
+    assert list(result.trips.iloc[0]["edges"]) == route
+
+
+def test_a_gap_is_filled_by_the_router(graph, tmp_path):
+    route = _long_route(graph, 2000.0)
+    trip = _trip(graph, route)
+    t0 = float(trip["depart_s"].iloc[0])
+    # 100 s without fixes in the middle (1 km at 10 m/s, past the table's 300 m)
+    result, _ = _match(graph, trip, tmp_path, keep=lambda p: ~p["time_s"].between(t0 + 40, t0 + 140))
+    quality = result.quality.iloc[0]
+    assert quality["pieces"] >= 2 or quality["inserted_edges"] > 0
+    assert list(result.trips.iloc[0]["edges"]) == route
+
+
+@pytest.fixture(scope="module")
+def service_road_net(tmp_path_factory):
+    """A two-way main road with a one-way service road 28 m beside it, joined at both ends."""
+    folder = tmp_path_factory.mktemp("service")
+    (folder / "n.nod.xml").write_text("""<nodes>
+  <node id="w" x="13.5000" y="52.4300"/> <node id="a" x="13.5030" y="52.4300"/>
+  <node id="b" x="13.5090" y="52.4300"/> <node id="e" x="13.5120" y="52.4300"/>
+  <node id="sa" x="13.5033" y="52.43025"/> <node id="sb" x="13.5087" y="52.43025"/>
+</nodes>""")
+    (folder / "n.edg.xml").write_text("""<edges>
+  <edge id="w_a" from="w" to="a" numLanes="2" speed="13.9"/> <edge id="a_w" from="a" to="w" numLanes="2" speed="13.9"/>
+  <edge id="a_b" from="a" to="b" numLanes="2" speed="13.9"/> <edge id="b_a" from="b" to="a" numLanes="2" speed="13.9"/>
+  <edge id="b_e" from="b" to="e" numLanes="2" speed="13.9"/> <edge id="e_b" from="e" to="b" numLanes="2" speed="13.9"/>
+  <edge id="a_sa" from="a" to="sa" speed="5.5"/> <edge id="sa_sb" from="sa" to="sb" speed="5.5"/>
+  <edge id="sb_b" from="sb" to="b" speed="5.5"/>
+</edges>""")
+    net = folder / "n.net.xml"
+    subprocess.run([sumo_binary("netconvert"), "--node-files", str(folder / "n.nod.xml"), "--edge-files",
+                    str(folder / "n.edg.xml"), "--proj.plain-geo", "true", "--proj.utm", "true", "-o", str(net)],
+                   check=True, capture_output=True)
+    return mm.build_graph(net)
+
+
+@pytest.mark.parametrize("route", [["w_a", "a_b", "b_e"], ["w_a", "a_sa", "sa_sb", "sb_b", "b_e"]],
+                         ids=["main road", "service road"])
+def test_the_main_road_and_its_parallel_service_road_are_told_apart(service_road_net, route, tmp_path):
+    result, _ = _match(service_road_net, _trip(service_road_net, route, speed_mps=8.0), tmp_path, noise_m=5.0)
+    assert list(result.trips.iloc[0]["edges"]) == route
+
+
+def test_repair_routes_gaps_and_illegal_turns_with_sumos_router(graph):
+    route = _long_route(graph, 800.0)
+    # a disconnected match: two edges of the route left out
+    repaired = mm.repair_route(graph, [route[0]] + route[3:])
+    assert repaired.edges == route and repaired.inserted == 2 and not repaired.reason
+    # every pair of the repaired route is a connection SUMO has
+    assert all(b in graph.successors[a] for a, b in zip(repaired.edges, repaired.edges[1:], strict=False))
+    # an edge that no path reaches from the route is left out, and said so
+    island = next(e for e in sorted(graph.edge_ids) if all(e not in s for s in graph.successors.values()))
+    dead = mm.repair_route(graph, route[:3] + [island])
+    assert dead.edges[:3] == route[:3] and dead.dropped >= 1
+
+
+def test_exit_times_interpolate_fixes_along_the_route():
+    lengths = np.array([100.0, 50.0, 150.0])
+    # fixes at 0, 125 and 300 m at t = 0, 25 and 40 s; one fix falling back is held
+    exits = mm.exit_times_s(lengths, np.array([0.0, 125.0, 120.0, 300.0]), np.array([0.0, 25.0, 30.0, 40.0]))
+    # (the car stood at 125 m from 25 to 30 s, so it reached 150 m at 30 + 25/175 x 10 s)
+    assert exits == pytest.approx([20.0, 30.0 + 25.0 / 175.0 * 10.0, 40.0])
+
+
+def test_table_bound_grows_with_the_sampling_interval():
+    assert mm.table_bound_for(1) == 300.0
+    assert mm.table_bound_for(15) == 800.0
+    assert mm.table_bound_for(30) == 1500.0
