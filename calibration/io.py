@@ -406,15 +406,21 @@ def write_edge_lines(table: pd.DataFrame, shapes_lonlat: pd.Series, path: Path) 
     frame = geopandas.GeoDataFrame(table[keep].reset_index(drop=True),
                                    geometry=[LineString(s) for s in shapes[keep]], crs="EPSG:4326")
     with atomic_path(path) as tmp:
-        frame.to_file(tmp, driver="GeoJSON")
+        # the layer is named for the file, not for its temporary name
+        frame.to_file(tmp, driver="GeoJSON", layer=_layer_name(path))
     return Path(path)
+
+
+def _layer_name(path: Path) -> str:
+    """Return the GeoJSON layer name of ``path``: its name without suffixes (``zones``, ``edge_errors``)."""
+    return Path(path).name.split(".", 1)[0]
 
 
 def write_zone_polygons(zones, path: Path) -> Path:
     """Write zone polygons (a GeoDataFrame in EPSG:4326) as GeoParquet or GeoJSON by suffix."""
     with atomic_path(path) as tmp:
         if Path(path).suffix == ".geojson":
-            zones.to_file(tmp, driver="GeoJSON")
+            zones.to_file(tmp, driver="GeoJSON", layer=_layer_name(path))
         else:
             zones.to_parquet(tmp)
     return Path(path)

@@ -33,6 +33,7 @@ from calibration.baselines import CALIBRATED as _CALIBRATED
 from calibration.baselines import FLOOR as _FLOOR
 from calibration.baselines import TYPICAL_DAY_FLOOR as _TYPICAL_DAY_FLOOR
 from calibration.evaluation import ScenarioFit, comparison_table, interval_label
+from calibration.plausibility import OFF_FACTOR, PenetrationCheck
 
 if TYPE_CHECKING:  # for the signatures only
     import geopandas
@@ -686,6 +687,7 @@ def write_report(
     system: IntervalSystem | None = None,
     title: str = "trajcal calibration report",
     figures: Sequence[ReportFigure] | None = None,
+    penetration: PenetrationCheck | None = None,
 ) -> Path:
     """Write the run's report as ONE self-contained HTML file (atomically); return its path.
 
@@ -718,6 +720,8 @@ def write_report(
         parts += ["<h2>Where the travel-time error sits</h2>", _EDGE_ERRORS_TEXT,
                   edge_error_table(fits[_CALIBRATED].edges).to_html(index=False, escape=True, border=0,
                                                                     classes="table")]
+    if penetration is not None and len(penetration.links):
+        parts += ["<h2>Probes against counts</h2>", penetration_html(penetration)]
     if spsa is not None:
         parts += ["<h2>Supply parameters (SPSA)</h2>",
                   f"<p>{html.escape(str(spsa.message))} {spsa.nit} iterations, {spsa.nfev} SUMO runs, "
@@ -739,6 +743,32 @@ def write_report(
         parts += ["<h2>Configuration</h2>", f"<pre>{html.escape(config_yaml)}</pre>"]
     parts.append("</body></html>")
     return io.write_text(Path(path), "\n".join(parts) + "\n")
+
+
+def penetration_html(check: PenetrationCheck) -> str:
+    """Return the report's section on the probes' implied penetration rate: warnings, then per link and interval."""
+    text = ("<p>On each counted link, the probe trips that entered it in its count windows, per observed "
+            "day, divided by the count: the penetration rate the counts imply there, against the configured "
+            f"one. A link or interval more than {OFF_FACTOR:g} × off either way is named below; it is "
+            "usually a count in another unit or window, the count of another edge, or a gap in one feed.</p>")
+    if check.warnings:
+        text += "<ul class='warnings'>" + "".join(f"<li>{html.escape(w)}</li>" for w in check.warnings) + "</ul>"
+    else:
+        text += "<p>No counted link or interval is far off.</p>"
+
+    def table(frame: pd.DataFrame, key: str, name: str) -> str:
+        shown = pd.DataFrame({
+            name: frame[key], "counted vehicles/day": frame["count"].map(lambda v: f"{v:,.0f}"),
+            "probe entries/day": frame["probe_entries"].map(lambda v: f"{v:,.1f}"),
+            "implied rate": frame["implied_rate"].map(lambda v: f"{v:.2%}" if np.isfinite(v) else "–"),
+            "configured rate": frame["configured_rate"].map(lambda v: f"{v:.2%}" if np.isfinite(v) else "–"),
+            "implied ÷ configured": frame["ratio"].map(lambda v: f"{v:.2f}" if np.isfinite(v) else "–"),
+            "named": frame["flagged"].map(lambda v: "yes" if v else ""),
+        })
+        return shown.to_html(index=False, escape=True, border=0, classes="table")
+
+    return (text + "<h3>By counted link</h3>" + table(check.links, "edge_id", "edge")
+            + "<h3>By interval</h3>" + table(check.intervals, "label", "interval"))
 
 
 def _interval_html(by_interval: pd.DataFrame) -> str:

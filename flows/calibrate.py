@@ -32,6 +32,7 @@ def calibration_stages(config: RunConfig) -> dict:
     network = inputs.load_network(net_file)
     trips = inputs.load_trips(config.trips, network)
     counts = inputs.load_counts(config.counts, network)
+    penetration = inputs.check_penetration(trips, counts, config.penetration_rates(), config.intervals_s)
     demand = demand_stages(config, net_file, network, trips, counts)
     observed = supply.write_observed_task(demand["weekday"], demand["cleaned"].trips, out / "supply")
     supply_config, measured = supply.plan_supply(config.supply, demand["speeds"])
@@ -60,7 +61,8 @@ def calibration_stages(config: RunConfig) -> dict:
                                                   config.seed, config.simulation)
     report_file = evaluation.write_report_task(out / "report.html", fits, spsa, config, network,
                                                demand["zones"]["geoparquet"], demand["path_set"],
-                                               demand["counted"].trips, demand["systems"][1], measured)
+                                               demand["counted"].trips, demand["systems"][1], measured,
+                                               penetration=penetration)
     evaluation.publish_artifacts(fits, report_file, scenario_cfg)
     return run_folder.finish_run(config, network, trips, counts, {
         "network": demand["network"], "zones": demand["zones"], "demand": demand["demand"],

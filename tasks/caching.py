@@ -307,11 +307,15 @@ def storage_from_setting(cache_dir: Path, block: str | None = None) -> AtomicLoc
 
     A block name (``"s3-bucket/city-cache"``) lets a team keep results in any Prefect
     storage block; unset, results and cache records stay in a local folder, written
-    atomically (``AtomicLocalFileSystem``).
+    atomically (``AtomicLocalFileSystem``, saved as a block ``cache-<digest of the folder's path>``).
     """
     block = block or os.environ.get("TRAJCAL_RESULT_STORAGE")
     if block:
         return block
     cache_dir = Path(cache_dir).resolve()
     cache_dir.mkdir(parents=True, exist_ok=True)
-    return AtomicLocalFileSystem(basepath=str(cache_dir))
+    storage = AtomicLocalFileSystem(basepath=str(cache_dir))
+    # Prefect takes a block as a flow's result storage only once it is saved on the server;
+    # one block per cache folder, named by its path.
+    storage.save(f"cache-{hashlib.sha256(str(cache_dir).encode()).hexdigest()[:12]}", overwrite=True)
+    return storage

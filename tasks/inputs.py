@@ -6,10 +6,10 @@ import gzip
 from pathlib import Path
 
 import pandas as pd
-from prefect import task
+from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from calibration import io, network
+from calibration import io, network, plausibility
 from tasks.caching import COMPACT_PICKLE, CONTENT_INPUTS
 
 OSM_SUFFIXES = (".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")
@@ -54,3 +54,13 @@ def load_trips(trips_file: Path, net: network.Network) -> pd.DataFrame:
 def load_counts(counts_file: Path, net: network.Network) -> pd.DataFrame:
     """Return the validated link counts (edge ids checked against the loaded network)."""
     return io.read_counts(counts_file, known_edges=set(net.edges.index))
+
+
+@task(cache_policy=NO_CACHE)
+def check_penetration(trips: pd.DataFrame, counts: pd.DataFrame, rates: list[float],
+                      intervals_s: list[tuple[float, float]]) -> plausibility.PenetrationCheck:
+    """Return the probes' implied penetration rate per counted link and interval; warn of those far off."""
+    check = plausibility.check_penetration(trips, counts, rates, intervals_s)
+    for warning in check.warnings:
+        get_run_logger().warning(warning)
+    return check

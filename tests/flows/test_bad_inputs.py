@@ -309,3 +309,21 @@ def test_bad_input_in_a_real_process(case_id, bad_inputs, tmp_path):
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     _assert_stopped_clean(case, folder, config, raw, done.returncode, done.stderr)
     assert not done.stdout.strip(), done.stdout
+
+
+def test_validate_warns_of_a_link_counted_ten_times_too_high(small_twin, twin_tables, tmp_path, capfd):
+    """Not an error (the run can go on) but a warning naming the link, before anything runs."""
+    trips, counts, net = twin_tables
+    edge = counts.groupby("edge_id")["count"].sum().idxmax()
+    counts = counts.assign(count=counts["count"].where(counts["edge_id"] != edge, counts["count"] * 10))
+    pq.write_table(pa.Table.from_pandas(counts, preserve_index=False), tmp_path / "counts.parquet")
+    spec = json.loads((small_twin / "truth" / "parameters.json").read_text())["spec"]
+    config = tmp_path / "config.yaml"
+    config.write_text(yaml.safe_dump({
+        "trips": str(small_twin / "input" / "trips.parquet"), "counts": str(tmp_path / "counts.parquet"),
+        "network": str(net), "output_dir": str(tmp_path / "run"), "penetration_rate": spec["penetration_rate"]}))
+    assert main(["validate", "--config", str(config)]) == 0
+    captured = capfd.readouterr()
+    warnings = [line for line in captured.err.splitlines() if line.startswith("trajcal: warning:")]
+    assert len(warnings) == 1 and f"counted link {edge}:" in warnings[0], captured.err
+    assert "1 warning(s) above" in captured.out

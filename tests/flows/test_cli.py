@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -33,11 +32,33 @@ def _env(tmp_path: Path) -> dict:
     env["PREFECT_HOME"] = str(tmp_path / "prefect-home")
     env["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
     env["PYTHONPATH"] = str(ROOT)
+    # SUMO's work folders in a temporary directory of this test's own, to see what is left there
+    (tmp_path / "tmp").mkdir(exist_ok=True)
+    env["TMPDIR"] = str(tmp_path / "tmp")
+    # every process trajcal starts inherits this mark: the test finds them by it
+    env["TRAJCAL_TEST_MARK"] = str(tmp_path)
     return env
 
 
+def _marked_processes(mark: str) -> list[int]:
+    """Return the ids of live processes whose environment carries ``TRAJCAL_TEST_MARK=mark``."""
+    found = []
+    needle = f"TRAJCAL_TEST_MARK={mark}".encode()
+    for proc_dir in Path("/proc").iterdir():
+        if not proc_dir.name.isdigit():
+            continue
+        try:
+            environ = (proc_dir / "environ").read_bytes()
+            state = (proc_dir / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if needle in environ.split(b"\0") and state != "Z":
+            found.append(int(proc_dir.name))
+    return found
+
+
 def _calibrate(config: Path, tmp_path: Path, *, kill_after: str | None = None) -> str:
-    """Run `trajcal calibrate`; with ``kill_after``, SIGKILL it when that text appears in its log."""
+    """Run `trajcal calibrate`; with ``kill_after``, SIGKILL it (the trajcal process only) at that text."""
     proc = subprocess.Popen([*TRAJCAL, "calibrate", "--config", str(config)], cwd=ROOT, env=_env(tmp_path),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     lines = []
@@ -45,11 +66,22 @@ def _calibrate(config: Path, tmp_path: Path, *, kill_after: str | None = None) -
     for line in proc.stdout:
         lines.append(line)
         if kill_after and kill_after in line:
-            os.killpg(proc.pid, signal.SIGKILL)
+            # once a SUMO run is under way (its work folder exists), trajcal alone: its SUMO runs
+            # and its temporary Prefect server must end with it
+            deadline = time.monotonic() + 60
+            while not list((tmp_path / "tmp").glob("trajcal-sumo-*")) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert _marked_processes(str(tmp_path)), "no child process was running"
+            proc.kill()
             break
     proc.wait(timeout=600)
     log = "".join(lines)
-    if not kill_after:
+    if kill_after:
+        deadline = time.monotonic() + 5
+        while (left := _marked_processes(str(tmp_path))) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not left, f"processes left 5 s after trajcal was killed: {left}"
+    else:
         assert proc.returncode == 0, log[-4000:]
     return log
 
@@ -119,11 +151,15 @@ def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_con
     reference = json.loads((reference_dir / "supply" / "calibrated_parameters.json").read_text())
     _check_outputs(reference_dir, reference_log)
 
-    # killed while SPSA's second iteration runs: iteration 1's two evaluations are finished
+    # killed while SPSA's second iteration runs: iteration 1's two evaluations are finished;
+    # no process is left (checked in _calibrate), SUMO's work folders are (nothing could remove them)
     killed_log = _calibrate(twin_config, tmp_path, kill_after="SPSA iteration 1/3")
     assert "calibration finished" not in killed_log
+    assert list((tmp_path / "tmp").glob("trajcal-sumo-*")), "SPSA's SUMO runs left no work folder to sweep"
 
     resumed_log = _calibrate(twin_config, tmp_path)
+    # the next start swept the killed run's work folders; its own removed theirs
+    assert not list((tmp_path / "tmp").glob("trajcal-sumo-*"))
     resumed = _states(resumed_log)
     assert resumed["evaluate-k0-plus0"] == "Cached" and resumed["evaluate-k0-minus0"] == "Cached", resumed
     for k in (1, 2):
