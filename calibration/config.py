@@ -157,6 +157,53 @@ class SimulationConfig(_Section):
         return self
 
 
+class MatchingConfig(_Section):
+    """Raw GPS points in: validation, trip splitting and map matching (``calibration.gps``, ``.map_matching``).
+
+    Used when ``trips`` points to GPS points (recognised by their columns: ``time``,
+    ``lon``, ``lat`` and ``trip_id`` or ``vehicle_id``, no ``edges``).
+    """
+
+    matcher: Literal["fastmm", "sumolib"] = Field(
+        "fastmm", description="fastmm (HMM with a precomputed shortest-path table) or sumolib's mapTrace")
+    gps_error_m: float = Field(10.0, gt=0, description="std. dev. of a fix's position, m")
+    search_radius_m: float | None = Field(None, gt=0, description="candidate roads around a fix, m; "
+                                                                 "None: max(50, 4 x gps_error_m)")
+    max_candidates: int = Field(8, ge=1, le=32)
+    table_bound_m: float | None = Field(None, gt=0, description="shortest-path table bound, m; None: sized "
+                                                               "from the sampling interval")
+    max_mean_distance_m: float = Field(40.0, gt=0, description="trips matched further from the road on "
+                                                               "average are rejected, m")
+    min_matched_share: float = Field(0.6, ge=0, le=1, description="trips with fewer fixes on the route are "
+                                                                  "rejected")
+    trip_gap_s: float = Field(300.0, gt=0, description="vehicle traces split at gaps and stops this long, s")
+    stop_radius_m: float = Field(50.0, gt=0, description="a standing vehicle's fixes scatter this far, m")
+    max_speed_mps: float = Field(70.0, gt=0, description="faster between two fixes is an impossible jump, m/s")
+    min_points: int = Field(3, ge=2, description="trips with fewer fixes are rejected")
+    bounds_margin_m: float = Field(2000.0, ge=0, description="fixes further outside the network reject "
+                                                             "their trip, m")
+    timezone: str | None = Field(None, description="local zone of time stamps (e.g. Europe/Berlin); None: "
+                                                   "the column's own")
+    chunk_trips: int = Field(2000, ge=1, description="trips per matching chunk (chunks run on both workers)")
+
+    def gps_settings(self):
+        """Return the settings of `calibration.gps.validate_points`."""
+        from calibration.gps import GpsSettings
+
+        return GpsSettings(trip_gap_s=self.trip_gap_s, stop_radius_m=self.stop_radius_m,
+                           max_speed_mps=self.max_speed_mps, min_points=self.min_points,
+                           bounds_margin_m=self.bounds_margin_m, timezone=self.timezone)
+
+    def match_settings(self):
+        """Return the settings of `calibration.map_matching.match_trips`."""
+        from calibration.map_matching import MatchSettings
+
+        return MatchSettings(matcher=self.matcher, gps_error_m=self.gps_error_m,
+                             search_radius_m=self.search_radius_m, max_candidates=self.max_candidates,
+                             table_bound_m=self.table_bound_m, max_mean_distance_m=self.max_mean_distance_m,
+                             min_matched_share=self.min_matched_share)
+
+
 class MethodSettings(_Section):
     """The method's settings, shared by one run (`RunConfig`) and the weekly recalibration.
 
@@ -177,6 +224,7 @@ class MethodSettings(_Section):
     departures: DeparturesConfig = DeparturesConfig()
     supply: SupplyConfig = SupplyConfig()
     simulation: SimulationConfig = SimulationConfig()
+    matching: MatchingConfig = MatchingConfig()
 
     @field_validator("penetration_rate")
     @classmethod
@@ -226,7 +274,8 @@ class MethodSettings(_Section):
 class RunConfig(MethodSettings):
     """Everything one calibration run needs. Paths may be relative to the YAML file."""
 
-    trips: Path = Field(description="map-matched trips (Parquet, see README)")
+    trips: Path = Field(description="map-matched trips, or raw GPS points matched first (Parquet or CSV, "
+                                    "recognised by their columns; see README)")
     counts: Path = Field(description="link counts (Parquet, see README)")
     network: Path = Field(description="SUMO .net.xml(.gz) or OpenStreetMap .osm(.gz)")
     output_dir: Path = Field(Path("runs/latest"), description="where this run's outputs go")

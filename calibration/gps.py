@@ -209,13 +209,18 @@ def validate_points(raw: pd.DataFrame, bounds_lonlat: tuple[float, float, float,
     frame = raw.rename(columns={id_column: "group"}).reset_index(drop=True)
     rejected: list[pd.DataFrame] = []
 
-    def reject(bad_group: pd.Series, reason: str, detail: pd.Series | str) -> None:
+    def reject(bad_group: pd.Series, reason: str, detail) -> None:
+        """Reject the groups of the rows ``bad_group`` marks; ``detail`` says why (text, or a row -> text function)."""
         nonlocal frame
+        bad_group = pd.Series(np.asarray(bad_group, dtype=bool), index=frame.index)
         groups = frame.loc[bad_group, "group"]
         if groups.empty:
             return
-        first_detail = (detail[bad_group].groupby(groups).first() if isinstance(detail, pd.Series)
-                        else pd.Series(detail, index=groups.unique()))
+        if callable(detail):  # text for the first offending row of each group only
+            first_row = groups.index.to_series().groupby(groups.to_numpy()).first()
+            first_detail = pd.Series([detail(int(i)) for i in first_row], index=first_row.index)
+        else:
+            first_detail = pd.Series(detail, index=groups.unique())
         sizes = frame.groupby("group").size()
         names = groups.unique()
         rejected.append(pd.DataFrame({"trip_id": names, "reason": reason,
@@ -227,21 +232,21 @@ def validate_points(raw: pd.DataFrame, bounds_lonlat: tuple[float, float, float,
     missing = frame[["time_s", "lon", "lat"]].isna().any(axis=1) | frame["date"].isna()
     reject(missing, MISSING_VALUES, "a fix without time, lon or lat")
     bad_range = (frame["lon"].abs() > 180) | (frame["lat"].abs() > 90)
-    reject(bad_range, OUT_OF_RANGE, frame["lon"].round(5).astype(str) + ", " + frame["lat"].round(5).astype(str))
+    reject(bad_range, OUT_OF_RANGE, lambda i: f"{frame['lon'].iat[i]:.5f}, {frame['lat'].iat[i]:.5f}")
     off_m = _distance_outside_m(frame["lon"].to_numpy(), frame["lat"].to_numpy(), bounds_lonlat)
     far = pd.Series(off_m > settings.bounds_margin_m)
-    reject(far, OUTSIDE_NETWORK, pd.Series(off_m).round(0).map(lambda m: f"{m:,.0f} m outside"))
+    reject(far, OUTSIDE_NETWORK, lambda i: f"{off_m[i]:,.0f} m outside")
 
     # Time order within each group, as given in the file.
     absolute = _absolute_time_s(frame)
     same_group = frame["group"].to_numpy()[1:] == frame["group"].to_numpy()[:-1]
     dt = np.diff(absolute)
     back = np.concatenate([[False], same_group & (dt < 0)])
-    reject(pd.Series(back), UNSORTED, pd.Series(frame["time_s"]).map(lambda t: f"at {t:.1f} s"))
+    reject(back, UNSORTED, lambda i: f"at {frame['time_s'].iat[i]:.1f} s")
     absolute = _absolute_time_s(frame)
     same_group = frame["group"].to_numpy()[1:] == frame["group"].to_numpy()[:-1]
     repeat = np.concatenate([[False], same_group & (np.diff(absolute) == 0)])
-    reject(pd.Series(repeat), DUPLICATE_TIMES, pd.Series(frame["time_s"]).map(lambda t: f"at {t:.1f} s"))
+    reject(repeat, DUPLICATE_TIMES, lambda i: f"at {frame['time_s'].iat[i]:.1f} s")
 
     if id_column == "vehicle_id":
         frame = _split_vehicle_traces(frame, settings)
@@ -250,12 +255,11 @@ def validate_points(raw: pd.DataFrame, bounds_lonlat: tuple[float, float, float,
     frame = _drop_lone_outliers(frame, settings.max_speed_mps)
     n_outliers = n_before - len(frame)
     speed = _speeds_mps(frame)
-    jump = pd.Series(speed > settings.max_speed_mps)
-    reject(jump.reindex(frame.index, fill_value=False), IMPOSSIBLE_JUMP,
-           pd.Series(speed).map(lambda v: f"{v:,.0f} m/s (limit {settings.max_speed_mps:g})"))
-    sizes = frame.groupby("group")["group"].transform("size")
+    reject(speed > settings.max_speed_mps, IMPOSSIBLE_JUMP,
+           lambda i: f"{speed[i]:,.0f} m/s (limit {settings.max_speed_mps:g})")
+    sizes = frame.groupby("group")["group"].transform("size").to_numpy()
     reject(sizes < settings.min_points, TOO_FEW_POINTS,
-           sizes.map(lambda n: f"{n} fix(es), at least {settings.min_points} needed"))
+           lambda i: f"{sizes[i]} fix(es), at least {settings.min_points} needed")
 
     # Each trip keeps the date of its first fix; later fixes count on from that midnight.
     frame["abs_s"] = _absolute_time_s(frame)

@@ -686,12 +686,14 @@ def write_report(
     system: IntervalSystem | None = None,
     title: str = "trajcal calibration report",
     figures: Sequence[ReportFigure] | None = None,
+    match_quality: pd.DataFrame | None = None,
 ) -> Path:
     """Write the run's report as ONE self-contained HTML file (atomically); return its path.
 
     It holds the comparison table (the paper's Table 1 and the extra figures), every
     figure of :func:`report_figures` embedded as base64 PNG (or ``figures`` when given),
-    the SPSA parameter table start → end with units, and the configuration YAML.
+    the SPSA parameter table start → end with units, and the configuration YAML; with
+    ``match_quality`` (trips matched from raw GPS) a section on the matching.
     """
     table = format_comparison(comparison_table(fits)) if fits else pd.DataFrame()
     if figures is None:
@@ -718,6 +720,10 @@ def write_report(
         parts += ["<h2>Where the travel-time error sits</h2>", _EDGE_ERRORS_TEXT,
                   edge_error_table(fits[_CALIBRATED].edges).to_html(index=False, escape=True, border=0,
                                                                     classes="table")]
+    if match_quality is not None and len(match_quality):  # the trips came as raw GPS
+        from calibration.match_report import match_quality_html
+
+        parts.append(match_quality_html(match_quality, network))
     if spsa is not None:
         parts += ["<h2>Supply parameters (SPSA)</h2>",
                   f"<p>{html.escape(str(spsa.message))} {spsa.nit} iterations, {spsa.nfev} SUMO runs, "

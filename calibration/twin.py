@@ -41,6 +41,7 @@ from calibration import io
 from calibration import parameters as param_space
 from calibration.network import Network, bundled_network, read_network
 from calibration.simulation import run_simulation, sumo_version
+from calibration.twin_gps import GpsTraceSpec, write_twin_gps
 
 MPH_MPS = 0.44704
 SLOW_LIMIT_MPS = 5 * MPH_MPS  # below: parking search (the method's cleaning rule)
@@ -139,6 +140,7 @@ class TwinSpec(BaseModel):
     abnormal_share: float = Field(0.005, ge=0, le=0.5, description="abnormal share of probes")
     min_abnormal: int = Field(5, ge=0, description="at least this many abnormal probes")
     gps_noise_m: float = Field(5.0, ge=0, description="std. dev. of origin/destination points, m")
+    gps: GpsTraceSpec = Field(default_factory=GpsTraceSpec, description="the probes' raw GPS (calibration.twin_gps)")
     seed: int = Field(DEMO_SEED, ge=0)
     probe_seed: int | None = Field(
         None, ge=0,
@@ -723,6 +725,10 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
     trips_file = io.write_trips(input_dir / "trips.parquet", probes.sort_values(
         ["date", "depart_s", "trip_id"]).reset_index(drop=True))
     counts_file = io.write_counts(input_dir / "counts.parquet", counts)
+    if spec.gps.enabled:  # the same probe trips as raw GPS fixes, for a calibration from GPS
+        write_twin_gps(io.read_trips(trips_file), network_file, input_dir / "gps_points.parquet", spec.gps,
+                       probe_seed=spec.probe_draw_seed())
+        say(f"GPS: fixes every {spec.gps.interval_s:g} s (noise {spec.gps.noise_m:g} m) in input/gps_points.parquet")
 
     # --- the truth
     flows = _truth_flows(city, plans, spec.n_days)

@@ -11,11 +11,13 @@ agrees with whatever the trip records say a trip's start and end are.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
-from calibration.map_matching import MatchGraph
+from calibration.map_matching import MatchGraph, build_graph
 
 
 class GpsTraceSpec(BaseModel):
@@ -111,3 +113,17 @@ def synthesize_gps(trips: pd.DataFrame, graph: MatchGraph, spec: GpsTraceSpec = 
     if not rows:
         return pd.DataFrame(columns=["trip_id", "date", "time_s", "lon", "lat", "speed_mps"])
     return pd.concat(rows, ignore_index=True)
+
+
+def write_twin_gps(trips: pd.DataFrame, net_file: Path, out_file: Path, spec: GpsTraceSpec, *,
+                   probe_seed: int) -> Path:
+    """Write the raw GPS fixes of the twin's probe ``trips`` to ``out_file`` (the GPS contract); return it.
+
+    The probe draw's seed and ``spec.seed`` seed the fixes, so another probe draw records
+    its GPS anew and the same twin writes the same file.
+    """
+    from calibration.gps import write_gps_points
+
+    graph = build_graph(Path(net_file))
+    points = synthesize_gps(trips, graph, spec.model_copy(update={"seed": probe_seed * 1000 + spec.seed}))
+    return write_gps_points(out_file, points)

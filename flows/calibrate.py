@@ -8,6 +8,7 @@ from prefect import flow
 
 from calibration.config import RunConfig
 from flows.demand import demand_stages
+from flows.matching import matched_trips_file
 from flows.supply import calibrate_supply
 from tasks import evaluation, inputs, run_folder, supply
 from tasks.caching import storage_from_setting
@@ -30,7 +31,8 @@ def calibration_stages(config: RunConfig) -> dict:
     net_gz = inputs.build_network(config.network)
     net_file = inputs.write_network(net_gz, out / "network" / "network.net.xml")
     network = inputs.load_network(net_file)
-    trips = inputs.load_trips(config.trips, network)
+    trips_file = matched_trips_file(config, net_file)  # raw GPS is matched first
+    trips = inputs.load_trips(trips_file, network)
     counts = inputs.load_counts(config.counts, network)
     demand = demand_stages(config, net_file, network, trips, counts)
     observed = supply.write_observed_task(demand["weekday"], demand["cleaned"].trips, out / "supply")
@@ -60,7 +62,9 @@ def calibration_stages(config: RunConfig) -> dict:
                                                   config.seed, config.simulation)
     report_file = evaluation.write_report_task(out / "report.html", fits, spsa, config, network,
                                                demand["zones"]["geoparquet"], demand["path_set"],
-                                               demand["counted"].trips, demand["systems"][1], measured)
+                                               demand["counted"].trips, demand["systems"][1], measured,
+                                               match_quality_file=(Path(trips_file).with_name("match_quality.parquet")
+                                                                   if trips_file != Path(config.trips) else None))
     evaluation.publish_artifacts(fits, report_file, scenario_cfg)
     return run_folder.finish_run(config, network, trips, counts, {
         "network": demand["network"], "zones": demand["zones"], "demand": demand["demand"],

@@ -34,6 +34,9 @@ def _twin(args: argparse.Namespace) -> int:
         penetration_rate=spec.penetration_rate, seed=spec.seed,
     )
     write_text(out / "config.yaml", dump_config(config))
+    if (out / "input" / "gps_points.parquet").exists():  # the same run from the probes' raw GPS
+        write_text(out / "config_gps.yaml", dump_config(config.model_copy(
+            update={"trips": Path("input/gps_points.parquet"), "output_dir": Path("run_gps")})))
     print(f"twin city written to {out} in {time.perf_counter() - start:.0f} s")
     print(f"  inputs: {out / 'input'}   truth: {out / 'truth'}   config: {out / 'config.yaml'}")
     print(f"  {result.n_vehicles} vehicles simulated, {result.n_probes} probe trips "
@@ -58,10 +61,22 @@ def _validate(args: argparse.Namespace) -> int:
     net = network.read_network(config.network) if not str(config.network).endswith(
         (".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")) else None
     known = set(net.edges.index) if net is not None else None
-    trips = io.read_trips(config.trips, known_edges=known)
+    from calibration import gps
+
     counts = io.read_counts(config.counts, known_edges=known)
+    if gps.is_gps_points(config.trips):
+        raw = gps.read_gps_table(config.trips, config.matching.gps_settings())
+        trips_line = f"{len(raw):,} GPS fixes on {raw['date'].nunique()} days, to be map-matched ({config.trips})"
+        if net is not None:
+            valid = gps.validate_points(raw, gps.network_bounds_lonlat(net.edges["shape_lonlat"]),
+                                        config.matching.gps_settings())
+            trips_line += (f"\n          {valid.n_trips:,} trips valid, {len(valid.rejected):,} rejected "
+                           f"{valid.rejected_counts() or ''}")
+    else:
+        trips = io.read_trips(config.trips, known_edges=known)
+        trips_line = f"{len(trips)} on {trips['date'].nunique()} days ({config.trips})"
     print(f"configuration {args.config}: valid")
-    print(f"  trips:  {len(trips)} on {trips['date'].nunique()} days ({config.trips})")
+    print(f"  trips:  {trips_line}")
     print(f"  counts: {len(counts)} rows on {counts['edge_id'].nunique()} links ({config.counts})")
     if net is not None:
         print(f"  network: {len(net.edges)} drivable edges ({config.network})")
@@ -98,6 +113,31 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _match(args: argparse.Namespace) -> int:
+    import json
+
+    from calibration.gps import is_gps_points
+    from flows.matching import match
+
+    config = _load(args)
+    if not is_gps_points(config.trips):
+        print(f"trajcal: {config.trips} holds map-matched trips already (it has an 'edges' column); "
+              f"nothing to match.", file=sys.stderr)
+        return 2
+    start = time.perf_counter()
+    result = match(config)
+    summary = json.loads((Path(result["matching"]) / "matching.json").read_text())
+    print(f"\nmatched {summary['trips_matched']:,} of {summary['trips_valid']:,} valid GPS trips "
+          f"({summary['points']:,} fixes) in {time.perf_counter() - start:.0f} s")
+    for stage in ("rejected_validation", "rejected_matching"):
+        for reason, n in summary[stage].items():
+            print(f"  {stage.split('_')[1]}: {n:,} trip(s): {reason}")
+    print(f"matched trips: {result['trips']}")
+    print(f"per-trip quality: {Path(result['matching']) / 'match_quality.parquet'}; rejected: "
+          f"{Path(result['matching']) / 'rejected_trips.parquet'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser of the ``trajcal`` command."""
     parser = argparse.ArgumentParser(
@@ -123,6 +163,11 @@ def build_parser() -> argparse.ArgumentParser:
     validate = sub.add_parser("validate", help="check a configuration and its input files")
     validate.add_argument("--config", required=True)
     validate.set_defaults(func=_validate)
+
+    match = sub.add_parser("match", help="map-match the configuration's raw GPS points; write the trip table")
+    match.add_argument("--config", required=True, help="YAML run configuration whose trips are GPS points")
+    match.add_argument("--output", help="override the configuration's output_dir")
+    match.set_defaults(func=_match)
 
     cal = sub.add_parser("calibrate", help="run the calibration flow on a configuration")
     cal.add_argument("--config", required=True, help="YAML run configuration")

@@ -8,6 +8,7 @@ from prefect import flow
 
 from calibration.config import RunConfig
 from calibration.network import Network
+from flows.matching import matched_trips_file
 from tasks import demand, inputs
 
 
@@ -40,7 +41,7 @@ def estimate_demand(config: RunConfig) -> dict:
     net_file = inputs.write_network(inputs.build_network(config.network),
                                     Path(config.output_dir) / "network" / "network.net.xml")
     network = inputs.load_network(net_file)
-    trips = inputs.load_trips(config.trips, network)
+    trips = inputs.load_trips(matched_trips_file(config, net_file), network)  # raw GPS matched first
     counts = inputs.load_counts(config.counts, network)
     outputs = demand_stages(config, net_file, network, trips, counts)
     return {k: v for k, v in outputs.items() if k in ("network", "zones", "demand")}

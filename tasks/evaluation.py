@@ -223,7 +223,8 @@ def write_scenario_task(out_dir: Path, net_file: Path, route_file: Path, paramet
 def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPSAResult | None,
                       config: RunConfig, network: Network | None = None, zones_file: Path | None = None,
                       path_set: PathSet | None = None, trips: pd.DataFrame | None = None,
-                      system: IntervalSystem | None = None, measured: Mapping | None = None) -> Path:
+                      system: IntervalSystem | None = None, measured: Mapping | None = None,
+                      match_quality_file: Path | None = None) -> Path:
     """Write the one-file HTML report of the run; return its path (``measured``: parameters fixed by measurement)."""
     zones = None
     if zones_file is not None and Path(zones_file).exists():
@@ -233,7 +234,8 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
     path = report.write_report(
         Path(out_file), fits, spsa=spsa, config_yaml=dump_config(config), zones=zones, network=network,
         path_set=path_set, trips=trips, system=system, title=f"trajcal calibration report: {config.city}",
-        fixed_parameters=measured)
+        fixed_parameters=measured,
+        match_quality=pd.read_parquet(match_quality_file) if match_quality_file is not None else None)
     get_run_logger().info("report: %s", path)
     return path
 

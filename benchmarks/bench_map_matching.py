@@ -1,0 +1,199 @@
+"""Map matching of the twin's raw GPS against its true routes: accuracy by sampling interval, speed, scale.
+
+    .venv/bin/python benchmarks/bench_map_matching.py [--twin DIR] [--week] [--sumolib-trips 150]
+
+Without ``--twin`` the small twin is built in a temporary folder (real SUMO, about a
+minute). For each sampling interval (1, 5, 15, 30 s; noise σ = 10 m, outliers, dropouts
+and gaps as `calibration.twin_gps.GpsTraceSpec`) the probes' GPS is synthesised from
+their true trip records, validated and matched with fastmm on both workers; each
+matched route is compared with the true one:
+
+- recall: share of the true route's length on the matched route; precision: share of the
+  matched length on the true route (median over matched trips);
+- exact route share: matched edge list identical to the true one;
+- travel-time error: |matched arrival − departure − true| / true (median).
+
+At 5 s, sumolib's mapTrace runs on the first ``--sumolib-trips`` trips beside fastmm
+on the same trips (one process each): speed and accuracy side by side. ``--week`` tiles
+the twin's traces into ≥ 5 M fixes and times validation plus matching on two workers,
+with the peak RSS. Results go to benchmarks/results/map_matching.json (keys kept when
+this run does not measure them, e.g. ``end_to_end``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from calibration import gps, io, map_matching as mm, twin_gps  # noqa: E402
+from calibration.network import read_network  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results" / "map_matching.json"
+
+
+def route_scores(matched: pd.DataFrame, truth: pd.DataFrame, length_m: pd.Series) -> pd.DataFrame:
+    """Return per matched trip: recall, precision (length-weighted), exact route, travel-time error."""
+    rows = []
+    for trip_id, edges, depart, arrival in zip(matched["trip_id"], matched["edges"], matched["depart_s"],
+                                               matched["arrival_s"], strict=True):
+        true = list(truth.at[trip_id, "edges"])
+        mine = list(edges)
+        true_set, mine_set = set(true), set(mine)
+        l_true = float(length_m[true].sum())
+        l_mine = float(length_m[mine].sum())
+        true_tt = float(truth.at[trip_id, "arrival_s"] - truth.at[trip_id, "depart_s"])
+        rows.append({
+            "trip_id": trip_id,
+            "recall": float(length_m[[e for e in true if e in mine_set]].sum()) / l_true if l_true else 1.0,
+            "precision": float(length_m[[e for e in mine if e in true_set]].sum()) / l_mine if l_mine else 0.0,
+            "exact": mine == true,
+            "tt_error": abs((arrival - depart) - true_tt) / max(true_tt, 1e-9),
+        })
+    return pd.DataFrame(rows)
+
+
+def summarise(scores: pd.DataFrame, n_trips: int) -> dict:
+    return {"recall": round(float(scores["recall"].median()), 4),
+            "precision": round(float(scores["precision"].median()), 4),
+            "recall_mean": round(float(scores["recall"].mean()), 4),
+            "precision_mean": round(float(scores["precision"].mean()), 4),
+            "exact_route_share": round(float(scores["exact"].mean()), 4),
+            "tt_error_median": round(float(scores["tt_error"].median()), 5),
+            "trips": n_trips, "trips_matched": len(scores),
+            "matched_share": round(len(scores) / max(n_trips, 1), 4)}
+
+
+def gps_of(trips: pd.DataFrame, graph: mm.MatchGraph, interval_s: float, noise_m: float, folder: Path,
+           seed: int = 0) -> tuple[gps.GpsPoints, float]:
+    """Return the validated GPS points of ``trips`` at ``interval_s`` and the synthesis time."""
+    start = time.perf_counter()
+    points = twin_gps.synthesize_gps(trips, graph, twin_gps.GpsTraceSpec(interval_s=interval_s, noise_m=noise_m,
+                                                                         seed=seed))
+    synth_s = time.perf_counter() - start
+    path = gps.write_gps_points(folder / f"gps_{interval_s:g}s.parquet", points)
+    bounds = gps.network_bounds_lonlat(read_network(graph.net_file).edges["shape_lonlat"])
+    return gps.validate_points(gps.read_gps_table(path), bounds), synth_s
+
+
+def accuracy(twin: Path, folder: Path, sumolib_trips: int) -> dict:
+    net_file = twin / "input" / "network.net.xml"
+    truth = io.read_trips(twin / "input" / "trips.parquet")
+    graph = mm.build_graph(net_file)
+    length_m = read_network(net_file).edges["length_m"]
+    truth_by_id = truth.set_index("trip_id")
+    by_sampling, out = {}, {}
+    for interval in (1.0, 5.0, 15.0, 30.0):
+        valid, synth_s = gps_of(truth, graph, interval, 10.0, folder)
+        table_dir = folder / f"tables_{interval:g}"
+        result = mm.match_trips_parallel(valid.points, net_file, mm.MatchSettings(gps_error_m=10.0),
+                                         cache_dir=table_dir, workers=2, chunk_trips=500)
+        scores = route_scores(result.trips, truth_by_id, length_m)
+        row = summarise(scores, len(truth)) | {
+            "points": len(valid.points), "rejected_validation": valid.rejected_counts(),
+            "rejected_matching": int((result.quality["status"] == "rejected").sum()),
+            "points_per_s": round(len(valid.points) / result.match_s), "table_bound_m": result.table_bound_m,
+            "table_build_s": round(result.table_build_s, 3)}
+        by_sampling[f"{interval:g}"] = row
+        print(f"{interval:>4g} s: {row}", flush=True)
+        if interval == 5.0:
+            out["points_per_s"] = row["points_per_s"]
+            out["table_build_s"] = row["table_build_s"]
+            out["twin"] = {k: row[k] for k in ("recall", "precision", "exact_route_share", "tt_error_median")} | {
+                "sampling_s": 5.0, "noise_m": 10.0}
+            out["comparison_5s"] = side_by_side(valid.points, net_file, graph, truth_by_id, length_m, folder,
+                                                sumolib_trips)
+    out["twin"]["by_sampling"] = by_sampling
+    return out
+
+
+def side_by_side(points: pd.DataFrame, net_file: Path, graph: mm.MatchGraph, truth: pd.DataFrame,
+                 length_m: pd.Series, folder: Path, n_trips: int) -> dict:
+    """Return fastmm and sumolib's mapTrace on the same first ``n_trips`` trips, one process each."""
+    keep = points["trip_id"].isin(points["trip_id"].drop_duplicates().head(n_trips))
+    subset = points[keep].reset_index(drop=True)
+    out = {"trips": n_trips, "points": len(subset)}
+    for matcher in ("fastmm", "sumolib"):
+        result = mm.match_trips(subset, net_file, mm.MatchSettings(matcher=matcher, gps_error_m=10.0),
+                                cache_dir=folder / "tables_5", graph=graph)
+        scores = route_scores(result.trips, truth, length_m)
+        out[matcher] = summarise(scores, n_trips) | {"points_per_s": round(len(subset) / result.match_s, 1)}
+        print(f"  {matcher}: {out[matcher]}", flush=True)
+    out["speed_ratio"] = round(out["fastmm"]["points_per_s"] / out["sumolib"]["points_per_s"], 1)
+    return out
+
+
+def week_scale(twin: Path, folder: Path, target_points: int) -> dict:
+    """Return the wall time and peak RSS of validating and matching >= target_points fixes on two workers."""
+    net_file = twin / "input" / "network.net.xml"
+    truth = io.read_trips(twin / "input" / "trips.parquet")
+    graph = mm.build_graph(net_file)
+    base = twin_gps.synthesize_gps(truth, graph, twin_gps.GpsTraceSpec(interval_s=5.0, noise_m=10.0, seed=7))
+    copies = int(np.ceil(target_points / len(base)))
+    # A city's week: the twin's traces again and again under new trip ids (matching costs per fix).
+    frames = [base.assign(trip_id=base["trip_id"] + f"_w{k}") for k in range(copies)]
+    points = pd.concat(frames, ignore_index=True)
+    del frames, base
+    path = gps.write_gps_points(folder / "week.parquet", points)
+    n_points = len(points)
+    del points
+    print(f"week scale: {n_points:,} fixes", flush=True)
+    start = time.perf_counter()
+    raw = gps.read_gps_table(path)
+    bounds = gps.network_bounds_lonlat(read_network(net_file).edges["shape_lonlat"])
+    valid = gps.validate_points(raw, bounds)
+    del raw
+    validate_s = time.perf_counter() - start
+    result = mm.match_trips_parallel(valid.points, net_file, mm.MatchSettings(gps_error_m=10.0),
+                                     cache_dir=folder / "tables_week", workers=2, chunk_trips=5000,
+                                     progress=lambda m: print(f"  {m}", flush=True))
+    wall_s = time.perf_counter() - start
+    self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return {"points": int(n_points), "wall_s": round(wall_s, 1), "validate_s": round(validate_s, 1),
+            "match_s": round(result.match_s, 1), "trips_matched": len(result.trips),
+            # the parent's peak plus one worker's: the two workers peak alike (an upper bound)
+            "peak_rss_mb": round(self_mb + 2 * child_mb), "peak_rss_parent_mb": round(self_mb),
+            "peak_rss_worker_mb": round(child_mb)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--twin", type=Path, help="a twin folder (input/trips.parquet with exit times)")
+    parser.add_argument("--week", action="store_true", help="also the week-scale run (>= 5M fixes)")
+    parser.add_argument("--week-points", type=int, default=5_000_000)
+    parser.add_argument("--sumolib-trips", type=int, default=150)
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        twin = args.twin
+        if twin is None:
+            from calibration.twin import TwinSpec, build_twin
+
+            twin = folder / "twin"
+            build_twin(TwinSpec.small(), twin, workers=2)
+        results = json.loads(args.out.read_text()) if args.out.exists() else {}
+        results |= accuracy(twin, folder, args.sumolib_trips)
+        results["twin"]["source"] = str(twin if args.twin else "small twin (TwinSpec.small())")
+        if args.week:
+            results["week_scale"] = week_scale(twin, folder, args.week_points)
+            print(f"week scale: {results['week_scale']}", flush=True)
+        results.setdefault("week_scale", None)
+        results.setdefault("end_to_end", None)
+        io.write_json(args.out, results)
+        print(f"written {args.out}")
+
+
+if __name__ == "__main__":
+    main()
