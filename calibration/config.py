@@ -29,11 +29,32 @@ class _Section(BaseModel):
 class CleaningConfig(_Section):
     """Stage 2: abnormal-trip removal."""
 
-    min_speed_mph: float = Field(5.0, gt=0, description="drop trips slower than this on average")
+    min_speed_mph: float = Field(5.0, gt=0, description="trips slower than this on average are flagged slow "
+                                                         "(a queue, not a data error: see score_slow_trips)")
     max_speed_mph: float = Field(100.0, gt=0, description="drop trips faster than this on average")
     slow_trips_in_demand: bool = Field(
-        True, description="trips below min_speed_mph still count as demand on their routes (they stay out "
-                          "of the travel-time comparison); false drops them everywhere, as the paper does")
+        True, description="trips below min_speed_mph count as demand on their routes; false drops them "
+                          "everywhere, as the paper does")
+    score_slow_trips: bool = Field(
+        True, description="trips below min_speed_mph count in SPSA's loss (every tagged trip is scored; the "
+                          "comparison shows the paper's rule in rows of its own); false: the paper's rule, "
+                          "SPSA's loss leaves them out")
+
+    @model_validator(mode="after")
+    def _slow_trips_scored_only_as_demand(self) -> CleaningConfig:
+        if self.score_slow_trips and not self.slow_trips_in_demand:
+            msg = ("cleaning.score_slow_trips needs cleaning.slow_trips_in_demand: a trip that is not in the "
+                   "demand cannot be scored; set score_slow_trips: false too (the paper's rule)")
+            raise ValueError(msg)
+        return self
+
+    @model_validator(mode="after")
+    def _range(self) -> CleaningConfig:
+        if self.min_speed_mph >= self.max_speed_mph:
+            msg = (f"min_speed_mph ({self.min_speed_mph:g}) must be below max_speed_mph "
+                   f"({self.max_speed_mph:g})")
+            raise ValueError(msg)
+        return self
 
 
 class NetworkUpdateConfig(_Section):
@@ -53,6 +74,14 @@ class ZoningConfig(_Section):
     n_zones: int | None = Field(None, ge=1, description="fixed number of zones; None chooses by BIC")
     n_zones_min: int = Field(4, ge=1)
     n_zones_max: int = Field(60, ge=1)
+
+    @model_validator(mode="after")
+    def _range(self) -> ZoningConfig:
+        if self.n_zones_min > self.n_zones_max:
+            msg = (f"n_zones_min ({self.n_zones_min}) is greater than n_zones_max ({self.n_zones_max}): "
+                   f"BIC chooses the number of zones between the two")
+            raise ValueError(msg)
+        return self
 
 
 class PathsConfig(_Section):
@@ -86,14 +115,49 @@ class DeparturesConfig(_Section):
     jitter_s: float = Field(300.0, ge=0, description="each drawn departure moves by up to this, s")
 
 
+class ScreeningConfig(_Section):
+    """Stage 9, first step: which parameters SPSA calibrates, chosen per city (``calibration.screening``)."""
+
+    enabled: bool = Field(True, description="screen the parameters when supply.parameters is not given "
+                                            "(false: SPSA calibrates the paper's seven)")
+    method: Literal["oat", "morris"] = Field(
+        "oat", description="oat: each parameter moved alone from SPSA's start (p + 1 runs); morris: "
+                           "elementary effects on random trajectories (trajectories × (p + 1) runs)")
+    parameters: list[str] | None = Field(
+        None, description="the parameters screened; None: the whole parameter space")
+    step: float = Field(0.25, gt=0, le=1, description="OAT: each move, a share of the parameter's range")
+    trajectories: int = Field(4, ge=1, description="Morris: random trajectories")
+    levels: int = Field(4, ge=2, description="Morris: grid levels (even)")
+    noise_replicates: int = Field(
+        2, ge=1, description="runs at the start point with other SUMO seeds that measure the seed noise")
+    keep_ratio: float = Field(
+        2.0, ge=0, description="keep a parameter whose effect exceeds keep_ratio × √2 × the seed noise")
+
+    @field_validator("parameters")
+    @classmethod
+    def _known(cls, names: list[str] | None) -> list[str] | None:
+        if names is not None:
+            param_space.check_names(names)
+        return names
+
+    @field_validator("levels")
+    @classmethod
+    def _even(cls, levels: int) -> int:
+        if levels % 2:
+            msg = f"Morris needs an even number of levels (got {levels}); 4 is usual"
+            raise ValueError(msg)
+        return levels
+
+
 class SupplyConfig(_Section):
     """Stage 9: SPSA over the supply parameters."""
 
-    parameters: list[str] = Field(
-        default_factory=lambda: ["meso_tauff", "meso_taufj", "meso_taujf", "meso_taujj",
-                                 "meso_tls_penalty", "speed_factor", "min_gap"],
-        description="names from calibration.parameters.PARAMETER_SPACE to calibrate",
+    parameters: list[str] | None = Field(
+        None,
+        description="names from calibration.parameters.PARAMETER_SPACE to calibrate, skipping the screening; "
+                    "None: the screening (supply.screening) chooses them per city",
     )
+    screening: ScreeningConfig = ScreeningConfig()
     initial: dict[str, float | str | bool] = Field(
         default_factory=dict, description="starting values; missing ones start at SUMO's defaults")
     speed_factor_from_probes: bool = Field(
@@ -131,16 +195,32 @@ class SupplyConfig(_Section):
 
     @field_validator("parameters")
     @classmethod
-    def _known(cls, names: list[str]) -> list[str]:
-        param_space.check_names(names)
+    def _known(cls, names: list[str] | None) -> list[str] | None:
+        if names is not None:
+            param_space.check_names(names)
         return names
+
+    @property
+    def screened(self) -> bool:
+        """Whether the screening chooses the parameters (none listed, screening enabled)."""
+        return self.parameters is None and self.screening.enabled
+
+    def calibrated_names(self) -> list[str]:
+        """Return the parameters listed, else those the screening may choose from, else the paper's seven."""
+        if self.parameters is not None:
+            return list(self.parameters)
+        if self.screening.enabled:
+            return list(self.screening.parameters or param_space.PARAMETER_SPACE)
+        return list(param_space.DEFAULT_PARAMETERS)
 
 
 class SimulationConfig(_Section):
     """SUMO settings shared by every run."""
 
     timeout_s: float = Field(1800.0, gt=0, description="wall-clock limit of one SUMO run")
-    time_to_teleport_s: float = Field(300.0, description="SUMO --time-to-teleport")
+    # SUMO reads 0 or less as "never teleport": a gridlock would then run until timeout_s,
+    # and max_teleports could not see it.
+    time_to_teleport_s: float = Field(300.0, gt=0, description="SUMO --time-to-teleport, s")
     max_teleports: int | None = Field(
         MAX_TELEPORTS, ge=0,
         description="SPSA runs stop as gridlocked past this many teleports (None: never)")
@@ -155,6 +235,53 @@ class SimulationConfig(_Section):
             msg = "task_runner 'dask' needs dask_address (e.g. tcp://scheduler:8786)"
             raise ValueError(msg)
         return self
+
+
+class MatchingConfig(_Section):
+    """Raw GPS points in: validation, trip splitting and map matching (``calibration.gps``, ``.map_matching``).
+
+    Used when ``trips`` points to GPS points (recognised by their columns: ``time``,
+    ``lon``, ``lat`` and ``trip_id`` or ``vehicle_id``, no ``edges``).
+    """
+
+    matcher: Literal["fastmm", "sumolib"] = Field(
+        "fastmm", description="fastmm (HMM with a precomputed shortest-path table) or sumolib's mapTrace")
+    gps_error_m: float = Field(10.0, gt=0, description="std. dev. of a fix's position, m")
+    search_radius_m: float | None = Field(None, gt=0, description="candidate roads around a fix, m; "
+                                                                 "None: max(50, 4 x gps_error_m)")
+    max_candidates: int = Field(8, ge=1, le=32)
+    table_bound_m: float | None = Field(None, gt=0, description="shortest-path table bound, m; None: sized "
+                                                               "from the sampling interval")
+    max_mean_distance_m: float = Field(40.0, gt=0, description="trips matched further from the road on "
+                                                               "average are rejected, m")
+    min_matched_share: float = Field(0.6, ge=0, le=1, description="trips with fewer fixes on the route are "
+                                                                  "rejected")
+    trip_gap_s: float = Field(300.0, gt=0, description="vehicle traces split at gaps and stops this long, s")
+    stop_radius_m: float = Field(50.0, gt=0, description="a standing vehicle's fixes scatter this far, m")
+    max_speed_mps: float = Field(70.0, gt=0, description="faster between two fixes is an impossible jump, m/s")
+    min_points: int = Field(3, ge=2, description="trips with fewer fixes are rejected")
+    bounds_margin_m: float = Field(2000.0, ge=0, description="fixes further outside the network reject "
+                                                             "their trip, m")
+    timezone: str | None = Field(None, description="local zone of time stamps (e.g. Europe/Berlin); None: "
+                                                   "the column's own")
+    chunk_trips: int = Field(2000, ge=1, description="trips per matching chunk (chunks run on both workers)")
+
+    def gps_settings(self):
+        """Return the settings of `calibration.gps.validate_points`."""
+        from calibration.gps import GpsSettings
+
+        return GpsSettings(trip_gap_s=self.trip_gap_s, stop_radius_m=self.stop_radius_m,
+                           max_speed_mps=self.max_speed_mps, min_points=self.min_points,
+                           bounds_margin_m=self.bounds_margin_m, timezone=self.timezone)
+
+    def match_settings(self):
+        """Return the settings of `calibration.map_matching.match_trips`."""
+        from calibration.map_matching import MatchSettings
+
+        return MatchSettings(matcher=self.matcher, gps_error_m=self.gps_error_m,
+                             search_radius_m=self.search_radius_m, max_candidates=self.max_candidates,
+                             table_bound_m=self.table_bound_m, max_mean_distance_m=self.max_mean_distance_m,
+                             min_matched_share=self.min_matched_share)
 
 
 class MethodSettings(_Section):
@@ -177,6 +304,7 @@ class MethodSettings(_Section):
     departures: DeparturesConfig = DeparturesConfig()
     supply: SupplyConfig = SupplyConfig()
     simulation: SimulationConfig = SimulationConfig()
+    matching: MatchingConfig = MatchingConfig()
 
     @field_validator("penetration_rate")
     @classmethod
@@ -226,7 +354,8 @@ class MethodSettings(_Section):
 class RunConfig(MethodSettings):
     """Everything one calibration run needs. Paths may be relative to the YAML file."""
 
-    trips: Path = Field(description="map-matched trips (Parquet, see README)")
+    trips: Path = Field(description="map-matched trips, or raw GPS points matched first (Parquet or CSV, "
+                                    "recognised by their columns; see README)")
     counts: Path = Field(description="link counts (Parquet, see README)")
     network: Path = Field(description="SUMO .net.xml(.gz) or OpenStreetMap .osm(.gz)")
     output_dir: Path = Field(Path("runs/latest"), description="where this run's outputs go")
@@ -272,10 +401,11 @@ def validate_config(raw: dict[str, Any], *, source: str = "configuration") -> Ru
         for err in exc.errors():
             key = ".".join(str(p) for p in err["loc"]) or "(top level)"
             if err["type"] == "extra_forbidden":
-                lines.append(f"  {key}: unknown key (check its spelling; see README for the keys)")
+                lines.append(f"{key}: unknown key (check its spelling; see README for the keys)")
             else:
-                lines.append(f"  {key}: {err['msg']}")
-        msg = f"{source} is not a valid trajcal configuration:\n" + "\n".join(lines)
+                lines.append(f"{key}: {err['msg']}")
+        # One line, so that it stands as the command's last line.
+        msg = f"{source} is not a valid trajcal configuration: " + "; ".join(lines)
         raise ConfigError(msg) from None
 
 
