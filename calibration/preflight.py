@@ -78,6 +78,24 @@ def check_run(config: RunConfig) -> CheckedInputs:
                          penetration=penetration, warnings=list(penetration.warnings))
 
 
+def check_run_once(config: RunConfig) -> CheckedInputs:
+    """Return ``check_run(config)``, computed once per process while the configuration and files are unchanged.
+
+    The command line checks before it starts the flow, and the flow checks again as its
+    first step (a deployment's run has no command line before it); in one process the
+    second check is the first one's answer.
+    """
+    files = (config.trips, config.counts, config.network)
+    key = (config.model_dump_json(), *(_stamp(p) if Path(p).exists() else None for p in files))
+    if key not in _checked:
+        _checked.clear()  # one run's inputs at a time
+        _checked[key] = check_run(config)
+    return _checked[key]
+
+
+_checked: dict[tuple, CheckedInputs] = {}
+
+
 def _stamp(path: Path) -> tuple[int, int]:
     stat = Path(path).stat()
     return stat.st_size, stat.st_mtime_ns

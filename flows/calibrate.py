@@ -26,13 +26,14 @@ def calibrate(config: RunConfig) -> dict:
 def calibration_stages(config: RunConfig) -> dict:
     """Run the demand stages, then SPSA on the supply parameters; return what was written."""
     out = Path(config.output_dir)
+    # Every check before the first write (the command line has made them; a deployment's run has not).
+    penetration = inputs.check_inputs(config)
     run_folder.start_run(config)
     net_gz = inputs.build_network(config.network)
     net_file = inputs.write_network(net_gz, out / "network" / "network.net.xml")
     network = inputs.load_network(net_file)
     trips = inputs.load_trips(config.trips, network)
     counts = inputs.load_counts(config.counts, network)
-    penetration = inputs.check_penetration(trips, counts, config.penetration_rates(), config.intervals_s)
     demand = demand_stages(config, net_file, network, trips, counts)
     observed = supply.write_observed_task(demand["weekday"], demand["cleaned"].trips, out / "supply")
     supply_config, measured = supply.plan_supply(config.supply, demand["speeds"])

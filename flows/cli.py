@@ -56,7 +56,7 @@ def _check(config):
     """Return the run's inputs checked before anything is written (one path for validate and calibrate)."""
     from calibration import preflight
 
-    checked = preflight.check_run(config)
+    checked = preflight.check_run_once(config)
     for warning in checked.warnings:
         print(f"trajcal: warning: {warning}", file=sys.stderr)
     return checked

@@ -9,7 +9,8 @@ import pandas as pd
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from calibration import io, network, plausibility
+from calibration import io, network, plausibility, preflight
+from calibration.config import RunConfig
 from tasks.caching import COMPACT_PICKLE, CONTENT_INPUTS
 
 OSM_SUFFIXES = (".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")
@@ -57,10 +58,12 @@ def load_counts(counts_file: Path, net: network.Network) -> pd.DataFrame:
 
 
 @task(cache_policy=NO_CACHE)
-def check_penetration(trips: pd.DataFrame, counts: pd.DataFrame, rates: list[float],
-                      intervals_s: list[tuple[float, float]]) -> plausibility.PenetrationCheck:
-    """Return the probes' implied penetration rate per counted link and interval; warn of those far off."""
-    check = plausibility.check_penetration(trips, counts, rates, intervals_s)
-    for warning in check.warnings:
+def check_inputs(config: RunConfig) -> plausibility.PenetrationCheck | None:
+    """Check every input, folder and the free disk before the first write; warn of probes far off the counts.
+
+    Returns the probes' implied penetration rate per counted link and interval (for the report).
+    """
+    checked = preflight.check_run_once(config)
+    for warning in checked.warnings:
         get_run_logger().warning(warning)
-    return check
+    return checked.penetration
