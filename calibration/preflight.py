@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from calibration import io, network
+from calibration import gps, io, network
 from calibration._errors import EnvironmentProblem
 from calibration.config import RunConfig
 from calibration.plausibility import PenetrationCheck, check_penetration
@@ -32,15 +32,18 @@ class CheckedInputs:
     Attributes
     ----------
     network : the parsed network (None for an OpenStreetMap extract, converted later).
-    trips, counts : the validated tables.
+    trips, counts : the validated tables (``trips`` is None when they come as raw GPS points,
+        matched later).
+    trips_summary : one line saying what the trips input holds.
     needed_bytes : folder → the disk space its known outputs need at least.
     penetration : the probes' implied penetration rate per counted link and interval.
     warnings : plausibility warnings, one sentence each.
     """
 
     network: network.Network | None
-    trips: pd.DataFrame
+    trips: pd.DataFrame | None
     counts: pd.DataFrame
+    trips_summary: str = ""
     needed_bytes: dict[Path, int] = field(default_factory=dict)
     penetration: PenetrationCheck | None = None
     warnings: list[str] = field(default_factory=list)
@@ -64,7 +67,11 @@ def check_run(config: RunConfig) -> CheckedInputs:
         net = _read_network(Path(config.network).resolve(), *_stamp(config.network))
     known = set(net.edges.index) if net is not None else None
     bounds = _lonlat_bounds(net) if net is not None and net.has_geo else None
-    trips = io.read_trips(config.trips, known_edges=known, lonlat_bounds=bounds)
+    if gps.is_gps_points(config.trips):
+        trips, summary = None, _gps_summary(config, net)
+    else:
+        trips = io.read_trips(config.trips, known_edges=known, lonlat_bounds=bounds)
+        summary = f"{len(trips)} on {trips['date'].nunique()} days ({config.trips})"
     counts = io.read_counts(config.counts, known_edges=known)
     folders = {"output_dir": Path(config.output_dir)}
     if not (config.result_storage_block or os.environ.get("TRAJCAL_RESULT_STORAGE")):
@@ -73,9 +80,23 @@ def check_run(config: RunConfig) -> CheckedInputs:
         check_writable_folder(folder, key)
     needed = _needed_bytes(config, folders)
     check_free_space(needed)
-    penetration = check_penetration(trips, counts, config.penetration_rates(), config.intervals_s)
-    return CheckedInputs(network=net, trips=trips, counts=counts, needed_bytes=needed,
-                         penetration=penetration, warnings=list(penetration.warnings))
+    # Raw GPS has no edges yet: the probes' penetration per counted link is checked once matched.
+    penetration = (check_penetration(trips, counts, config.penetration_rates(), config.intervals_s)
+                   if trips is not None else None)
+    return CheckedInputs(network=net, trips=trips, counts=counts, trips_summary=summary, needed_bytes=needed,
+                         penetration=penetration, warnings=list(penetration.warnings) if penetration else [])
+
+
+def _gps_summary(config: RunConfig, net: network.Network | None) -> str:
+    """Return one line on raw GPS points: fixes, days, and (with a network) trips valid and rejected."""
+    settings = config.matching.gps_settings()
+    raw = gps.read_gps_table(config.trips, settings)
+    line = f"{len(raw):,} GPS fixes on {raw['date'].nunique()} days, to be map-matched ({config.trips})"
+    if net is not None:
+        valid = gps.validate_points(raw, gps.network_bounds_lonlat(net.edges["shape_lonlat"]), settings)
+        line += (f"\n          {valid.n_trips:,} trips valid, {len(valid.rejected):,} rejected "
+                 f"{valid.rejected_counts() or ''}")
+    return line
 
 
 def check_run_once(config: RunConfig) -> CheckedInputs:

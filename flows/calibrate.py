@@ -8,7 +8,8 @@ from prefect import flow
 
 from calibration.config import RunConfig
 from flows.demand import demand_stages
-from flows.supply import calibrate_supply
+from flows.matching import matched_trips_file
+from flows.supply import calibrate_supply, screen_supply
 from tasks import evaluation, inputs, run_folder, supply
 from tasks.caching import storage_from_setting
 from tasks.runners import evaluation_task_runner
@@ -32,18 +33,31 @@ def calibration_stages(config: RunConfig) -> dict:
     net_gz = inputs.build_network(config.network)
     net_file = inputs.write_network(net_gz, out / "network" / "network.net.xml")
     network = inputs.load_network(net_file)
-    trips = inputs.load_trips(config.trips, network)
+    trips_file = matched_trips_file(config, net_file)  # raw GPS is matched first
+    trips = inputs.load_trips(trips_file, network)
     counts = inputs.load_counts(config.counts, network)
     demand = demand_stages(config, net_file, network, trips, counts)
-    observed = supply.write_observed_task(demand["weekday"], demand["cleaned"].trips, out / "supply")
+    # Every tagged trip is scored, the ones below the speed rule (the queues) flagged.
+    slow_ids = demand["cleaned"].slow["trip_id"].tolist() if demand["cleaned"].slow is not None else []
+    observed = supply.write_observed_task(demand["weekday"], demand["counted"].trips, out / "supply", slow_ids)
     supply_config, measured = supply.plan_supply(config.supply, demand["speeds"])
+    runs = {"result_storage": storage_from_setting(config.cache_dir, config.result_storage_block)}
+    screening, screening_files = None, {}
+    if supply_config.screened:
+        # Which parameters SPSA calibrates, chosen on this city's demand (supply.screening).
+        screening = screen_supply.with_options(**runs, task_runner=evaluation_task_runner(
+            config.simulation.task_runner, workers=config.simulation.workers,
+            dask_address=config.simulation.dask_address),
+        )(demand["network"], [demand["demand"]["routes"]], observed, supply_config, config.simulation, config.seed,
+          fixed=measured, intervals_s=config.intervals_s, score_slow=config.cleaning.score_slow_trips)
+        supply_config, screening_files = supply.apply_screening(supply_config, screening, out / "supply")
     spsa = calibrate_supply.with_options(
-        result_storage=storage_from_setting(config.cache_dir, config.result_storage_block),
+        **runs,
         task_runner=evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers,
                                            dask_address=config.simulation.dask_address),
     )(demand["network"], [demand["demand"]["routes"]], observed, supply_config, config.simulation, config.seed,
-      fixed=measured, intervals_s=config.intervals_s)
-    supply_files = supply.write_supply(spsa, out / "supply", measured)
+      fixed=measured, intervals_s=config.intervals_s, score_slow=config.cleaning.score_slow_trips)
+    supply_files = {**screening_files, **supply.write_supply(spsa, out / "supply", measured)}
     # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
     upsampled = evaluation.build_baseline_demand(demand["counted"].trips, config.intervals_s,
                                                  demand["rates"], demand["weekday"].reference_date,
@@ -63,7 +77,9 @@ def calibration_stages(config: RunConfig) -> dict:
     report_file = evaluation.write_report_task(out / "report.html", fits, spsa, config, network,
                                                demand["zones"]["geoparquet"], demand["path_set"],
                                                demand["counted"].trips, demand["systems"][1], measured,
-                                               penetration=penetration)
+                                               screening, penetration=penetration,
+                                               match_quality_file=(Path(trips_file).with_name("match_quality.parquet")
+                                                                   if trips_file != Path(config.trips) else None))
     evaluation.publish_artifacts(fits, report_file, scenario_cfg)
     return run_folder.finish_run(config, network, trips, counts, {
         "network": demand["network"], "zones": demand["zones"], "demand": demand["demand"],
