@@ -226,6 +226,8 @@ DAY_S = 86_400.0
 LATEST_ARRIVAL_S = 2 * DAY_S
 # Exit times are SUMO's or a map matcher's, written with rounding; a step back smaller than this is not one.
 _EXIT_TIME_TOLERANCE_S = 1e-3
+# Exit times that go back in more than this share of the trips are the file's order, not a few bad trips.
+_MOST_TRIPS = 0.5
 
 
 def read_trips(path: Path, known_edges: set[str] | None = None, *,
@@ -236,7 +238,8 @@ def read_trips(path: Path, known_edges: set[str] | None = None, *,
     empty trip id, a null value, a time that is not finite or not within the day
     (departure in [0, 86400) s, arrival before 172800 s), arrival before departure, an
     empty route, an edge id not in ``known_edges`` (when given), ``exit_times_s`` of the
-    wrong length, not finite or decreasing, or end points off Earth or, with
+    wrong length or not finite (or decreasing in most trips: one trip's are left to
+    cleaning, which drops it), or end points off Earth or, with
     ``lonlat_bounds`` (min lon, min lat, max lon, max lat), away from the network.
     Slow trips are not rejected: a slow trip with a drivable route is congestion.
 
@@ -300,13 +303,18 @@ def _check_exit_times(path: Path, df: pd.DataFrame, exits: pa.ChunkedArray, n_ex
     bad[row_of[~np.isfinite(flat) | (flat < 0) | (flat >= LATEST_ARRIVAL_S)]] = True
     _row_error(path, df, pd.Series(bad),
                "'exit_times_s' must hold finite seconds since midnight, before 172800 s", "trip_id")
-    # A step back within one trip (the first exit of each trip starts afresh).
+    # A step back within one trip (the first exit of each trip starts afresh). One trip's is a
+    # defect of its map matching that cleaning drops and counts (SUMO's own probes on the twin
+    # have a few); most trips' is a file in another order, refused.
     step_back = np.diff(flat) < -_EXIT_TIME_TOLERANCE_S
     same_trip = row_of[1:] == row_of[:-1]
     bad = np.zeros(len(df), dtype=bool)
     bad[row_of[1:][step_back & same_trip]] = True
-    _row_error(path, df, pd.Series(bad),
-               "'exit_times_s' decrease along the route (one time per edge, in driving order)", "trip_id")
+    with_steps = n_exits > 1
+    if with_steps.any() and bad[with_steps].mean() > _MOST_TRIPS:
+        _row_error(path, df, pd.Series(bad),
+                   f"'exit_times_s' decrease along the route in {bad[with_steps].mean():.0%} of the trips "
+                   f"(one time per edge, in driving order, expected)", "trip_id")
 
 
 # How far a trip's end point may lie outside the network's bounding box, in degrees (~10 km).

@@ -170,8 +170,10 @@ CASES = [
     Case("trips-empty-route", "trips", r"empty 'edges' list: " + ROW0, trips=lambda df: _at(df, "edges", [])),
     Case("trips-exit-times-length", "trips", r"'exit_times_s' must hold one time per edge: " + ROW0,
          trips=lambda df: _exits(df, lambda t: t[:1])),
-    Case("trips-exit-times-decreasing", "trips", r"'exit_times_s' decrease along the route.*: " + ROW0,
-         trips=lambda df: _exits(df, lambda t: t[::-1] if t[0] < t[-1] else t - np.arange(len(t)))),
+    # in reverse driving order (one trip's step back is cleaning's to drop, not an input error)
+    Case("trips-exit-times-reversed", "trips", r"'exit_times_s' decrease along the route in \d+% of the trips.*: "
+         + r"row \d+ \(trip_id='[^']+'\)", trips=lambda df: df.assign(exit_times_s=df["exit_times_s"].map(
+             lambda t: list(reversed(t))))),
     Case("trips-exit-times-infinite", "trips", r"'exit_times_s' must hold finite seconds.*" + ROW0,
          trips=lambda df: _exits(df, lambda t: np.r_[t[:-1], np.inf])),
     Case("trips-latitude-1000", "trips", r"'origin_lat' must be a latitude in \[-90, 90\].*" + ROW0,
@@ -295,7 +297,7 @@ def test_debug_shows_the_traceback(bad_inputs, capfd):
         main(["--debug", "validate", "--config", str(config)])
 
 
-REAL_PROCESS_CASES = ["network-xml-not-a-network", "trips-exit-times-decreasing", "output-dir-under-a-file"]
+REAL_PROCESS_CASES = ["network-xml-not-a-network", "trips-exit-times-reversed", "output-dir-under-a-file"]
 
 
 @pytest.mark.parametrize("case_id", REAL_PROCESS_CASES)
