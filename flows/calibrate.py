@@ -27,6 +27,8 @@ def calibrate(config: RunConfig) -> dict:
 def calibration_stages(config: RunConfig) -> dict:
     """Run the demand stages, then SPSA on the supply parameters; return what was written."""
     out = Path(config.output_dir)
+    # Every check before the first write (the command line has made them; a deployment's run has not).
+    penetration = inputs.check_inputs(config)
     run_folder.start_run(config)
     net_gz = inputs.build_network(config.network)
     net_file = inputs.write_network(net_gz, out / "network" / "network.net.xml")
@@ -34,7 +36,6 @@ def calibration_stages(config: RunConfig) -> dict:
     trips_file = matched_trips_file(config, net_file)  # raw GPS is matched first
     trips = inputs.load_trips(trips_file, network)
     counts = inputs.load_counts(config.counts, network)
-    penetration = inputs.check_penetration(trips, counts, config.penetration_rates(), config.intervals_s)
     demand = demand_stages(config, net_file, network, trips, counts)
     # Every tagged trip is scored, the ones below the speed rule (the queues) flagged.
     slow_ids = demand["cleaned"].slow["trip_id"].tolist() if demand["cleaned"].slow is not None else []
