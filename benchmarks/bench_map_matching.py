@@ -1,6 +1,6 @@
 """Map matching of the twin's raw GPS against its true routes: accuracy by sampling interval, speed, scale.
 
-    .venv/bin/python benchmarks/bench_map_matching.py [--twin DIR] [--week] [--sumolib-trips 150]
+    .venv/bin/python benchmarks/bench_map_matching.py [--twin DIR] [--week | --week-only] [--sumolib-trips 150]
 
 Without ``--twin`` the small twin is built in a temporary folder (real SUMO, about a
 minute). For each sampling interval (1, 5, 15, 30 s; noise σ = 10 m, outliers, dropouts
@@ -172,6 +172,7 @@ def main() -> None:
     parser.add_argument("--twin", type=Path, help="a twin folder (input/trips.parquet with exit times)")
     parser.add_argument("--week", action="store_true", help="also the week-scale run (>= 5M fixes)")
     parser.add_argument("--week-points", type=int, default=5_000_000)
+    parser.add_argument("--week-only", action="store_true", help="only the week-scale run (keeps the rest)")
     parser.add_argument("--sumolib-trips", type=int, default=150)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
@@ -184,9 +185,10 @@ def main() -> None:
             twin = folder / "twin"
             build_twin(TwinSpec.small(), twin, workers=2)
         results = json.loads(args.out.read_text()) if args.out.exists() else {}
-        results |= accuracy(twin, folder, args.sumolib_trips)
-        results["twin"]["source"] = str(twin if args.twin else "small twin (TwinSpec.small())")
-        if args.week:
+        if not args.week_only:
+            results |= accuracy(twin, folder, args.sumolib_trips)
+            results["twin"]["source"] = "small twin (TwinSpec.small())"
+        if args.week or args.week_only:
             results["week_scale"] = week_scale(twin, folder, args.week_points)
             print(f"week scale: {results['week_scale']}", flush=True)
         results.setdefault("week_scale", None)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -783,7 +782,3 @@ def match_trips_parallel(points: pd.DataFrame, net_file: Path, settings: MatchSe
     quality = pd.concat([r.quality for r in results], ignore_index=True)
     return MatchResult(trips=trips, quality=quality, match_s=wall, table_build_s=table_s, table_bound_m=bound)
 
-
-def default_workers() -> int:
-    """Return the worker processes for matching: the machine's cores, at most 2 by default."""
-    return max(1, min(2, os.cpu_count() or 1))

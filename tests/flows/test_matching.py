@@ -13,7 +13,9 @@ from flows.demand import estimate_demand
 @pytest.mark.sumo
 def test_the_demand_flow_runs_from_the_twins_raw_gps(prefect_harness, small_twin, small_twin_config):
     gps_file = small_twin / "input" / "gps_points.parquet"
-    config = small_twin_config.model_copy(update={"trips": gps_file})
+    # chunks of 600 trips: the 1,700-odd trips are matched on both workers, as a city's are
+    config = small_twin_config.model_copy(update={
+        "trips": gps_file, "matching": small_twin_config.matching.model_copy(update={"chunk_trips": 600})})
 
     out = estimate_demand(config)
 
