@@ -207,6 +207,7 @@ def validate_points(raw: pd.DataFrame, bounds_lonlat: tuple[float, float, float,
     """
     id_column = raw.attrs.get("id_column", "trip_id" if "trip_id" in raw.columns else "vehicle_id")
     frame = raw.rename(columns={id_column: "group"}).reset_index(drop=True)
+    frame["_day"] = pd.to_datetime(frame["date"]).to_numpy().astype("datetime64[D]").astype(np.int64)
     rejected: list[pd.DataFrame] = []
 
     def reject(bad_group: pd.Series, reason: str, detail) -> None:
@@ -279,7 +280,10 @@ def validate_points(raw: pd.DataFrame, bounds_lonlat: tuple[float, float, float,
 
 def _absolute_time_s(frame: pd.DataFrame) -> np.ndarray:
     """Return seconds since 1970-01-01 local time (dates and seconds since midnight together)."""
-    days = pd.to_datetime(frame["date"]).to_numpy().astype("datetime64[D]").astype(np.int64)
+    if "_day" in frame.columns:  # converted once (a week's millions of date cells take seconds)
+        days = frame["_day"].to_numpy()
+    else:
+        days = pd.to_datetime(frame["date"]).to_numpy().astype("datetime64[D]").astype(np.int64)
     return days * DAY_S + frame["time_s"].to_numpy(float)
 
 
