@@ -33,6 +33,7 @@ from calibration.baselines import CALIBRATED as _CALIBRATED
 from calibration.baselines import FLOOR as _FLOOR
 from calibration.baselines import TYPICAL_DAY_FLOOR as _TYPICAL_DAY_FLOOR
 from calibration.evaluation import ScenarioFit, comparison_table, interval_label
+from calibration.plausibility import OFF_FACTOR, PenetrationCheck
 
 if TYPE_CHECKING:  # for the signatures only
     import geopandas
@@ -40,6 +41,7 @@ if TYPE_CHECKING:  # for the signatures only
     from calibration.assignment import IntervalSystem
     from calibration.network import Network
     from calibration.paths import PathSet
+    from calibration.screening import ScreeningResult
     from calibration.spsa import SPSAResult
 
 __all__ = [
@@ -54,11 +56,13 @@ __all__ = [
     "plot_edge_errors",
     "plot_mse_by_interval",
     "plot_path_clusters",
+    "plot_screening",
     "plot_spsa_history",
     "plot_trip_comparison",
     "plot_zones",
     "report_figures",
     "result_markdown",
+    "screening_table",
     "spsa_history_table",
     "spsa_parameter_table",
     "write_report",
@@ -192,7 +196,7 @@ def plot_mse_by_interval(fits: Mapping[str, ScenarioFit]) -> Figure:
     for j, name in enumerate(names):
         rows = fits[name].by_interval.set_index("label").reindex(labels)
         offset = (j - (len(names) - 1) / 2) * width
-        ax_mse.bar(x + offset, rows["mse_s2"], width, label=name, color=_COLORS[j % len(_COLORS)])
+        ax_mse.bar(x + offset, rows["mse_s2"], width, color=_COLORS[j % len(_COLORS)])
         ax_mean.bar(x + offset, rows["mean_simulated_s"] / 60, width, label=f"{name} (simulated)",
                     color=_COLORS[j % len(_COLORS)])
     if len(main):
@@ -205,7 +209,9 @@ def plot_mse_by_interval(fits: Mapping[str, ScenarioFit]) -> Figure:
         ax.set_ylabel(ylabel)
         ax.set_title(title)
         ax.grid(axis="y", alpha=0.3)
-        ax.legend()
+    # One legend for both panels, below them: inside, it covered bars and the observed markers.
+    if names:
+        fig.legend(*ax_mean.get_legend_handles_labels(), loc="outside lower center", ncol=min(len(names) + 1, 6))
     return fig
 
 
@@ -256,6 +262,14 @@ def plot_count_profiles(fits: Mapping[str, ScenarioFit], *, max_links: int = 12)
 
 # --- SPSA -----------------------------------------------------------------------------------
 
+def _range_label(name: str) -> str:
+    """Return a parameter's name with the physical range its normalised trace spans: ``meso_tauff (0.8-2.5 s)``."""
+    spec = param_space.PARAMETER_SPACE.get(name)
+    if spec is None or spec.categorical:
+        return name
+    return f"{name} ({spec.lower:g}-{spec.upper:g}{' ' + spec.unit if spec.unit else ''})"
+
+
 @_styled
 def plot_spsa_history(result: SPSAResult) -> Figure:
     """Return SPSA's history: L(θ ± c_k Δ_k), total travel time, and θ in normalised units.
@@ -281,7 +295,7 @@ def plot_spsa_history(result: SPSAResult) -> Figure:
     theta = np.vstack([np.asarray(rec.theta) for rec in result.history] + [np.asarray(result.x)])
     steps = np.arange(len(theta))
     for j, name in enumerate(result.names):
-        ax_theta.plot(steps, theta[:, j], marker=".", label=name, color=_COLORS[j % len(_COLORS)])
+        ax_theta.plot(steps, theta[:, j], marker=".", label=_range_label(name), color=_COLORS[j % len(_COLORS)])
     if result.x_chosen is not None:
         chosen = np.asarray(result.calibrated, dtype=float)
         for j in range(len(result.names)):
@@ -340,6 +354,58 @@ def spsa_parameter_table(result: SPSAResult, fixed: Mapping[str, Any] | None = N
                      "SUMO default": spec.default, "start": value, "best iterate": value,
                      "calibrated": value, "description": spec.description})
     return pd.DataFrame(rows)
+
+
+# --- parameter screening --------------------------------------------------------------------
+
+def screening_table(result: ScreeningResult) -> pd.DataFrame:
+    """Return one row per screened parameter, largest effect first: where it moved, its effect, kept or not."""
+    frame = result.report()
+    design = result.design
+    start = param_space.from_unit(design.points[0], result.names)
+    moved_to = {}
+    if design.method == "oat":
+        moved_to = {result.names[m.index]: param_space.PARAMETER_SPACE[result.names[m.index]].from_unit(
+            design.points[m.end, m.index]) for m in design.moves}
+    rows = []
+    for row in frame.itertuples(index=False):
+        spec = param_space.PARAMETER_SPACE[row.parameter]
+        rows.append({
+            "parameter": row.parameter, "SUMO": spec.sumo, "unit": spec.unit or "–",
+            "start": start[row.parameter],
+            "moved to": moved_to.get(row.parameter, "grid") if design.method == "oat" else
+            f"±{design.step:.2f} of range",
+            "effect (s²)": row.effect_s2, "|effect| (s²)": row.abs_effect_s2,
+            **({"σ (s²)": row.sigma_s2} if design.method == "morris" else {}),
+            "effect ÷ threshold": row.effect_to_threshold, "kept": "yes" if row.kept else "no",
+        })
+    return pd.DataFrame(rows)
+
+
+@_styled
+def plot_screening(result: ScreeningResult) -> Figure:
+    """Return the screening's bar chart: each parameter's effect on the loss against the keep threshold."""
+    frame = result.report().iloc[::-1]  # largest at the top
+    fig = _figure(10, 0.32 * len(frame) + 1.8)
+    ax = fig.subplots()
+    # log scale: a move that gridlocks is orders of magnitude above the rest; zero sits at the left edge
+    positive = frame["abs_effect_s2"][frame["abs_effect_s2"] > 0]
+    floor = 0.3 * min(positive.min() if len(positive) else 1.0, result.threshold_s2 or 1.0)
+    values = np.maximum(np.nan_to_num(frame["abs_effect_s2"].to_numpy(), nan=0.0), floor)
+    colors = [_COLORS[0] if kept else "#bbbbbb" for kept in frame["kept"]]
+    ax.barh(frame["parameter"], values, color=colors, left=0)
+    if result.threshold_s2 > 0:
+        ax.axvline(result.threshold_s2, color=_COLORS[3], linestyle="--",
+                   label=f"threshold {result.threshold_s2:,.0f} s² ({result.keep_ratio:g} × √2 × seed noise)")
+        ax.legend(loc="lower right")
+    ax.set_xscale("log")
+    ax.set_xlim(left=floor)
+    label = "|ΔL|" if result.method == "oat" else "μ* = mean |ΔL|"
+    ax.set_xlabel(f"effect on the loss, {label} (s², log scale); blue: kept for SPSA")
+    ax.grid(alpha=0.3, axis="x")
+    ax.set_title(f"Parameter screening ({result.method}, {result.nfev} SUMO runs): "
+                 f"{len(result.kept)} of {len(result.names)} kept")
+    return fig
 
 
 # --- demand-side maps -----------------------------------------------------------------------
@@ -552,6 +618,17 @@ _THOUSANDS = ("MSE (travel time, s²)", "Loss L(θ) (s²)")
 _INTEGER = ("Trips compared", "Full-scale trips", "Teleports")
 
 
+# What a modeller reads first: the fit, then throughput and counts; the scenario's description last.
+_ARTIFACT_FIRST = ["Scenario", "MSE (travel time, s²)", "RMSE (s)", "MAPE", "Within 15%",
+                   "System throughput (trips)", "GEH < 5 share"]
+
+
+def artifact_table(table: pd.DataFrame) -> pd.DataFrame:
+    """Return the comparison table for the Prefect artifact: the fit's columns first, the rest after."""
+    first = [c for c in _ARTIFACT_FIRST if c in table.columns]
+    return table[first + [c for c in table.columns if c not in first]]
+
+
 def format_comparison(table: pd.DataFrame) -> pd.DataFrame:
     """Return the comparison table as text: shares in %, MSE with thousands separators."""
 
@@ -602,6 +679,10 @@ def result_markdown(fits: Mapping[str, ScenarioFit], report_file: Path | None = 
             f"{fit.within_15pct:.0%} within 15% of the observed time; GEH < 5 on "
             f"{fit.geh_share_below_5:.0%} of {fit.n_count_windows} counted link windows.",
         ]
+        if fit.n_slow:
+            lines.append(f"- **Every tagged trip is scored**: {fit.n_slow:,} of them averaged below the speed "
+                         f"rule (queued, not data errors); the paper's rule, without them, gives "
+                         f"{fit.mse_s2_paper_rule:,.0f} s².")
         for sentence in edge_error_summary(fit.edges, top=1):
             lines.append(f"- **Where the error sits**: {sentence} (the report's table of that name lists "
                          "the next ones).")
@@ -629,6 +710,7 @@ def report_figures(
     path_set: PathSet | None = None,
     trips: pd.DataFrame | None = None,
     system: IntervalSystem | None = None,
+    screening: ScreeningResult | None = None,
 ) -> list[ReportFigure]:
     """Return the report's figures as PNG: those whose inputs are given, in report order.
 
@@ -652,6 +734,10 @@ def report_figures(
         if any(len(fit.counts) for fit in fits.values()):
             add("count-profiles", "Counted links: vehicles per hour, counted against each scenario's "
                 "simulation, the busiest links first.", plot_count_profiles(fits))
+    if screening is not None:
+        add("screening", "Parameter screening: each parameter's effect on the loss when moved alone "
+            "(or its Morris μ*), against the seed-noise threshold; SPSA calibrates the blue ones.",
+            plot_screening(screening))
     if spsa is not None and spsa.history:
         add("spsa-history", "SPSA: loss at the perturbed points, total travel time, and the parameters "
             "in normalised units, by iteration.", plot_spsa_history(spsa))
@@ -686,17 +772,21 @@ def write_report(
     system: IntervalSystem | None = None,
     title: str = "trajcal calibration report",
     figures: Sequence[ReportFigure] | None = None,
+    screening: ScreeningResult | None = None,
+    penetration: PenetrationCheck | None = None,
+    match_quality: pd.DataFrame | None = None,
 ) -> Path:
     """Write the run's report as ONE self-contained HTML file (atomically); return its path.
 
     It holds the comparison table (the paper's Table 1 and the extra figures), every
     figure of :func:`report_figures` embedded as base64 PNG (or ``figures`` when given),
-    the SPSA parameter table start → end with units, and the configuration YAML.
+    the SPSA parameter table start → end with units, and the configuration YAML; with
+    ``match_quality`` (trips matched from raw GPS) a section on the matching.
     """
     table = format_comparison(comparison_table(fits)) if fits else pd.DataFrame()
     if figures is None:
         figures = report_figures(fits, spsa=spsa, zones=zones, network=network, path_set=path_set,
-                                 trips=trips, system=system)
+                                 trips=trips, system=system, screening=screening)
     parts = [
         "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
         f"<title>{html.escape(title)}</title>", f"<style>{_CSS}</style></head><body>",
@@ -718,6 +808,21 @@ def write_report(
         parts += ["<h2>Where the travel-time error sits</h2>", _EDGE_ERRORS_TEXT,
                   edge_error_table(fits[_CALIBRATED].edges).to_html(index=False, escape=True, border=0,
                                                                     classes="table")]
+    if screening is not None:
+        parts += ["<h2>Parameter screening</h2>",
+                  f"<p>{html.escape(screening.message)} {screening.nfev} SUMO runs "
+                  f"({screening.method}, {screening.wall_time_s:,.0f} s); loss at the start "
+                  f"{screening.base_loss_s2:,.0f} s², seed noise {screening.noise_s2:,.0f} s² "
+                  f"(standard deviation over {len(screening.design.noise_rows)} seeds). SPSA calibrates: "
+                  f"<b>{html.escape(', '.join(screening.kept))}</b>.</p>",
+                  screening_table(screening).to_html(index=False, escape=True, border=0, classes="table",
+                                                     float_format=lambda v: f"{v:.4g}")]
+    if penetration is not None and len(penetration.links):
+        parts += ["<h2>Probes against counts</h2>", penetration_html(penetration)]
+    if match_quality is not None and len(match_quality):  # the trips came as raw GPS
+        from calibration.match_report import match_quality_html
+
+        parts.append(match_quality_html(match_quality, network))
     if spsa is not None:
         parts += ["<h2>Supply parameters (SPSA)</h2>",
                   f"<p>{html.escape(str(spsa.message))} {spsa.nit} iterations, {spsa.nfev} SUMO runs, "
@@ -739,6 +844,32 @@ def write_report(
         parts += ["<h2>Configuration</h2>", f"<pre>{html.escape(config_yaml)}</pre>"]
     parts.append("</body></html>")
     return io.write_text(Path(path), "\n".join(parts) + "\n")
+
+
+def penetration_html(check: PenetrationCheck) -> str:
+    """Return the report's section on the probes' implied penetration rate: warnings, then per link and interval."""
+    text = ("<p>On each counted link, the probe trips that entered it in its count windows, per observed "
+            "day, divided by the count: the penetration rate the counts imply there, against the configured "
+            f"one. A link or interval more than {OFF_FACTOR:g} × off either way is named below; it is "
+            "usually a count in another unit or window, the count of another edge, or a gap in one feed.</p>")
+    if check.warnings:
+        text += "<ul class='warnings'>" + "".join(f"<li>{html.escape(w)}</li>" for w in check.warnings) + "</ul>"
+    else:
+        text += "<p>No counted link or interval is far off.</p>"
+
+    def table(frame: pd.DataFrame, key: str, name: str) -> str:
+        shown = pd.DataFrame({
+            name: frame[key], "counted vehicles/day": frame["count"].map(lambda v: f"{v:,.0f}"),
+            "probe entries/day": frame["probe_entries"].map(lambda v: f"{v:,.1f}"),
+            "implied rate": frame["implied_rate"].map(lambda v: f"{v:.2%}" if np.isfinite(v) else "–"),
+            "configured rate": frame["configured_rate"].map(lambda v: f"{v:.2%}" if np.isfinite(v) else "–"),
+            "implied ÷ configured": frame["ratio"].map(lambda v: f"{v:.2f}" if np.isfinite(v) else "–"),
+            "named": frame["flagged"].map(lambda v: "yes" if v else ""),
+        })
+        return shown.to_html(index=False, escape=True, border=0, classes="table")
+
+    return (text + "<h3>By counted link</h3>" + table(check.links, "edge_id", "edge")
+            + "<h3>By interval</h3>" + table(check.intervals, "label", "interval"))
 
 
 def _interval_html(by_interval: pd.DataFrame) -> str:

@@ -53,7 +53,7 @@ class WeeklyConfig(MethodSettings):
     partitions_dir: Path = Field(description="folder of date=YYYY-MM-DD/*.parquet trip partitions")
     counts: Path = Field(description="link counts (Parquet, see README)")
     network: Path = Field(description="SUMO .net.xml(.gz) or OpenStreetMap .osm(.gz)")
-    root_dir: Path = Field(Path("weeks"), description="weeks go to <root_dir>/<city>/<ISO week>/")
+    root_dir: Path = Field(Path("weeks"), description="each week goes to root_dir/city/ISO week (weeks/lyon/2024-W10/)")
     weeks: int = Field(4, ge=1, le=52, description="weeks of trips each calibration reads, ending with its week")
     week: str | None = Field(None, pattern=WEEK_PATTERN,
                              description="ISO week to calibrate (2024-W10); empty: the last complete week")
@@ -61,7 +61,7 @@ class WeeklyConfig(MethodSettings):
                                     min_length=1, description="days of the week that make a typical weekday")
     max_missing_days: int = Field(0, ge=0, description="days without a partition a week tolerates (holidays)")
     result_storage: Path | None = Field(
-        None, description="Prefect result/cache folder; default <root_dir>/<city>/.trajcal-cache")
+        None, description="Prefect result/cache folder; default: root_dir/city/.trajcal-cache")
 
     @field_validator("timezone")
     @classmethod
@@ -297,7 +297,8 @@ def warm_started(supply: SupplyConfig, previous: dict[str, Any] | None) -> Suppl
     """Return ``supply`` starting SPSA from last week's values of the parameters it calibrates."""
     if not previous:
         return supply
-    start = {**supply.initial, **{k: v for k, v in previous.items() if k in supply.parameters}}
+    names = supply.calibrated_names()
+    start = {**supply.initial, **{k: v for k, v in previous.items() if k in names}}
     return SupplyConfig.model_validate({**supply.model_dump(), "initial": start})
 
 

@@ -9,7 +9,8 @@ from prefect import flow
 
 from calibration.config import RunConfig
 from flows.demand import demand_stages
-from flows.supply import calibrate_supply
+from flows.matching import matched_trips_file
+from flows.supply import calibrate_supply, screen_supply
 from tasks import evaluation, inputs, run_folder, run_states, supply
 from tasks.caching import results_in, storage_from_setting
 from tasks.runners import evaluation_task_runner, evaluations_on
@@ -33,21 +34,34 @@ def calibrate(config: RunConfig, overrides: dict[str, Any] | None = None) -> dic
 def calibration_stages(config: RunConfig) -> dict:
     """Run the demand stages, then SPSA on the supply parameters, inside the calling flow; return what was written."""
     out = Path(config.output_dir)
+    # Every check before the first write (the command line has made them; a deployment's run has not).
+    penetration = inputs.check_inputs(config)
     run_folder.start_run(config)
     net_gz = inputs.build_network(config.network)
     net_file = inputs.write_network(net_gz, out / "network" / "network.net.xml")
     network = inputs.load_network(net_file)
-    trips = inputs.load_trips(config.trips, network)
+    trips_file = matched_trips_file(config, net_file)  # raw GPS is matched first
+    trips = inputs.load_trips(trips_file, network)
     counts = inputs.load_counts(config.counts, network)
     demand = demand_stages(config, net_file, network, trips, counts)
-    observed = supply.write_observed_task(demand["weekday"], demand["cleaned"].trips, out / "supply")
+    # Every tagged trip is scored, the ones below the speed rule (the queues) flagged.
+    slow_ids = demand["cleaned"].slow["trip_id"].tolist() if demand["cleaned"].slow is not None else []
+    observed = supply.write_observed_task(demand["weekday"], demand["counted"].trips, out / "supply", slow_ids)
     supply_config, measured = supply.plan_supply(config.supply, demand["speeds"])
+    screening, screening_files = None, {}
+    if supply_config.screened:
+        # Which parameters SPSA calibrates, chosen on this city's demand (supply.screening).
+        with evaluations_on(_evaluation_runner(config)):
+            screening = screen_supply.fn(demand["network"], [demand["demand"]["routes"]], observed, supply_config,
+                                         config.simulation, config.seed, fixed=measured,
+                                         intervals_s=config.intervals_s, score_slow=config.cleaning.score_slow_trips)
+        supply_config, screening_files = supply.apply_screening(supply_config, screening, out / "supply")
     # SPSA's evaluations on the runner the configuration names, as task runs of this flow.
-    with evaluations_on(evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers,
-                                               dask_address=config.simulation.dask_address)):
+    with evaluations_on(_evaluation_runner(config)):
         spsa = calibrate_supply.fn(demand["network"], [demand["demand"]["routes"]], observed, supply_config,
-                                   config.simulation, config.seed, fixed=measured, intervals_s=config.intervals_s)
-    supply_files = supply.write_supply(spsa, out / "supply", measured)
+                                   config.simulation, config.seed, fixed=measured, intervals_s=config.intervals_s,
+                                   score_slow=config.cleaning.score_slow_trips)
+    supply_files = {**screening_files, **supply.write_supply(spsa, out / "supply", measured)}
     # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
     upsampled = evaluation.build_baseline_demand(demand["counted"].trips, config.intervals_s,
                                                  demand["rates"], demand["weekday"].reference_date,
@@ -66,10 +80,19 @@ def calibration_stages(config: RunConfig) -> dict:
                                                   config.seed, config.simulation)
     report_file = evaluation.write_report_task(out / "report.html", fits, spsa, config, network,
                                                demand["zones"]["geoparquet"], demand["path_set"],
-                                               demand["counted"].trips, demand["systems"][1], measured)
+                                               demand["counted"].trips, demand["systems"][1], measured,
+                                               screening, penetration=penetration,
+                                               match_quality_file=(Path(trips_file).with_name("match_quality.parquet")
+                                                                   if trips_file != Path(config.trips) else None))
     evaluation.publish_artifacts(fits, report_file, scenario_cfg)
     return run_folder.finish_run(config, network, trips, counts, {
         "network": demand["network"], "zones": demand["zones"], "demand": demand["demand"],
         "supply": supply_files, "evaluation": evaluation_files, "scenario": scenario_cfg,
         "report": report_file,
     })
+
+
+def _evaluation_runner(config: RunConfig):
+    """Return the task runner of SUMO evaluations the configuration names (threads, or a Dask cluster)."""
+    return evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers,
+                                  dask_address=config.simulation.dask_address)
