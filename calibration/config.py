@@ -83,6 +83,10 @@ class FlowConfig(_Section):
     gamma: float = Field(1.0, ge=0, description="weight of the assignment term ‖y − GΦy‖²")
     rho: float = Field(1.0, ge=0, description="weight of the link-count term")
     saturation_flow_vph_per_lane: float = Field(1800.0, gt=0)
+    counts_by_departure: bool = Field(
+        True, description="re-time each count from when vehicles entered the link to the interval they departed "
+                          "in, by the probes' own lag (a queue's discharge counts where its vehicles departed); "
+                          "false: the paper's counts as given")
 
 
 class DeparturesConfig(_Section):

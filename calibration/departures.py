@@ -25,7 +25,7 @@ import pandas as pd
 from calibration._errors import InputError
 from calibration.cleaning import _flat_values, _route_codes
 
-__all__ = ["count_profile_factors", "window_factors"]
+__all__ = ["count_profile_factors", "counts_by_departure", "window_factors"]
 
 
 def window_factors(
@@ -96,6 +96,68 @@ def count_profile_factors(trips: pd.DataFrame, factors: pd.DataFrame) -> np.ndar
     return np.where(n > 0, np.exp(total / np.maximum(n, 1)), 1.0)
 
 
+def counts_by_departure(
+    trips: pd.DataFrame,
+    counts: pd.DataFrame,
+    intervals_s: Sequence[tuple[float, float]],
+    *,
+    min_probe_entries: int = 20,
+    max_factor: float = 2.0,
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Return the counts re-timed from when vehicles entered a link to when they departed.
+
+    The flow program places a path's vehicles in the interval of their departure, while a
+    count places them in the interval they entered the link. Where vehicles queue, the two
+    part: on the demo twin one counted access edge held insertion queues of up to half an
+    hour, its AM count was 6 % below the AM departures that used it (the queue's discharge
+    ran into the midday), and the program, which can move flow between OD pairs at no cost,
+    took the 6 % off the very paths that formed the queue. Per counted link and interval the
+    probes tell both sides: ``factor`` = (probes departing in the interval that use the link)
+    ÷ (probes entering it in the interval), and each count window inside the interval is
+    multiplied by it (clipped to ``[1 / max_factor, max_factor]``; 1 where either side has
+    fewer than ``min_probe_entries`` probes or a window spans intervals).
+
+    Returns
+    -------
+    The counts with ``count`` re-timed (the other columns as given), and a table
+    ``edge_id``, ``interval``, ``departing``, ``entering``, ``factor``.
+    """
+    if not max_factor >= 1:
+        msg = f"`max_factor` must be at least 1, got {max_factor!r}."
+        raise InputError(msg)
+    columns = ["edge_id", "interval", "departing", "entering", "factor"]
+    out = counts.copy()
+    if counts.empty or trips.empty:
+        return out, pd.DataFrame(columns=columns)
+    entries = _entries(trips, set(counts["edge_id"].astype(str)))
+    bounds = np.asarray(intervals_s, dtype=float)
+    depart_s = trips["depart_s"].to_numpy(float)[entries["trip"].to_numpy()]
+
+    def interval_of(t: np.ndarray) -> np.ndarray:
+        k = np.searchsorted(bounds[:, 0], t, side="right") - 1
+        return np.where((k >= 0) & (t < bounds[np.maximum(k, 0), 1]), k, -1)
+
+    frame = pd.DataFrame({"edge_id": entries["edge_id"].to_numpy(),
+                          "by_departure": interval_of(depart_s),
+                          "by_entry": interval_of(entries["entry_s"].to_numpy(float))})
+    departing = frame[frame["by_departure"] >= 0].groupby(["edge_id", "by_departure"]).size()
+    entering = frame[frame["by_entry"] >= 0].groupby(["edge_id", "by_entry"]).size()
+    table = pd.concat([departing.rename_axis(["edge_id", "interval"]).rename("departing"),
+                       entering.rename_axis(["edge_id", "interval"]).rename("entering")], axis=1).fillna(0)
+    table = table.reset_index()
+    enough = (table["departing"] >= min_probe_entries) & (table["entering"] >= min_probe_entries)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = table["departing"] / table["entering"]
+    table["factor"] = np.where(enough, np.clip(ratio, 1 / max_factor, max_factor), 1.0)
+    windows = out[["edge_id", "begin_s", "end_s"]].astype({"edge_id": str})
+    k_begin = interval_of(windows["begin_s"].to_numpy(float))
+    k_end = interval_of(np.nextafter(windows["end_s"].to_numpy(float), -np.inf))
+    key = pd.MultiIndex.from_arrays([windows["edge_id"], np.where(k_begin == k_end, k_begin, -1)])
+    factor = table.set_index(["edge_id", "interval"])["factor"].reindex(key).fillna(1.0).to_numpy()
+    out["count"] = out["count"].to_numpy(float) * factor
+    return out, table[columns]
+
+
 def _windows_inside_intervals(counts: pd.DataFrame, intervals_s: Sequence[tuple[float, float]]) -> pd.DataFrame:
     """Return the count windows that lie inside one interval, with that interval's index."""
     missing = {"edge_id", "begin_s", "end_s", "count"} - set(counts.columns)
@@ -128,8 +190,11 @@ def _entries(trips: pd.DataFrame, edges: set) -> pd.DataFrame:
         if len(exits) != len(codes):
             msg = "trips need one exit time per edge (`exit_times_s` as long as `edges`)."
             raise InputError(msg)
-        # An edge is entered when the one before it is left; the first at the departure.
-        entry_s = np.where(at == offsets[trip], depart_s, exits[np.maximum(at - 1, 0)])
+        # An edge is entered when the one before it is left. The first edge is entered at
+        # the insertion, which a trace that starts when the car is ready to leave does not
+        # give: a car that waited for room entered it minutes after its departure. Leaving
+        # it is the nearest time known (seconds later on an edge with room).
+        entry_s = np.where(at == offsets[trip], exits[at], exits[np.maximum(at - 1, 0)])
     else:  # without exit times a trip is placed in a count window by its departure
         entry_s = depart_s
     return pd.DataFrame({"trip": trip.astype(np.int64), "edge_id": counted.to_numpy()[codes[at]],

@@ -137,11 +137,17 @@ def build_interval_systems(cleaned: cleaning.CleaningResult, path_set: paths.Pat
     trips = cleaned.trips
     with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path),
                               weight=cleaned.departure_weights(intervals_s))
+    logger = get_run_logger()
+    if config.counts_by_departure and counts is not None and "exit_times_s" in trips.columns:
+        counts, factors = departures.counts_by_departure(trips, counts, intervals_s)
+        moved = factors[(factors["factor"] - 1.0).abs() > 0.02]
+        logger.info("counts re-timed to the departure interval on %d link-intervals (factors %s)", len(moved),
+                    ", ".join(f"{r.edge_id} {int(r.interval) + 1}: {r.factor:.3f}" for r in moved.head(6).itertuples())
+                    or "none beyond 2 %")
     systems = assignment.build_interval_systems(
         with_paths, path_set.paths, path_set.od_pairs, counts, network.edges,
         penetration_rate=penetration_rates, intervals=intervals_s,
         saturation_flow_vph_per_lane=config.saturation_flow_vph_per_lane)
-    logger = get_run_logger()
     for system in systems:
         for note in system.notes:
             logger.warning("%s", note)

@@ -8,7 +8,7 @@ import pytest
 
 from calibration._errors import InputError
 from calibration.demand import build_demand
-from calibration.departures import count_profile_factors, window_factors
+from calibration.departures import count_profile_factors, counts_by_departure, window_factors
 
 H = 3600.0
 INTERVALS = [(0.0, 7 * H), (7 * H, 10 * H)]
@@ -105,3 +105,27 @@ def test_without_exit_times_a_trip_counts_in_the_window_of_its_departure():
     # With exit times the 07:59 trips enter b after 08:00; without, they count at 07:59.
     assert with_exits["probe_share"].tolist() == pytest.approx([0.0, 1.0])
     assert without["probe_share"].tolist() == pytest.approx([0.5, 0.5])
+
+
+def test_a_queued_counted_link_is_counted_in_the_interval_its_vehicles_departed():
+    # 30 probes depart at 09:50 onto a (their first edge) and wait there: they leave a at 10:10,
+    # as a count at a records them (in 10-15 h); 30 more depart and leave a at 08:00
+    queued = trips([9.0 + 50 / 60] * 30)
+    queued["exit_times_s"] = [[10 * H + 600.0, 10 * H + 660.0]] * 30
+    free = trips([8.0] * 30)
+    probes = pd.concat([queued, free], ignore_index=True).assign(trip_id=[f"t{i}" for i in range(60)])
+    intervals = [(0.0, 7 * H), (7 * H, 10 * H), (10 * H, 15 * H)]
+    given = counts("a", {8: 400.0, 10: 400.0})
+    retimed, table = counts_by_departure(probes, given, intervals, min_probe_entries=20)
+    # AM: 60 departing, 30 entering → ×2; midday: 0 departing (fewer than 20) → unchanged
+    assert retimed["count"].tolist() == pytest.approx([800.0, 400.0])
+    am = table.set_index(["edge_id", "interval"]).loc[("a", 1)]
+    assert (am["departing"], am["entering"], am["factor"]) == (60, 30, 2.0)
+    # the second edge is entered when the first is left: no lag between departures and entries there
+    _, table_b = counts_by_departure(probes, counts("b", {8: 400.0}), intervals, min_probe_entries=20)
+    assert table_b.set_index(["edge_id", "interval"]).loc[("b", 1), "entering"] == 30
+    # without the queue the counts stay as they are
+    same, _ = counts_by_departure(trips([8.0] * 30), given, intervals)
+    assert same["count"].tolist() == pytest.approx([400.0, 400.0])
+    with pytest.raises(InputError, match="max_factor"):
+        counts_by_departure(probes, given, intervals, max_factor=0.5)

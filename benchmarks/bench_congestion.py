@@ -1,0 +1,425 @@
+"""Congestion the model must form: every tagged trip scored from its scheduled departure, per preset and probe draw.
+
+For each twin preset (``demo``, ``jam``) and each probe draw (``trajcal twin --probe-seed N``)
+this builds the twin and calibrates it (the two commands of ``make demo``, in a fresh folder
+with an empty cache), then measures against the twin's truth:
+
+* from the run's ``metrics.json``: the travel-time MSE over every tagged trip of the
+  reference day that departs 7-22 h (the trips below 5 mph too, each scored from its
+  scheduled departure) of the method, the typical-day floor, the same-day floor and the
+  paper's baselines 1 and 2, and their throughput;
+* from one more SUMO run of the calibrated scenario (the method's demand with the calibrated
+  parameters, the run's seed, routes recorded): the mean time loss of each main interval
+  against the truth's, a trip's time loss counted from its scheduled departure (SUMO's
+  ``timeLoss`` plus its ``departDelay``, the wait to get onto the network) and the trip in
+  the interval of its scheduled departure, the truth's mean over the twin's days; and GEH < 5
+  on every link-hour of 7-22 h that carries traffic in the truth (mean over days) or the run.
+
+Writes ``benchmarks/results/congestion.json``::
+
+    {"presets": {"demo": P, "jam": P}}
+    P = {"truth_outside_model", "slow_probe_share", "mean_depart_delay_s",
+         "draws": [{"probe_seed", "method": {"tt_mse_s2", "throughput",
+                    "time_loss_error_by_interval": {interval: relative error}, "geh_all_links_share"},
+                    "floor_typical_day": {"tt_mse_s2"}, "floor": {"tt_mse_s2"},
+                    "baseline1": {...}, "baseline2": {...}}]}
+
+A preset the installed ``trajcal twin`` does not offer is recorded as missing. Run::
+
+    .venv/bin/python benchmarks/bench_congestion.py --presets demo jam --probe-seeds 2 3 4
+
+``diagnose`` takes one finished run apart on the twin's truth, one SUMO run per case (the
+method's demand with the true parameters, the true demand with the calibrated ones, both
+calibrated, and the truth re-simulated), each with the same figures::
+
+    .venv/bin/python benchmarks/bench_congestion.py diagnose --twin demo/twin
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from calibration import metrics  # noqa: E402
+from calibration.baselines import twin_floor_case, twin_truth_dir  # noqa: E402
+from calibration.cleaning import MPS_PER_MPH  # noqa: E402
+from calibration.scenario import read_route_vehicles  # noqa: E402
+from calibration.network import read_network  # noqa: E402
+from calibration.simulation import SimulationResult, run_simulation, trip_time_s  # noqa: E402
+from calibration.supply import travel_time_loss  # noqa: E402
+
+TRAJCAL = [sys.executable, "-m", "flows.cli"]
+DEFAULT_OUTPUT = ROOT / "benchmarks" / "results" / "congestion.json"
+HOUR_S = 3600.0
+DAY_S = 86_400.0
+SLOW_MPS = 5.0 * MPS_PER_MPH
+NAMES = {"Calibrated": "method", "Baseline 1": "baseline1", "Baseline 2": "baseline2", "Floor": "floor",
+         "Floor (typical day)": "floor_typical_day"}
+TARGETS = {"method_over_floor_typical_day": 1.25, "time_loss_rel_error": 0.10, "throughput": 0.99,
+           "geh_all_links_share": 0.95, "method_over_baseline1": 0.2, "method_over_baseline2": 0.25}
+
+
+# --- what a run is measured with -----------------------------------------------------------
+
+def interval_labels(intervals_s: list[tuple[float, float]]) -> list[str]:
+    return [f"{b / HOUR_S:02.0f}-{e / HOUR_S:02.0f} h" for b, e in intervals_s]
+
+
+def time_loss_by_interval(scheduled_s: np.ndarray, time_loss_s: np.ndarray, depart_delay_s: np.ndarray,
+                          arrived: np.ndarray, intervals_s: list[tuple[float, float]]) -> pd.DataFrame:
+    """Return per interval (by scheduled departure) the arrived trips' mean time loss, wait included."""
+    k = metrics.interval_of(scheduled_s, intervals_s)
+    frame = pd.DataFrame({"k": k, "loss": time_loss_s + np.nan_to_num(depart_delay_s),
+                          "wait": np.nan_to_num(depart_delay_s), "arrived": arrived})
+    frame = frame[frame["arrived"] & (frame["k"] >= 0)]
+    table = frame.groupby("k").agg(time_loss_s=("loss", "mean"), depart_delay_s=("wait", "mean"),
+                                   trips=("loss", "size"))
+    return table.reindex(range(len(intervals_s)))
+
+
+def truth_time_loss(truth: pd.DataFrame, intervals_s: list[tuple[float, float]], day: int | None = None) -> pd.DataFrame:
+    """Return the truth's time loss per interval: over all its days (``day`` None) or one day."""
+    t = truth if day is None else truth[truth["day"] == day]
+    return time_loss_by_interval(t["scheduled_depart_s"].to_numpy(float), t["time_loss_s"].to_numpy(float),
+                                 t["depart_delay_s"].to_numpy(float), t["arrived"].to_numpy(bool), intervals_s)
+
+
+def sim_time_loss(sim: SimulationResult, scheduled: pd.Series, intervals_s: list[tuple[float, float]]) -> pd.DataFrame:
+    """Return a run's time loss per interval; ``scheduled`` is vehicle id → scheduled departure."""
+    trips = sim.trips
+    return time_loss_by_interval(scheduled.reindex(trips["vehicle_id"]).to_numpy(float),
+                                 trips["time_loss_s"].to_numpy(float), trips["depart_delay_s"].to_numpy(float),
+                                 trips["arrived"].eq(True).to_numpy(), intervals_s)
+
+
+def truth_link_hours(truth_dir: Path, n_days: int) -> pd.DataFrame:
+    flow = pd.read_parquet(truth_dir / "link_flow.parquet")
+    flow = flow[flow["interval"] < 24]
+    mean = flow.groupby(["edge_id", "interval"])["entries"].sum() / n_days
+    return mean.rename("flow").rename_axis(["edge_id", "hour"]).reset_index()
+
+
+def geh_all_links(sim: SimulationResult, truth_flows: pd.DataFrame, main_s: list[tuple[float, float]]) -> float:
+    sim_flows = metrics.link_hour_flows(sim.trips, begin_s=0.0, end_s=DAY_S)
+    table = metrics.geh_share_by_interval(sim_flows, truth_flows, intervals_s=main_s)
+    return float(table["geh_share"].iloc[-1])
+
+
+def slow_share(trips: pd.DataFrame, lengths: pd.Series, start_s: pd.Series, window_s: tuple[float, float]) -> float:
+    """Return the share of arrived trips starting in ``window_s`` below 5 mph, timed from ``start_s``."""
+    inside = trips["arrived"].eq(True) & (start_s >= window_s[0]) & (start_s < window_s[1])
+    t = trips[inside]
+    metres = t["edges"].map(lambda e: float(lengths.reindex(e).sum()) if isinstance(e, (list, np.ndarray)) else np.nan)
+    speed = metres / (t["arrival_s"] - start_s[inside])
+    return float((speed < SLOW_MPS).mean()) if len(t) else float("nan")
+
+
+class TwinTruth:
+    """The twin's truth as the benchmark reads it."""
+
+    def __init__(self, twin_dir: Path) -> None:
+        self.dir = Path(twin_dir)
+        self.truth_dir = self.dir / "truth"
+        self.meta = json.loads((self.truth_dir / "parameters.json").read_text())
+        self.trips = pd.read_parquet(self.truth_dir / "trips.parquet")
+        self.n_days = len(self.meta["dates"])
+        self.parameters = dict(self.meta["true_parameters"])
+        self.flows = truth_link_hours(self.truth_dir, self.n_days)
+
+    def probe_figures(self, window_s: tuple[float, float]) -> dict[str, float]:
+        """Return the share of probe trips below 5 mph (from the scheduled departure) and the mean wait."""
+        trips = pd.read_parquet(self.dir / "input" / "trips.parquet")
+        normal = set(self.trips.loc[self.trips["is_probe"] & (self.trips["abnormal"] == ""), "trip_id"])
+        trips = trips[trips["trip_id"].isin(normal)]
+        lengths = read_network(self.dir / "input" / "network.net.xml").edges["length_m"]
+        inside = (trips["depart_s"] >= window_s[0]) & (trips["depart_s"] < window_s[1])
+        t = trips[inside]
+        metres = t["edges"].map(lambda e: float(lengths.reindex(list(e)).sum()))
+        speed = metres / (t["arrival_s"] - t["depart_s"])
+        arrived = self.trips[self.trips["arrived"]]
+        return {"slow_probe_share": float((speed < SLOW_MPS).mean()),
+                "mean_depart_delay_s": float(arrived["depart_delay_s"].mean()),
+                # the twin says why no θ of trajcal's reproduces its truth (empty: it is inside)
+                "truth_outside_model": bool(self.meta.get("truth", {}).get("outside_model_class")),
+                "outside_model_class": list(self.meta.get("truth", {}).get("outside_model_class") or [])}
+
+
+# --- one end-to-end draw ---------------------------------------------------------------------
+
+def _run(args: list[str], env: dict, log: Path) -> float:
+    start = time.perf_counter()
+    with log.open("a") as out:
+        done = subprocess.run([*TRAJCAL, *args], cwd=ROOT, env=env, text=True, stdout=out, stderr=subprocess.STDOUT)
+    if done.returncode:
+        raise RuntimeError(f"trajcal {' '.join(args)} failed; see {log}")
+    return time.perf_counter() - start
+
+
+def run_files(run: Path) -> dict[str, Any]:
+    """Return the calibrated scenario's network, route file, vehicles, parameters and seed of a run folder."""
+    calibrated = run / "supply" / "calibrated_parameters.json"
+    params = json.loads(calibrated.read_text())["parameters"] if calibrated.exists() else None
+    net = run / "network" / "network.patched.net.xml"
+    if not net.exists():
+        net = run / "network" / "network.net.xml"
+    return {"net": net, "routes": run / "demand" / "demand.rou.xml", "parameters": params}
+
+
+def measure_scenario(sim: SimulationResult, scheduled: pd.Series, truth: TwinTruth,
+                     intervals_s: list[tuple[float, float]]) -> dict[str, Any]:
+    """Return time loss per main interval against the truth's, and GEH on all link-hours 7-22 h."""
+    main = list(range(1, len(intervals_s) - 1))
+    labels = interval_labels(intervals_s)
+    ours = sim_time_loss(sim, scheduled, intervals_s)
+    true = truth_time_loss(truth.trips, intervals_s)
+    main_s = [intervals_s[k] for k in main]
+    return {
+        "throughput_run": float(sim.throughput),
+        "time_loss_error_by_interval": {
+            labels[k]: float(ours.loc[k, "time_loss_s"] / true.loc[k, "time_loss_s"] - 1) for k in main},
+        "time_loss_s_by_interval": {labels[k]: float(ours.loc[k, "time_loss_s"]) for k in main},
+        "truth_time_loss_s_by_interval": {labels[k]: float(true.loc[k, "time_loss_s"]) for k in main},
+        "depart_delay_s_by_interval": {labels[k]: float(ours.loc[k, "depart_delay_s"]) for k in main},
+        "truth_depart_delay_s_by_interval": {labels[k]: float(true.loc[k, "depart_delay_s"]) for k in main},
+        "geh_all_links_share": geh_all_links(sim, truth.flows, main_s),
+    }
+
+
+def one_draw(preset: str, probe_seed: int, work: Path, log: Path) -> dict[str, Any]:
+    """Build the twin of ``preset`` with probe draw ``probe_seed``, calibrate it, measure it."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PREFECT_HOME=str(work / "prefect-home"),
+               PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    env.pop("PREFECT_API_URL", None)
+    twin_dir = work / "twin"
+    twin_s = _run(["twin", "--preset", preset, "--probe-seed", str(probe_seed), "--out", str(twin_dir)], env, log)
+    calibrate_s = _run(["calibrate", "--config", str(twin_dir / "config.yaml")], env, log)
+    run = twin_dir / "run"
+    scenarios = json.loads((run / "metrics.json").read_text())["scenarios"]
+    config = _config(twin_dir)
+    intervals_s = [(b * HOUR_S, e * HOUR_S) for b, e in config["intervals_h"]]
+    truth = TwinTruth(twin_dir)
+    files = run_files(run)
+    vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
+    sim = run_simulation(files["net"], [files["routes"]], parameters=files["parameters"], seed=int(config["seed"]),
+                         record_routes=True, timeout_s=3600.0)
+    scheduled = vehicles.set_index("vehicle_id")["depart_s"]
+    measured = measure_scenario(sim, scheduled, truth, intervals_s)
+
+    def figures(name: str) -> dict[str, Any]:
+        row = scenarios.get(name)
+        if row is None:
+            return {}
+        return {"tt_mse_s2": row["mse_s2"], "throughput": row["throughput"],
+                "tt_mse_s2_paper_rule": row.get("mse_s2_paper_rule"), "trips_compared": row["n_compared"],
+                "slow_trips_compared": row.get("n_slow"), "geh_counted_share": row["geh_share_below_5"]}
+
+    draw = {"probe_seed": probe_seed, **{NAMES[n]: figures(n) for n in NAMES}}
+    draw["method"].update({k: measured[k] for k in ("time_loss_error_by_interval", "geh_all_links_share")})
+    draw["method_detail"] = measured
+    draw["wall_s"] = {"twin": twin_s, "calibrate": calibrate_s}
+    draw["truth"] = truth.probe_figures((intervals_s[1][0], intervals_s[-2][1]))
+    return draw
+
+
+def _config(twin_dir: Path) -> dict:
+    import yaml
+
+    return yaml.safe_load((twin_dir / "config.yaml").read_text())
+
+
+def summarise(draws: list[dict]) -> dict[str, Any]:
+    """Return the medians over draws and the targets met."""
+    def med(values: list[float]) -> float:
+        values = [v for v in values if v is not None and np.isfinite(v)]
+        return float(np.median(values)) if values else float("nan")
+
+    ratio = med([d["method"]["tt_mse_s2"] / d["floor_typical_day"]["tt_mse_s2"] for d in draws
+                 if d["floor_typical_day"]])
+    worst = [max(abs(v) for v in d["method"]["time_loss_error_by_interval"].values()) for d in draws]
+    return {
+        "median_method_over_floor_typical_day": ratio,
+        "median_method_over_baseline1": med([d["method"]["tt_mse_s2"] / d["baseline1"]["tt_mse_s2"] for d in draws]),
+        "median_method_over_baseline2": med([d["method"]["tt_mse_s2"] / d["baseline2"]["tt_mse_s2"] for d in draws]),
+        "worst_time_loss_rel_error_by_draw": worst,
+        "targets": TARGETS,
+        "met": {
+            "tt_mse_vs_floor_typical_day": bool(ratio <= TARGETS["method_over_floor_typical_day"]),
+            "time_loss_every_main_interval": bool(all(w <= TARGETS["time_loss_rel_error"] for w in worst)),
+            "throughput": bool(all(d["method"]["throughput"] >= TARGETS["throughput"] for d in draws)),
+            "geh_all_links": bool(all(d["method"]["geh_all_links_share"] >= TARGETS["geh_all_links_share"]
+                                      for d in draws)),
+        },
+    }
+
+
+def benchmark(args: argparse.Namespace) -> None:
+    work = args.work or Path(tempfile.mkdtemp(prefix="bench-congestion-"))
+    output = args.output
+    result: dict[str, Any] = json.loads(output.read_text()) if args.resume and output.exists() else {"presets": {}}
+    result.setdefault("presets", {})
+    available = _presets()
+    for preset in args.presets:
+        entry = result["presets"].setdefault(preset, {"draws": []})
+        if preset not in available:
+            entry.update({"missing": f"trajcal twin has no preset {preset!r} (it offers {sorted(available)})"})
+            _write(output, result, args)
+            continue
+        done = {d["probe_seed"] for d in entry["draws"]}
+        for seed in args.probe_seeds:
+            if seed in done:
+                continue
+            folder = work / preset / f"seed{seed}"
+            folder.mkdir(parents=True, exist_ok=True)
+            print(f"[bench] {preset} probe seed {seed}: {folder}", flush=True)
+            try:
+                draw = one_draw(preset, seed, folder, folder / "log.txt")
+            except Exception as error:  # a failed draw is recorded, the others still run
+                entry.setdefault("failed", []).append({"probe_seed": seed, "error": str(error)})
+                _write(output, result, args)
+                continue
+            entry["draws"].append(draw)
+            entry.update({k: draw["truth"][k] for k in ("truth_outside_model", "slow_probe_share",
+                                                        "mean_depart_delay_s", "outside_model_class")})
+            entry["summary"] = summarise(entry["draws"])
+            _write(output, result, args)
+            print(json.dumps({k: draw[k] for k in ("probe_seed", "method", "floor_typical_day", "floor")},
+                             indent=1), flush=True)
+
+
+def _presets() -> set[str]:
+    done = subprocess.run([*TRAJCAL, "twin", "--help"], cwd=ROOT, text=True, capture_output=True,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    text = done.stdout.replace("\n", " ")
+    start = text.find("--preset {")
+    return set(text[start + 10:text.find("}", start)].split(",")) if start >= 0 else {"demo"}
+
+
+def _write(output: Path, result: dict, args: argparse.Namespace) -> None:
+    result["command"] = ("python benchmarks/bench_congestion.py --presets " + " ".join(args.presets)
+                         + " --probe-seeds " + " ".join(str(s) for s in args.probe_seeds))
+    output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = output.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=2) + "\n")
+    tmp.replace(output)
+
+
+# --- diagnosis: the two halves apart ------------------------------------------------------
+
+def diagnose(args: argparse.Namespace) -> None:
+    """Simulate the cross cases of one finished run against the twin's truth; print and write the figures."""
+    twin_dir = Path(args.twin)
+    run = twin_dir / "run" if args.run is None else Path(args.run)
+    config = _config(twin_dir)
+    intervals_s = [(b * HOUR_S, e * HOUR_S) for b, e in config["intervals_h"]]
+    window_s = (intervals_s[1][0], intervals_s[-2][1])
+    truth = TwinTruth(twin_dir)
+    files = run_files(run)
+    observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
+    floor = twin_floor_case(twin_truth_dir(twin_dir / "input" / "trips.parquet"), observed)
+    vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
+    method_sched = vehicles.set_index("vehicle_id")["depart_s"]
+    true_day = read_route_vehicles(floor.route_file)
+    true_sched = true_day.set_index("vehicle_id")["depart_s"]
+    own_net = twin_dir / "input" / "network.net.xml"
+    lengths = read_network(own_net).edges["length_m"]
+    extra = list(args.sumo_option or [])
+    cases = {
+        "method demand, calibrated θ": (files["net"], files["routes"], files["parameters"], observed, method_sched),
+        "method demand, true θ": (own_net, files["routes"], truth.parameters, observed, method_sched),
+        "true demand, calibrated θ": (files["net"], floor.route_file, files["parameters"], floor.observed, true_sched),
+        "true demand, true θ (floor)": (own_net, floor.route_file, truth.parameters, floor.observed, true_sched),
+    }
+    if args.only:
+        cases = {k: v for k, v in cases.items() if any(o in k for o in args.only)}
+    cases = {k: v for k, v in cases.items() if v[2] is not None}  # no calibrated θ yet: those cases wait
+    out: dict[str, Any] = {}
+    for name, (net, routes, params, obs, sched) in cases.items():
+        start = time.perf_counter()
+        sim = run_simulation(net, [routes], parameters={**params, **_overrides(args)}, seed=floor.seed,
+                             record_routes=True, timeout_s=3600.0, extra_options=extra)
+        loss = travel_time_loss(sim, obs, window_s=window_s)
+        measured = measure_scenario(sim, sched, truth, intervals_s)
+        tagged = sim.trips[sim.trips["vehicle_id"].isin(set(obs["vehicle_id"]))]
+        start_s = tagged["vehicle_id"].map(sched)
+        errors = (trip_time_s(tagged.set_index("vehicle_id")).reindex(obs["vehicle_id"]).to_numpy(float)
+                  - obs["observed_s"].to_numpy(float))
+        inside = (obs["depart_s"] >= window_s[0]) & (obs["depart_s"] < window_s[1])
+        out[name] = {
+            "tt_mse_s2": loss.mse_s2, "mean_error_s": float(np.nanmean(errors[inside.to_numpy()])),
+            "n_unfinished": loss.n_unfinished, "throughput": float(sim.throughput),
+            "slow_share_tagged": slow_share(tagged, lengths, start_s, window_s),
+            **measured, "wall_s": time.perf_counter() - start,
+        }
+        print(f"{name}: MSE {loss.mse_s2:,.0f} s², mean error {out[name]['mean_error_s']:+.1f} s, "
+              f"slow {out[name]['slow_share_tagged']:.1%}, time loss "
+              + ", ".join(f"{k} {v:+.1%}" for k, v in measured["time_loss_error_by_interval"].items())
+              + f"; wait {', '.join(f'{v:.0f}' for v in measured['depart_delay_s_by_interval'].values())} s "
+              f"(truth {', '.join(f'{v:.0f}' for v in measured['truth_depart_delay_s_by_interval'].values())}); "
+              f"GEH all {measured['geh_all_links_share']:.1%}", flush=True)
+    if args.output:
+        Path(args.output).write_text(json.dumps(out, indent=2) + "\n")
+
+
+def combine(args: argparse.Namespace) -> None:
+    """Write one results file from several (e.g. one per preset, run side by side)."""
+    result: dict[str, Any] = {"presets": {}}
+    commands = []
+    for path in args.parts:
+        part = json.loads(Path(path).read_text())
+        result["presets"].update(part.get("presets", {}))
+        commands.append(part.get("command", ""))
+    result["command"] = " ; ".join(c for c in commands if c)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(result, indent=2) + "\n")
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    values = {}
+    for item in args.set or []:
+        key, value = item.split("=", 1)
+        values[key] = float(value) if value.replace(".", "", 1).replace("-", "", 1).isdigit() else value
+    return values
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command")
+    parser.add_argument("--presets", nargs="+", default=["demo", "jam"])
+    parser.add_argument("--probe-seeds", nargs="+", type=int, default=[2, 3, 4])
+    parser.add_argument("--work", type=Path, default=None, help="folder for the twins (default: a temp dir)")
+    parser.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
+    parser.add_argument("--resume", action="store_true", help="keep the draws already in --output")
+    d = sub.add_parser("diagnose", help="the cross cases of one finished run on the twin's truth")
+    d.add_argument("--twin", type=Path, required=True)
+    d.add_argument("--run", type=Path, default=None, help="the run folder (default: <twin>/run)")
+    d.add_argument("--only", nargs="*", help="cases whose name contains one of these words")
+    d.add_argument("--set", nargs="*", help="parameter overrides name=value for every case")
+    d.add_argument("--sumo-option", nargs="*", help="extra SUMO options for every case")
+    d.add_argument("--output", type=Path, default=None)
+    c = sub.add_parser("combine", help="one results file from several")
+    c.add_argument("parts", nargs="+", type=Path)
+    c.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
+    args = parser.parse_args()
+    if args.command == "diagnose":
+        diagnose(args)
+    elif args.command == "combine":
+        combine(args)
+    else:
+        benchmark(args)
+
+
+if __name__ == "__main__":
+    main()
