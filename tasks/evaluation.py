@@ -26,6 +26,8 @@ from calibration.demand import Demand, write_route_file
 from calibration.evaluation import ScenarioFit, comparison_table, metrics_document
 from calibration.network import Network, read_network
 from calibration.paths import PathSet
+from calibration.screening import ScreeningResult
+from calibration.plausibility import PenetrationCheck
 from calibration.simulation import sumo_version
 from calibration.spsa import SPSAResult
 from tasks.caching import CONTENT_INPUTS
@@ -46,6 +48,7 @@ class ScenarioCase:
     observed_file: Path
     seed: int
     additional_files: tuple[Path, ...] = field(default_factory=tuple)
+    microscopic: bool = False  # SUMO micro: a floor of a twin whose truth was micro
 
 
 @task(cache_policy=CONTENT_INPUTS, persist_result=True)
@@ -101,12 +104,13 @@ def plan_floor(trips_file: Path, net_file: Path, observed_file: Path, out_dir: P
     out_dir = Path(out_dir)
     case = baselines.twin_floor_case(truth_dir, pd.read_parquet(observed_file))
     observed = io.write_table(out_dir / "floor_observed_travel_times.parquet", case.observed)
-    get_run_logger().info("floor: twin day %d, true parameters, seed %d", case.day, case.seed)
+    get_run_logger().info("floor: twin day %d, true parameters, seed %d%s", case.day, case.seed,
+                          ", SUMO micro as the truth" if case.microscopic else "")
     cases = {baselines.FLOOR: ScenarioCase(Path(net_file), case.route_file, None, case.parameters, observed,
-                                           case.seed)}
+                                           case.seed, microscopic=case.microscopic)}
     for day, routes in baselines.typical_day_route_files(truth_dir, case, out_dir).items():
         cases[f"{baselines.TYPICAL_DAY_FLOOR} d{day}"] = ScenarioCase(
-            Path(net_file), routes, None, case.parameters, observed, case.seed)
+            Path(net_file), routes, None, case.parameters, observed, case.seed, microscopic=case.microscopic)
     return cases
 
 
@@ -138,7 +142,7 @@ def simulate_scenario(name: str, case: ScenarioCase, counts: pd.DataFrame,
         counts=counts, vehicles=vehicles, intervals_s=intervals_s,
         edge_length_m=read_network(case.net_file).edges["length_m"], seed=case.seed,
         additional_files=case.additional_files, timeout_s=simulation.timeout_s,
-        time_to_teleport_s=simulation.time_to_teleport_s,
+        time_to_teleport_s=simulation.time_to_teleport_s, microscopic=case.microscopic,
     )
     get_run_logger().info("%s: throughput %.1f%%, MSE %.0f s², MAPE %.1f%%, GEH<5 %.0f%%", name,
                           100 * fit.throughput, fit.mse_s2, 100 * fit.mape, 100 * fit.geh_share_below_5)
@@ -223,7 +227,10 @@ def write_scenario_task(out_dir: Path, net_file: Path, route_file: Path, paramet
 def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPSAResult | None,
                       config: RunConfig, network: Network | None = None, zones_file: Path | None = None,
                       path_set: PathSet | None = None, trips: pd.DataFrame | None = None,
-                      system: IntervalSystem | None = None, measured: Mapping | None = None) -> Path:
+                      system: IntervalSystem | None = None, measured: Mapping | None = None,
+                      screening: ScreeningResult | None = None,
+                      penetration: PenetrationCheck | None = None,
+                      match_quality_file: Path | None = None) -> Path:
     """Write the one-file HTML report of the run; return its path (``measured``: parameters fixed by measurement)."""
     zones = None
     if zones_file is not None and Path(zones_file).exists():
@@ -233,7 +240,8 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
     path = report.write_report(
         Path(out_file), fits, spsa=spsa, config_yaml=dump_config(config), zones=zones, network=network,
         path_set=path_set, trips=trips, system=system, title=f"trajcal calibration report: {config.city}",
-        fixed_parameters=measured)
+        fixed_parameters=measured, screening=screening, penetration=penetration,
+        match_quality=pd.read_parquet(match_quality_file) if match_quality_file is not None else None)
     get_run_logger().info("report: %s", path)
     return path
 
