@@ -91,6 +91,9 @@ class PathsConfig(_Section):
     # 0.3 merged 29 % of the demo twin's probes into another route: GEH < 5 on only 80 % of
     # all link-hours (uniform up-sampling 99 %); 0.1 gives 98 % (benchmarks/bench_demand_twin.py).
     distance_threshold: float = Field(0.1, ge=0, le=1, description="cut at 1 − Jaccard similarity")
+    keep_first_edge: bool = Field(
+        True, description="never cluster routes that start on different edges (a vehicle's queue to get onto the "
+                          "network forms on its first edge); false: the paper's clustering on similarity alone")
 
 
 class FlowConfig(_Section):

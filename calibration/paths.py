@@ -92,6 +92,7 @@ def build_path_set(
     linkage: str = "average",
     distance_threshold: float = 0.1,
     max_paths_per_od: int | None = None,
+    keep_first_edge: bool = True,
 ) -> PathSet:
     """Return the representative paths of every OD pair and the path of every trip.
 
@@ -109,6 +110,12 @@ def build_path_set(
     average, and since a sequence is at distance 0 from itself, a heavily used one wins.
     Ties go to the sequence with more trips, then to the one seen first.
 
+    With ``keep_first_edge`` two sequences that start on different edges never share a
+    cluster: a vehicle enters the network on its path's first edge, and a queue to get on
+    forms there. Merged onto a representative that starts elsewhere, the demo twin's
+    trips moved 23 % more AM flow onto one access edge and 9 % less onto the one where
+    the truth's insertion queues were (up to half an hour), which then hardly queued.
+
     Identical sequences are merged before clustering, so the cost follows the distinct
     sequences per OD pair, not the trips. An OD pair with a single trip keeps that trip's
     route as its one path; intra-zonal trips (origin zone equal to destination zone) are
@@ -122,6 +129,7 @@ def build_path_set(
     linkage : ``scipy.cluster.hierarchy.linkage`` method, one of :data:`LINKAGES`.
     distance_threshold : cut height on ``1 - J``, in [0, 1].
     max_paths_per_od : most representative paths per OD pair, or None for no limit.
+    keep_first_edge : never cluster sequences that start on different edges.
 
     Returns
     -------
@@ -183,6 +191,9 @@ def build_path_set(
             labels, medoids = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)
         else:
             distance = 1.0 - _similarity(_dense_block(shared, start, stop), total[start:stop])
+            if keep_first_edge:
+                first = codes[offsets[first_trip[members]]]
+                distance = np.where(first[:, None] == first[None, :], distance, 1.0)
             labels, medoids = _cluster(
                 distance, variant_trips[members], linkage=linkage,
                 distance_threshold=distance_threshold, max_clusters=max_paths_per_od)

@@ -119,7 +119,8 @@ def build_path_set(trips: pd.DataFrame, zones: Zones, network: Network, config: 
     """Return the representative paths per OD pair and each trip's path."""
     with_zones = trips.merge(zones.trip_zones, on="trip_id")
     path_set = paths.build_path_set(with_zones, network.edges["length_m"], linkage=config.linkage,
-                                    distance_threshold=config.distance_threshold)
+                                    distance_threshold=config.distance_threshold,
+                                    keep_first_edge=config.keep_first_edge)
     get_run_logger().info("path sets: %d OD pairs, %d representative paths from %d trips",
                           len(path_set.od_pairs), len(path_set.paths), len(trips))
     return path_set

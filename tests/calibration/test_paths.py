@@ -120,3 +120,14 @@ def test_bad_input_is_reported():
         build_path_set(make_trips([(0, 1, ["a"], 1)]).assign(origin_zone=None), LENGTH_M)
     with pytest.raises(InputError, match="positive length"):
         path_similarity(["a"], ["b"], {"a": 1.0, "b": 0.0})
+
+
+def test_routes_that_start_on_different_edges_keep_their_own_paths():
+    # a one-edge variant of the start onto a long shared trunk: within the cut on similarity,
+    # but the vehicles would enter the network on another edge, where a queue to get on may form
+    trunk = ["s", "m1", "m3", "m4"]
+    trips = make_trips([(0, 1, ["e1", *trunk], 5), (0, 1, ["e2", *trunk], 3)])
+    kept = build_path_set(trips, LENGTH_M, distance_threshold=0.1)
+    assert sorted(p[0] for p in kept.paths["edges"]) == ["e1", "e2"]
+    merged = build_path_set(trips, LENGTH_M, distance_threshold=0.1, keep_first_edge=False)
+    assert merged.paths["edges"].tolist() == [["e1", *trunk]]  # the paper's clustering merges them
