@@ -385,7 +385,7 @@ def read_tripinfo(path: Path) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=columns)
 
 
-_TELEPORT = re.compile(r"Teleporting vehicle '(?P<id>[^']+)'; (?P<reason>[^,]+),.*?time=(?P<time>[0-9.]+)")
+_TELEPORT = re.compile(r"Teleporting vehicle '(?P<id>[^']+)'; (?P<reason>[^,]+),.*?time=(?P<time>\d+(?:\.\d+)?)")
 
 
 def read_teleports(path: Path) -> pd.DataFrame:

@@ -87,8 +87,13 @@ def test_gridlocked_run_stops_at_max_teleports_and_lost_trips_are_charged_the_pe
     routes = route_file_factory(3000, horizon_s=600.0, name="jam")
     heavy = {"meso_tls_penalty": 2.0, "min_gap": 5.0}
     free = run_simulation(adlershof_file, [routes], parameters=heavy, time_to_teleport_s=10.0,
-                          record_routes=False)
+                          record_routes=False, log_teleports=True)
     assert free.summary["teleports"] > 20 and free.summary["gridlocked"] == 0.0
+    # each teleport read from SUMO's log: who, when (a time within the run), why
+    assert len(free.teleports) == free.summary["teleports"]
+    assert set(free.teleports["vehicle_id"]) <= set(free.trips["vehicle_id"])
+    assert free.teleports["time_s"].between(0, free.trips["arrival_s"].max()).all()
+    assert free.teleports["reason"].str.contains("waited too long").all()
     stopped = run_simulation(adlershof_file, [routes], parameters=heavy, time_to_teleport_s=10.0,
                              max_teleports=20, record_routes=False)
     assert stopped.summary["gridlocked"] == 1.0

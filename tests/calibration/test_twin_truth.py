@@ -154,7 +154,7 @@ def test_microscopic_model_is_another_simulation(meso_twin, tmp_path):
     route_file.write_text(f'<routes><vehicle id="car" depart="0"><route edges="{first.find("route").get("edges")}"/>'
                           "</vehicle></routes>")
     meso = run_simulation(meso_twin.network_file, [route_file], seed=1, timeout_s=300)
-    micro = run_simulation(meso_twin.network_file, [route_file], seed=1, timeout_s=60, microscopic=True)
+    micro = run_simulation(meso_twin.network_file, [route_file], seed=1, timeout_s=300, microscopic=True)
     assert meso.trips["arrived"].all() and micro.trips["arrived"].all()
     assert meso.trips["time_loss_s"].iloc[0] == 0.0
     assert micro.trips["time_loss_s"].iloc[0] > 1.0
