@@ -109,7 +109,9 @@ TRUCK_SHARE = 0.08  # of the trips, on every path and at every hour
 # congested (the direction whose signals saturate first) and the other stayed free until
 # the first gridlocked; with symmetric peaks the evening (origins packed in the work
 # zones, 4 busy hours) still saturated first, so the morning peak is the sharper and
-# higher of the two.
+# higher of the two. With rerouting drivers in the truth the evening found its way round
+# its bottlenecks (PM / midday time loss 1.3-1.7 at 48,000-64,000 a day, one day each),
+# so the other trips' 15-19 h weights are a sixth higher than the fixed-route design's.
 _PROFILE_HOME_TO_WORK = np.array([
     0, 0, 0, 0, 0.2, 1, 3, 12, 13, 10, 2.5, 1.5, 1, 1, 1, 1, 1, 1, 0.8, 0.5, 0.3, 0.2, 0.1, 0.1,
 ])
@@ -135,13 +137,18 @@ _ACCESS_PRIORITIES = (4, 5, 6)  # residential, unclassified, tertiary (OSM impor
 _COUNT_MIN_PRIORITY = 7  # secondary and primary roads
 _COUNT_SPACING_M = 300.0  # first try; halved until enough count links are found
 
-# The demo city: 48,000 trips a day, seed 2 (zones and work zones). Chosen with
-# benchmarks/bench_twin_congestion.py: both peaks' mean time loss at over twice the
-# midday one (5 days pooled), no teleports; at 55,000 a day gridlocks. Other seeds put
-# one peak's bottleneck much closer to the other's cliff (see docs/benchmarks.md).
-DEMO_TRIPS_PER_DAY = 48_000.0
+# The demo city: 57,000 trips a day, seed 2 (zones and work zones); the jam city the
+# same at 64,000. Chosen with benchmarks/bench_twin_congestion.py on the truth outside
+# the model class (day 0 alone: SUMO ran 6-7 minutes a day on a machine shared six
+# ways). Demo: time loss from the scheduled departure (insertion wait included) at 2.6
+# (AM) and 3.6 (PM) × midday, SUMO's on-road time loss 1.7 and 2.2 ×, mean insertion
+# delay 20 s, 3.6 % of the probe trips below 5 mph, every trip arriving. Jam: 7.0 % of
+# the probe trips below 5 mph, mean insertion delay 89 s, on-road time loss 2.1 and
+# 2.3 × midday, no teleport, every trip arriving. Other seeds put one peak's bottleneck
+# much closer to the other's cliff (see docs/benchmarks.md).
+DEMO_TRIPS_PER_DAY = 57_000.0
 DEMO_SEED = 2
-JAM_TRIPS_PER_DAY = 54_000.0
+JAM_TRIPS_PER_DAY = 64_000.0
 
 
 class TwinSpec(BaseModel):
