@@ -112,6 +112,8 @@ def _check_outputs(run: Path, log: str) -> None:
     assert "rerouting_period" in screening["dropped"]
     assert "<h2>Parameter screening</h2>" in html and 'id="screening"' in html
     assert html.count("<img") >= 11 and "Floor (typical day)" in html and 'id="edge-errors"' in html
+    # the probes against the counts, per counted link (the twin's agree: nothing named)
+    assert "<h2>Probes against counts</h2>" in html and "No counted link or interval is far off." in html
     # where the error sits: every scenario's table, and the calibrated one as map lines for QGIS
     edges = pd.read_parquet(run / "evaluation" / "edge_errors.parquet")
     assert set(edges["scenario"]) == set(scenarios) and edges["n_trips"].gt(0).all()
