@@ -179,6 +179,10 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--config", required=True, help="YAML run configuration")
     cal.add_argument("--output", help="override the configuration's output_dir")
     cal.set_defaults(func=_calibrate)
+    # --debug also after the command (`trajcal calibrate --config x --debug`)
+    for command in (twin, validate, match, cal):
+        command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                             help="show the traceback of an error instead of one line")
     return parser
 
 
@@ -227,7 +231,7 @@ def _os_error_message(exc: OSError) -> str:
     where = exc.filename or ""
     if where and is_disk_full(exc, Path(where).parent):
         return str(disk_full_error(Path(where).parent))
-    if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
         return "no space left on device (errno 28); free some space and run the same command again."
     return f"{exc.strerror or exc}: {where}" if where else str(exc)
 
