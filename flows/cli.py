@@ -263,6 +263,11 @@ def build_parser() -> argparse.ArgumentParser:
     stop.add_argument("--pool", default="trajcal-pool")
     stop.add_argument("--wait-s", type=float, default=30.0, help="how long the workers get to cancel a run")
     stop.set_defaults(func=_stop_runs)
+
+    # --debug also after the command (`trajcal calibrate --config x --debug`)
+    for command in (twin, validate, match, cal, deploy, part, stop):
+        command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                             help="show the traceback of an error instead of one line")
     return parser
 
 
@@ -311,7 +316,7 @@ def _os_error_message(exc: OSError) -> str:
     where = exc.filename or ""
     if where and is_disk_full(exc, Path(where).parent):
         return str(disk_full_error(Path(where).parent))
-    if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
         return "no space left on device (errno 28); free some space and run the same command again."
     return f"{exc.strerror or exc}: {where}" if where else str(exc)
 
