@@ -132,6 +132,11 @@ def _match(args: argparse.Namespace) -> int:
         print(f"trajcal: {config.trips} holds map-matched trips already (it has an 'edges' column); "
               f"nothing to match.", file=sys.stderr)
         return 2
+    _check(config)  # as calibrate: every input checked before anything is written
+    from flows import _lifetime
+
+    _lifetime.quiet_prefect_tracebacks()
+    _lifetime.start_temporary_server()
     start = time.perf_counter()
     result = match(config)
     summary = json.loads((Path(result["matching"]) / "matching.json").read_text())
