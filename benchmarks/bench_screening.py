@@ -62,6 +62,13 @@ def screening_run(config: RunConfig) -> tuple[ScreeningResult, float]:
     return result, wall_time_s
 
 
+@flow(name="bench-screening-outer", log_prints=True)
+def screening_bench(config: RunConfig) -> tuple[ScreeningResult, float]:
+    """Run `screening_run` with the configuration's result storage, as ``trajcal calibrate`` does."""
+    storage = storage_from_setting(config.cache_dir, config.result_storage_block)
+    return screening_run.with_options(result_storage=storage)(config)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, required=True)
@@ -85,7 +92,7 @@ def main() -> None:
         trips[~steps_back].to_parquet(copy)
         config = config.model_copy(update={"trips": copy})
         print(f"{dropped} probe trips whose exit times step back left out")
-    result, wall_time_s = screening_run(config)
+    result, wall_time_s = screening_bench(config)
     table = result.report()
     print(table.to_string(index=False, float_format=lambda v: f"{v:,.1f}"))
     print(f"{result.message} {result.nfev} SUMO runs in {wall_time_s:.0f} s; kept: {', '.join(result.kept)}")

@@ -24,7 +24,7 @@ def calibrate(config: RunConfig) -> dict:
 
 @flow(name="trajcal-stages", log_prints=True)
 def calibration_stages(config: RunConfig) -> dict:
-    """Run the demand stages, then SPSA on the supply parameters; return what was written."""
+    """Run the demand stages, the parameter screening, then SPSA on the supply parameters; return what was written."""
     out = Path(config.output_dir)
     run_folder.start_run(config)
     net_gz = inputs.build_network(config.network)
