@@ -17,12 +17,13 @@ def _twin(args: argparse.Namespace) -> int:
     from calibration.config import RunConfig, dump_config
     from calibration.io import write_text
 
-    spec = twin.TwinSpec.small() if args.preset == "small" else twin.TwinSpec.demo()
     overrides = {k: v for k, v in {"trips_per_day": args.trips_per_day, "n_days": args.days,
                                    "seed": args.seed, "probe_seed": args.probe_seed,
-                                   "probe_length_bias": args.probe_length_bias}.items()
+                                   "probe_length_bias": args.probe_length_bias,
+                                   "truck_share": args.truck_share,
+                                   "microscopic": args.microscopic or None}.items()
                  if v is not None}
-    spec = spec.model_copy(update=overrides) if overrides else spec
+    spec = twin.TwinSpec.preset(args.preset, **overrides)
     out = Path(args.out)
     start = time.perf_counter()
     result = twin.build_twin(spec, out, workers=args.workers,
@@ -35,13 +36,19 @@ def _twin(args: argparse.Namespace) -> int:
         penetration_rate=spec.penetration_rate, seed=spec.seed,
     )
     write_text(out / "config.yaml", dump_config(config))
+    if (out / "input" / "gps_points.parquet").exists():  # the same run from the probes' raw GPS
+        write_text(out / "config_gps.yaml", dump_config(config.model_copy(
+            update={"trips": Path("input/gps_points.parquet"), "output_dir": Path("run_gps")})))
     print(f"twin city written to {out} in {time.perf_counter() - start:.0f} s")
     print(f"  inputs: {out / 'input'}   truth: {out / 'truth'}   config: {out / 'config.yaml'}")
     print(f"  {result.n_vehicles} vehicles simulated, {result.n_probes} probe trips "
           f"({result.n_abnormal} abnormal)")
+    reasons = twin.outside_model_class(spec)
+    print("  truth outside the model class: " + ("; ".join(reasons) if reasons else "no (one vehicle type, meso)"))
     for row in result.congestion.get("intervals", []):
         print(f"  {row['begin_h']:>2}-{row['end_h']:<2} h: {row['trips_per_day']:8.0f} trips/day, "
-              f"mean time loss {row['mean_time_loss_s']:6.1f} s")
+              f"mean time loss {row['mean_time_loss_s']:6.1f} s, insertion delay "
+              f"{row['mean_depart_delay_s']:5.1f} s, below 5 mph {row['slow_trip_share']:5.1%}")
     return 0
 
 
@@ -56,7 +63,7 @@ def _check(config):
     """Return the run's inputs checked before anything is written (one path for validate and calibrate)."""
     from calibration import preflight
 
-    checked = preflight.check_run(config)
+    checked = preflight.check_run_once(config)
     for warning in checked.warnings:
         print(f"trajcal: warning: {warning}", file=sys.stderr)
     return checked
@@ -67,7 +74,7 @@ def _validate(args: argparse.Namespace) -> int:
     checked = _check(config)
     trips, counts, net = checked.trips, checked.counts, checked.network
     print(f"configuration {args.config}: valid")
-    print(f"  trips:  {len(trips)} on {trips['date'].nunique()} days ({config.trips})")
+    print(f"  trips:  {checked.trips_summary}")
     print(f"  counts: {len(counts)} rows on {counts['edge_id'].nunique()} links ({config.counts})")
     if net is not None:
         print(f"  network: {len(net.edges)} drivable edges ({config.network})")
@@ -114,6 +121,31 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _match(args: argparse.Namespace) -> int:
+    import json
+
+    from calibration.gps import is_gps_points
+    from flows.matching import match
+
+    config = _load(args)
+    if not is_gps_points(config.trips):
+        print(f"trajcal: {config.trips} holds map-matched trips already (it has an 'edges' column); "
+              f"nothing to match.", file=sys.stderr)
+        return 2
+    start = time.perf_counter()
+    result = match(config)
+    summary = json.loads((Path(result["matching"]) / "matching.json").read_text())
+    print(f"\nmatched {summary['trips_matched']:,} of {summary['trips_valid']:,} valid GPS trips "
+          f"({summary['points']:,} fixes) in {time.perf_counter() - start:.0f} s")
+    for stage in ("rejected_validation", "rejected_matching"):
+        for reason, n in summary[stage].items():
+            print(f"  {stage.split('_')[1]}: {n:,} trip(s): {reason}")
+    print(f"matched trips: {result['trips']}")
+    print(f"per-trip quality: {Path(result['matching']) / 'match_quality.parquet'}; rejected: "
+          f"{Path(result['matching']) / 'rejected_trips.parquet'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser of the ``trajcal`` command."""
     parser = argparse.ArgumentParser(
@@ -126,7 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     twin = sub.add_parser("twin", help="build a twin city with known truth on the bundled Adlershof network")
     twin.add_argument("--out", required=True, help="folder to write input/, truth/ and config.yaml into")
-    twin.add_argument("--preset", choices=["small", "demo"], default="demo")
+    twin.add_argument("--preset", choices=["small", "demo", "jam"], default="demo",
+                      help="small: seconds, for tests; demo: congested peaks; jam: queues in both peaks")
     twin.add_argument("--trips-per-day", type=int, help="full-scale trips on an average weekday")
     twin.add_argument("--days", type=int, help="weekdays to simulate")
     twin.add_argument("--seed", type=int)
@@ -134,6 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="draw other probes from the same city (default: --seed)")
     twin.add_argument("--probe-length-bias", type=float,
                       help="probes over-represent long trips: chance ∝ (length/mean)^bias (default 0: uniform)")
+    twin.add_argument("--truck-share", type=float, help="share of the trips driven by trucks (demo: 0.08)")
+    twin.add_argument("--microscopic", action="store_true",
+                      help="simulate the truth with SUMO's microscopic model (minutes per day)")
     twin.add_argument("--city", default="adlershof-twin")
     twin.add_argument("--workers", type=int, default=2, help="days simulated side by side")
     twin.set_defaults(func=_twin)
@@ -141,6 +177,11 @@ def build_parser() -> argparse.ArgumentParser:
     validate = sub.add_parser("validate", help="check a configuration and its input files")
     validate.add_argument("--config", required=True)
     validate.set_defaults(func=_validate)
+
+    match = sub.add_parser("match", help="map-match the configuration's raw GPS points; write the trip table")
+    match.add_argument("--config", required=True, help="YAML run configuration whose trips are GPS points")
+    match.add_argument("--output", help="override the configuration's output_dir")
+    match.set_defaults(func=_match)
 
     cal = sub.add_parser("calibrate", help="run the calibration flow on a configuration")
     cal.add_argument("--config", required=True, help="YAML run configuration")

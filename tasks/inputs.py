@@ -6,10 +6,11 @@ import gzip
 from pathlib import Path
 
 import pandas as pd
-from prefect import task
+from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from calibration import io, network
+from calibration import io, network, plausibility, preflight
+from calibration.config import RunConfig
 from tasks.caching import COMPACT_PICKLE, CONTENT_INPUTS
 
 OSM_SUFFIXES = (".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")
@@ -54,3 +55,15 @@ def load_trips(trips_file: Path, net: network.Network) -> pd.DataFrame:
 def load_counts(counts_file: Path, net: network.Network) -> pd.DataFrame:
     """Return the validated link counts (edge ids checked against the loaded network)."""
     return io.read_counts(counts_file, known_edges=set(net.edges.index))
+
+
+@task(cache_policy=NO_CACHE)
+def check_inputs(config: RunConfig) -> plausibility.PenetrationCheck | None:
+    """Check every input, folder and the free disk before the first write; warn of probes far off the counts.
+
+    Returns the probes' implied penetration rate per counted link and interval (for the report).
+    """
+    checked = preflight.check_run_once(config)
+    for warning in checked.warnings:
+        get_run_logger().warning(warning)
+    return checked.penetration

@@ -170,8 +170,10 @@ CASES = [
     Case("trips-empty-route", "trips", r"empty 'edges' list: " + ROW0, trips=lambda df: _at(df, "edges", [])),
     Case("trips-exit-times-length", "trips", r"'exit_times_s' must hold one time per edge: " + ROW0,
          trips=lambda df: _exits(df, lambda t: t[:1])),
-    Case("trips-exit-times-decreasing", "trips", r"'exit_times_s' decrease along the route.*: " + ROW0,
-         trips=lambda df: _exits(df, lambda t: t[::-1] if t[0] < t[-1] else t - np.arange(len(t)))),
+    # in reverse driving order (one trip's step back is cleaning's to drop, not an input error)
+    Case("trips-exit-times-reversed", "trips", r"'exit_times_s' decrease along the route in \d+% of the trips.*: "
+         + r"row \d+ \(trip_id='[^']+'\)", trips=lambda df: df.assign(exit_times_s=df["exit_times_s"].map(
+             lambda t: list(reversed(t))))),
     Case("trips-exit-times-infinite", "trips", r"'exit_times_s' must hold finite seconds.*" + ROW0,
          trips=lambda df: _exits(df, lambda t: np.r_[t[:-1], np.inf])),
     Case("trips-latitude-1000", "trips", r"'origin_lat' must be a latitude in \[-90, 90\].*" + ROW0,
@@ -295,7 +297,7 @@ def test_debug_shows_the_traceback(bad_inputs, capfd):
         main(["--debug", "validate", "--config", str(config)])
 
 
-REAL_PROCESS_CASES = ["network-xml-not-a-network", "trips-exit-times-decreasing", "output-dir-under-a-file"]
+REAL_PROCESS_CASES = ["network-xml-not-a-network", "trips-exit-times-reversed", "output-dir-under-a-file"]
 
 
 @pytest.mark.parametrize("case_id", REAL_PROCESS_CASES)
@@ -309,3 +311,21 @@ def test_bad_input_in_a_real_process(case_id, bad_inputs, tmp_path):
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     _assert_stopped_clean(case, folder, config, raw, done.returncode, done.stderr)
     assert not done.stdout.strip(), done.stdout
+
+
+def test_validate_warns_of_a_link_counted_ten_times_too_high(small_twin, twin_tables, tmp_path, capfd):
+    """Not an error (the run can go on) but a warning naming the link, before anything runs."""
+    trips, counts, net = twin_tables
+    edge = counts.groupby("edge_id")["count"].sum().idxmax()
+    counts = counts.assign(count=counts["count"].where(counts["edge_id"] != edge, counts["count"] * 10))
+    pq.write_table(pa.Table.from_pandas(counts, preserve_index=False), tmp_path / "counts.parquet")
+    spec = json.loads((small_twin / "truth" / "parameters.json").read_text())["spec"]
+    config = tmp_path / "config.yaml"
+    config.write_text(yaml.safe_dump({
+        "trips": str(small_twin / "input" / "trips.parquet"), "counts": str(tmp_path / "counts.parquet"),
+        "network": str(net), "output_dir": str(tmp_path / "run"), "penetration_rate": spec["penetration_rate"]}))
+    assert main(["validate", "--config", str(config)]) == 0
+    captured = capfd.readouterr()
+    warnings = [line for line in captured.err.splitlines() if line.startswith("trajcal: warning:")]
+    assert len(warnings) == 1 and f"counted link {edge}:" in warnings[0], captured.err
+    assert "1 warning(s) above" in captured.out
