@@ -179,14 +179,25 @@ def run_files(run: Path) -> dict[str, Any]:
 
 
 def measure_scenario(sim: SimulationResult, scheduled: pd.Series, truth: TwinTruth,
-                     intervals_s: list[tuple[float, float]]) -> dict[str, Any]:
-    """Return time loss per main interval against the truth's, and GEH on all link-hours 7-22 h."""
+                     intervals_s: list[tuple[float, float]], reference_day: int | None = None) -> dict[str, Any]:
+    """Return time loss per main interval against the truth's, and GEH on all link-hours 7-22 h.
+
+    The truth is its mean over the twin's days (the typical weekday the model stands for);
+    with ``reference_day`` the errors against that one day (the tagged trips' day) follow.
+    """
     main = list(range(1, len(intervals_s) - 1))
     labels = interval_labels(intervals_s)
     ours = sim_time_loss(sim, scheduled, intervals_s)
     true = truth_time_loss(truth.trips, intervals_s)
     main_s = [intervals_s[k] for k in main]
-    return {
+    extra = {}
+    if reference_day is not None:
+        day = truth_time_loss(truth.trips, intervals_s, day=reference_day)
+        extra = {"reference_day": reference_day,
+                 "time_loss_error_by_interval_reference_day": {
+                     labels[k]: float(ours.loc[k, "time_loss_s"] / day.loc[k, "time_loss_s"] - 1) for k in main},
+                 "reference_day_time_loss_s_by_interval": {labels[k]: float(day.loc[k, "time_loss_s"]) for k in main}}
+    return {**extra,
         "throughput_run": float(sim.throughput),
         "time_loss_error_by_interval": {
             labels[k]: float(ours.loc[k, "time_loss_s"] / true.loc[k, "time_loss_s"] - 1) for k in main},
@@ -206,6 +217,13 @@ def one_draw(preset: str, probe_seed: int, work: Path, log: Path) -> dict[str, A
     twin_dir = work / "twin"
     twin_s = _run(["twin", "--preset", preset, "--probe-seed", str(probe_seed), "--out", str(twin_dir)], env, log)
     calibrate_s = _run(["calibrate", "--config", str(twin_dir / "config.yaml")], env, log)
+    draw = measure_draw(twin_dir, probe_seed)
+    draw["wall_s"] = {"twin": twin_s, "calibrate": calibrate_s}
+    return draw
+
+
+def measure_draw(twin_dir: Path, probe_seed: int | None) -> dict[str, Any]:
+    """Return one draw's figures from a calibrated twin (``<twin_dir>/run``): one more SUMO run."""
     run = twin_dir / "run"
     scenarios = json.loads((run / "metrics.json").read_text())["scenarios"]
     config = _config(twin_dir)
@@ -216,7 +234,9 @@ def one_draw(preset: str, probe_seed: int, work: Path, log: Path) -> dict[str, A
     sim = run_simulation(files["net"], [files["routes"]], parameters=files["parameters"], seed=int(config["seed"]),
                          record_routes=True, timeout_s=3600.0)
     scheduled = vehicles.set_index("vehicle_id")["depart_s"]
-    measured = measure_scenario(sim, scheduled, truth, intervals_s)
+    observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
+    day = twin_floor_case(truth.truth_dir, observed).day
+    measured = measure_scenario(sim, scheduled, truth, intervals_s, reference_day=day)
 
     def figures(name: str) -> dict[str, Any]:
         row = scenarios.get(name)
@@ -229,9 +249,23 @@ def one_draw(preset: str, probe_seed: int, work: Path, log: Path) -> dict[str, A
     draw = {"probe_seed": probe_seed, **{NAMES[n]: figures(n) for n in NAMES}}
     draw["method"].update({k: measured[k] for k in ("time_loss_error_by_interval", "geh_all_links_share")})
     draw["method_detail"] = measured
-    draw["wall_s"] = {"twin": twin_s, "calibrate": calibrate_s}
     draw["truth"] = truth.probe_figures((intervals_s[1][0], intervals_s[-2][1]))
     return draw
+
+
+def measure(args: argparse.Namespace) -> None:
+    """Write one draw measured on an already calibrated twin, under ``--label`` in the results."""
+    draw = measure_draw(Path(args.twin), args.probe_seed)
+    result = json.loads(args.output.read_text()) if args.output.exists() else {"presets": {}}
+    entry = result.setdefault("presets", {}).setdefault(args.label, {"draws": []})
+    entry["draws"] = [d for d in entry["draws"] if d.get("probe_seed") != args.probe_seed] + [draw]
+    entry.update({k: draw["truth"][k] for k in ("truth_outside_model", "slow_probe_share",
+                                                "mean_depart_delay_s", "outside_model_class")})
+    entry["summary"] = summarise(entry["draws"])
+    entry["note"] = args.note
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps({k: draw[k] for k in ("probe_seed", "method", "floor_typical_day", "floor")}, indent=1))
 
 
 def _config(twin_dir: Path) -> dict:
@@ -351,7 +385,7 @@ def diagnose(args: argparse.Namespace) -> None:
         sim = run_simulation(net, [routes], parameters={**params, **_overrides(args)}, seed=floor.seed,
                              record_routes=True, timeout_s=3600.0, extra_options=extra)
         loss = travel_time_loss(sim, obs, window_s=window_s)
-        measured = measure_scenario(sim, sched, truth, intervals_s)
+        measured = measure_scenario(sim, sched, truth, intervals_s, reference_day=floor.day)
         tagged = sim.trips[sim.trips["vehicle_id"].isin(set(obs["vehicle_id"]))]
         start_s = tagged["vehicle_id"].map(sched)
         errors = (trip_time_s(tagged.set_index("vehicle_id")).reindex(obs["vehicle_id"]).to_numpy(float)
@@ -409,6 +443,12 @@ def main() -> None:
     d.add_argument("--set", nargs="*", help="parameter overrides name=value for every case")
     d.add_argument("--sumo-option", nargs="*", help="extra SUMO options for every case")
     d.add_argument("--output", type=Path, default=None)
+    m = sub.add_parser("measure", help="one draw from an already calibrated twin")
+    m.add_argument("--twin", type=Path, required=True)
+    m.add_argument("--probe-seed", type=int, default=None)
+    m.add_argument("--label", default="demo")
+    m.add_argument("--note", default="")
+    m.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
     c = sub.add_parser("combine", help="one results file from several")
     c.add_argument("parts", nargs="+", type=Path)
     c.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
@@ -417,6 +457,8 @@ def main() -> None:
         diagnose(args)
     elif args.command == "combine":
         combine(args)
+    elif args.command == "measure":
+        measure(args)
     else:
         benchmark(args)
 
