@@ -39,7 +39,29 @@ def start_temporary_server():
     # every later SubprocessASGIServer() call returns.
     server = _ServerEndingWithParent()
     server.start()
+    _started.append(server)
     return server
+
+
+_started: list = []
+
+
+def stop_temporary_server() -> None:
+    """Send what Prefect still holds (logs, events) and stop the temporary server, if this process started one.
+
+    On an error, so that the server's goodbye comes before the error line, not after it.
+    """
+    if not _started:
+        return
+    try:
+        from prefect.events.worker import EventsWorker
+        from prefect.logging.handlers import APILogWorker
+
+        APILogWorker.drain_all(timeout=10)
+        EventsWorker.drain_all(timeout=10)
+    except Exception:  # noqa: BLE001 - best effort: the server stops anyway
+        pass
+    _started.pop().stop()
 
 
 @contextlib.contextmanager

@@ -217,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _error(message: str) -> int:
     """Print an error as the command's last stderr line (details of a long message above it)."""
+    if "flows._lifetime" in sys.modules:  # a calibration started Prefect's temporary server
+        sys.modules["flows._lifetime"].stop_temporary_server()
     first, *details = message.strip().splitlines() or [""]
     if details:
         print("\n".join(details), file=sys.stderr)

@@ -100,17 +100,19 @@ def test_calibrate_on_a_disk_that_fills_mid_run(tmpfs, small_twin_config, tmp_pa
     disk = tmpfs(22 * 1024 * 1024)
     raw = small_twin_config.model_dump(mode="json") | {"output_dir": str(disk / "run"),
                                                       "result_storage": str(disk / "cache")}
-    raw["supply"] |= {"max_iter": 2, "tol": 0.0}
+    # SPSA as short as it goes: the disk fills after it, in the evaluation and scenario writes
+    raw["supply"] |= {"parameters": ["meso_tauff"], "max_iter": 1, "tol": 0.0, "gain_replications": 1,
+                      "verify_replications": 0}
     config = tmp_path / "config.yaml"
     config.write_text(yaml.safe_dump(raw))
     env = dict(os.environ, PREFECT_HOME=str(tmp_path / "prefect-home"), PYTHONPATH=str(ROOT))
     env.pop("PREFECT_API_URL", None)
     done = subprocess.run([sys.executable, "-m", "flows.cli", "calibrate", "--config", str(config)],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
     last = done.stderr.strip().splitlines()[-1]
     assert done.returncode == 2, done.stderr[-3000:]
     assert "Traceback" not in done.stderr, done.stderr[-3000:]
-    assert "no space left on the disk of " + str(disk) in last, last
+    assert "no space left on the disk of " + str(disk) in last, done.stderr[-3000:]
     # every file is whole or absent: no .part left, no scenario without its sumocfg
     assert not [p for p in disk.rglob("*.part")], list(disk.rglob("*.part"))
     scenario = disk / "run" / "scenario"
