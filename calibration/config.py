@@ -6,8 +6,10 @@ Relative paths in a YAML file are taken relative to that file's folder.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
-from typing import Any, Literal
+from collections.abc import Mapping
+from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -21,9 +23,27 @@ HOUR_S = 3600.0
 PAPER_INTERVALS_H: list[tuple[float, float]] = [(0, 7), (7, 10), (10, 15), (15, 19), (19, 22), (22, 24)]
 
 
+# The Prefect form orders fields by their "position": a run's files and names first (the
+# required ones at the top), then the settings a modeller changes most, the rest after.
+FORM_ORDER = ("trips", "counts", "network", "city", "partitions_dir", "output_dir", "root_dir", "timezone",
+              "week", "weeks", "weekdays", "max_missing_days", "result_storage", "result_storage_block",
+              "penetration_rate", "intervals_h", "seed", "supply", "simulation")
+
+
+def _form_schema(schema: dict[str, Any], cls: type[BaseModel]) -> None:
+    """Give the form what pydantic's schema leaves out: defaults made by a factory, and an order."""
+    properties = schema.get("properties", {})
+    for name, field in cls.model_fields.items():
+        if name in properties and field.default_factory is not None and "default" not in properties[name]:
+            properties[name]["default"] = json.loads(json.dumps(field.default_factory(), default=str))
+    ordered = [n for n in FORM_ORDER if n in properties] + [n for n in properties if n not in FORM_ORDER]
+    for position, name in enumerate(ordered):
+        properties[name]["position"] = position
+
+
 class _Section(BaseModel):
     # A misspelt key is an error, never silently ignored.
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, json_schema_extra=_form_schema)
 
 
 class CleaningConfig(_Section):
@@ -91,6 +111,9 @@ class PathsConfig(_Section):
     # 0.3 merged 29 % of the demo twin's probes into another route: GEH < 5 on only 80 % of
     # all link-hours (uniform up-sampling 99 %); 0.1 gives 98 % (benchmarks/bench_demand_twin.py).
     distance_threshold: float = Field(0.1, ge=0, le=1, description="cut at 1 − Jaccard similarity")
+    keep_first_edge: bool = Field(
+        True, description="never cluster routes that start on different edges (a vehicle's queue to get onto the "
+                          "network forms on its first edge); false: the paper's clustering on similarity alone")
 
 
 class FlowConfig(_Section):
@@ -99,6 +122,10 @@ class FlowConfig(_Section):
     gamma: float = Field(1.0, ge=0, description="weight of the assignment term ‖y − GΦy‖²")
     rho: float = Field(1.0, ge=0, description="weight of the link-count term")
     saturation_flow_vph_per_lane: float = Field(1800.0, gt=0)
+    counts_by_departure: bool = Field(
+        True, description="re-time each count from when vehicles entered the link to the interval they departed "
+                          "in, by the probes' own lag (a queue's discharge counts where its vehicles departed); "
+                          "false: the paper's counts as given")
 
 
 class DeparturesConfig(_Section):
@@ -360,15 +387,18 @@ class RunConfig(MethodSettings):
     network: Path = Field(description="SUMO .net.xml(.gz) or OpenStreetMap .osm(.gz)")
     output_dir: Path = Field(Path("runs/latest"), description="where this run's outputs go")
     result_storage: Path | None = Field(
-        None, description="Prefect result/cache folder; default <output_dir>/../.trajcal-cache")
+        None, description="Prefect result/cache folder; default: .trajcal-cache beside the output folder")
     result_storage_block: str | None = Field(
         None, pattern=r"^[\w-]+/[\w-]+$",
-        description="a saved Prefect storage block <type>/<name>; overrides result_storage")
+        description="a saved Prefect storage block, type/name (s3-bucket/city-cache); overrides result_storage")
     city: str = Field("city", pattern=r"^[A-Za-z0-9_.-]+$", description="name used for runs and folders")
 
     @property
     def cache_dir(self) -> Path:
         return self.result_storage or self.output_dir.parent / ".trajcal-cache"
+
+
+M = TypeVar("M", bound=BaseModel)
 
 
 def load_config(path: Path, overrides: dict[str, Any] | None = None) -> RunConfig:
@@ -392,10 +422,10 @@ def load_config(path: Path, overrides: dict[str, Any] | None = None) -> RunConfi
     return validate_config(raw, source=str(path))
 
 
-def validate_config(raw: dict[str, Any], *, source: str = "configuration") -> RunConfig:
-    """Return a RunConfig, turning pydantic's errors into one ConfigError naming each key."""
+def validate_config(raw: dict[str, Any], *, source: str = "configuration", model: type[M] = RunConfig) -> M:
+    """Return a RunConfig (or ``model``), turning pydantic's errors into one ConfigError naming each key."""
     try:
-        return RunConfig.model_validate(raw)
+        return model.model_validate(raw)
     except ValidationError as exc:
         lines = []
         for err in exc.errors():
@@ -407,6 +437,28 @@ def validate_config(raw: dict[str, Any], *, source: str = "configuration") -> Ru
         # One line, so that it stands as the command's last line.
         msg = f"{source} is not a valid trajcal configuration: " + "; ".join(lines)
         raise ConfigError(msg) from None
+
+
+def merge_settings(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """Return ``base`` with ``overrides`` laid over it: sections merge key by key, other values replace."""
+    merged = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
+            merged[key] = merge_settings(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def with_overrides(config: M, overrides: Mapping[str, Any] | None, *, source: str = "overrides") -> M:
+    """Return ``config`` with a few settings changed, the rest kept (``{"supply": {"max_iter": 5}}``).
+
+    A misspelt or invalid key fails with a ConfigError naming it, as in a configuration file.
+    """
+    if not overrides:
+        return config
+    raw = merge_settings(config.model_dump(mode="json", exclude_unset=True), overrides)
+    return validate_config(raw, source=source, model=type(config))
 
 
 def dump_config(config: RunConfig) -> str:

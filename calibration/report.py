@@ -196,7 +196,7 @@ def plot_mse_by_interval(fits: Mapping[str, ScenarioFit]) -> Figure:
     for j, name in enumerate(names):
         rows = fits[name].by_interval.set_index("label").reindex(labels)
         offset = (j - (len(names) - 1) / 2) * width
-        ax_mse.bar(x + offset, rows["mse_s2"], width, label=name, color=_COLORS[j % len(_COLORS)])
+        ax_mse.bar(x + offset, rows["mse_s2"], width, color=_COLORS[j % len(_COLORS)])
         ax_mean.bar(x + offset, rows["mean_simulated_s"] / 60, width, label=f"{name} (simulated)",
                     color=_COLORS[j % len(_COLORS)])
     if len(main):
@@ -209,7 +209,9 @@ def plot_mse_by_interval(fits: Mapping[str, ScenarioFit]) -> Figure:
         ax.set_ylabel(ylabel)
         ax.set_title(title)
         ax.grid(axis="y", alpha=0.3)
-        ax.legend()
+    # One legend for both panels, below them: inside, it covered bars and the observed markers.
+    if names:
+        fig.legend(*ax_mean.get_legend_handles_labels(), loc="outside lower center", ncol=min(len(names) + 1, 6))
     return fig
 
 
@@ -260,6 +262,14 @@ def plot_count_profiles(fits: Mapping[str, ScenarioFit], *, max_links: int = 12)
 
 # --- SPSA -----------------------------------------------------------------------------------
 
+def _range_label(name: str) -> str:
+    """Return a parameter's name with the physical range its normalised trace spans: ``meso_tauff (0.8-2.5 s)``."""
+    spec = param_space.PARAMETER_SPACE.get(name)
+    if spec is None or spec.categorical:
+        return name
+    return f"{name} ({spec.lower:g}-{spec.upper:g}{' ' + spec.unit if spec.unit else ''})"
+
+
 @_styled
 def plot_spsa_history(result: SPSAResult) -> Figure:
     """Return SPSA's history: L(θ ± c_k Δ_k), total travel time, and θ in normalised units.
@@ -285,7 +295,7 @@ def plot_spsa_history(result: SPSAResult) -> Figure:
     theta = np.vstack([np.asarray(rec.theta) for rec in result.history] + [np.asarray(result.x)])
     steps = np.arange(len(theta))
     for j, name in enumerate(result.names):
-        ax_theta.plot(steps, theta[:, j], marker=".", label=name, color=_COLORS[j % len(_COLORS)])
+        ax_theta.plot(steps, theta[:, j], marker=".", label=_range_label(name), color=_COLORS[j % len(_COLORS)])
     if result.x_chosen is not None:
         chosen = np.asarray(result.calibrated, dtype=float)
         for j in range(len(result.names)):
@@ -606,6 +616,17 @@ def plot_assignment_matrix(system: IntervalSystem, od_pairs: pd.DataFrame | None
 _PERCENT = ("System throughput (trips)", "Inserted share", "MAPE", "Within 15%", "GEH < 5 share")
 _THOUSANDS = ("MSE (travel time, s²)", "Loss L(θ) (s²)")
 _INTEGER = ("Trips compared", "Full-scale trips", "Teleports")
+
+
+# What a modeller reads first: the fit, then throughput and counts; the scenario's description last.
+_ARTIFACT_FIRST = ["Scenario", "MSE (travel time, s²)", "RMSE (s)", "MAPE", "Within 15%",
+                   "System throughput (trips)", "GEH < 5 share"]
+
+
+def artifact_table(table: pd.DataFrame) -> pd.DataFrame:
+    """Return the comparison table for the Prefect artifact: the fit's columns first, the rest after."""
+    first = [c for c in _ARTIFACT_FIRST if c in table.columns]
+    return table[first + [c for c in table.columns if c not in first]]
 
 
 def format_comparison(table: pd.DataFrame) -> pd.DataFrame:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from prefect import flow
 
@@ -10,22 +11,29 @@ from calibration.config import RunConfig
 from flows.demand import demand_stages
 from flows.matching import matched_trips_file
 from flows.supply import calibrate_supply, screen_supply
-from tasks import evaluation, inputs, run_folder, supply
-from tasks.caching import storage_from_setting
-from tasks.runners import evaluation_task_runner
+from tasks import evaluation, inputs, run_folder, run_states, supply
+from tasks.caching import results_in, storage_from_setting
+from tasks.runners import evaluation_task_runner, evaluations_on
 
 
 @flow(name="trajcal-calibrate", log_prints=True)
-def calibrate(config: RunConfig) -> dict:
-    """Calibrate a city's SUMO meso model from its probe trajectories and link counts."""
+def calibrate(config: RunConfig, overrides: dict[str, Any] | None = None) -> dict:
+    """Calibrate a city's SUMO meso model from its probe trajectories and link counts.
+
+    ``overrides`` changes a few settings of ``config`` and keeps the rest, e.g.
+    ``{"penetration_rate": 0.15}`` or ``{"supply": {"max_iter": 5}}``.
+    """
+    run_states.close_earlier_attempts()
+    if overrides:
+        config = run_folder.apply_overrides(config, overrides)
     # Results and cache records go where the configuration says, for this run and the next.
-    stages = calibration_stages.with_options(result_storage=storage_from_setting(config.cache_dir, config.result_storage_block))
-    return stages(config)
+    with results_in(storage_from_setting(config.cache_dir, config.result_storage_block)):
+        return calibration_stages(config)
 
 
-@flow(name="trajcal-stages", log_prints=True)
 def calibration_stages(config: RunConfig) -> dict:
-    """Run the demand stages, then SPSA on the supply parameters; return what was written."""
+    """Run the demand stages, the parameter screening, then SPSA on the supply parameters, inside the calling flow;
+    return what was written."""
     out = Path(config.output_dir)
     # Every check before the first write (the command line has made them; a deployment's run has not).
     penetration = inputs.check_inputs(config)
@@ -41,22 +49,19 @@ def calibration_stages(config: RunConfig) -> dict:
     slow_ids = demand["cleaned"].slow["trip_id"].tolist() if demand["cleaned"].slow is not None else []
     observed = supply.write_observed_task(demand["weekday"], demand["counted"].trips, out / "supply", slow_ids)
     supply_config, measured = supply.plan_supply(config.supply, demand["speeds"])
-    runs = {"result_storage": storage_from_setting(config.cache_dir, config.result_storage_block)}
     screening, screening_files = None, {}
     if supply_config.screened:
         # Which parameters SPSA calibrates, chosen on this city's demand (supply.screening).
-        screening = screen_supply.with_options(**runs, task_runner=evaluation_task_runner(
-            config.simulation.task_runner, workers=config.simulation.workers,
-            dask_address=config.simulation.dask_address),
-        )(demand["network"], [demand["demand"]["routes"]], observed, supply_config, config.simulation, config.seed,
-          fixed=measured, intervals_s=config.intervals_s, score_slow=config.cleaning.score_slow_trips)
+        with evaluations_on(_evaluation_runner(config)):
+            screening = screen_supply.fn(demand["network"], [demand["demand"]["routes"]], observed, supply_config,
+                                         config.simulation, config.seed, fixed=measured,
+                                         intervals_s=config.intervals_s, score_slow=config.cleaning.score_slow_trips)
         supply_config, screening_files = supply.apply_screening(supply_config, screening, out / "supply")
-    spsa = calibrate_supply.with_options(
-        **runs,
-        task_runner=evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers,
-                                           dask_address=config.simulation.dask_address),
-    )(demand["network"], [demand["demand"]["routes"]], observed, supply_config, config.simulation, config.seed,
-      fixed=measured, intervals_s=config.intervals_s, score_slow=config.cleaning.score_slow_trips)
+    # SPSA's evaluations on the runner the configuration names, as task runs of this flow.
+    with evaluations_on(_evaluation_runner(config)):
+        spsa = calibrate_supply.fn(demand["network"], [demand["demand"]["routes"]], observed, supply_config,
+                                   config.simulation, config.seed, fixed=measured, intervals_s=config.intervals_s,
+                                   score_slow=config.cleaning.score_slow_trips)
     supply_files = {**screening_files, **supply.write_supply(spsa, out / "supply", measured)}
     # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
     upsampled = evaluation.build_baseline_demand(demand["counted"].trips, config.intervals_s,
@@ -86,3 +91,9 @@ def calibration_stages(config: RunConfig) -> dict:
         "supply": supply_files, "evaluation": evaluation_files, "scenario": scenario_cfg,
         "report": report_file,
     })
+
+
+def _evaluation_runner(config: RunConfig):
+    """Return the task runner of SUMO evaluations the configuration names (threads, or a Dask cluster)."""
+    return evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers,
+                                  dask_address=config.simulation.dask_address)

@@ -17,12 +17,13 @@ def _twin(args: argparse.Namespace) -> int:
     from calibration.config import RunConfig, dump_config
     from calibration.io import write_text
 
-    spec = twin.TwinSpec.small() if args.preset == "small" else twin.TwinSpec.demo()
     overrides = {k: v for k, v in {"trips_per_day": args.trips_per_day, "n_days": args.days,
                                    "seed": args.seed, "probe_seed": args.probe_seed,
-                                   "probe_length_bias": args.probe_length_bias}.items()
+                                   "probe_length_bias": args.probe_length_bias,
+                                   "truck_share": args.truck_share,
+                                   "microscopic": args.microscopic or None}.items()
                  if v is not None}
-    spec = spec.model_copy(update=overrides) if overrides else spec
+    spec = twin.TwinSpec.preset(args.preset, **overrides)
     out = Path(args.out)
     start = time.perf_counter()
     result = twin.build_twin(spec, out, workers=args.workers,
@@ -42,9 +43,12 @@ def _twin(args: argparse.Namespace) -> int:
     print(f"  inputs: {out / 'input'}   truth: {out / 'truth'}   config: {out / 'config.yaml'}")
     print(f"  {result.n_vehicles} vehicles simulated, {result.n_probes} probe trips "
           f"({result.n_abnormal} abnormal)")
+    reasons = twin.outside_model_class(spec)
+    print("  truth outside the model class: " + ("; ".join(reasons) if reasons else "no (one vehicle type, meso)"))
     for row in result.congestion.get("intervals", []):
         print(f"  {row['begin_h']:>2}-{row['end_h']:<2} h: {row['trips_per_day']:8.0f} trips/day, "
-              f"mean time loss {row['mean_time_loss_s']:6.1f} s")
+              f"mean time loss {row['mean_time_loss_s']:6.1f} s, insertion delay "
+              f"{row['mean_depart_delay_s']:5.1f} s, below 5 mph {row['slow_trip_share']:5.1%}")
     return 0
 
 
@@ -117,6 +121,58 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _deploy(args: argparse.Namespace) -> int:
+    from flows.deploy import register
+
+    weekdays = [d.strip() for d in args.weekdays.split(",") if d.strip()]
+    parameters = register(Path(args.config), timezone=args.timezone, cron=args.cron, weeks=args.weeks,
+                          weekdays=weekdays, max_missing_days=args.max_missing_days)
+    for name, values in parameters.items():
+        config = values["config"]
+        print(f"deployment {name}/{name}: city {config['city']}, form defaults from {Path(args.config).resolve()}")
+    weekly = parameters["trajcal-weekly"]["config"]
+    print(f"  weekly: cron '{args.cron}' in {args.timezone}, {weekly['weeks']} week(s) of "
+          f"{','.join(weekly['weekdays'])} from {weekly['partitions_dir']}")
+    return 0
+
+
+def _stop_runs(args: argparse.Namespace) -> int:
+    from flows.stop import stop_runs
+
+    for flow_run in stop_runs(args.pool, wait_s=args.wait_s):
+        print(f"flow run {flow_run.name} ({flow_run.id}): {flow_run.state.name}")
+    return 0
+
+
+def _partitions(args: argparse.Namespace) -> int:
+    import pandas as pd
+
+    from calibration import io, network, weekly
+    from calibration.config import load_config
+
+    config = load_config(Path(args.config)) if args.config else None
+    if args.out is None and config is None:
+        raise TrajcalError("trajcal partitions needs --out (the partitions folder) or --config (the city's file).")
+    out = Path(args.out) if args.out else Path(config.trips).parent / "partitions"
+    known = None
+    if config is not None and not str(config.network).endswith((".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")):
+        known = set(network.read_network(config.network).edges.index)
+    trips = pd.concat([io.read_trips(Path(f), known_edges=known) for f in args.trips], ignore_index=True)
+    written = weekly.land_partitions(trips, out, replace=args.replace)
+    counts = trips.groupby("date").size()
+    for file, (day, n) in zip(written, counts.items(), strict=True):
+        print(f"  {weekly.partition_name(day)}: {n:,} trips ({file})")
+    weekdays = [d.strip() for d in args.weekdays.split(",") if d.strip()]
+    coverage = weekly.feed_coverage(out, weekdays)
+    complete = coverage["complete_weeks"]
+    print(f"{out}: {len(coverage['days'])} day(s) in {len(coverage['weeks'])} ISO week(s); "
+          f"{len(complete)} with every one of {','.join(weekdays)} ({', '.join(complete) or 'none'})")
+    advice = weekly.feed_advice(coverage, weeks=args.weeks, weekdays=weekdays)
+    if advice:
+        print(f"  {advice}")
+    return 0
+
+
 def _match(args: argparse.Namespace) -> int:
     import json
 
@@ -128,6 +184,11 @@ def _match(args: argparse.Namespace) -> int:
         print(f"trajcal: {config.trips} holds map-matched trips already (it has an 'edges' column); "
               f"nothing to match.", file=sys.stderr)
         return 2
+    _check(config)  # as calibrate: every input checked before anything is written
+    from flows import _lifetime
+
+    _lifetime.quiet_prefect_tracebacks()
+    _lifetime.start_temporary_server()
     start = time.perf_counter()
     result = match(config)
     summary = json.loads((Path(result["matching"]) / "matching.json").read_text())
@@ -154,7 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     twin = sub.add_parser("twin", help="build a twin city with known truth on the bundled Adlershof network")
     twin.add_argument("--out", required=True, help="folder to write input/, truth/ and config.yaml into")
-    twin.add_argument("--preset", choices=["small", "demo"], default="demo")
+    twin.add_argument("--preset", choices=["small", "demo", "jam"], default="demo",
+                      help="small: seconds, for tests; demo: congested peaks; jam: queues in both peaks")
     twin.add_argument("--trips-per-day", type=int, help="full-scale trips on an average weekday")
     twin.add_argument("--days", type=int, help="weekdays to simulate")
     twin.add_argument("--seed", type=int)
@@ -162,6 +224,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="draw other probes from the same city (default: --seed)")
     twin.add_argument("--probe-length-bias", type=float,
                       help="probes over-represent long trips: chance ∝ (length/mean)^bias (default 0: uniform)")
+    twin.add_argument("--truck-share", type=float, help="share of the trips driven by trucks (demo: 0.08)")
+    twin.add_argument("--microscopic", action="store_true",
+                      help="simulate the truth with SUMO's microscopic model (minutes per day)")
     twin.add_argument("--city", default="adlershof-twin")
     twin.add_argument("--workers", type=int, default=2, help="days simulated side by side")
     twin.set_defaults(func=_twin)
@@ -179,8 +244,33 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--config", required=True, help="YAML run configuration")
     cal.add_argument("--output", help="override the configuration's output_dir")
     cal.set_defaults(func=_calibrate)
+
+    deploy = sub.add_parser("deploy", help="register the Prefect deployments of a city, their defaults from its file")
+    deploy.add_argument("--config", required=True, help="the city's YAML run configuration")
+    deploy.add_argument("--timezone", default="Europe/Berlin", help="the city's IANA time zone")
+    deploy.add_argument("--cron", default="0 3 * * 1", help="when the weekly run starts, local time")
+    deploy.add_argument("--weeks", type=int, default=4, help="weeks of trips each weekly run reads")
+    deploy.add_argument("--weekdays", default="mon,tue,wed,thu,fri", help="days that make a typical weekday")
+    deploy.add_argument("--max-missing-days", type=int, default=0, help="days without a partition a week tolerates")
+    deploy.set_defaults(func=_deploy)
+
+    part = sub.add_parser("partitions", help="land a daily trip feed in the weekly run's date partitions")
+    part.add_argument("trips", nargs="+", help="Parquet file(s) of map-matched trips (the trip contract), any days")
+    part.add_argument("--config", help="the city's YAML: partitions go to partitions/ beside its trips file, "
+                                       "and the trips are checked against its network")
+    part.add_argument("--out", help="the partitions folder (default: from --config)")
+    part.add_argument("--replace", action="store_true", help="overwrite days that already have a partition")
+    part.add_argument("--weeks", type=int, default=4, help="weeks the weekly run reads (to say whether there are enough)")
+    part.add_argument("--weekdays", default="mon,tue,wed,thu,fri", help="days the weekly run reads")
+    part.set_defaults(func=_partitions)
+
+    stop = sub.add_parser("stop-runs", help="cancel the running flow runs of a work pool and end their processes")
+    stop.add_argument("--pool", default="trajcal-pool")
+    stop.add_argument("--wait-s", type=float, default=30.0, help="how long the workers get to cancel a run")
+    stop.set_defaults(func=_stop_runs)
+
     # --debug also after the command (`trajcal calibrate --config x --debug`)
-    for command in (twin, validate, match, cal):
+    for command in (twin, validate, match, cal, deploy, part, stop):
         command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                              help="show the traceback of an error instead of one line")
     return parser

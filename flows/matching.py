@@ -9,7 +9,7 @@ from prefect import flow
 from calibration.config import RunConfig
 from calibration.gps import is_gps_points
 from tasks import inputs, matching
-from tasks.caching import storage_from_setting
+from tasks.caching import results_in, storage_from_setting
 
 
 def matched_trips_file(config: RunConfig, net_file: Path) -> Path:
@@ -26,13 +26,13 @@ def matched_trips_file(config: RunConfig, net_file: Path) -> Path:
 @flow(name="trajcal-match", log_prints=True)
 def match(config: RunConfig) -> dict:
     """Match a city's raw GPS points onto its network; write the matched trip table alone."""
-    return match_stages.with_options(
-        result_storage=storage_from_setting(config.cache_dir, config.result_storage_block))(config)
+    # Results where the configuration says, without a subflow: the run page shows the steps.
+    with results_in(storage_from_setting(config.cache_dir, config.result_storage_block)):
+        return match_stages(config)
 
 
-@flow(name="trajcal-match-stages", log_prints=True)
 def match_stages(config: RunConfig) -> dict:
-    """Build the network, match the GPS points; return the written files."""
+    """Build the network, match the GPS points inside the calling flow; return the written files."""
     out = Path(config.output_dir)
     net_file = inputs.write_network(inputs.build_network(config.network), out / "network" / "network.net.xml")
     trips_file = matched_trips_file(config, net_file)

@@ -48,6 +48,7 @@ class ScenarioCase:
     observed_file: Path
     seed: int
     additional_files: tuple[Path, ...] = field(default_factory=tuple)
+    microscopic: bool = False  # SUMO micro: a floor of a twin whose truth was micro
 
 
 @task(cache_policy=CONTENT_INPUTS, persist_result=True)
@@ -103,12 +104,13 @@ def plan_floor(trips_file: Path, net_file: Path, observed_file: Path, out_dir: P
     out_dir = Path(out_dir)
     case = baselines.twin_floor_case(truth_dir, pd.read_parquet(observed_file))
     observed = io.write_table(out_dir / "floor_observed_travel_times.parquet", case.observed)
-    get_run_logger().info("floor: twin day %d, true parameters, seed %d", case.day, case.seed)
+    get_run_logger().info("floor: twin day %d, true parameters, seed %d%s", case.day, case.seed,
+                          ", SUMO micro as the truth" if case.microscopic else "")
     cases = {baselines.FLOOR: ScenarioCase(Path(net_file), case.route_file, None, case.parameters, observed,
-                                           case.seed)}
+                                           case.seed, microscopic=case.microscopic)}
     for day, routes in baselines.typical_day_route_files(truth_dir, case, out_dir).items():
         cases[f"{baselines.TYPICAL_DAY_FLOOR} d{day}"] = ScenarioCase(
-            Path(net_file), routes, None, case.parameters, observed, case.seed)
+            Path(net_file), routes, None, case.parameters, observed, case.seed, microscopic=case.microscopic)
     return cases
 
 
@@ -140,7 +142,7 @@ def simulate_scenario(name: str, case: ScenarioCase, counts: pd.DataFrame,
         counts=counts, vehicles=vehicles, intervals_s=intervals_s,
         edge_length_m=read_network(case.net_file).edges["length_m"], seed=case.seed,
         additional_files=case.additional_files, timeout_s=simulation.timeout_s,
-        time_to_teleport_s=simulation.time_to_teleport_s,
+        time_to_teleport_s=simulation.time_to_teleport_s, microscopic=case.microscopic,
     )
     get_run_logger().info("%s: throughput %.1f%%, MSE %.0f s², MAPE %.1f%%, GEH<5 %.0f%%", name,
                           100 * fit.throughput, fit.mse_s2, 100 * fit.mape, 100 * fit.geh_share_below_5)
@@ -248,7 +250,7 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
 def publish_artifacts(fits: Mapping[str, ScenarioFit], report_file: Path | None = None,
                       scenario_config: Path | None = None) -> None:
     """Publish the comparison table and the key figures as Prefect artifacts (shown in the UI)."""
-    table = report.format_comparison(comparison_table(fits))
+    table = report.format_comparison(report.artifact_table(comparison_table(fits)))
     create_table_artifact(table=table.to_dict(orient="records"), key="scenario-comparison",
                           description="Throughput and travel-time fit of the calibrated model and the baselines")
     create_markdown_artifact(markdown=report.result_markdown(fits, report_file, scenario_config),

@@ -254,3 +254,18 @@ def test_report_shows_the_screening_table_and_bar_chart(tmp_path, fits):
     text = write_report(tmp_path / "r.html", fits, screening=result).read_text()
     assert "<h2>Parameter screening</h2>" in text and 'id="screening"' in text
     assert "SPSA calibrates: <b>meso_tls_penalty</b>" in text and "6 SUMO runs" in text
+
+
+def test_the_interval_chart_keeps_its_legend_off_the_bars_and_the_artifact_table_leads_with_the_fit(fits):
+    from calibration.evaluation import comparison_table
+    from calibration.report import artifact_table, plot_mse_by_interval
+
+    fig = plot_mse_by_interval(fits)
+    # one legend for both panels, below them: none inside an axes, over bars or observed markers
+    assert all(ax.get_legend() is None for ax in fig.axes)
+    (legend,) = fig.legends
+    labels = [t.get_text() for t in legend.get_texts()]
+    assert "observed" in labels and len(labels) == len(fits) + 1
+    table = artifact_table(comparison_table(fits))
+    assert list(table.columns[:4]) == ["Scenario", "MSE (travel time, s²)", "RMSE (s)", "MAPE"]
+    assert set(table.columns) == set(comparison_table(fits).columns)
