@@ -4,7 +4,8 @@
 #   make deploy TRAJCAL_CONFIG=/data/lyon/config.yaml TRAJCAL_TIMEZONE=Europe/Paris
 #
 # runs `trajcal deploy --config …` (flows/deploy.py), which reads the file and registers
-# both deployments with `prefect deploy --name <deployment> --params <the city's values>`.
+# both deployments with one `prefect deploy --all` on a copy of this file, each deployment
+# given the city's values as its parameters.
 # {{ $NAME }} is read from the environment `trajcal deploy` sets:
 #   TRAJCAL_CITY         the city's name, from its file (`city`)
 #   TRAJCAL_TIMEZONE     the city's IANA time zone            (--timezone, default Europe/Berlin)

@@ -64,16 +64,22 @@ def main() -> int:
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="trajcal-screenshots-"))
     port = _free_port()
-    env = dict(os.environ, PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    # no promotional pop-up over the page
+    env = dict(os.environ, PREFECT_SERVER_ANALYTICS_ENABLED="false", PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT="false")
     env.pop("PREFECT_API_URL", None)
     ops = {"PREFECT_PORT": str(port), "PREFECT_DIR": str(work / "prefect")}
     try:
         subprocess.run([BIN / "trajcal", "twin", "--out", work / "city", "--preset", "small", "--city", "twin-small"],
                        check=True, env=env, timeout=600)
         config = work / "city" / "config.yaml"
-        # short enough for a docs run: two SPSA iterations, a fixed number of zones
-        text = config.read_text().replace("max_iter: 25", "max_iter: 2").replace("n_zones: null", "n_zones: 8")
-        config.write_text(text)
+        # short enough for a docs run: two SPSA iterations, no screening, a fixed number of zones
+        import yaml
+
+        settings = yaml.safe_load(config.read_text())
+        settings["supply"].update({"max_iter": 2, "gain_replications": 1, "verify_replications": 1,
+                                   "screening": {"enabled": False}})
+        settings["zoning"]["n_zones"] = 8
+        config.write_text(yaml.safe_dump(settings, sort_keys=False))
         _make("server", env, **ops)
         _make("pool", env, **ops)
         _make("deploy", env, TRAJCAL_CONFIG=str(config), **ops)
@@ -89,11 +95,12 @@ def main() -> int:
 
         with temporary_settings({PREFECT_API_URL: api}), get_client(sync_client=True) as client:
             deployment_id = client.read_deployment_by_name("trajcal-calibrate/trajcal-calibrate").id
-        ui = f"http://127.0.0.1:{port}"
+        ui = f"http://127.0.0.1:{port}/v2"  # the UI a user lands on from http://127.0.0.1:<port>
         OUT.mkdir(parents=True, exist_ok=True)
         screenshot(f"{ui}/runs/flow-run/{flow_run_id}", OUT / "run-page.png", width=1400, height=1100)
         screenshot(f"{ui}/deployments/deployment/{deployment_id}/run", OUT / "form.png", width=1400, height=1600)
-        screenshot((work / "city" / "run" / "report.html").as_uri(), OUT / "report.png", width=1400, height=1800,
+        screenshot((work / "city" / "run" / "report.html").as_uri() + "#mse-by-interval", OUT / "report.png",
+                   width=1400, height=1400,
                    wait_ms=5000)
     finally:
         subprocess.run(["make", "--no-print-directory", "stop", *(f"{k}={v}" for k, v in ops.items())],

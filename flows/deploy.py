@@ -10,13 +10,15 @@ changes that one setting and keeps the rest.
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+import yaml
 
 from calibration._errors import ConfigError
 from calibration.config import MethodSettings, RunConfig, load_config, validate_config
@@ -78,8 +80,8 @@ def register(config_file: Path, *, timezone: str, cron: str, weeks: int = 4,
              prefect_file: Path = PREFECT_FILE) -> dict[str, dict[str, Any]]:
     """Register (or update) both deployments for the city of ``config_file``; return their parameters.
 
-    Runs ``prefect deploy`` on ``prefect_file`` once per deployment, from the repository
-    root (where the workers start runs), against the server of ``PREFECT_API_URL``.
+    Runs ``prefect deploy`` on ``prefect_file`` with each deployment's parameters filled in,
+    from the repository root (where the workers start runs), against ``PREFECT_API_URL``.
     """
     if not os.environ.get("PREFECT_API_URL"):
         msg = ("PREFECT_API_URL is not set: deployments live on a Prefect server "
@@ -92,12 +94,18 @@ def register(config_file: Path, *, timezone: str, cron: str, weeks: int = 4,
     }
     city = parameters[CALIBRATE]["config"]["city"]
     env = os.environ | {"TRAJCAL_CITY": city, "TRAJCAL_TIMEZONE": timezone, "TRAJCAL_WEEKLY_CRON": cron}
+    # One `prefect deploy` for both (each start of the Prefect CLI costs seconds): the
+    # deployments file with each deployment's parameters filled in.
+    spec = yaml.safe_load(Path(prefect_file).read_text())
+    for deployment in spec["deployments"]:
+        deployment["parameters"] = parameters[deployment["name"]]
     prefect = Path(sys.executable).parent / "prefect"
-    for name, values in parameters.items():
-        command = [str(prefect), "--no-prompt", "deploy", "--prefect-file", str(prefect_file),
-                   "--name", name, "--params", json.dumps(values)]
+    with tempfile.TemporaryDirectory(prefix="trajcal-deploy-") as tmp:
+        filled = Path(tmp) / "prefect.yaml"
+        filled.write_text(yaml.safe_dump(spec, sort_keys=False))
+        command = [str(prefect), "--no-prompt", "deploy", "--all", "--prefect-file", str(filled)]
         done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, check=False)
-        if done.returncode != 0:
-            msg = f"prefect deploy of {name} failed:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}"
-            raise ConfigError(msg)
+    if done.returncode != 0:
+        msg = f"prefect deploy failed:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}"
+        raise ConfigError(msg)
     return parameters

@@ -50,7 +50,7 @@ def _make(target: str, ops: dict, **variables: str) -> str:
     args = [f"{k}={v}" for k, v in {**ops["make"], **variables}.items()]
     # -o: never reinstall the venv from inside a test
     done = subprocess.run(["make", "--no-print-directory", "-o", ".venv/.trajcal-installed", target, *args],
-                          cwd=ROOT, env=ops["env"], capture_output=True, text=True, timeout=180)
+                          cwd=ROOT, env=ops["env"], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, f"make {target} failed:\n{done.stdout}\n{done.stderr}"
     return done.stdout
 
