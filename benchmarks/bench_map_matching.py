@@ -159,12 +159,14 @@ def week_scale(twin: Path, folder: Path, target_points: int) -> dict:
                                      progress=lambda m: print(f"  {m}", flush=True))
     wall_s = time.perf_counter() - start
     self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    worker_mb = result.worker_peak_rss_mb  # measured in the workers themselves
+    usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
     return {"points": int(n_points), "wall_s": round(wall_s, 1), "validate_s": round(validate_s, 1),
             "match_s": round(result.match_s, 1), "trips_matched": len(result.trips),
-            # the parent's peak plus one worker's: the two workers peak alike (an upper bound)
-            "peak_rss_mb": round(self_mb + 2 * child_mb), "peak_rss_parent_mb": round(self_mb),
-            "peak_rss_worker_mb": round(child_mb)}
+            # the parent's peak plus both workers' (an upper bound: they need not peak together)
+            "peak_rss_mb": round(self_mb + 2 * worker_mb), "peak_rss_parent_mb": round(self_mb),
+            "peak_rss_worker_mb": round(worker_mb),
+            "cpu_s": round(sum(u.ru_utime + u.ru_stime for u in usage), 1)}
 
 
 def main() -> None:

@@ -568,6 +568,7 @@ class MatchResult:
     match_s : seconds spent matching (not counting the table build).
     table_build_s : seconds spent building or loading the shortest-path table.
     table_bound_m : the table's bound.
+    worker_peak_rss_mb : the largest peak RSS of a worker process (`match_trips_parallel`), MB.
     """
 
     trips: pd.DataFrame
@@ -575,6 +576,7 @@ class MatchResult:
     match_s: float
     table_build_s: float
     table_bound_m: float
+    worker_peak_rss_mb: float = 0.0
 
 
 def sampling_interval_s(points: pd.DataFrame) -> float:
@@ -738,8 +740,13 @@ def _drop_edges(keep: np.ndarray, edges: list[str], lengths: np.ndarray, fix_rou
 
 
 def _match_chunk(args: tuple) -> MatchResult:
+    import resource
+
     points, net_file, settings, cache_dir, bound = args
-    return match_trips(points, Path(net_file), settings, cache_dir=Path(cache_dir), table_bound_m=bound)
+    result = match_trips(points, Path(net_file), settings, cache_dir=Path(cache_dir), table_bound_m=bound)
+    # measured in the worker: a parent's RUSAGE_CHILDREN counts each child's fork before its exec
+    result.worker_peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return result
 
 
 def match_trips_parallel(points: pd.DataFrame, net_file: Path, settings: MatchSettings = MatchSettings(), *,
@@ -780,5 +787,6 @@ def match_trips_parallel(points: pd.DataFrame, net_file: Path, settings: MatchSe
     wall = time.perf_counter() - start
     trips = pd.concat([r.trips for r in results], ignore_index=True)
     quality = pd.concat([r.quality for r in results], ignore_index=True)
-    return MatchResult(trips=trips, quality=quality, match_s=wall, table_build_s=table_s, table_bound_m=bound)
+    return MatchResult(trips=trips, quality=quality, match_s=wall, table_build_s=table_s, table_bound_m=bound,
+                       worker_peak_rss_mb=max(r.worker_peak_rss_mb for r in results))
 
