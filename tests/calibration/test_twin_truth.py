@@ -14,9 +14,8 @@ import pytest
 
 from calibration import parameters as param_space
 from calibration._errors import ConfigError
-from calibration.baselines import simulate_and_evaluate, twin_floor_case, typical_day_route_files
+from calibration.baselines import twin_floor_case, typical_day_route_files
 from calibration.demand import PROBE_PREFIX
-from calibration.network import read_network
 from calibration.simulation import run_simulation
 from calibration.twin import (
     CAR_TYPE,
@@ -29,9 +28,6 @@ from calibration.twin import (
 )
 
 pytestmark = pytest.mark.sumo
-
-INTERVALS_S = [(0.0, 25_200.0), (25_200.0, 36_000.0), (36_000.0, 54_000.0), (54_000.0, 68_400.0),
-               (68_400.0, 79_200.0), (79_200.0, 86_400.0)]
 
 
 @pytest.fixture(scope="module")
@@ -121,29 +117,25 @@ def test_trucks_are_their_own_longer_slower_type(meso_twin, truth):
 
 
 def test_floors_replay_the_truth_with_its_trucks_and_rerouting(meso_twin, truth, tmp_path):
-    from calibration import io
-
     case = twin_floor_case(meso_twin.truth_dir, observed_of_day(truth, 0, 60))
     assert case.parameters == TRUE_PARAMETERS and case.microscopic is False
     ((other_day, routes),) = typical_day_route_files(meso_twin.truth_dir, case, tmp_path).items()
     assert [t.get("id") for t in ET.parse(routes).getroot().iter("vType")] == [TRUCK_TYPE]
-    net = read_network(meso_twin.network_file)
-    fit, sim = simulate_and_evaluate(
-        meso_twin.network_file, routes, case.parameters, observed=case.observed,
-        counts=io.read_counts(meso_twin.counts_file), vehicles=None, intervals_s=INTERVALS_S,
-        edge_length_m=net.edges["length_m"], seed=case.seed, microscopic=case.microscopic)
-    assert "--mesosim" in sim.command and sim.command[sim.command.index("--mesosim") + 1] == "true"
+    # The typical-day floor's run, up to 10:00 (SUMO's rerouting costs the same each simulated second).
+    sim = run_simulation(meso_twin.network_file, [routes], parameters=case.parameters, seed=case.seed,
+                         end_s=36_000.0, timeout_s=900, microscopic=case.microscopic)
+    assert sim.command[sim.command.index("--mesosim") + 1] == "true"
     # Trucks stay trucks: the other day's under their new ids, the reference day's probes as they were.
     simulated = sim.trips.set_index("vehicle_id")["vehicle_type"]
-    day = truth[truth["day"] == other_day]
+    day = truth[(truth["day"] == other_day) & (truth["scheduled_depart_s"] < 30_000)]
     other_trucks = "d" + str(other_day) + "_" + day.loc[(day["vehicle_type"] == TRUCK_TYPE) & ~day["is_probe"],
                                                       "vehicle_id"]
     assert len(other_trucks) > 0 and (simulated[other_trucks] == TRUCK_TYPE).all()
-    probes = truth[(truth["day"] == case.day) & truth["is_probe"]]
+    probes = truth[(truth["day"] == case.day) & truth["is_probe"] & (truth["scheduled_depart_s"] < 30_000)]
     assert (simulated[probes["vehicle_id"]].to_numpy() == probes["vehicle_type"].to_numpy()).all()
     # Drivers reroute in the floor as in the truth.
     assert (sim.trips["reroute_count"] > 0).mean() > 0.02
-    assert fit.throughput > 0.99
+    assert sim.trips.loc[sim.trips["depart_s"] < 30_000, "arrived"].mean() > 0.99
 
 
 def test_microscopic_model_is_another_simulation(meso_twin, tmp_path):
