@@ -351,6 +351,13 @@ def test_a_run_killed_mid_spsa_ends_crashed_and_its_retry_leaves_nothing_running
 
     # a perturbation of its own: SPSA's evaluations are new, the demand comes from the cache
     run_id = _run(deployed, {"overrides": {"output_dir": str(tmp_path / "run"), "supply": {"c": 0.06}}})
+    # A task's states reach the server as events: kill once one shows Running there, SUMO going.
+    with get_client(sync_client=True) as api:
+        deadline = time.monotonic() + 300
+        while not any(t.state.type == StateType.RUNNING and t.name.startswith("evaluate")
+                      for t in _task_runs(api, run_id)):
+            assert time.monotonic() < deadline, "no SPSA evaluation showed Running in 300 s"
+            time.sleep(0.5)
     for pid in _processes_when_sumo_runs(run_id):  # the machine goes down under the run
         try:
             os.kill(pid, signal.SIGKILL)
