@@ -111,6 +111,9 @@ class PathsConfig(_Section):
     # 0.3 merged 29 % of the demo twin's probes into another route: GEH < 5 on only 80 % of
     # all link-hours (uniform up-sampling 99 %); 0.1 gives 98 % (benchmarks/bench_demand_twin.py).
     distance_threshold: float = Field(0.1, ge=0, le=1, description="cut at 1 − Jaccard similarity")
+    keep_first_edge: bool = Field(
+        True, description="never cluster routes that start on different edges (a vehicle's queue to get onto the "
+                          "network forms on its first edge); false: the paper's clustering on similarity alone")
 
 
 class FlowConfig(_Section):
@@ -119,6 +122,10 @@ class FlowConfig(_Section):
     gamma: float = Field(1.0, ge=0, description="weight of the assignment term ‖y − GΦy‖²")
     rho: float = Field(1.0, ge=0, description="weight of the link-count term")
     saturation_flow_vph_per_lane: float = Field(1800.0, gt=0)
+    counts_by_departure: bool = Field(
+        True, description="re-time each count from when vehicles entered the link to the interval they departed "
+                          "in, by the probes' own lag (a queue's discharge counts where its vehicles departed); "
+                          "false: the paper's counts as given")
 
 
 class DeparturesConfig(_Section):

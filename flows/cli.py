@@ -184,6 +184,11 @@ def _match(args: argparse.Namespace) -> int:
         print(f"trajcal: {config.trips} holds map-matched trips already (it has an 'edges' column); "
               f"nothing to match.", file=sys.stderr)
         return 2
+    _check(config)  # as calibrate: every input checked before anything is written
+    from flows import _lifetime
+
+    _lifetime.quiet_prefect_tracebacks()
+    _lifetime.start_temporary_server()
     start = time.perf_counter()
     result = match(config)
     summary = json.loads((Path(result["matching"]) / "matching.json").read_text())
@@ -263,6 +268,11 @@ def build_parser() -> argparse.ArgumentParser:
     stop.add_argument("--pool", default="trajcal-pool")
     stop.add_argument("--wait-s", type=float, default=30.0, help="how long the workers get to cancel a run")
     stop.set_defaults(func=_stop_runs)
+
+    # --debug also after the command (`trajcal calibrate --config x --debug`)
+    for command in (twin, validate, match, cal, deploy, part, stop):
+        command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                             help="show the traceback of an error instead of one line")
     return parser
 
 
@@ -297,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _error(message: str) -> int:
     """Print an error as the command's last stderr line (details of a long message above it)."""
+    if "flows._lifetime" in sys.modules:  # a calibration started Prefect's temporary server
+        sys.modules["flows._lifetime"].stop_temporary_server()
     first, *details = message.strip().splitlines() or [""]
     if details:
         print("\n".join(details), file=sys.stderr)
@@ -311,7 +323,7 @@ def _os_error_message(exc: OSError) -> str:
     where = exc.filename or ""
     if where and is_disk_full(exc, Path(where).parent):
         return str(disk_full_error(Path(where).parent))
-    if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
         return "no space left on device (errno 28); free some space and run the same command again."
     return f"{exc.strerror or exc}: {where}" if where else str(exc)
 
