@@ -99,8 +99,7 @@ def main() -> int:
         OUT.mkdir(parents=True, exist_ok=True)
         screenshot(f"{ui}/runs/flow-run/{flow_run_id}", OUT / "run-page.png", width=1400, height=1100)
         screenshot(f"{ui}/deployments/deployment/{deployment_id}/run", OUT / "form.png", width=1400, height=1600)
-        screenshot((work / "city" / "run" / "report.html").as_uri() + "#mse-by-interval", OUT / "report.png",
-                   width=1400, height=1400,
+        screenshot((work / "city" / "run" / "report.html").as_uri(), OUT / "report.png", width=1400, height=1800,
                    wait_ms=5000)
     finally:
         subprocess.run(["make", "--no-print-directory", "stop", *(f"{k}={v}" for k, v in ops.items())],
