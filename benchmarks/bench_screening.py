@@ -10,10 +10,6 @@ defaults (``supply.parameters`` unset: the screening chooses) and ``--method``.
     .venv/bin/python benchmarks/bench_screening.py --config demo/twin/config.yaml --method morris
 
 Writes (merges into) ``benchmarks/results/screening.json`` under the method's name.
-
-``--drop-decreasing-exit-times`` runs on a copy of the trips without the probe trips whose
-exit times step back (a twin's abnormal probes with a clock that runs back, which cleaning
-would drop, but which the input check at loading rejects for now); it says how many.
 """
 
 from __future__ import annotations
@@ -22,9 +18,6 @@ import argparse
 import json
 import time
 from pathlib import Path
-
-import numpy as np
-import pandas as pd
 
 from prefect import flow
 
@@ -75,30 +68,19 @@ def main() -> None:
     parser.add_argument("--method", choices=["oat", "morris"], default="oat")
     parser.add_argument("--trajectories", type=int, default=4)
     parser.add_argument("--output", type=Path, default=None, help="output_dir (default: the config's)")
-    parser.add_argument("--drop-decreasing-exit-times", action="store_true")
     args = parser.parse_args()
     screening = {"method": args.method, "trajectories": args.trajectories}
     overrides = {"supply": {"screening": screening}}
     if args.output is not None:
         overrides["output_dir"] = str(args.output.resolve())
     config = load_config(args.config, overrides)
-    dropped = 0
-    if args.drop_decreasing_exit_times:
-        trips = pd.read_parquet(config.trips)
-        steps_back = trips["exit_times_s"].map(lambda t: t is not None and bool((np.diff(np.asarray(t)) < -1e-3).any()))
-        dropped = int(steps_back.sum())
-        copy = Path(config.output_dir) / "bench-input" / "trips.parquet"
-        copy.parent.mkdir(parents=True, exist_ok=True)
-        trips[~steps_back].to_parquet(copy)
-        config = config.model_copy(update={"trips": copy})
-        print(f"{dropped} probe trips whose exit times step back left out")
     result, wall_time_s = screening_bench(config)
     table = result.report()
     print(table.to_string(index=False, float_format=lambda v: f"{v:,.1f}"))
     print(f"{result.message} {result.nfev} SUMO runs in {wall_time_s:.0f} s; kept: {', '.join(result.kept)}")
     document = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     document[args.method] = {
-        "config": str(args.config), "trips_left_out": dropped, "sumo_runs": result.nfev, "wall_time_s": round(wall_time_s, 1),
+        "config": str(args.config), "sumo_runs": result.nfev, "wall_time_s": round(wall_time_s, 1),
         "workers": config.simulation.workers, "noise_s2": result.noise_s2, "threshold_s2": result.threshold_s2,
         "keep_ratio": result.keep_ratio, "base_loss_s2": result.base_loss_s2, "kept": list(result.kept),
         "dropped": list(result.dropped), "fallback": result.fallback,
