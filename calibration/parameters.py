@@ -84,6 +84,14 @@ class ParameterSpec:
         return int(round(value)) if self.integer else value
 
 
+    def format(self, value: ParameterValue) -> str:
+        """Return the value as a modeller reads it, with its unit: ``1.38 s``, ``0.9``, ``best``."""
+        if isinstance(value, bool) or self.categorical:
+            return str(value)
+        text = f"{int(value)}" if self.integer else f"{float(value):.3g}"
+        return f"{text} {self.unit}" if self.unit else text
+
+
 def _option(name, sumo, default, lower, upper, unit="", description="", integer=False, unlimited=None,
             requires=()):
     return ParameterSpec(name, sumo, "option", default, lower, upper, (), integer, unit, description,
@@ -233,6 +241,9 @@ def vtype_attributes(values: Mapping[str, ParameterValue]) -> dict[str, str]:
     }
 
 
+def format_values(values: Mapping[str, ParameterValue]) -> str:
+    """Return ``name=value unit`` pairs in physical units: ``meso_tauff=1.38 s, min_gap=2.31 m``."""
+    return ", ".join(f"{name}={PARAMETER_SPACE[name].format(value)}" for name, value in values.items())
 def screening_contexts(
     names: Sequence[str], start: Mapping[str, ParameterValue],
 ) -> dict[str, dict[str, float]]:

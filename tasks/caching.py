@@ -16,6 +16,8 @@ import hashlib
 import io
 import os
 import pickle
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -28,8 +30,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from prefect._internal.compatibility.async_dispatch import async_dispatch
 from prefect.cache_policies import CachePolicy
-from prefect.context import TaskRunContext
+from prefect.context import FlowRunContext, TaskRunContext
 from prefect.filesystems import LocalFileSystem
+from prefect.results import resolve_result_storage
 from prefect.serializers import Serializer
 from prefect.utilities.hashing import hash_objects
 from pydantic import BaseModel, Field
@@ -319,3 +322,19 @@ def storage_from_setting(cache_dir: Path, block: str | None = None) -> AtomicLoc
     # one block per cache folder, named by its path.
     storage.save(f"cache-{hashlib.sha256(str(cache_dir).encode()).hexdigest()[:12]}", overwrite=True)
     return storage
+
+
+@contextmanager
+def results_in(storage: AtomicLocalFileSystem | Path | str) -> Iterator[None]:
+    """Store the results and cache records of the calling flow's tasks in ``storage`` from here on.
+
+    What a flow's ``result_storage`` option does, chosen at run time from the run's
+    configuration and without a subflow: the tasks stay on the run page the user opened.
+    """
+    context = FlowRunContext.get()
+    if context is None:
+        msg = "results_in is used inside a flow run"
+        raise RuntimeError(msg)
+    store = context.result_store.model_copy(update={"result_storage": resolve_result_storage(storage, _sync=True)})
+    with context.model_copy(update={"result_store": store}):
+        yield

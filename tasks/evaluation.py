@@ -250,7 +250,7 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
 def publish_artifacts(fits: Mapping[str, ScenarioFit], report_file: Path | None = None,
                       scenario_config: Path | None = None) -> None:
     """Publish the comparison table and the key figures as Prefect artifacts (shown in the UI)."""
-    table = report.format_comparison(comparison_table(fits))
+    table = report.format_comparison(report.artifact_table(comparison_table(fits)))
     create_table_artifact(table=table.to_dict(orient="records"), key="scenario-comparison",
                           description="Throughput and travel-time fit of the calibrated model and the baselines")
     create_markdown_artifact(markdown=report.result_markdown(fits, report_file, scenario_config),
