@@ -69,19 +69,34 @@ def sumo_version() -> str:
 WORK_DIR_PREFIX = "trajcal-sumo-"
 
 
+def _libc_prctl():
+    """Return libc's ``prctl`` (Linux), resolved once in the parent; None elsewhere."""
+    try:
+        import ctypes
+
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+# Resolved at import, never in the child: between fork and exec only the forking thread
+# exists, so an import or a lock held by another thread at fork time (Prefect runs many)
+# would hang the child for ever. A forked child stuck in `import ctypes` did just that.
+_PRCTL = _libc_prctl()
+_PR_SET_PDEATHSIG = 1
+_SIGKILL = int(signal.SIGKILL)
+
+
 def end_with_parent() -> None:
     """In a child process before it runs (``preexec_fn``): die by SIGKILL when the parent dies.
 
     Linux's parent-death signal; the parent is the thread that started the child, and a
-    SUMO run's thread waits for it to the end. Elsewhere a no-op.
+    SUMO run's thread waits for it to the end. Elsewhere a no-op. It imports nothing and
+    takes no lock: it runs between fork and exec.
     """
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
+    if _PRCTL is None:
         return
+    _PRCTL(_PR_SET_PDEATHSIG, _SIGKILL)
     if os.getppid() == 1:  # the parent died before prctl took effect
         os._exit(1)
 
