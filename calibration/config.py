@@ -41,6 +41,13 @@ def _form_schema(schema: dict[str, Any], cls: type[BaseModel]) -> None:
         properties[name]["position"] = position
 
 
+def _known_parameter_names(names: list[str] | None) -> list[str] | None:
+    """Return ``names`` when every one is in the parameter space (a ``parameters`` validator)."""
+    if names is not None:
+        param_space.check_names(names)
+    return names
+
+
 class _Section(BaseModel):
     # A misspelt key is an error, never silently ignored.
     model_config = ConfigDict(extra="forbid", frozen=True, json_schema_extra=_form_schema)
@@ -160,12 +167,7 @@ class ScreeningConfig(_Section):
     keep_ratio: float = Field(
         2.0, ge=0, description="keep a parameter whose effect exceeds keep_ratio × √2 × the seed noise")
 
-    @field_validator("parameters")
-    @classmethod
-    def _known(cls, names: list[str] | None) -> list[str] | None:
-        if names is not None:
-            param_space.check_names(names)
-        return names
+    _known = field_validator("parameters")(_known_parameter_names)
 
     @field_validator("levels")
     @classmethod
@@ -220,12 +222,7 @@ class SupplyConfig(_Section):
         0.0, ge=0, description="λ of the loss term λ × mean over main intervals of (their mean travel-time "
                                "error)²; 0 is the paper's loss, the MSE alone")
 
-    @field_validator("parameters")
-    @classmethod
-    def _known(cls, names: list[str] | None) -> list[str] | None:
-        if names is not None:
-            param_space.check_names(names)
-        return names
+    _known = field_validator("parameters")(_known_parameter_names)
 
     @property
     def screened(self) -> bool:
