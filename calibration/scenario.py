@@ -33,7 +33,7 @@ from calibration.simulation import (
     read_statistics,
     read_tripinfo,
     read_vehroutes,
-    end_with_parent,
+    ending_with_parent,
     sumo_binary,
     write_vtype_file,
 )
@@ -216,9 +216,8 @@ def run_scenario(config: Path, *, timeout_s: float = 3600.0) -> SimulationResult
     try:
         # A session of its own, so that a timeout kills SUMO and nothing else; the step
         # log (stdout) of a whole day is long and says nothing the outputs do not.
-        done = subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                              timeout=timeout_s, check=False, start_new_session=True,
-                              preexec_fn=end_with_parent)
+        done = subprocess.run(ending_with_parent(command), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True, timeout=timeout_s, check=False, start_new_session=True)
     except subprocess.TimeoutExpired:
         msg = f"SUMO ran past its timeout of {timeout_s:g} s and was killed. Command: {' '.join(command)}"
         raise SimulationError(msg) from None

@@ -19,6 +19,7 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -69,36 +70,30 @@ def sumo_version() -> str:
 WORK_DIR_PREFIX = "trajcal-sumo-"
 
 
-def _libc_prctl():
-    """Return libc's ``prctl`` (Linux), resolved once in the parent; None elsewhere."""
-    try:
-        import ctypes
-
-        return ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-
-
-# Resolved at import, never in the child: between fork and exec only the forking thread
-# exists, so an import or a lock held by another thread at fork time (Prefect runs many)
-# would hang the child for ever. A forked child stuck in `import ctypes` did just that.
-_PRCTL = _libc_prctl()
-_PR_SET_PDEATHSIG = 1
-_SIGKILL = int(signal.SIGKILL)
+# Run in a fresh interpreter of its own, after exec: it asks Linux for SIGKILL when its
+# parent dies, checks that the parent did not die first, and becomes the command. Nothing
+# runs between fork and exec (no ``preexec_fn``): Python code there can hang the child for
+# ever when another of the parent's threads (Prefect runs many) held a lock at fork time,
+# as an import did once and a ctypes call did later.
+_PARENT_DEATH_SHIM = (
+    "import ctypes, os, sys\n"
+    "ctypes.CDLL(None, use_errno=True).prctl(1, 9)  # PR_SET_PDEATHSIG, SIGKILL\n"
+    "if os.getppid() != int(sys.argv[1]):\n"
+    "    os._exit(1)  # the parent died before prctl took effect\n"
+    "os.execvp(sys.argv[2], sys.argv[2:])\n"
+)
 
 
-def end_with_parent() -> None:
-    """In a child process before it runs (``preexec_fn``): die by SIGKILL when the parent dies.
+def ending_with_parent(command: Sequence[str]) -> list[str]:
+    """Return ``command`` wrapped so that the process dies by SIGKILL when this process dies.
 
-    Linux's parent-death signal; the parent is the thread that started the child, and a
-    SUMO run's thread waits for it to the end. Elsewhere a no-op. It imports nothing and
-    takes no lock: it runs between fork and exec.
+    Linux's parent-death signal, set by a small interpreter that then execs the command in
+    its place (same process id, same pipes); elsewhere the command unchanged. The parent is
+    the thread that starts the child, and a SUMO run's thread waits for it to the end.
     """
-    if _PRCTL is None:
-        return
-    _PRCTL(_PR_SET_PDEATHSIG, _SIGKILL)
-    if os.getppid() == 1:  # the parent died before prctl took effect
-        os._exit(1)
+    if not sys.platform.startswith("linux"):
+        return list(command)
+    return [sys.executable, "-I", "-c", _PARENT_DEATH_SHIM, str(os.getpid()), *map(str, command)]
 
 
 def sweep_stale_work_dirs(tmp_dir: Path | None = None) -> list[Path]:
@@ -322,8 +317,8 @@ def _run(
     # A session of its own, so that a timeout kills SUMO and nothing else; and it ends
     # with trajcal, whatever kills trajcal.
     proc = subprocess.Popen(
-        command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
-        preexec_fn=end_with_parent,
+        ending_with_parent(command), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        start_new_session=True,
     )
     tail: list[bytes] = []
 

@@ -10,13 +10,12 @@ unless ``--debug`` asks for them; the Prefect logs keep them whole.
 from __future__ import annotations
 
 import contextlib
-import functools
 import logging
 import subprocess
 import types
 from collections.abc import Iterator
 
-from calibration.simulation import end_with_parent
+from calibration.simulation import ending_with_parent
 
 
 def start_temporary_server():
@@ -70,7 +69,11 @@ def _popen_ending_with_parent(module: types.ModuleType) -> Iterator[None]:
     real = module.subprocess
     shim = types.ModuleType("subprocess")
     shim.__dict__.update(vars(real))
-    shim.Popen = functools.partial(real.Popen, preexec_fn=end_with_parent)
+
+    def popen(args, *rest, **options):
+        return real.Popen(ending_with_parent(args), *rest, **options)
+
+    shim.Popen = popen
     module.subprocess = shim
     try:
         yield

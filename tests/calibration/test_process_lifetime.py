@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from calibration.simulation import WORK_DIR_PREFIX, sweep_stale_work_dirs
+from calibration.simulation import WORK_DIR_PREFIX, ending_with_parent, sweep_stale_work_dirs
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -17,9 +17,9 @@ ROOT = Path(__file__).resolve().parents[2]
 # which waits for it), prints the child's id, and waits.
 PARENT = """
 import subprocess, sys, threading, time
-from calibration.simulation import end_with_parent
+from calibration.simulation import ending_with_parent
 def run():
-    child = subprocess.Popen(["sleep", "60"], start_new_session=True, preexec_fn=end_with_parent)
+    child = subprocess.Popen(ending_with_parent(["sleep", "60"]), start_new_session=True)
     print(child.pid, flush=True)
     child.wait()
 threading.Thread(target=run, daemon=True).start()
@@ -60,3 +60,14 @@ def test_sweep_removes_the_work_folders_of_dead_processes_only(tmp_path):
         (folder / "tripinfo.xml").write_text("<tripinfos/>")
     assert sweep_stale_work_dirs(tmp_path) == [stale]
     assert not stale.exists() and mine.exists() and unnamed.exists()
+
+
+def test_the_wrapped_command_keeps_its_process_id_output_and_exit_code():
+    # The wrapper execs the command in its place: a timeout's killpg and the caller's
+    # return-code checks see the command itself.
+    done = subprocess.run(ending_with_parent(["sh", "-c", "echo $$; exit 3"]), capture_output=True, text=True)
+    assert done.returncode == 3
+    assert done.stdout.strip().isdigit()
+    child = subprocess.Popen(ending_with_parent(["sh", "-c", "echo $$"]), stdout=subprocess.PIPE, text=True)
+    out, _ = child.communicate()
+    assert int(out) == child.pid
