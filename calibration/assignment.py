@@ -135,6 +135,7 @@ class IntervalSystem:
     notes: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
+        """Check that every matrix and vector has the shape its ids give it."""
         n_od, n_paths, n_links = len(self.od_ids), len(self.path_ids), len(self.edge_ids)
         expected = {
             "od_path_incidence": (self.od_path_incidence.shape, (n_od, n_paths)),

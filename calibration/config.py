@@ -7,16 +7,16 @@ Relative paths in a YAML file are taken relative to that file's folder.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from calibration import parameters as param_space
-from calibration.supply import MAX_TELEPORTS
 from calibration._errors import ConfigError
+from calibration.supply import MAX_TELEPORTS
 
 HOUR_S = 3600.0
 # The paper's six time-of-day intervals (hours): warm-up, AM peak, midday, PM peak, PM late, night.
@@ -367,6 +367,7 @@ class MethodSettings(_Section):
 
     @property
     def intervals_s(self) -> list[tuple[float, float]]:
+        """Return the time-of-day intervals in seconds since midnight."""
         return [(b * HOUR_S, e * HOUR_S) for b, e in self.intervals_h]
 
     def penetration_rates(self) -> list[float]:
@@ -392,6 +393,7 @@ class RunConfig(MethodSettings):
 
     @property
     def cache_dir(self) -> Path:
+        """Return the cache folder: ``result_storage``, else ``.trajcal-cache`` beside the outputs."""
         return self.result_storage or self.output_dir.parent / ".trajcal-cache"
 
 

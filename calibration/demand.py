@@ -44,6 +44,7 @@ class Demand:
     reference_date: object | None = None
 
     def per_interval(self) -> pd.Series:
+        """Return the number of vehicles in each interval."""
         return self.vehicles.groupby("interval").size()
 
 

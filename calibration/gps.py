@@ -80,6 +80,7 @@ class GpsPoints:
 
     @property
     def n_trips(self) -> int:
+        """Return the number of distinct trips."""
         return int(self.points["trip_id"].nunique())
 
     def rejected_counts(self) -> dict[str, int]:

@@ -79,10 +79,12 @@ class MatchSettings:
 
     @property
     def radius_m(self) -> float:
+        """Return the candidate search radius in metres (default: 4 GPS errors, at least 50 m)."""
         return self.search_radius_m if self.search_radius_m is not None else max(50.0, 4.0 * self.gps_error_m)
 
     @property
     def reverse_m(self) -> float:
+        """Return the reverse-movement tolerance in metres (default: the GPS error)."""
         return self.reverse_tolerance_m if self.reverse_tolerance_m is not None else self.gps_error_m
 
 

@@ -45,6 +45,7 @@ class Network:
 
     @property
     def edge_length_m(self) -> dict[str, float]:
+        """Return edge id → length in metres."""
         return self.edges["length_m"].to_dict()
 
 

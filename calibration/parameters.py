@@ -61,6 +61,7 @@ class ParameterSpec:
 
     @property
     def categorical(self) -> bool:
+        """Return whether the parameter takes one of a list of choices."""
         return bool(self.choices)
 
     def to_unit(self, value: ParameterValue) -> float:

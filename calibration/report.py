@@ -472,7 +472,7 @@ def plot_edge_errors(edges: pd.DataFrame, network: Network, name: str, *, top: i
         ax.add_collection(collection)
         fig.colorbar(collection, ax=ax, shrink=0.7,
                      label="mean error of the trips that drove it, simulated − observed (s)")
-        for rank, (edge, line) in enumerate(zip(shown["edge_id"][:top], lines[:top], strict=False), start=1):
+        for rank, line in enumerate(lines[:top], start=1):
             middle = line[len(line) // 2] if len(line) > 2 else line.mean(axis=0)
             ax.annotate(str(rank), middle, ha="center", va="center", fontsize=9, fontweight="bold", zorder=5,
                         bbox={"boxstyle": "circle,pad=0.2", "facecolor": "white", "edgecolor": "#333333"})

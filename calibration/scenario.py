@@ -30,10 +30,10 @@ from calibration import parameters as param_space
 from calibration._errors import DiskFullError, InputError, SimulationError
 from calibration.simulation import (
     SimulationResult,
+    ending_with_parent,
     read_statistics,
     read_tripinfo,
     read_vehroutes,
-    ending_with_parent,
     sumo_binary,
     write_vtype_file,
 )

@@ -89,6 +89,7 @@ class ScreeningDesign:
 
     @property
     def n_runs(self) -> int:
+        """Return the number of simulation runs of the design."""
         return len(self.points)
 
 
@@ -237,10 +238,12 @@ class ScreeningResult:
 
     @property
     def method(self) -> str:
+        """Return the design's method."""
         return self.design.method
 
     @property
     def dropped(self) -> tuple[str, ...]:
+        """Return the screened-out parameter names."""
         return tuple(n for n in self.names if n not in self.kept)
 
     def report(self) -> pd.DataFrame:

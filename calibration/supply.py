@@ -62,6 +62,7 @@ class SupplyProblem:
     fixed: Mapping[str, param_space.ParameterValue] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        """Check the names and values, and that no parameter is both calibrated and fixed."""
         param_space.check_names(list(self.names))
         param_space.check_values({**self.initial, **self.fixed})
         overlap = set(self.names) & set(self.fixed)
@@ -187,6 +188,7 @@ class LossBreakdown:
     loss_s2: float = float("nan")
 
     def as_dict(self) -> dict[str, float]:
+        """Return the fields as a dict."""
         return dict(self.__dict__)
 
 

@@ -1,5 +1,7 @@
-"""Weekly recalibration: which days a week reads, its trips from date partitions, the warm
-start from the last good week, what changed, and the ``current`` pointer.
+"""Weekly recalibration: the days a week reads, its trips, warm start, changes and ``current``.
+
+Which days a week reads, its trips from date partitions, the warm start from the last good
+week, what changed, and the ``current`` pointer.
 
 A city's trips arrive as one folder per day, ``<partitions_dir>/date=YYYY-MM-DD/*.parquet``,
 each file in the trip contract of ``calibration.io``. Week ``W`` (an ISO week, ``2024-W10``)
@@ -27,8 +29,8 @@ from pydantic import Field, field_validator
 
 from calibration import io
 from calibration import parameters as param_space
-from calibration.baselines import CALIBRATED
 from calibration._errors import InputError
+from calibration.baselines import CALIBRATED
 from calibration.config import MethodSettings, RunConfig, SupplyConfig
 
 Weekday = Literal["mon", "tue", "wed", "thu", "fri", "sat", "sun"]
