@@ -72,7 +72,7 @@ def _check(config):
 def _validate(args: argparse.Namespace) -> int:
     config = _load(args)
     checked = _check(config)
-    trips, counts, net = checked.trips, checked.counts, checked.network
+    counts, net = checked.counts, checked.network
     print(f"configuration {args.config}: valid")
     print(f"  trips:  {checked.trips_summary}")
     print(f"  counts: {len(counts)} rows on {counts['edge_id'].nunique()} links ({config.counts})")
@@ -260,7 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
                                        "and the trips are checked against its network")
     part.add_argument("--out", help="the partitions folder (default: from --config)")
     part.add_argument("--replace", action="store_true", help="overwrite days that already have a partition")
-    part.add_argument("--weeks", type=int, default=4, help="weeks the weekly run reads (to say whether there are enough)")
+    part.add_argument("--weeks", type=int, default=4,
+                      help="weeks the weekly run reads (to say whether there are enough)")
     part.add_argument("--weekdays", default="mon,tue,wed,thu,fri", help="days the weekly run reads")
     part.set_defaults(func=_partitions)
 
