@@ -220,6 +220,7 @@ class ContentInputs(CachePolicy):
         flow_parameters: dict[str, Any],
         **kwargs: Any,
     ) -> str | None:
+        """Return the cache key of the task name, its inputs (files by contents) and the code version."""
         keyed = {k: stable_value(v) for k, v in (inputs or {}).items() if k not in self.exclude}
         return hash_objects(
             {"task": task_ctx.task.name, "inputs": keyed, "code": code_version()},
@@ -263,11 +264,13 @@ class CompactPickleSerializer(Serializer):
     type: str = Field(default="trajcal-compact-pickle", frozen=True)
 
     def dumps(self, obj: Any) -> bytes:
+        """Return ``obj`` pickled with list columns compressed, base64-encoded."""
         buffer = io.BytesIO()
         _CompactPickler(buffer, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
         return base64.encodebytes(buffer.getbuffer())
 
     def loads(self, blob: bytes) -> Any:
+        """Return the object of a blob written by :meth:`dumps`."""
         return pickle.loads(base64.decodebytes(blob))
 
 
@@ -298,10 +301,12 @@ class AtomicLocalFileSystem(LocalFileSystem):
         return str(target)
 
     async def awrite_path(self, path: str, content: bytes) -> str:
+        """Write a record atomically; return its path."""
         return self._write_atomically(path, content)
 
     @async_dispatch(awrite_path)
     def write_path(self, path: str, content: bytes) -> str:
+        """Write a record atomically; return its path."""
         return self._write_atomically(path, content)
 
 

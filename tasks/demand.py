@@ -14,10 +14,26 @@ import pandas as pd
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from calibration import (assignment, cleaning, demand, departures, flow_estimation, io, network_update, paths,
-                         rounding, zoning)
-from calibration.config import (CleaningConfig, DeparturesConfig, FlowConfig, NetworkUpdateConfig, PathsConfig,
-                                ZoningConfig)
+from calibration import (
+    assignment,
+    cleaning,
+    demand,
+    departures,
+    flow_estimation,
+    io,
+    network_update,
+    paths,
+    rounding,
+    zoning,
+)
+from calibration.config import (
+    CleaningConfig,
+    DeparturesConfig,
+    FlowConfig,
+    NetworkUpdateConfig,
+    PathsConfig,
+    ZoningConfig,
+)
 from calibration.network import Network, fill_trip_end_points, write_speed_patched_network
 from tasks.caching import COMPACT_PICKLE, CONTENT_INPUTS
 

@@ -19,15 +19,15 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 
 from calibration import baselines, io, report, scenario, supply
-from calibration.assignment import IntervalSystem
 from calibration import parameters as param_space
+from calibration.assignment import IntervalSystem
 from calibration.config import RunConfig, SimulationConfig, dump_config
 from calibration.demand import Demand, write_route_file
 from calibration.evaluation import ScenarioFit, comparison_table, metrics_document
 from calibration.network import Network, read_network
 from calibration.paths import PathSet
-from calibration.screening import ScreeningResult
 from calibration.plausibility import PenetrationCheck
+from calibration.screening import ScreeningResult
 from calibration.simulation import sumo_version
 from calibration.spsa import SPSAResult
 from tasks.caching import CONTENT_INPUTS
@@ -181,8 +181,11 @@ def evaluate_scenarios(cases: Mapping[str, ScenarioCase], *, counts: pd.DataFram
 def write_evaluation(fits: Mapping[str, ScenarioFit], out_dir: Path, metrics_file: Path | None = None,
                      floor_by_day: Mapping[str, float] | None = None,
                      network: Network | None = None) -> dict[str, Path]:
-    """Write the comparison table (CSV, Parquet), the by-interval figures, each scenario's trips and
-    edge errors, metrics.json, and (with ``network``) the calibrated model's edge errors as GeoJSON."""
+    """Write the evaluation's files; return their paths by name.
+
+    The comparison table (CSV, Parquet), the by-interval figures, each scenario's trips and
+    edge errors, metrics.json, and (with ``network``) the calibrated model's edge errors as GeoJSON.
+    """
     out_dir = Path(out_dir)
     written = {}
     if metrics_file is not None:

@@ -8,17 +8,17 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from prefect import get_run_logger, task
+from prefect.artifacts import create_progress_artifact, create_table_artifact, update_progress_artifact
 from prefect.cache_policies import NO_CACHE
 from prefect.futures import PrefectFuture
-from prefect.artifacts import create_progress_artifact, create_table_artifact, update_progress_artifact
 
 from calibration import io, report, supply
 from calibration import parameters as param_space
 from calibration.config import SimulationConfig, SupplyConfig
-from calibration.network_update import SpeedUpdate
-from calibration.simulation import sumo_version
 from calibration.demand import Demand
+from calibration.network_update import SpeedUpdate
 from calibration.screening import ScreeningResult
+from calibration.simulation import sumo_version
 from calibration.spsa import Evaluation, SPSAIteration, SPSAResult
 from tasks.caching import CONTENT_INPUTS
 
@@ -125,6 +125,7 @@ class SPSAProgress:
         self.logger = get_run_logger()
 
     def __call__(self, record: SPSAIteration) -> None:
+        """Advance the progress bar and log one SPSA iteration."""
         done = min(100.0, 100.0 * (record.k + 1) / self.max_iter)
         update_progress_artifact(self.artifact_id, progress=done)
         theta = param_space.format_values(param_space.from_unit(np.asarray(record.theta_next), self.names))
