@@ -11,7 +11,6 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from calibration import io
 from calibration.network import Network, bundled_network, read_network
 
 

@@ -26,8 +26,8 @@ def trips(departs_h: list[float], route: list[str] | None = None) -> pd.DataFram
 
 
 def counts(edge: str, per_hour: dict[int, float]) -> pd.DataFrame:
-    return pd.DataFrame({"edge_id": edge, "begin_s": [h * H for h in per_hour], "end_s": [(h + 1) * H for h in per_hour],
-                         "count": list(per_hour.values()), "weight": 1.0})
+    return pd.DataFrame({"edge_id": edge, "begin_s": [h * H for h in per_hour],
+                         "end_s": [(h + 1) * H for h in per_hour], "count": list(per_hour.values()), "weight": 1.0})
 
 
 def test_a_window_the_probes_under_represent_weighs_more():

@@ -8,11 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from calibration import supply
 from calibration._errors import InputError
 from calibration.evaluation import comparison_table, edge_errors, evaluate_scenario, interval_label, main_window
 from calibration.simulation import SimulationResult
 from calibration.spsa import Evaluation
-from calibration import supply
 from calibration.supply import UNFINISHED_PENALTY_S, travel_time_loss
 
 # Three one-hour intervals: warm-up, one main interval, cool-down; the day ends at 3 h,

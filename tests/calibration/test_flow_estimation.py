@@ -164,8 +164,11 @@ def test_bad_options_raise(option, value):
 def random_system(
     *, n_od: int = 300, n_paths: int = 1200, n_links: int = 800, n_counted: int = 40, seed: int = 0
 ) -> IntervalSystem:
-    """Return a random interval: paths of 10-20 links, counts that conflict with the probes and
-    with capacity, about 3% of links over capacity under the prior."""
+    """Return a random interval system.
+
+    Paths of 10-20 links, counts that conflict with the probes and with capacity, about 3% of
+    links over capacity under the prior.
+    """
     rng = np.random.default_rng(seed)
     path_od = np.sort(np.concatenate([np.arange(n_od), rng.integers(0, n_od, n_paths - n_od)]))
     rows, cols = [], []

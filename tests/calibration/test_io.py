@@ -36,7 +36,8 @@ def test_valid_trips_round_trip(tmp_path, trips_frame, known):
     ("mutate", "expected"),
     [
         (lambda df: df.drop(columns="arrival_s"), r"missing column\(s\) \['arrival_s'\]"),
-        (lambda df: df.assign(depart_s=df["depart_s"].astype(str)), r"column 'depart_s' has type (large_)?string, expected double"),
+        (lambda df: df.assign(depart_s=df["depart_s"].astype(str)),
+         r"column 'depart_s' has type (large_)?string, expected double"),
         (lambda df: df.assign(arrival_s=df["depart_s"] - 10), r"arrival_s before depart_s: row 0 \(trip_id='t0'\)"),
         (lambda df: df.assign(trip_id=["t0"] * len(df)), r"duplicate trip_id: row 1 \(trip_id='t0'\)"),
         (lambda df: df.iloc[:0], r"trips table is empty"),

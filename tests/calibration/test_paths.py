@@ -86,8 +86,8 @@ def test_representative_is_the_trip_weighted_medoid(counts, medoid):
 
 def test_tied_medoid_goes_to_the_more_travelled_path():
     a, b = ["s", "e1"], ["s", "e2"]
-    assert build_path_set(make_trips([(0, 1, a, 1), (0, 1, b, 2)]), LENGTH_M, distance_threshold=0.3).paths["edges"][0] == b
-    assert build_path_set(make_trips([(0, 1, b, 1), (0, 1, a, 1)]), LENGTH_M, distance_threshold=0.3).paths["edges"][0] == b
+    for trips in ([(0, 1, a, 1), (0, 1, b, 2)], [(0, 1, b, 1), (0, 1, a, 1)]):
+        assert build_path_set(make_trips(trips), LENGTH_M, distance_threshold=0.3).paths["edges"][0] == b
 
 
 def test_od_pairs_keep_single_and_intra_zonal_trips():

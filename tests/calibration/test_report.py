@@ -13,9 +13,17 @@ import pytest
 
 from calibration import assignment, paths, zoning
 from calibration.evaluation import edge_errors, evaluate_scenario
-from calibration.report import (comparison_markdown, edge_error_summary, edge_error_table, markdown_table,
-                                plot_edge_errors, report_figures, result_markdown, spsa_parameter_table,
-                                write_report)
+from calibration.report import (
+    comparison_markdown,
+    edge_error_summary,
+    edge_error_table,
+    markdown_table,
+    plot_edge_errors,
+    report_figures,
+    result_markdown,
+    spsa_parameter_table,
+    write_report,
+)
 from calibration.simulation import SimulationResult
 from calibration.spsa import Evaluation, spsa_minimize
 
@@ -243,8 +251,9 @@ def test_report_shows_the_screening_table_and_bar_chart(tmp_path, fits):
     names = ["meso_tls_penalty", "min_gap", "depart_speed"]
     x0 = np.array([PARAMETER_SPACE[n].to_unit(PARAMETER_SPACE[n].default) for n in names])
     shift = {0: 0.0, 1: 5.0, 2: -5.0}
-    result = screen_parameters(lambda pts, reps: [1000 + 800 * u[0] + 2 * u[1] + shift[r] for u, r in zip(pts, reps)],
-                               x0, names=names)
+    result = screen_parameters(
+        lambda pts, reps: [1000 + 800 * u[0] + 2 * u[1] + shift[r] for u, r in zip(pts, reps, strict=True)],
+        x0, names=names)
     table = screening_table(result).set_index("parameter")
     assert list(table.index) == names and list(table["kept"]) == ["yes", "no", "no"]
     assert table.loc["meso_tls_penalty", "SUMO"] == "--meso-tls-penalty"

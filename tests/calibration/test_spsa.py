@@ -9,8 +9,15 @@ import numpy as np
 import pytest
 
 from calibration._errors import EstimationError, InputError
-from calibration.spsa import (Evaluation, SPSAIteration, SPSAResult, final_candidates, spsa_minimize, spsa_points,
-                              with_verification)
+from calibration.spsa import (
+    Evaluation,
+    SPSAIteration,
+    SPSAResult,
+    final_candidates,
+    spsa_minimize,
+    spsa_points,
+    with_verification,
+)
 
 MINIMUM = np.array([0.3, 0.7, 0.45, 0.6])
 WEIGHTS = np.array([1.0, 2.0, 0.5, 1.5])
@@ -420,7 +427,7 @@ def test_final_candidates_and_the_verified_choice():
     assert list(candidates)[0] == "final iterate"
     assert np.allclose(candidates["final iterate"], result.x)
     evaluated = {tuple(p): loss for rec in result.history
-                 for p, loss in zip(rec.theta_plus + rec.theta_minus, rec.loss_plus + rec.loss_minus)}
+                 for p, loss in zip(rec.theta_plus + rec.theta_minus, rec.loss_plus + rec.loss_minus, strict=True)}
     if "best point" in candidates:
         assert evaluated[tuple(candidates["best point"])] == min(evaluated.values())
     half = np.mean([rec.theta for rec in result.history[3:]], axis=0)

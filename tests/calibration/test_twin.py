@@ -213,7 +213,7 @@ def test_route_files_load_in_sumo(twin):
 
 def test_same_seed_same_twin(twin, spec, tmp_path):
     result, _ = twin
-    again = build_twin(spec, tmp_path)
+    build_twin(spec, tmp_path)
     for name in ["input/trips.parquet", "input/counts.parquet", "truth/trips.parquet",
                  "truth/path_flow.parquet", "truth/link_flow.parquet"]:
         pd.testing.assert_frame_equal(pd.read_parquet(result.out_dir / name),
@@ -262,7 +262,7 @@ def test_probe_probability_over_represents_long_trips_and_keeps_the_rate():
 
 def test_probe_seed_draws_other_probes_from_the_same_city(twin, spec, tmp_path):
     result, _ = twin
-    again = build_twin(spec.model_copy(update={"probe_seed": spec.seed + 1}), tmp_path)
+    build_twin(spec.model_copy(update={"probe_seed": spec.seed + 1}), tmp_path)
     # The same city: every vehicle drove the same trip on every day, and the counts agree.
     columns = ["day", "vehicle_id", "path_id", "depart_s", "arrival_s", "arrived"]
     pd.testing.assert_frame_equal(pd.read_parquet(result.out_dir / "truth/trips.parquet", columns=columns),

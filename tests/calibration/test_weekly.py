@@ -170,8 +170,8 @@ def test_the_week_summary_quotes_the_evaluated_model_not_spsas_loss(tmp_path):
     (week / "supply").mkdir(parents=True)
     (week / "demand").mkdir()
     io.write_json(week / "supply" / "calibrated_parameters.json", {
-        "parameters": {"meso_tauff": 1.38, "min_gap": 2.3}, "iterations": 9, "status": "Maximum number of iterations reached.",
-        "best_loss_s2": 351.9})
+        "parameters": {"meso_tauff": 1.38, "min_gap": 2.3}, "iterations": 9,
+        "status": "Maximum number of iterations reached.", "best_loss_s2": 351.9})
     io.write_json(week / "metrics.json", {"scenarios": {"Calibrated": {
         "mse_s2": 366.0, "rmse_s": 19.13, "mape": 0.11, "within_15pct": 0.7, "throughput": 1.0,
         "geh_share_below_5": 0.98}}})

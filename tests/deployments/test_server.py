@@ -250,8 +250,12 @@ def _run(ops: dict, parameters: dict) -> str:
 
 def test_two_runs_with_a_one_key_override_complete_on_workers_one_at_a_time(client, deployed, tmp_path):
     from prefect import get_client
-    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId, FlowRunFilter
-    from prefect.client.schemas.filters import FlowRunFilterParentFlowRunId
+    from prefect.client.schemas.filters import (
+        ArtifactFilter,
+        ArtifactFilterFlowRunId,
+        FlowRunFilter,
+        FlowRunFilterParentFlowRunId,
+    )
     from prefect.deployments import run_deployment
 
     # one setting changed, from the command line and through the API; everything else is the city's
@@ -296,7 +300,8 @@ def _retry(api, flow_run_id) -> None:
                                               message="Retry from the UI"), force=False)
 
 
-def test_a_failed_run_retried_as_the_ui_does_takes_its_finished_steps_from_the_cache(client, deployed, tmp_path, uncached_tasks):
+def test_a_failed_run_retried_as_the_ui_does_takes_its_finished_steps_from_the_cache(
+        client, deployed, tmp_path, uncached_tasks):
     from prefect import get_client
     from prefect.deployments import run_deployment
 

@@ -101,7 +101,7 @@ def _check_outputs(run: Path, log: str) -> None:
     assert 0.9 <= calibrated["throughput"] <= 1.0 and calibrated["n_compared"] > 50
     assert calibrated["mse_s2"] > 0 and [row["label"] for row in calibrated["by_interval"]][1] == "07:00-10:00"
     # the small twin has two days: the typical-day floor is the other one
-    assert list(metrics["typical_day_floor_mse_by_day"]) == ["0"] or list(metrics["typical_day_floor_mse_by_day"]) == ["1"]
+    assert list(metrics["typical_day_floor_mse_by_day"]) in (["0"], ["1"])
     floor_days = metrics["typical_day_floor_mse_by_day"]
     assert scenarios["Floor (typical day)"]["mse_s2"] == pytest.approx(next(iter(floor_days.values())))
     html = (run / "report.html").read_text()

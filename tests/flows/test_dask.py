@@ -1,6 +1,9 @@
-"""SPSA's evaluations on a Dask cluster: one iteration's + and − SUMO runs go to two Dask
-worker processes through prefect-dask's DaskTaskRunner, and a second run of the same
-iteration takes both from the cache, as on the thread pool."""
+"""SPSA's evaluations on a Dask cluster, with real SUMO.
+
+One iteration's + and − SUMO runs go to two Dask worker processes through prefect-dask's
+DaskTaskRunner, and a second run of the same iteration takes both from the cache, as on the
+thread pool.
+"""
 
 from __future__ import annotations
 

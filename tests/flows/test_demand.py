@@ -26,7 +26,8 @@ def test_demand_flow_writes_a_route_file_sumo_runs_and_totals_near_truth(
     truth = pd.read_parquet(small_twin / "truth" / "od_flow.parquet")
     # truth is hourly: fold it into the run's time-of-day intervals
     ends = [e for _, e in small_twin_config.intervals_s]
-    true_total = truth.groupby(truth["begin_s"].map(lambda b: next(i for i, e in enumerate(ends) if b < e)))["trips"].sum()
+    interval = truth["begin_s"].map(lambda b: next(i for i, e in enumerate(ends) if b < e))
+    true_total = truth.groupby(interval)["trips"].sum()
     estimated = vehicles.groupby("interval").size()
     # main intervals: within 15% at the small preset (2 days of probes; the demo checks 5%)
     for interval in (1, 2, 3, 4):
@@ -60,7 +61,7 @@ def test_departures_follow_the_hourly_counts_on_the_counted_links(prefect_harnes
     from flows.demand import estimate_demand
 
     counts = pd.read_parquet(small_twin / "input" / "counts.parquet")
-    errors = {}
+    errors, totals = {}, {}
     for follow in (False, True):
         config = small_twin_config.model_copy(update={
             "output_dir": small_twin_config.output_dir / f"follow_{follow}",
@@ -68,10 +69,9 @@ def test_departures_follow_the_hourly_counts_on_the_counted_links(prefect_harnes
         out = estimate_demand(config)
         vehicles = pd.read_parquet(out["demand"]["vehicles"])
         errors[follow] = _hourly_profile_error(vehicles[~vehicles["is_probe"]], counts, config.intervals_s)
-        # The interval totals are the QP's either way.
-        if follow:
-            assert vehicles.groupby("interval").size().to_dict() == totals
-        totals = vehicles.groupby("interval").size().to_dict()
+        totals[follow] = vehicles.groupby("interval").size().to_dict()
+    # The interval totals are the QP's either way.
+    assert totals[True] == totals[False]
     # Weighted by the count windows, the vehicles' hourly profile on the counted links moves towards the
     # counts'. Only a little at the small preset (0.081 against 0.085): most of its paths have one or two
     # probes, whose weights a path's fixed total normalises away; the demo twin moves more (benchmarks).

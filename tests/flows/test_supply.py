@@ -1,5 +1,8 @@
-"""The supply flow with real SUMO: SPSA moves θ toward the truth, evaluations run side by side,
-a killed SUMO fails only its own evaluation, and a re-run replays finished iterations from cache."""
+"""The supply flow with real SUMO.
+
+SPSA moves θ toward the truth, evaluations run side by side, a killed SUMO fails only its own
+evaluation, and a re-run replays finished iterations from cache.
+"""
 
 from __future__ import annotations
 

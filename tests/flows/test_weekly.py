@@ -69,7 +69,8 @@ def test_two_weeks_warm_start_and_a_bad_partition_keeps_last_week_current(prefec
     broken = good.copy()
     broken.loc[3, "arrival_s"] = broken.loc[3, "depart_s"] - 60.0
     io.write_trips(bad_file, broken)
-    with pytest.raises(InputError, match=r"week 2024-W11: partition date=2024-03-12 is bad: .*arrival_s before depart_s"):
+    bad = r"week 2024-W11: partition date=2024-03-12 is bad: .*arrival_s before depart_s"
+    with pytest.raises(InputError, match=bad):
         weekly_recalibration(config.model_copy(update={"week": "2024-W11"}))
     assert _current(config) == "2024-W10"
     assert not (config.week_dir("2024-W11") / "week.json").exists()
