@@ -56,8 +56,8 @@ sys.path.insert(0, str(ROOT))
 from calibration import metrics  # noqa: E402
 from calibration.baselines import twin_floor_case, twin_truth_dir  # noqa: E402
 from calibration.cleaning import MPS_PER_MPH  # noqa: E402
-from calibration.scenario import read_route_vehicles  # noqa: E402
 from calibration.network import read_network  # noqa: E402
+from calibration.scenario import read_route_vehicles  # noqa: E402
 from calibration.simulation import SimulationResult, run_simulation, trip_time_s  # noqa: E402
 from calibration.supply import travel_time_loss  # noqa: E402
 
@@ -90,7 +90,8 @@ def time_loss_by_interval(scheduled_s: np.ndarray, time_loss_s: np.ndarray, depa
     return table.reindex(range(len(intervals_s)))
 
 
-def truth_time_loss(truth: pd.DataFrame, intervals_s: list[tuple[float, float]], day: int | None = None) -> pd.DataFrame:
+def truth_time_loss(truth: pd.DataFrame, intervals_s: list[tuple[float, float]],
+                    day: int | None = None) -> pd.DataFrame:
     """Return the truth's time loss per interval: over all its days (``day`` None) or one day."""
     t = truth if day is None else truth[truth["day"] == day]
     return time_loss_by_interval(t["scheduled_depart_s"].to_numpy(float), t["time_loss_s"].to_numpy(float),

@@ -63,10 +63,11 @@ from sklearn.cluster import KMeans
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from bench_flow_qp import time_qp  # noqa: E402  (the same timing loop, one place)
+
 from calibration import io  # noqa: E402
 from calibration.network import Network, read_network  # noqa: E402
 from calibration.simulation import sumo_binary  # noqa: E402
-from bench_flow_qp import time_qp  # noqa: E402  (the same timing loop, one place)
 
 HOUR_S = 3600.0
 BIRMINGHAM_LONLAT = (-86.80, 33.52)  # Birmingham, Alabama: the paper's city

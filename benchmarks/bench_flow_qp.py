@@ -101,7 +101,7 @@ def random_system(
         return links
 
     rows, cols, path_od = [], [], []
-    for i, ((a, b), k) in enumerate(zip(ods, per_od)):
+    for i, ((a, b), k) in enumerate(zip(ods, per_od, strict=True)):
         dr, dc = abs(a[0] - b[0]), abs(a[1] - b[1])
         base = rng.permutation(np.r_[np.ones(dr, bool), np.zeros(dc, bool)])
         variants = {base.tobytes(): base}

@@ -36,7 +36,8 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from calibration import gps, io, map_matching as mm, twin_gps  # noqa: E402
+from calibration import gps, io, twin_gps  # noqa: E402
+from calibration import map_matching as mm  # noqa: E402
 from calibration.network import read_network  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "map_matching.json"

@@ -57,7 +57,6 @@ def run_prefect(problem, case, *, workers: int, iterations: int, cache: Path, se
     from flows.supply import calibrate_supply
 
     net, routes, observed_file = case
-    stamps: list[float] = []
     flow = calibrate_supply.with_options(result_storage=cache, task_runner=ThreadPoolTaskRunner(max_workers=workers))
     config = SupplyConfig(parameters=list(problem.names), max_iter=iterations, tol=0.0)
     start = time.perf_counter()

@@ -23,7 +23,6 @@ Writes ``benchmarks/results/twin_congestion.json`` and prints a Markdown table p
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys

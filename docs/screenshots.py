@@ -18,7 +18,6 @@ import socket
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -59,6 +58,7 @@ def screenshot(url: str, out: Path, *, width: int, height: int, wait_ms: int = 2
 
 
 def main() -> int:
+    """Build a twin, run it, and take the screenshots; return the exit status."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--keep", action="store_true", help="leave the temporary folder (the twin, the run)")
     args = parser.parse_args()
