@@ -614,7 +614,7 @@ def _counts_by_interval(
 ) -> list[tuple[np.ndarray, np.ndarray, list[str]]]:
     """Return (z̃, W diagonal, notes) per interval from counts split pro-rata by overlap."""
     n_links = len(edge_ids)
-    empty = [(np.zeros(n_links), np.zeros(n_links), []) for _ in bounds]
+    empty: list[tuple[np.ndarray, np.ndarray, list[str]]] = [(np.zeros(n_links), np.zeros(n_links), []) for _ in bounds]
     if counts is None or counts.empty:
         return empty
     _require_columns(counts, ["edge_id", "begin_s", "end_s", "count"], "counts")

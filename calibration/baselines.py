@@ -180,13 +180,19 @@ class TwinFloorCase:
 
     Attributes
     ----------
-    route_file : the true demand of the tagged trips' day (``truth/routes/day{d}.rou.xml``);
+    route_file
+        The true demand of the tagged trips' day (``truth/routes/day{d}.rou.xml``);
         it defines the truth's other vehicle types (trucks) itself.
-    parameters : the true supply parameters (the rerouting device among them).
-    seed : a SUMO seed the twin's own run of that day did not use.
-    observed : the observed table re-keyed to the vehicle ids of ``route_file``.
-    day : the twin day (0-based).
-    microscopic : the truth was simulated with SUMO micro; so is the floor.
+    parameters
+        The true supply parameters (the rerouting device among them).
+    seed
+        A SUMO seed the twin's own run of that day did not use.
+    observed
+        The observed table re-keyed to the vehicle ids of ``route_file``.
+    day
+        The twin day (0-based).
+    microscopic
+        The truth was simulated with SUMO micro; so is the floor.
     """
 
     route_file: Path
@@ -315,7 +321,7 @@ def typical_day_route_files(truth_dir: Path, case: TwinFloorCase, out_dir: Path)
         root.append(ET.Comment(f" true demand of twin day {day} with the {len(reference)} probe trips "
                                f"of day {case.day} ({len(tagged)} of them tagged) "))
         root.extend(types.values())
-        root.extend(sorted(vehicles + reference, key=lambda v: float(v.get("depart"))))
+        root.extend(sorted(vehicles + reference, key=lambda v: float(v.attrib["depart"])))
         ET.indent(root, space="    ")
         out_file = out_dir / f"floor_day{day}.rou.xml"
         with io.atomic_path(out_file) as tmp:

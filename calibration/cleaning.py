@@ -55,10 +55,13 @@ class CleaningResult:
 
     Attributes
     ----------
-    trips : the kept rows of the input, unchanged and with their original index.
-    dropped : one row per dropped trip, in input order: ``trip_id``, ``depart_s``, ``reason``
+    trips
+        The kept rows of the input, unchanged and with their original index.
+    dropped
+        One row per dropped trip, in input order: ``trip_id``, ``depart_s``, ``reason``
         (one of :data:`DROP_REASONS`) and ``detail`` (what was found, for a human).
-    slow : the input rows of the trips dropped as ``too_slow`` (None: not kept).
+    slow
+        The input rows of the trips dropped as ``too_slow`` (None: not kept).
     """
 
     trips: pd.DataFrame
@@ -188,11 +191,15 @@ def clean_trips(
 
     Parameters
     ----------
-    trips : validated trips with ``trip_id``, ``depart_s``, ``arrival_s`` and ``edges``
+    trips
+        Validated trips with ``trip_id``, ``depart_s``, ``arrival_s`` and ``edges``
         (SUMO edge ids in driving order).
-    edges : edge table indexed by ``edge_id`` with ``length_m``.
-    successors : edge id → the edge ids reachable from it through a junction connection.
-    min_speed_mph, max_speed_mph : plausible average speeds in miles per hour.
+    edges
+        Edge table indexed by ``edge_id`` with ``length_m``.
+    successors
+        Edge id → the edge ids reachable from it through a junction connection.
+    min_speed_mph, max_speed_mph
+        Plausible average speeds in miles per hour.
 
     Returns
     -------

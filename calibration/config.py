@@ -35,7 +35,8 @@ def _form_schema(schema: dict[str, Any], cls: type[BaseModel]) -> None:
     properties = schema.get("properties", {})
     for name, field in cls.model_fields.items():
         if name in properties and field.default_factory is not None and "default" not in properties[name]:
-            properties[name]["default"] = json.loads(json.dumps(field.default_factory(), default=str))
+            default = field.get_default(call_default_factory=True)
+            properties[name]["default"] = json.loads(json.dumps(default, default=str))
     ordered = [n for n in FORM_ORDER if n in properties] + [n for n in properties if n not in FORM_ORDER]
     for position, name in enumerate(ordered):
         properties[name]["position"] = position
@@ -421,7 +422,8 @@ def load_config(path: Path, overrides: dict[str, Any] | None = None) -> RunConfi
     return validate_config(raw, source=str(path))
 
 
-def validate_config(raw: dict[str, Any], *, source: str = "configuration", model: type[M] = RunConfig) -> M:
+def validate_config(raw: dict[str, Any], *, source: str = "configuration",
+                    model: type[M] = RunConfig) -> M:  # type: ignore[assignment]  # mypy: no TypeVar defaults (#3737)
     """Return a RunConfig (or ``model``), turning pydantic's errors into one ConfigError naming each key."""
     try:
         return model.model_validate(raw)

@@ -35,9 +35,11 @@ class Demand:
 
     Attributes
     ----------
-    vehicles : ``vehicle_id``, ``depart_s``, ``path_id`` (−1 for a probe whose own route
+    vehicles
+        ``vehicle_id``, ``depart_s``, ``path_id`` (−1 for a probe whose own route
         is used), ``interval``, ``is_probe``, ``trip_id`` (probes only), ``edges``.
-    routes : the distinct routes, ``route_id`` → edges (shared by vehicles in the file).
+    routes
+        The distinct routes, ``route_id`` → edges (shared by vehicles in the file).
     """
 
     vehicles: pd.DataFrame
@@ -118,13 +120,17 @@ def build_demand(
 
     Parameters
     ----------
-    path_vehicles : ``interval``, ``path_id``, ``vehicles`` (whole vehicles from rounding).
-    paths : the path set (``path_id``, ``origin_zone``, ``destination_zone``, ``edges``).
-    trips : the cleaned probe trips with ``path_id`` (their representative path),
+    path_vehicles
+        ``interval``, ``path_id``, ``vehicles`` (whole vehicles from rounding).
+    paths
+        The path set (``path_id``, ``origin_zone``, ``destination_zone``, ``edges``).
+    trips
+        The cleaned probe trips with ``path_id`` (their representative path),
         ``date``, ``depart_s``, ``edges``, and optionally ``weight``: how many observed
         trips each stands for in the departure profile (default 1; see
         :meth:`calibration.cleaning.CleaningResult.departure_weights`).
-    reference_date : the day whose probes replay as tagged vehicles; default the day
+    reference_date
+        The day whose probes replay as tagged vehicles; default the day
         with the most probe trips. None of them if ``reference_date`` is False.
     """
     rng = np.random.default_rng(seed)

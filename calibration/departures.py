@@ -40,12 +40,16 @@ def window_factors(
 
     Parameters
     ----------
-    trips : probe trips with ``depart_s``, ``edges`` and ``exit_times_s``.
-    counts : ``edge_id``, ``begin_s``, ``end_s``, ``count``; windows that lie inside one
+    trips
+        Probe trips with ``depart_s``, ``edges`` and ``exit_times_s``.
+    counts
+        ``edge_id``, ``begin_s``, ``end_s``, ``count``; windows that lie inside one
         interval are used, the others (a window across an interval boundary or one
         covering its whole interval) carry no profile within an interval.
-    min_probe_entries : a link's probe entries an interval needs before its profile is read.
-    max_factor : factors are clipped to ``[1 / max_factor, max_factor]``.
+    min_probe_entries
+        A link's probe entries an interval needs before its profile is read.
+    max_factor
+        Factors are clipped to ``[1 / max_factor, max_factor]``.
 
     Returns
     -------
@@ -119,8 +123,10 @@ def counts_by_departure(
 
     Returns
     -------
-    The counts with ``count`` re-timed (the other columns as given), and a table
-    ``edge_id``, ``interval``, ``departing``, ``entering``, ``factor``.
+    counts : pandas.DataFrame
+        The counts with ``count`` re-timed (the other columns as given).
+    factors : pandas.DataFrame
+        ``edge_id``, ``interval``, ``departing``, ``entering``, ``factor``.
     """
     if not max_factor >= 1:
         msg = f"`max_factor` must be at least 1, got {max_factor!r}."

@@ -99,29 +99,49 @@ class ScenarioFit:
 
     Attributes
     ----------
-    n_trips : full-scale trips in the demand (the vehicles of its route file).
-    loaded_share, inserted_share : shares of them SUMO read, and put on the network.
-    throughput : share of them that arrived by ``horizon_s``.
-    horizon_s : end of the simulated day for ``throughput`` (last interval end + grace).
-    teleports : SUMO's count of vehicles teleported out of a jam.
-    n_tagged : tagged probe trips departing in the main intervals.
-    n_compared : those of them that arrived (the trips the travel-time figures are over).
-    mse_s2, rmse_s, mape, within_15pct : travel-time fit over the ``n_compared`` trips.
-    n_slow : those of them below cleaning's speed rule (``slow`` in ``observed``).
-    mse_s2_paper_rule : the MSE over the compared trips without the slow ones (the paper's rule).
-    loss_s2 : SPSA's loss L(θ) of this run (unfinished tagged trips charged a lower bound).
-    mean_simulated_s, mean_observed_s : mean travel times over the ``n_compared`` trips.
-    geh_share_below_5 : share of counted link windows with GEH < 5 (NaN without routes).
-    n_count_windows : counted link windows compared.
-    by_interval : one row per time-of-day interval with the figures above.
-    trips : one row per tagged probe trip: observed and simulated route length (summed
+    n_trips
+        Full-scale trips in the demand (the vehicles of its route file).
+    loaded_share, inserted_share
+        Shares of them SUMO read, and put on the network.
+    throughput
+        Share of them that arrived by ``horizon_s``.
+    horizon_s
+        End of the simulated day for ``throughput`` (last interval end + grace).
+    teleports
+        SUMO's count of vehicles teleported out of a jam.
+    n_tagged
+        Tagged probe trips departing in the main intervals.
+    n_compared
+        Those of them that arrived (the trips the travel-time figures are over).
+    mse_s2, rmse_s, mape, within_15pct
+        Travel-time fit over the ``n_compared`` trips.
+    n_slow
+        Those of them below cleaning's speed rule (``slow`` in ``observed``).
+    mse_s2_paper_rule
+        The MSE over the compared trips without the slow ones (the paper's rule).
+    loss_s2
+        SPSA's loss L(θ) of this run (unfinished tagged trips charged a lower bound).
+    mean_simulated_s, mean_observed_s
+        Mean travel times over the ``n_compared`` trips.
+    geh_share_below_5
+        Share of counted link windows with GEH < 5 (NaN without routes).
+    n_count_windows
+        Counted link windows compared.
+    by_interval
+        One row per time-of-day interval with the figures above.
+    trips
+        One row per tagged probe trip: observed and simulated route length (summed
         edge lengths, ``sumo_route_length_m`` beside it), travel time and speed.
-    counts : one row per counted link window: observed and simulated vehicles, GEH.
-    edges : one row per edge the compared trips drove, the edges whose trips carry most
+    counts
+        One row per counted link window: observed and simulated vehicles, GEH.
+    edges
+        One row per edge the compared trips drove, the edges whose trips carry most
         of the squared error first (:func:`edge_errors`).
-    trip_length_m : route length (summed edge lengths) of every full-scale trip that
+    trip_length_m
+        Route length (summed edge lengths) of every full-scale trip that
         arrived, for the length distribution.
-    summary : SUMO's run summary (``SimulationResult.summary``).
+    summary
+        SUMO's run summary (``SimulationResult.summary``).
     """
 
     n_trips: int
@@ -178,17 +198,24 @@ def evaluate_scenario(
 
     Parameters
     ----------
-    sim : the SUMO run; GEH needs its routes (``run_simulation(record_routes=True)``).
-    observed : ``vehicle_id``, ``depart_s``, ``observed_s`` and optional ``slow`` of the
+    sim
+        The SUMO run; GEH needs its routes (``run_simulation(record_routes=True)``).
+    observed
+        ``vehicle_id``, ``depart_s``, ``observed_s`` and optional ``slow`` of the
         tagged probe trips (``calibration.supply.observed_travel_times``).
-    counts : ``edge_id``, ``begin_s``, ``end_s``, ``count`` and optional ``weight``;
+    counts
+        ``edge_id``, ``begin_s``, ``end_s``, ``count`` and optional ``weight``;
         windows of weight 0 are left out.
-    vehicles : the demand's full-scale vehicles: ``vehicle_id``, ``depart_s``, ``edges``
+    vehicles
+        The demand's full-scale vehicles: ``vehicle_id``, ``depart_s``, ``edges``
         and optional ``interval`` (else taken from ``depart_s``).
-    intervals_s : the time-of-day intervals ``(begin_s, end_s)``; the first is warm-up,
+    intervals_s
+        The time-of-day intervals ``(begin_s, end_s)``; the first is warm-up,
         the last cool-down.
-    edge_length_m : edge id → length, for the observed route length of tagged trips.
-    grace_s : how long after the last interval's end a trip may still arrive to count
+    edge_length_m
+        Edge id → length, for the observed route length of tagged trips.
+    grace_s
+        How long after the last interval's end a trip may still arrive to count
         as completed.
 
     Raises
@@ -265,19 +292,23 @@ def edge_errors(trips: pd.DataFrame, routes: pd.Series, counted_edges: Sequence[
 
     Parameters
     ----------
-    trips : the compared trips: ``vehicle_id``, ``observed_s``, ``simulated_s``.
-    routes : vehicle id → the edges of its observed route (an edge driven twice counts once).
-    counted_edges : the edges with link counts, flagged in the ``counted`` column.
+    trips
+        The compared trips: ``vehicle_id``, ``observed_s``, ``simulated_s``.
+    routes
+        Vehicle id → the edges of its observed route (an edge driven twice counts once).
+    counted_edges
+        The edges with link counts, flagged in the ``counted`` column.
 
     Returns
     -------
-    One row per edge: ``edge_id``, ``n_trips`` (compared trips that drove it),
-    ``trip_share`` (of all compared trips), ``error_share`` (their summed squared error
-    over all trips'), ``excess_share`` (``error_share − trip_share``: how much more of the
-    error than of the trips they carry), ``mse_s2`` and ``mean_error_s`` (simulated −
-    observed, negative where the model is too fast) of those trips, and ``counted``.
-    Sorted by ``excess_share``, largest first. The shares overlap (a trip drives many
-    edges), so they do not sum to one.
+    pandas.DataFrame
+        One row per edge: ``edge_id``, ``n_trips`` (compared trips that drove it),
+        ``trip_share`` (of all compared trips), ``error_share`` (their summed squared error
+        over all trips'), ``excess_share`` (``error_share − trip_share``: how much more of the
+        error than of the trips they carry), ``mse_s2`` and ``mean_error_s`` (simulated −
+        observed, negative where the model is too fast) of those trips, and ``counted``.
+        Sorted by ``excess_share``, largest first. The shares overlap (a trip drives many
+        edges), so they do not sum to one.
     """
     columns = ["edge_id", "n_trips", "trip_share", "error_share", "excess_share", "mse_s2",
                "mean_error_s", "counted"]

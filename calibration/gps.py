@@ -41,13 +41,19 @@ class GpsSettings:
 
     Attributes
     ----------
-    trip_gap_s : a vehicle's trace is split where no fix came for this long, or where it
+    trip_gap_s
+        A vehicle's trace is split where no fix came for this long, or where it
         stood within ``stop_radius_m`` for this long (s).
-    stop_radius_m : how far a standing vehicle's fixes may scatter (m).
-    max_speed_mps : faster than this between two fixes is an impossible jump (m/s).
-    min_points : fewer fixes than this and a trip is rejected.
-    bounds_margin_m : fixes further than this outside the network's bounding box reject their trip (m).
-    timezone : local zone of time stamps (e.g. ``Europe/Berlin``); None keeps the column's own zone.
+    stop_radius_m
+        How far a standing vehicle's fixes may scatter (m).
+    max_speed_mps
+        Faster than this between two fixes is an impossible jump (m/s).
+    min_points
+        Fewer fixes than this and a trip is rejected.
+    bounds_margin_m
+        Fixes further than this outside the network's bounding box reject their trip (m).
+    timezone
+        Local zone of time stamps (e.g. ``Europe/Berlin``); None keeps the column's own zone.
     """
 
     trip_gap_s: float = 300.0
@@ -64,13 +70,17 @@ class GpsPoints:
 
     Attributes
     ----------
-    points : one row per fix of a valid trip, sorted by trip and time: ``trip_id``,
+    points
+        One row per fix of a valid trip, sorted by trip and time: ``trip_id``,
         ``date`` (the local day of the trip's first fix), ``time_s`` (seconds since that
         day's local midnight; past 86,400 for a trip over midnight), ``lon``, ``lat`` and the
         optional columns given.
-    rejected : one row per rejected trip: ``trip_id``, ``reason``, ``detail``, ``n_points``.
-    n_input_points : fixes read.
-    n_outliers_dropped : lone fixes far from both neighbours, dropped from valid trips.
+    rejected
+        One row per rejected trip: ``trip_id``, ``reason``, ``detail``, ``n_points``.
+    n_input_points
+        Fixes read.
+    n_outliers_dropped
+        Lone fixes far from both neighbours, dropped from valid trips.
     """
 
     points: pd.DataFrame

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -46,21 +46,33 @@ class MatchSettings:
 
     Attributes
     ----------
-    matcher : ``fastmm`` (default) or ``sumolib`` (``sumolib.route.mapTrace``).
-    gps_error_m : standard deviation of a fix's position (m); the HMM's emission width.
-    search_radius_m : candidate roads around a fix (m); None: max(50, 4 x gps_error_m).
-    max_candidates : candidate roads per fix.
-    reverse_tolerance_m : how far a fix may fall back along the same edge (noise, m); None: gps_error_m.
-    table_bound_m : the shortest-path table's distance bound (m); None: sized from the sampling
+    matcher
+        ``fastmm`` (default) or ``sumolib`` (``sumolib.route.mapTrace``).
+    gps_error_m
+        Standard deviation of a fix's position (m); the HMM's emission width.
+    search_radius_m
+        Candidate roads around a fix (m); None: max(50, 4 x gps_error_m).
+    max_candidates
+        Candidate roads per fix.
+    reverse_tolerance_m
+        How far a fix may fall back along the same edge (noise, m); None: gps_error_m.
+    table_bound_m
+        The shortest-path table's distance bound (m); None: sized from the sampling
         interval (`table_bound_for`).
-    max_mean_distance_m : trips whose fixes lie further from the matched road on average are
+    max_mean_distance_m
+        Trips whose fixes lie further from the matched road on average are
         rejected as poorly matched (m).
-    min_matched_share : trips with a smaller share of fixes on the matched route are rejected.
-    max_repair_m : longest path the router may insert to join two matched pieces (m).
-    max_loop_m : a route back onto an edge it drove less than this before is a matching loop, cut (m).
-    max_spur_m : an out-and-back into a side street shorter than this, where a direct turn exists,
+    min_matched_share
+        Trips with a smaller share of fixes on the matched route are rejected.
+    max_repair_m
+        Longest path the router may insert to join two matched pieces (m).
+    max_loop_m
+        A route back onto an edge it drove less than this before is a matching loop, cut (m).
+    max_spur_m
+        An out-and-back into a side street shorter than this, where a direct turn exists,
         is a matching spur, cut (m).
-    end_tolerance_m : a trip's first (last) fix this close to its edge's end (start) puts the
+    end_tolerance_m
+        A trip's first (last) fix this close to its edge's end (start) puts the
         trip's start (end) on the next (previous) edge (m); None: 2.5 x gps_error_m.
     """
 
@@ -110,12 +122,18 @@ class MatchGraph:
 
     Attributes
     ----------
-    net_file : the SUMO network.
-    edge_ids : SUMO edge id of each graph edge (its integer id is the position).
-    shapes_xy : each edge's shape in the network's projected coordinates (m).
-    shape_length_m : each shape's length (positions along a route are measured on shapes).
-    successors : edge id → edge ids a passenger car may turn into (SUMO's connections).
-    digest : SHA-256 of the graph's contents (ids, nodes, shapes): the table cache's key.
+    net_file
+        The SUMO network.
+    edge_ids
+        SUMO edge id of each graph edge (its integer id is the position).
+    shapes_xy
+        Each edge's shape in the network's projected coordinates (m).
+    shape_length_m
+        Each shape's length (positions along a route are measured on shapes).
+    successors
+        Edge id → edge ids a passenger car may turn into (SUMO's connections).
+    digest
+        SHA-256 of the graph's contents (ids, nodes, shapes): the table cache's key.
     """
 
     net_file: Path
@@ -127,7 +145,7 @@ class MatchGraph:
     successors: dict[str, set[str]]
     digest: str
     index: dict[str, int] = field(repr=False)
-    net: object = field(repr=False)  # sumolib.net.Net
+    net: Any = field(repr=False)  # sumolib.net.Net (sumolib has no type information)
     _tree: object = field(default=None, repr=False)
     _predecessors: dict | None = field(default=None, repr=False)
 
@@ -232,8 +250,8 @@ def build_fastmm_matcher(graph: MatchGraph, table_bound_m: float, cache_dir: Pat
 
 @dataclass(frozen=True)
 class _FastmmMatcher:
-    matcher: object
-    network: object
+    matcher: Any  # fastmm's matcher and network (fastmm has no type information)
+    network: Any
 
     def match(self, *args, **kwargs):
         return self.matcher.match(*args, **kwargs)
@@ -477,8 +495,9 @@ def _router(graph: MatchGraph, source: str, target: str, max_m: float) -> list |
     return path
 
 
-def remove_short_loops(edges: list[str], lengths_m: np.ndarray, max_loop_m: float) -> np.ndarray:
-    """Return, for each edge of ``edges``, its position in the route without short loops (-1: cut).
+def remove_short_loops(edges: list[str], lengths_m: np.ndarray,
+                       max_loop_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return each edge's position in the route without short loops (-1: cut), and the kept mask.
 
     A route that comes back onto an edge it has just driven, within ``max_loop_m``, went
     round a block or back and forth on a two-way street only in the matcher: a fix
@@ -561,16 +580,22 @@ class MatchResult:
 
     Attributes
     ----------
-    trips : the matched trips in the trip contract (``trip_id``, ``date``, ``depart_s``,
+    trips
+        The matched trips in the trip contract (``trip_id``, ``date``, ``depart_s``,
         ``arrival_s``, ``edges``, ``exit_times_s``, origin and destination lon/lat).
-    quality : one row per trip, matched or rejected: ``n_fixes``, ``matched_share``,
+    quality
+        One row per trip, matched or rejected: ``n_fixes``, ``matched_share``,
         ``mean_distance_m``, ``p95_distance_m``, ``inserted_edges`` (by the router),
         ``dropped_edges`` (reached by no drivable path), ``pieces``, ``status``
         (``matched`` / ``rejected``), ``reason``, first fix ``lon``/``lat``.
-    match_s : seconds spent matching (not counting the table build).
-    table_build_s : seconds spent building or loading the shortest-path table.
-    table_bound_m : the table's bound.
-    worker_peak_rss_mb : the largest peak RSS of a worker process (`match_trips_parallel`), MB.
+    match_s
+        Seconds spent matching (not counting the table build).
+    table_build_s
+        Seconds spent building or loading the shortest-path table.
+    table_bound_m
+        The table's bound.
+    worker_peak_rss_mb
+        The largest peak RSS of a worker process (`match_trips_parallel`), MB.
     """
 
     trips: pd.DataFrame
@@ -644,6 +669,7 @@ def _trip_from_trace(graph: MatchGraph, trace: MatchedTrace, t: np.ndarray,
     n = len(t)
     matched = trace.fix_piece >= 0
     distance = trace.fix_distance_m[matched]
+    row: dict[str, Any]  # counts, shares and the status text of one trip
     row = {"n_fixes": n, "matched_share": float(matched.mean()) if n else 0.0,
            "mean_distance_m": float(distance.mean()) if distance.size else np.nan,
            # np.percentile costs more than the rest of a trip's bookkeeping; the same 95th percentile (linear)

@@ -106,14 +106,18 @@ def link_hour_flows(
 
     Parameters
     ----------
-    trips : ``depart_s``, ``edges`` (list of edge ids) and ``exit_times_s`` (one time per
+    trips
+        ``depart_s``, ``edges`` (list of edge ids) and ``exit_times_s`` (one time per
         edge), e.g. ``SimulationResult.trips`` of a run with recorded routes.
-    edges : report exactly these edges, with a row for every edge and period between
+    edges
+        Report exactly these edges, with a row for every edge and period between
         ``begin_s`` and ``end_s`` (zeros included), so that GEH over all links sees the
         link-hours without traffic too; entries on other edges are left out. None
         reports the edge-periods with at least one entry.
-    begin_s, end_s : the time window in seconds since midnight.
-    period_s : length of a period in seconds.
+    begin_s, end_s
+        The time window in seconds since midnight.
+    period_s
+        Length of a period in seconds.
 
     Returns
     -------
@@ -190,10 +194,12 @@ def interval_flows(flows: pd.DataFrame, *, intervals_s: Sequence[tuple[float, fl
 
     Parameters
     ----------
-    flows : ``edge_id``, ``hour``, ``flow`` as from :func:`link_hour_flows` (``hour`` is
+    flows
+        ``edge_id``, ``hour``, ``flow`` as from :func:`link_hour_flows` (``hour`` is
         the period index for ``period_s``). A period belongs to the interval its start
         falls in; periods in no interval are left out.
-    intervals_s : ``(begin_s, end_s)`` per interval.
+    intervals_s
+        ``(begin_s, end_s)`` per interval.
 
     Returns
     -------

@@ -29,13 +29,17 @@ class Network:
 
     Attributes
     ----------
-    net_file : the .net.xml it was read from.
-    edges : DataFrame indexed by ``edge_id``: ``from_node``, ``to_node``, ``length_m``,
+    net_file
+        The .net.xml it was read from.
+    edges
+        DataFrame indexed by ``edge_id``: ``from_node``, ``to_node``, ``length_m``,
         ``speed_limit_mps``, ``lanes`` (passenger lanes), ``priority``, ``type``, ``name``,
         ``signalised`` (the edge ends at a traffic light), ``lon``, ``lat`` (midpoint),
         ``shape_lonlat`` (list of (lon, lat)).
-    successors : edge id → set of edge ids a passenger car can turn into.
-    has_geo : whether the network is geo-referenced (lon/lat are real).
+    successors
+        Edge id → set of edge ids a passenger car can turn into.
+    has_geo
+        Whether the network is geo-referenced (lon/lat are real).
     """
 
     net_file: Path
@@ -119,7 +123,7 @@ def _xml_size(path: Path, gzipped: bool) -> int:
 
 def _root_element(path: Path, gzipped: bool, kind: str) -> str:
     """Return the name of the first element of an XML file, reading at most a few MB."""
-    parser = ET.XMLPullParser(events=("start",))
+    parser: ET.XMLPullParser[ET.Element] = ET.XMLPullParser(events=("start",))
     try:
         with (gzip.open if gzipped else open)(path, "rb") as fh:
             for _ in range(64):  # 64 × 64 KiB: far more than any prolog
@@ -127,8 +131,10 @@ def _root_element(path: Path, gzipped: bool, kind: str) -> str:
                 if not chunk:
                     break
                 parser.feed(chunk)
-                for _, elem in parser.read_events():
-                    return elem.tag.rsplit("}", 1)[-1]
+                for event in parser.read_events():
+                    elem = event[-1]
+                    if isinstance(elem, ET.Element):  # a "start" event (typeshed types the other kinds too)
+                        return elem.tag.rsplit("}", 1)[-1]
     except (ET.ParseError, OSError, EOFError, UnicodeDecodeError) as exc:
         msg = f"{path} is not a {kind} file: it is not readable XML ({exc})."
         raise InputError(msg) from exc

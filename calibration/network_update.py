@@ -44,16 +44,20 @@ class SpeedUpdate:
 
     Attributes
     ----------
-    speeds : one row per edge of the edge table, in its order: ``edge_id``,
+    speeds
+        One row per edge of the edge table, in its order: ``edge_id``,
         ``observations`` (off-peak traversals used), ``free_flow_speed_mps`` (the
         percentile of those traversal speeds, NaN without any), ``signalised``
         (the edge ends at a traffic light), ``typical_ratio`` (the ratio its speed was
         read against), ``relative_speed`` (free-flow speed ÷ old limit ÷
         ``typical_ratio``), ``old_speed_mps``, ``new_speed_mps`` and ``updated``
         (whether the edge took a new limit).
-    percentile : the percentile of the off-peak speeds that was used.
-    min_observations : the fewest off-peak traversals an edge needed to be updated.
-    typical_ratios : kind of edge (``"signalised"``, ``"unsignalised"``) → the median
+    percentile
+        The percentile of the off-peak speeds that was used.
+    min_observations
+        The fewest off-peak traversals an edge needed to be updated.
+    typical_ratios
+        Kind of edge (``"signalised"``, ``"unsignalised"``) → the median
         ratio of free-flow speed to limit over its covered edges, which the relative
         rule reads its edges against (the absolute rule reads every edge against 1.0);
         NaN for a kind with too few covered edges to tell (under the relative rule its
@@ -140,22 +144,33 @@ def free_flow_speed_limits(
 
     Parameters
     ----------
-    trips : validated trips with ``edges`` and ``exit_times_s`` (one exit time per
+    trips
+        Validated trips with ``edges`` and ``exit_times_s`` (one exit time per
         edge, seconds since that day's midnight).
-    edges : edge table indexed by ``edge_id`` with ``length_m`` and ``speed_limit_mps``,
+    edges
+        Edge table indexed by ``edge_id`` with ``length_m`` and ``speed_limit_mps``,
         and optionally ``signalised`` (bool, as :func:`calibration.network.read_network`
         gives it).
-    percentile : which percentile of the off-peak speeds becomes the limit, in [0, 100].
-    min_observations : fewest off-peak traversals an edge needs to be updated.
-    free_flow_intervals_s : ``(start_s, end_s)`` windows since midnight, start
+    percentile
+        Which percentile of the off-peak speeds becomes the limit, in [0, 100].
+    min_observations
+        Fewest off-peak traversals an edge needs to be updated.
+    free_flow_intervals_s
+        ``(start_s, end_s)`` windows since midnight, start
         inclusive and end exclusive; a window with ``start_s > end_s`` wraps midnight.
         Entry times past midnight (``>= 86400``) are taken modulo one day.
-    max_speed_ratio : cap on the new limit as a multiple of the current one, or None.
-    min_speed_ratio : floor on the new limit as a multiple of the current one, or None.
-    min_edge_time_s : edges crossed faster than this at their current limit are not updated.
-    relative : read the free-flow speeds against the network's typical ratio to the limits.
-    tolerance : smallest relative change of a limit that is made, in [0, 1).
-    min_kind_edges : fewest covered edges of a kind for its typical ratio to be read.
+    max_speed_ratio
+        Cap on the new limit as a multiple of the current one, or None.
+    min_speed_ratio
+        Floor on the new limit as a multiple of the current one, or None.
+    min_edge_time_s
+        Edges crossed faster than this at their current limit are not updated.
+    relative
+        Read the free-flow speeds against the network's typical ratio to the limits.
+    tolerance
+        Smallest relative change of a limit that is made, in [0, 1).
+    min_kind_edges
+        Fewest covered edges of a kind for its typical ratio to be read.
 
     Returns
     -------

@@ -32,16 +32,25 @@ class ParameterSpec:
 
     Attributes
     ----------
-    name : the name trajcal uses (and the configuration names).
-    sumo : the SUMO option (``--meso-tauff``) or vType attribute (``speedFactor``).
-    kind : ``"option"`` or ``"vtype"``.
-    default, lower, upper : default value and bounds (ignored for categorical).
-    choices : the values of a categorical parameter, in order.
-    integer : round to a whole number before handing to SUMO.
-    unit : for reports.
-    unlimited : SUMO's value for "no limit" (``--max-depart-delay -1``: wait forever), taken
+    name
+        The name trajcal uses (and the configuration names).
+    sumo
+        The SUMO option (``--meso-tauff``) or vType attribute (``speedFactor``).
+    kind
+        ``"option"`` or ``"vtype"``.
+    default, lower, upper
+        Default value and bounds (ignored for categorical).
+    choices
+        The values of a categorical parameter, in order.
+    integer
+        Round to a whole number before handing to SUMO.
+    unit
+        For reports.
+    unlimited
+        SUMO's value for "no limit" (``--max-depart-delay -1``: wait forever), taken
         at the top of the range: u = 1 maps to it, so the value grows with u up to no limit.
-    requires : values of other parameters without which this one cannot change a run (the
+    requires
+        Values of other parameters without which this one cannot change a run (the
         rerouting period needs vehicles with a rerouting device); the screening moves it
         from a point where they hold.
     """

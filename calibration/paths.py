@@ -30,13 +30,16 @@ class PathSet:
 
     Attributes
     ----------
-    paths : one row per representative path, ordered by OD pair and then by trips
+    paths
+        One row per representative path, ordered by OD pair and then by trips
         (most first): ``path_id`` (0 .. M-1), ``od_id``, ``origin_zone``,
         ``destination_zone``, ``edges`` (list of edge ids), ``length_m`` (sum of the
         lengths of its edges in driving order), ``n_trips`` (observed trips in its
         cluster) and ``n_variants`` (distinct edge sequences in its cluster).
-    trip_path : trip_id → path_id of the representative of the trip's cluster.
-    od_pairs : one row per OD pair, sorted by origin then destination zone:
+    trip_path
+        Trip_id → path_id of the representative of the trip's cluster.
+    od_pairs
+        One row per OD pair, sorted by origin then destination zone:
         ``od_id`` (0 .. N-1), ``origin_zone``, ``destination_zone``, ``n_trips`` and
         ``n_paths``.
     """
@@ -123,13 +126,19 @@ def build_path_set(
 
     Parameters
     ----------
-    trips : cleaned trips with ``trip_id``, ``edges``, ``origin_zone`` and
+    trips
+        Cleaned trips with ``trip_id``, ``edges``, ``origin_zone`` and
         ``destination_zone`` (e.g. from :func:`calibration.zoning.trip_zones`).
-    edge_length_m : edge id → length in metres (``edges["length_m"]``).
-    linkage : ``scipy.cluster.hierarchy.linkage`` method, one of :data:`LINKAGES`.
-    distance_threshold : cut height on ``1 - J``, in [0, 1].
-    max_paths_per_od : most representative paths per OD pair, or None for no limit.
-    keep_first_edge : never cluster sequences that start on different edges.
+    edge_length_m
+        Edge id → length in metres (``edges["length_m"]``).
+    linkage
+        ``scipy.cluster.hierarchy.linkage`` method, one of :data:`LINKAGES`.
+    distance_threshold
+        Cut height on ``1 - J``, in [0, 1].
+    max_paths_per_od
+        Most representative paths per OD pair, or None for no limit.
+    keep_first_edge
+        Never cluster sequences that start on different edges.
 
     Returns
     -------

@@ -31,11 +31,14 @@ class PenetrationCheck:
 
     Attributes
     ----------
-    links : per counted link ``edge_id``, ``count`` (vehicles per day in its windows),
+    links
+        Per counted link ``edge_id``, ``count`` (vehicles per day in its windows),
         ``probe_entries`` (per day), ``implied_rate``, ``configured_rate``, ``ratio``
         (implied ÷ configured), ``flagged``.
-    intervals : the same per time-of-day interval (``label``), over every counted link.
-    warnings : one sentence per flagged link or interval.
+    intervals
+        The same per time-of-day interval (``label``), over every counted link.
+    warnings
+        One sentence per flagged link or interval.
     """
 
     links: pd.DataFrame

@@ -31,13 +31,19 @@ class CheckedInputs:
 
     Attributes
     ----------
-    network : the parsed network (None for an OpenStreetMap extract, converted later).
-    trips, counts : the validated tables (``trips`` is None when they come as raw GPS points,
+    network
+        The parsed network (None for an OpenStreetMap extract, converted later).
+    trips, counts
+        The validated tables (``trips`` is None when they come as raw GPS points,
         matched later).
-    trips_summary : one line saying what the trips input holds.
-    needed_bytes : folder → the disk space its known outputs need at least.
-    penetration : the probes' implied penetration rate per counted link and interval.
-    warnings : plausibility warnings, one sentence each.
+    trips_summary
+        One line saying what the trips input holds.
+    needed_bytes
+        Folder → the disk space its known outputs need at least.
+    penetration
+        The probes' implied penetration rate per counted link and interval.
+    warnings
+        Plausibility warnings, one sentence each.
     """
 
     network: network.Network | None

@@ -37,6 +37,7 @@ from calibration.plausibility import OFF_FACTOR, PenetrationCheck
 
 if TYPE_CHECKING:  # for the signatures only
     import geopandas
+    from matplotlib.typing import RcKeyType
 
     from calibration.assignment import IntervalSystem
     from calibration.network import Network
@@ -68,8 +69,9 @@ __all__ = [
     "write_report",
 ]
 
-_FONT = {"font.size": 11, "axes.titlesize": 12, "axes.labelsize": 11, "legend.fontsize": 9,
-         "xtick.labelsize": 9, "ytick.labelsize": 9, "figure.titlesize": 13}
+_FONT: dict[RcKeyType, Any] = {
+    "font.size": 11, "axes.titlesize": 12, "axes.labelsize": 11, "legend.fontsize": 9,
+    "xtick.labelsize": 9, "ytick.labelsize": 9, "figure.titlesize": 13}
 _SCATTER_MAX = 3000  # above this many points a scatter becomes a hexbin
 _COLORS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
            "#7f7f7f", "#bcbd22", "#17becf"]

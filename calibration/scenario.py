@@ -69,16 +69,22 @@ def write_scenario(
 
     Parameters
     ----------
-    out_dir : the folder; written beside it under a temporary name and renamed, so it is
+    out_dir
+        The folder; written beside it under a temporary name and renamed, so it is
         complete or absent (a folder there before is replaced whole).
-    parameters : supply parameters by trajcal name; options go into the configuration,
+    parameters
+        Supply parameters by trajcal name; options go into the configuration,
         vehicle-type attributes into ``vtype.add.xml``.
-    additional_files : further SUMO additional files, copied in under their own names.
-    taz_file : the zones as a SUMO TAZ file, copied in as ``zones.taz.xml`` and loaded
+    additional_files
+        Further SUMO additional files, copied in under their own names.
+    taz_file
+        The zones as a SUMO TAZ file, copied in as ``zones.taz.xml`` and loaded
         after the other additional files.
-    begin_s, end_s, seed, time_to_teleport_s : as in ``run_simulation``; ``end_s`` None
+    begin_s, end_s, seed, time_to_teleport_s
+        As in ``run_simulation``; ``end_s`` None
         runs until every vehicle has left.
-    record_routes : also write each vehicle's driven route with exit times (``vehroutes.xml``).
+    record_routes
+        Also write each vehicle's driven route with exit times (``vehroutes.xml``).
 
     Raises
     ------
@@ -281,7 +287,7 @@ def _output_files(config: Path) -> dict[str, Path]:
     wanted = {"tripinfo-output", "statistic-output", "vehroute-output", "error-log"}
     found = {}
     for elem in root.iter():
-        if elem.tag in wanted and elem.get("value"):
-            found[elem.tag] = (config.parent / elem.get("value")).resolve()
+        if elem.tag in wanted and (value := elem.get("value")):
+            found[elem.tag] = (config.parent / value).resolve()
     return found
 

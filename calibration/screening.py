@@ -44,6 +44,7 @@ import numpy as np
 import pandas as pd
 
 from calibration._errors import InputError
+from calibration.spsa import Evaluation
 
 __all__ = ["Move", "ScreeningDesign", "ScreeningResult", "morris_design", "oat_design", "screen",
            "screen_parameters"]
@@ -66,16 +67,24 @@ class ScreeningDesign:
 
     Attributes
     ----------
-    names : the screened parameters, in the order of the points' columns.
-    method : ``"oat"`` or ``"morris"``.
-    points : (n_runs, p) normalised points.
-    replicates : (n_runs,) replicate number of each run: 0 for the design (one shared seed),
+    names
+        The screened parameters, in the order of the points' columns.
+    method
+        ``"oat"`` or ``"morris"``.
+    points
+        (n_runs, p) normalised points.
+    replicates
+        (n_runs,) replicate number of each run: 0 for the design (one shared seed),
         1, 2, ... for the noise replicates at x0 (each another seed).
-    moves : the elementary effects the design measures.
-    noise_rows : the rows at x0 whose losses give the seed noise (replicate 0 included).
-    roles : what each run is, for logs and task names (``base``, ``context``, ``move``,
+    moves
+        The elementary effects the design measures.
+    noise_rows
+        The rows at x0 whose losses give the seed noise (replicate 0 included).
+    roles
+        What each run is, for logs and task names (``base``, ``context``, ``move``,
         ``noise``).
-    step : the normalised step of each move (Morris: Δ).
+    step
+        The normalised step of each move (Morris: Δ).
     """
 
     names: tuple[str, ...]
@@ -201,22 +210,35 @@ class ScreeningResult:
 
     Attributes
     ----------
-    names : the screened parameters.
-    kept : those whose effect exceeds the threshold (by the order of ``names``).
-    effect_s2 : mean change of the loss as the parameter rises by one step (s² for a
+    names
+        The screened parameters.
+    kept
+        Those whose effect exceeds the threshold (by the order of ``names``).
+    effect_s2
+        Mean change of the loss as the parameter rises by one step (s² for a
         travel-time MSE); a move down counts with its sign turned.
-    abs_effect_s2 : OAT: |ΔL|; Morris: μ*, the mean of |ΔL| over trajectories.
-    sigma_s2 : Morris: the standard deviation of ΔL over trajectories (interactions,
+    abs_effect_s2
+        OAT: |ΔL|; Morris: μ*, the mean of |ΔL| over trajectories.
+    sigma_s2
+        Morris: the standard deviation of ΔL over trajectories (interactions,
         non-linearity); NaN for OAT.
-    noise_s2 : the standard deviation of the loss over the replicate runs at x0 (seeds).
-    threshold_s2 : ``keep_ratio`` × √2 × ``noise_s2``.
-    base_loss_s2 : mean loss at x0 over the replicates.
-    nfev : runs evaluated (the screening's cost).
-    fallback : True when no effect exceeded the threshold and the largest was kept.
-    message : one sentence on the outcome.
-    losses : every run's loss, in design order; ``design`` the runs; ``info`` each run's
+    noise_s2
+        The standard deviation of the loss over the replicate runs at x0 (seeds).
+    threshold_s2
+        ``keep_ratio`` × √2 × ``noise_s2``.
+    base_loss_s2
+        Mean loss at x0 over the replicates.
+    nfev
+        Runs evaluated (the screening's cost).
+    fallback
+        True when no effect exceeded the threshold and the largest was kept.
+    message
+        One sentence on the outcome.
+    losses
+        Every run's loss, in design order; ``design`` the runs; ``info`` each run's
         ``Evaluation.info`` when the batch function gave Evaluations.
-    wall_time_s : how long the batch of runs took.
+    wall_time_s
+        How long the batch of runs took.
     """
 
     names: tuple[str, ...]
@@ -267,9 +289,9 @@ class ScreeningResult:
 def screen(design: ScreeningDesign, losses: Sequence[float], *, keep_ratio: float = 2.0,
            info: Sequence[Mapping] = ()) -> ScreeningResult:
     """Return the screening result of ``design`` given each run's loss (in design order)."""
-    losses = np.asarray(losses, dtype=float)
-    if losses.shape != (design.n_runs,):
-        msg = f"the design has {design.n_runs} runs but {losses.shape} losses were given."
+    run_loss = np.asarray(losses, dtype=float)
+    if run_loss.shape != (design.n_runs,):
+        msg = f"the design has {design.n_runs} runs but {run_loss.shape} losses were given."
         raise InputError(msg)
     if keep_ratio < 0:
         msg = f"keep_ratio must be ≥ 0; got {keep_ratio}."
@@ -279,13 +301,13 @@ def screen(design: ScreeningDesign, losses: Sequence[float], *, keep_ratio: floa
     for move in design.moves:
         # the change of L as the parameter *rises* by one step (a move down counts with its sign turned)
         moved = design.points[move.end, move.index] - design.points[move.start, move.index]
-        changes[move.index].append((losses[move.end] - losses[move.start]) * design.step / moved)
+        changes[move.index].append((run_loss[move.end] - run_loss[move.start]) * design.step / moved)
     # a move that was not simulated (NaN) counts as no evidence, not as no effect
     effect = np.array([np.nanmean(c) if np.isfinite(c).any() else np.nan for c in changes])
     abs_effect = np.array([np.nanmean(np.abs(c)) if np.isfinite(c).any() else np.nan for c in changes])
     sigma = np.array([np.nanstd(c, ddof=1) if np.isfinite(c).sum() > 1 else np.nan for c in changes]) \
         if design.method == "morris" else np.full(p, np.nan)
-    noise_losses = losses[list(design.noise_rows)]
+    noise_losses = run_loss[list(design.noise_rows)]
     noise = float(np.std(noise_losses, ddof=1)) if len(noise_losses) > 1 else 0.0
     threshold = keep_ratio * np.sqrt(2.0) * noise
     over = np.nan_to_num(abs_effect, nan=-np.inf) > threshold
@@ -304,12 +326,13 @@ def screen(design: ScreeningDesign, losses: Sequence[float], *, keep_ratio: floa
         names=design.names, kept=kept, effect_s2=effect, abs_effect_s2=abs_effect, sigma_s2=sigma,
         noise_s2=noise, threshold_s2=float(threshold), base_loss_s2=float(np.mean(noise_losses)),
         keep_ratio=float(keep_ratio), nfev=design.n_runs, fallback=fallback, message=message,
-        losses=losses, design=design, info=tuple(info),
+        losses=run_loss, design=design, info=tuple(info),
     )
 
 
-#: A batch of runs: the points and each one's replicate number (0: the design's seed).
-BatchFunction = Callable[[list[np.ndarray], list[int]], Sequence[float]]
+#: A batch of runs: the points and each one's replicate number (0: the design's seed); each
+#: run's loss, or its ``Evaluation``.
+BatchFunction = Callable[[list[np.ndarray], list[int]], Sequence[float | Evaluation]]
 
 
 def screen_parameters(
@@ -336,6 +359,6 @@ def screen_parameters(
     outcomes = evaluate_batch(list(design.points), [int(r) for r in design.replicates])
     wall_time_s = time.perf_counter() - start
     # an Evaluation (calibration.spsa) carries its run's info beside the loss; a number is a loss
-    losses = [float(getattr(o, "loss", o)) for o in outcomes]
-    info = [dict(getattr(o, "info", None) or {}) for o in outcomes]
+    losses = [float(o.loss) if isinstance(o, Evaluation) else float(o) for o in outcomes]
+    info = [dict(o.info or {}) if isinstance(o, Evaluation) else {} for o in outcomes]
     return dataclasses.replace(screen(design, losses, keep_ratio=keep_ratio, info=info), wall_time_s=wall_time_s)

@@ -14,6 +14,7 @@ type that ``parameters`` describe).
 
 from __future__ import annotations
 
+import io
 import os
 import re
 import shutil
@@ -27,6 +28,7 @@ import xml.etree.ElementTree as ET
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import pandas as pd
@@ -127,14 +129,18 @@ class SimulationResult:
 
     Attributes
     ----------
-    trips : one row per loaded vehicle: ``vehicle_id``, ``depart_s`` (actual, NaN if
+    trips
+        One row per loaded vehicle: ``vehicle_id``, ``depart_s`` (actual, NaN if
         never inserted), ``arrival_s`` (NaN if not arrived), ``travel_time_s``,
         ``route_length_m``, ``time_loss_s``, ``depart_delay_s``, ``arrived``,
         ``edges`` (list of edge ids driven) and ``exit_times_s`` when routes were recorded.
-    summary : loaded, inserted, arrived, running, waiting, teleports, mean figures and
+    summary
+        Loaded, inserted, arrived, running, waiting, teleports, mean figures and
         ``wall_time_s``.
-    command : the SUMO command line, for a user who wants to re-run it.
-    teleports : one row per teleport (``vehicle_id``, ``time_s``, ``reason``) when the run
+    command
+        The SUMO command line, for a user who wants to re-run it.
+    teleports
+        One row per teleport (``vehicle_id``, ``time_s``, ``reason``) when the run
         logged them (``run_simulation(log_teleports=True)``), else None.
     """
 
@@ -245,22 +251,30 @@ def run_simulation(
 
     Parameters
     ----------
-    parameters : supply parameters by trajcal name (see ``calibration.parameters``);
+    parameters
+        Supply parameters by trajcal name (see ``calibration.parameters``);
         missing ones take SUMO's defaults.
-    microscopic : simulate with SUMO's microscopic model (``--mesosim false``) instead
+    microscopic
+        Simulate with SUMO's microscopic model (``--mesosim false``) instead
         of meso; the meso options of ``parameters`` then have no effect. Not part of the
         calibrated space: a twin city's truth may be simulated this way.
-    log_teleports : keep SUMO's warnings in its log and read each teleport from it
+    log_teleports
+        Keep SUMO's warnings in its log and read each teleport from it
         (``SimulationResult.teleports``: who, when, why).
-    end_s : stop the simulation here; None runs until every vehicle has left.
-    max_teleports : SUMO stops the run (``--max-num-teleports``) once more vehicles than
+    end_s
+        Stop the simulation here; None runs until every vehicle has left.
+    max_teleports
+        SUMO stops the run (``--max-num-teleports``) once more vehicles than
         this were teleported out of jams: a gridlocked run otherwise simulates for
         minutes of wall time (measured: 4-5 min against 5 s on the demo twin). Its
         outputs are kept and ``summary["gridlocked"]`` is 1; vehicles not yet loaded
         are missing from ``trips``.
-    timeout_s : wall-clock limit; a SUMO still running then is killed and the run fails.
-    keep_outputs : keep SUMO's XML outputs in ``work_dir`` (else a temporary folder is removed).
-    progress : called with the simulated time in seconds as SUMO reports it.
+    timeout_s
+        Wall-clock limit; a SUMO still running then is killed and the run fails.
+    keep_outputs
+        Keep SUMO's XML outputs in ``work_dir`` (else a temporary folder is removed).
+    progress
+        Called with the simulated time in seconds as SUMO reports it.
 
     Raises
     ------
@@ -276,7 +290,7 @@ def run_simulation(
             raise SimulationError(msg)
 
     owned = work_dir is None
-    out_dir = Path(tempfile.mkdtemp(prefix=f"{WORK_DIR_PREFIX}{os.getpid()}-")) if owned else Path(work_dir)
+    out_dir = Path(tempfile.mkdtemp(prefix=f"{WORK_DIR_PREFIX}{os.getpid()}-")) if work_dir is None else Path(work_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     try:
         vtype_file = write_vtype_file(out_dir / "vtype.add.xml", values)
@@ -324,8 +338,10 @@ def _run(
 
     def pump() -> None:
         assert proc.stdout is not None
+        # a pipe with the default buffering is a BufferedReader (typeshed says IO[bytes], without read1)
+        stdout = cast(io.BufferedReader, proc.stdout)
         buffer = b""
-        for chunk in iter(lambda: proc.stdout.read1(4096), b""):
+        for chunk in iter(lambda: stdout.read1(4096), b""):
             buffer = (buffer + chunk)[-8192:]
             for line in re.split(rb"[\r\n]", chunk):
                 if progress is not None and (match := _STEP.search(line)):

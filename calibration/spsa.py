@@ -139,7 +139,7 @@ class SPSAResult:
         ``info`` maps a key of the evaluations' ``info`` to ``"min"``, ``"max"`` or ``"sum"``
         over the iteration's evaluations, as column ``<key>_<how>`` (missing keys: NaN).
         """
-        how = {"min": np.nanmin, "max": np.nanmax, "sum": np.nansum}
+        how: dict[str, Callable[[list[float]], Any]] = {"min": np.nanmin, "max": np.nanmax, "sum": np.nansum}
         rows = []
         for rec in self.history:
             row: dict[str, Any] = {"k": rec.k}
@@ -384,14 +384,14 @@ def _iterate(
     if cap is not None and largest_step > cap:
         step *= cap / largest_step
     theta_next = np.clip(theta + step, o.lower, o.upper)
-    travel_times = [ev.total_travel_time_s for ev in evaluations]
+    travel_times = [ev.total_travel_time_s for ev in evaluations if ev.total_travel_time_s is not None]
     return SPSAIteration(
         k=k, theta=_frozen(theta),
         theta_plus=tuple(map(_frozen, plus)), theta_minus=tuple(map(_frozen, minus)),
         loss_plus=tuple(losses[0::2].tolist()), loss_minus=tuple(losses[1::2].tolist()),
         gradient=_frozen(gradient), step=_frozen(theta_next - theta), theta_next=_frozen(theta_next),
         a_k=a_k, c_k=o.c / (k + 1) ** o.gamma, loss=float(losses.mean()),
-        total_travel_time_s=None if None in travel_times else float(np.mean(travel_times)),
+        total_travel_time_s=float(np.mean(travel_times)) if len(travel_times) == len(evaluations) else None,
         relative_change=float("nan"), info=tuple(ev.info for ev in evaluations),
     )
 
@@ -400,9 +400,9 @@ def _with_relative_change(record: SPSAIteration, previous: SPSAIteration) -> SPS
     """Return ``record`` with the relative change of the stopping quantity since ``previous``."""
     if (record.total_travel_time_s is None) != (previous.total_travel_time_s is None):
         return record  # travel time on one side only: the two quantities are not comparable
-    use_tt = record.total_travel_time_s is not None
-    now = record.total_travel_time_s if use_tt else record.loss
-    before = previous.total_travel_time_s if use_tt else previous.loss
+    now, before = record.total_travel_time_s, previous.total_travel_time_s
+    if now is None or before is None:  # neither has travel times: the loss is the stopping quantity
+        now, before = record.loss, previous.loss
     change = abs(now - before) / max(abs(before), np.finfo(float).tiny)
     return dataclasses.replace(record, relative_change=change)
 
@@ -440,7 +440,7 @@ def _check_inside(theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, name:
 def _check_options(**options: Any) -> None:
     """Raise on an option outside its range (one message naming every bad option)."""
     def count(v: Any, least: int) -> bool:
-        return isinstance(v, int | np.integer) and not isinstance(v, bool) and v >= least
+        return isinstance(v, int | np.integer) and not isinstance(v, bool) and bool(v >= least)
 
     rules = {
         "a": lambda v: v is None or v > 0, "c": lambda v: v > 0, "A": lambda v: v is None or v >= 0,
@@ -530,6 +530,6 @@ def with_verification(result: SPSAResult, candidates: Mapping[str, np.ndarray],
         msg = f"need a non-empty loss list for every candidate; got {sorted(losses)} for {sorted(candidates)}."
         raise InputError(msg)
     means = {name: float(np.mean(values)) for name, values in losses.items()}
-    chosen = min(means, key=means.get)
+    chosen = min(means, key=means.__getitem__)
     return dataclasses.replace(result, x_chosen=_frozen(np.asarray(candidates[chosen], dtype=float)),
                                chosen=chosen, verification=means)

@@ -34,6 +34,7 @@ from calibration.baselines import CALIBRATED
 from calibration.config import MethodSettings, RunConfig, SupplyConfig
 
 Weekday = Literal["mon", "tue", "wed", "thu", "fri", "sat", "sun"]
+WORKING_DAYS: tuple[Weekday, ...] = ("mon", "tue", "wed", "thu", "fri")
 WEEKDAYS: tuple[str, ...] = ("mon", "tue", "wed", "thu", "fri", "sat", "sun")
 WEEK_PATTERN = r"^\d{4}-W(0[1-9]|[1-4]\d|5[0-3])$"
 CURRENT_FILE = "current.json"
@@ -59,7 +60,7 @@ class WeeklyConfig(MethodSettings):
     weeks: int = Field(4, ge=1, le=52, description="weeks of trips each calibration reads, ending with its week")
     week: str | None = Field(None, pattern=WEEK_PATTERN,
                              description="ISO week to calibrate (2024-W10); empty: the last complete week")
-    weekdays: list[Weekday] = Field(default_factory=lambda: ["mon", "tue", "wed", "thu", "fri"],
+    weekdays: list[Weekday] = Field(default_factory=lambda: list(WORKING_DAYS),
                                     min_length=1, description="days of the week that make a typical weekday")
     max_missing_days: int = Field(0, ge=0, description="days without a partition a week tolerates (holidays)")
     result_storage: Path | None = Field(
@@ -234,7 +235,8 @@ def read_week_trips(partitions_dir: Path, week: str, days: Sequence[dt.date], *,
                f"{partitions_dir}: {names} missing or empty (up to {max_missing_days} may be missing; "
                f"raise max_missing_days for a holiday). The last good week stays current.")
         raise InputError(msg)
-    frames, record, seen = [], [], {}
+    frames, record = [], []
+    seen: dict[str, str] = {}  # trip id → the partition file that had it
     for day in days:
         for file in files[day]:
             frame = _read_partition_file(file, week, day, known_edges)

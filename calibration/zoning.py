@@ -40,29 +40,39 @@ class ZoneModel(BaseEstimator):
 
     Parameters
     ----------
-    n_zones : number of zones, or None to choose it by BIC within ``n_zones_range``.
-    n_zones_range : smallest and largest number of zones tried when ``n_zones`` is None.
+    n_zones
+        Number of zones, or None to choose it by BIC within ``n_zones_range``.
+    n_zones_range
+        Smallest and largest number of zones tried when ``n_zones`` is None.
         The search is coarse to stay fast: eight numbers spread geometrically over the
         range, then up to four between the neighbours of the best one (at most twelve
         fits); a range of at most eight numbers is searched in full.
-    covariance_type : ``GaussianMixture`` covariance type ("full", "tied", "diag", "spherical").
-    min_zone_std_m : floor on a zone's spread, in metres: its square is added to every
+    covariance_type
+        ``GaussianMixture`` covariance type ("full", "tied", "diag", "spherical").
+    min_zone_std_m
+        Floor on a zone's spread, in metres: its square is added to every
         variance (``GaussianMixture``'s ``reg_covar``), so a zone cannot collapse onto
         one repeated point such as a car park, which would win on likelihood and make a
         useless zone.
-    max_fit_points : fit (and score BIC) on a random sample of at most this many
+    max_fit_points
+        Fit (and score BIC) on a random sample of at most this many
         points, or None for all. A month of probe trips gives close to a million trip
         ends, and one 60-zone fit on all of them takes minutes; 50,000 points are still
         over 800 per zone at 60 zones. BIC on a sample penalises extra zones relatively
         more than on the full set, so the choice leans to fewer zones.
-    random_state : seed of the sample and of the k-means initialisation of every fit.
+    random_state
+        Seed of the sample and of the k-means initialisation of every fit.
 
     Attributes
     ----------
-    n_zones_ : number of zones of the fitted mixture.
-    bic_ : number of zones tried → BIC of that fit (lower is better).
-    gmm_ : the fitted ``GaussianMixture`` (in the local metric frame).
-    center_lonlat_ : (lon, lat) in degrees of the local frame's origin.
+    n_zones_
+        Number of zones of the fitted mixture.
+    bic_
+        Number of zones tried → BIC of that fit (lower is better).
+    gmm_
+        The fitted ``GaussianMixture`` (in the local metric frame).
+    center_lonlat_
+        (lon, lat) in degrees of the local frame's origin.
     """
 
     def __init__(
@@ -87,8 +97,10 @@ class ZoneModel(BaseEstimator):
 
         Parameters
         ----------
-        points_lonlat : array of shape (n_points, 2), longitude then latitude in degrees.
-        y : ignored; present for the scikit-learn API.
+        points_lonlat
+            Array of shape (n_points, 2), longitude then latitude in degrees.
+        y
+            Ignored; present for the scikit-learn API.
 
         Returns
         -------
@@ -162,10 +174,13 @@ def assign_edge_zones(edges: pd.DataFrame, trips: pd.DataFrame, model: ZoneModel
 
     Parameters
     ----------
-    edges : edge table indexed by ``edge_id`` with ``lon``, ``lat`` (midpoint, degrees).
-    trips : trips with ``edges``, ``origin_lon``, ``origin_lat``, ``destination_lon``,
+    edges
+        Edge table indexed by ``edge_id`` with ``lon``, ``lat`` (midpoint, degrees).
+    trips
+        Trips with ``edges``, ``origin_lon``, ``origin_lat``, ``destination_lon``,
         ``destination_lat``.
-    model : a fitted :class:`ZoneModel`.
+    model
+        A fitted :class:`ZoneModel`.
 
     Returns
     -------
@@ -231,9 +246,12 @@ def zone_polygons(edges: pd.DataFrame, edge_zone: pd.Series, *, buffer_m: float 
 
     Parameters
     ----------
-    edges : edge table indexed by ``edge_id`` with ``lon``, ``lat`` (midpoint, degrees).
-    edge_zone : edge id → zone, as from :func:`assign_edge_zones`.
-    buffer_m : how far the outer boundary reaches beyond the outermost midpoints.
+    edges
+        Edge table indexed by ``edge_id`` with ``lon``, ``lat`` (midpoint, degrees).
+    edge_zone
+        Edge id → zone, as from :func:`assign_edge_zones`.
+    buffer_m
+        How far the outer boundary reaches beyond the outermost midpoints.
 
     Returns
     -------
