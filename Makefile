@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.trajcal-installed
 DEMO   := demo
 
-.PHONY: install demo twin test test-slow benchmarks clean clean-demo
+.PHONY: install demo twin lint test test-slow benchmarks clean clean-demo
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,8 +26,16 @@ $(DEMO)/twin/config.yaml: | $(STAMP)
 
 twin: $(DEMO)/twin/config.yaml
 
-## The test suite (SUMO, OSQP and Prefect for real; slow scale tests excluded).
-test: $(STAMP)
+## Lint and type checks (configured in pyproject.toml); `make test` runs them first and stops on a finding.
+## ruff reads every Python file of the repository; mypy the packages.
+TYPED := $(wildcard calibration tasks flows twincity)
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy $(TYPED)
+
+## The test suite (SUMO, OSQP and Prefect for real; slow scale tests excluded), after the checks.
+test: lint
 	$(BIN)/python -m pytest
 
 test-slow: $(STAMP)
@@ -40,7 +48,7 @@ clean-demo:
 	rm -rf $(DEMO)
 
 clean: clean-demo
-	rm -rf $(VENV) .pytest_cache *.egg-info
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache *.egg-info
 
 # ---------------------------------------------------------------------------------------
 # Operations: a local Prefect server, a process work pool, two workers, the deployments.

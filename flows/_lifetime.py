@@ -14,6 +14,7 @@ import logging
 import subprocess
 import types
 from collections.abc import Iterator
+from typing import Any
 
 from calibration.simulation import ending_with_parent
 
@@ -64,10 +65,10 @@ def stop_temporary_server() -> None:
 
 
 @contextlib.contextmanager
-def _popen_ending_with_parent(module: types.ModuleType) -> Iterator[None]:
+def _popen_ending_with_parent(module: Any) -> Iterator[None]:
     """Within the block, ``module``'s subprocess.Popen starts children that end with this process."""
     real = module.subprocess
-    shim = types.ModuleType("subprocess")
+    shim: Any = types.ModuleType("subprocess")  # Any: its Popen is replaced below
     shim.__dict__.update(vars(real))
 
     def popen(args, *rest, **options):

@@ -140,7 +140,7 @@ def _stop_runs(args: argparse.Namespace) -> int:
     from flows.stop import stop_runs
 
     for flow_run in stop_runs(args.pool, wait_s=args.wait_s):
-        print(f"flow run {flow_run.name} ({flow_run.id}): {flow_run.state.name}")
+        print(f"flow run {flow_run.name} ({flow_run.id}): {flow_run.state.name if flow_run.state else 'no state'}")
     return 0
 
 
@@ -151,9 +151,12 @@ def _partitions(args: argparse.Namespace) -> int:
     from calibration.config import load_config
 
     config = load_config(Path(args.config)) if args.config else None
-    if args.out is None and config is None:
+    if args.out:
+        out = Path(args.out)
+    elif config is not None:
+        out = Path(config.trips).parent / "partitions"
+    else:
         raise TrajcalError("trajcal partitions needs --out (the partitions folder) or --config (the city's file).")
-    out = Path(args.out) if args.out else Path(config.trips).parent / "partitions"
     known = None
     if config is not None and not str(config.network).endswith((".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")):
         known = set(network.read_network(config.network).edges.index)

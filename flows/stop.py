@@ -79,6 +79,11 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _is_final(flow_run: FlowRun) -> bool:
+    """Return whether the run is in a final state (a run without a state is not)."""
+    return flow_run.state is not None and flow_run.state.is_final()
+
+
 def stop_runs(pool: str, *, wait_s: float = 30.0, grace_s: float = 5.0) -> list[FlowRun]:
     """Cancel the active flow runs of ``pool``, end what is left of them, and return them in their final state."""
     with get_client(sync_client=True) as client:
@@ -86,19 +91,18 @@ def stop_runs(pool: str, *, wait_s: float = 30.0, grace_s: float = 5.0) -> list[
             work_pool_filter=WorkPoolFilter(name=WorkPoolFilterName(any_=[pool])),
             flow_run_filter=FlowRunFilter(state=FlowRunFilterState(type=FlowRunFilterStateType(any_=ACTIVE))))
         for flow_run in active:
-            if flow_run.state.type != StateType.CANCELLING:
+            if flow_run.state is None or flow_run.state.type != StateType.CANCELLING:
                 client.set_flow_run_state(flow_run.id, State(type=StateType.CANCELLING, message=MESSAGE))
         # The workers end each run's process group and report Cancelled.
         deadline = time.monotonic() + wait_s
         pending = [f.id for f in active]
         while pending and time.monotonic() < deadline:
-            pending = [i for i in pending if not client.read_flow_run(i).state.is_final()]
+            pending = [i for i in pending if not _is_final(client.read_flow_run(i))]
             time.sleep(0.5)
         final = []
         for flow_run in active:
             _end(processes_of(flow_run.id), grace_s)
-            state = client.read_flow_run(flow_run.id).state
-            if not state.is_final():  # no worker answered: nothing runs it any more
+            if not _is_final(client.read_flow_run(flow_run.id)):  # no worker answered: nothing runs it any more
                 client.set_flow_run_state(flow_run.id, State(type=StateType.CANCELLED, message=MESSAGE), force=True)
             close_unfinished(flow_run.id, state_type=StateType.CANCELLED, message=MESSAGE)
             final.append(client.read_flow_run(flow_run.id))

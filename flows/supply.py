@@ -34,13 +34,11 @@ def calibrate_supply(
     # The screening is a step of the calibration flow; called alone with none listed, the paper's seven.
     names = config.parameters if config.parameters is not None else DEFAULT_PARAMETERS
     problem = SupplyProblem(tuple(names), initial=config.initial, fixed=fixed or {})
-    loss_terms = {"intervals_s": intervals_s or (),
-                  "interval_mean_weight": config.interval_mean_weight if intervals_s else 0.0,
-                  "score_slow": score_slow}
+    interval_mean_weight = config.interval_mean_weight if intervals_s else 0.0
     evaluate_batch = supply.batch_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, first_k=len(resume_from.history) if resume_from is not None else 0,
-        **loss_terms)
+        intervals_s=intervals_s or (), interval_mean_weight=interval_mean_weight, score_slow=score_slow)
     progress = supply.progress_reporter(config.max_iter, problem.names, tol=config.tol, patience=config.patience)
     result = spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
@@ -55,7 +53,8 @@ def calibrate_supply(
     candidates = final_candidates(result)
     losses = supply.verify_candidates(
         problem, candidates, net_file=net_file, route_files=route_files, observed_file=observed_file,
-        seed=seed, simulation=simulation, replications=config.verify_replications, **loss_terms)
+        seed=seed, simulation=simulation, replications=config.verify_replications,
+        intervals_s=intervals_s or (), interval_mean_weight=interval_mean_weight, score_slow=score_slow)
     return with_verification(result, candidates, losses)
 
 

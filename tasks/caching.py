@@ -305,7 +305,7 @@ class AtomicLocalFileSystem(LocalFileSystem):
         return self._write_atomically(path, content)
 
     @async_dispatch(awrite_path)
-    def write_path(self, path: str, content: bytes) -> str:
+    def write_path(self, path: str, content: bytes) -> str:  # type: ignore[override]  # as Prefect's LocalFileSystem
         """Write a record atomically; return its path."""
         return self._write_atomically(path, content)
 
@@ -340,6 +340,8 @@ def results_in(storage: AtomicLocalFileSystem | Path | str) -> Iterator[None]:
     if context is None:
         msg = "results_in is used inside a flow run"
         raise RuntimeError(msg)
-    store = context.result_store.model_copy(update={"result_storage": resolve_result_storage(storage, _sync=True)})
+    # async_dispatch's _sync keyword (run it synchronously inside the flow's event loop) is not in its typing
+    resolved = resolve_result_storage(storage, _sync=True)  # type: ignore[call-arg]
+    store = context.result_store.model_copy(update={"result_storage": resolved})
     with context.model_copy(update={"result_store": store}):
         yield

@@ -21,7 +21,7 @@ from prefect.client.schemas.filters import (
     TaskRunFilterState,
     TaskRunFilterStateType,
 )
-from prefect.client.schemas.objects import State, StateType
+from prefect.client.schemas.objects import State, StateType, TaskRun
 from prefect.runtime import flow_run
 
 PAGE = 200  # the API's largest page
@@ -42,14 +42,15 @@ def close_unfinished(flow_run_id: UUID, *, state_type: StateType, message: str,
         while frontier:
             children = [c for c in client.read_flow_runs(flow_run_filter=FlowRunFilter(
                 parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=frontier)))
-                if before is None or c.created < before]
+                if before is None or (c.created is not None and c.created < before)]
             for child in children:
                 if child.state is not None and child.state.type in UNFINISHED:
                     client.set_flow_run_state(child.id, State(type=state_type, message=message), force=True)
                     closed.append(child.name)
             frontier = [c.id for c in children]
             ids += frontier
-        unfinished, page = [], None
+        unfinished: list[TaskRun] = []
+        page: list[TaskRun] | None = None
         while page is None or len(page) == PAGE:
             page = client.read_task_runs(
                 flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=ids)),
@@ -57,7 +58,7 @@ def close_unfinished(flow_run_id: UUID, *, state_type: StateType, message: str,
                     any_=sorted(UNFINISHED)))), limit=PAGE, offset=len(unfinished))
             unfinished += page
         for task_run in unfinished:
-            if before is None or task_run.created < before:
+            if before is None or (task_run.created is not None and task_run.created < before):
                 client.set_task_run_state(task_run.id, State(type=state_type, message=message), force=True)
                 closed.append(task_run.name)
     return closed
@@ -69,7 +70,9 @@ def close_earlier_attempts() -> list[str]:
     if flow_run.get_run_count() <= 1 or flow_run.get_id() is None:
         return []
     with get_client(sync_client=True) as client:
-        this_attempt = client.read_flow_run(UUID(flow_run.get_id())).state.timestamp
+        state = client.read_flow_run(UUID(flow_run.get_id())).state
+    assert state is not None, "the running flow run has a state"
+    this_attempt = state.timestamp
     closed = close_unfinished(UUID(flow_run.get_id()), state_type=StateType.CRASHED, before=this_attempt,
                               message="the attempt that ran this was interrupted; the flow run was retried")
     if closed:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import cast
+from uuid import UUID
 
 import numpy as np
 import pandas as pd
@@ -56,12 +58,12 @@ def _submitter(
     """Return ``submit(u, seed, label)``: one `evaluate_theta` run of point u, the rest of its inputs fixed."""
     version = sumo_version()
     inputs = (Path(net_file), [Path(p) for p in route_files], Path(observed_file))
-    loss_terms = {"intervals_s": [tuple(iv) for iv in intervals_s], "interval_mean_weight": interval_mean_weight,
-                  "score_slow": score_slow}
+    intervals = [(begin_s, end_s) for begin_s, end_s in intervals_s]
 
     def submit(u: np.ndarray, seed: int, label: str) -> PrefectFuture:
         return evaluate_theta.submit(problem.values(u), *inputs, seed, simulation, version, label=label,
-                                     **loss_terms)
+                                     intervals_s=intervals, interval_mean_weight=interval_mean_weight,
+                                     score_slow=score_slow)
 
     return submit
 
@@ -120,8 +122,9 @@ class SPSAProgress:
     def __init__(self, max_iter: int, names: Sequence[str], *, tol: float | None = None,
                  patience: int | None = None) -> None:
         self.max_iter, self.names, self.tol, self.patience = max_iter, tuple(names), tol, patience
-        self.artifact_id = create_progress_artifact(progress=0.0, key="spsa-progress",
-                                                    description="SPSA supply calibration")
+        # called from synchronous code, Prefect's sync_compatible function returns the id itself
+        self.artifact_id = cast(UUID, create_progress_artifact(progress=0.0, key="spsa-progress",
+                                                               description="SPSA supply calibration"))
         self.logger = get_run_logger()
 
     def __call__(self, record: SPSAIteration) -> None:
@@ -174,7 +177,7 @@ def plan_supply(config: SupplyConfig, speeds: SpeedUpdate) -> tuple[SupplyConfig
     With ``config.screened`` the names go to ``config.screening.parameters`` (what is
     screened) and ``parameters`` stays None until the screening has chosen.
     """
-    names = config.calibrated_names()
+    names: Sequence[str] = config.calibrated_names()
     fixed: dict = {}
     logger = get_run_logger()
     if config.speed_factor_from_probes:
