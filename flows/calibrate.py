@@ -51,7 +51,8 @@ def calibration_stages(config: RunConfig) -> dict:
     slow_ids = demand["cleaned"].slow["trip_id"].tolist() if demand["cleaned"].slow is not None else []
     observed = supply.write_observed_task(demand["weekday"], demand["counted"].trips, out / "supply", slow_ids)
     supply_config, measured = supply.plan_supply(config.supply, demand["speeds"])
-    screening, screening_files = None, {}
+    screening = None
+    screening_files: dict[str, Path] = {}
     if supply_config.screened:
         # Which parameters SPSA calibrates, chosen on this city's demand (supply.screening).
         with evaluations_on(_evaluation_runner(config)):
