@@ -48,6 +48,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -84,14 +85,18 @@ _PROFILE_PM = np.array([0.3, 0.1, 0.1, 0.1, 0.2, 0.5, 1, 2.5, 3, 3, 3, 2.5, 2.5,
 
 # --- the instance ----------------------------------------------------------------------------
 
-def make_network(work: Path, *, grid_number: int, grid_length_m: float, lanes: int) -> Path:
-    """Write a netgenerate grid geo-referenced at Birmingham, AL (UTM 16N); return its path."""
+def make_network(work: Path, *, grid_number: int, grid_length_m: float, lanes: int,
+                 options: Sequence[str] = ()) -> Path:
+    """Write a netgenerate grid geo-referenced at Birmingham, AL (UTM 16N); return its path.
+
+    ``options`` are passed on to netgenerate (e.g. ``--default-junction-type traffic_light``).
+    """
     from pyproj import Transformer
 
     raw = work / "grid.raw.net.xml"
     command = [sumo_binary("netgenerate"), "--grid", "--grid.number", str(grid_number),
                "--grid.length", f"{grid_length_m:g}", "--default.lanenumber", str(lanes),
-               "--no-turnarounds", "true", "--output-file", str(raw)]
+               "--no-turnarounds", "true", *options, "--output-file", str(raw)]
     done = subprocess.run(command, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         msg = f"netgenerate failed:\n{done.stderr[-2000:]}"

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import re
+import resource
 import shutil
 import signal
 import subprocess
@@ -32,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from calibration import parameters as param_space
+from calibration import profiling
 from calibration._errors import SimulationError
 
 DAY_S = 86_400.0
@@ -131,8 +133,8 @@ class SimulationResult:
         never inserted), ``arrival_s`` (NaN if not arrived), ``travel_time_s``,
         ``route_length_m``, ``time_loss_s``, ``depart_delay_s``, ``arrived``,
         ``edges`` (list of edge ids driven) and ``exit_times_s`` when routes were recorded.
-    summary : loaded, inserted, arrived, running, waiting, teleports, mean figures and
-        ``wall_time_s``.
+    summary : loaded, inserted, arrived, running, waiting, teleports, mean figures,
+        ``wall_time_s``, and SUMO's own ``cpu_time_s`` and ``peak_rss_mb`` (from ``os.wait4``).
     command : the SUMO command line, for a user who wants to re-run it.
     teleports : one row per teleport (``vehicle_id``, ``time_s``, ``reason``) when the run
         logged them (``run_simulation(log_teleports=True)``), else None.
@@ -288,7 +290,7 @@ def run_simulation(
             extra_options=extra_options, max_teleports=max_teleports, microscopic=microscopic,
             warnings=log_teleports,
         )
-        wall_time_s, output = _run(command, out_dir, timeout_s=timeout_s, progress=progress)
+        wall_time_s, output, usage = _run(command, out_dir, timeout_s=timeout_s, progress=progress)
         trips = read_tripinfo(out_dir / "tripinfo.xml")
         if record_routes:
             trips = trips.merge(read_vehroutes(out_dir / "vehroutes.xml"), on="vehicle_id", how="left")
@@ -296,6 +298,8 @@ def run_simulation(
         # SUMO's own count may include unfinished trips; the trip table is the authority.
         summary["arrived"] = float(trips["arrived"].sum())
         summary["wall_time_s"] = wall_time_s
+        summary["cpu_time_s"] = usage.cpu_s
+        summary["peak_rss_mb"] = usage.peak_rss_mb
         summary["gridlocked"] = float("Too many teleports" in output)
         summary["total_travel_time_s"] = float(trips["travel_time_s"].sum())
         teleports = read_teleports(out_dir / "sumo.log") if log_teleports else None
@@ -311,8 +315,11 @@ _STEP = re.compile(rb"Step #(\d+(?:\.\d+)?)")
 def _run(
     command: list[str], out_dir: Path, *, timeout_s: float,
     progress: Callable[[float], None] | None,
-) -> tuple[float, str]:
-    """Run SUMO, return its wall time and the end of its output; raise SimulationError on failure or timeout."""
+) -> tuple[float, str, profiling.ChildUsage]:
+    """Run SUMO, return its wall time, the end of its output and its usage; raise SimulationError on failure.
+
+    The usage (CPU time, peak RSS) also goes to ``profiling.record_child``, failed runs' too.
+    """
     start = time.perf_counter()
     # A session of its own, so that a timeout kills SUMO and nothing else; and it ends
     # with trajcal, whatever kills trajcal.
@@ -334,11 +341,13 @@ def _run(
 
     reader = threading.Thread(target=pump, daemon=True)
     reader.start()
-    try:
-        returncode = proc.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
+    returncode, usage, timed_out = _wait_with_usage(proc, timeout_s)
+    wall_time_s = time.perf_counter() - start
+    child = profiling.ChildUsage(
+        program=Path(command[0]).name, wall_s=wall_time_s, cpu_s=usage.ru_utime + usage.ru_stime,
+        peak_rss_mb=usage.ru_maxrss * 1024 / profiling.MB, returncode=returncode)  # ru_maxrss: KiB on Linux
+    profiling.record_child(child)
+    if timed_out:
         reader.join(timeout=5)
         msg = (
             f"SUMO ran past its timeout of {timeout_s:g} s and was killed. Raise "
@@ -356,7 +365,33 @@ def _run(
             f"--- command ---\n{' '.join(command)}"
         )
         raise SimulationError(msg)
-    return time.perf_counter() - start, b"".join(tail).decode(errors="replace")
+    return wall_time_s, b"".join(tail).decode(errors="replace"), child
+
+
+def _wait_with_usage(proc: subprocess.Popen, timeout_s: float) -> tuple[int, resource.struct_rusage, bool]:
+    """Wait for ``proc``; return its exit code, its own resource usage and whether it was killed at ``timeout_s``.
+
+    ``os.wait4`` on the child's id gives that child's figures (peak RSS, CPU time), exact
+    however many SUMO runs go side by side; a timer kills the child's session at the timeout.
+    """
+    killed = threading.Event()
+
+    def kill() -> None:
+        killed.set()
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+    timer = threading.Timer(timeout_s, kill)
+    timer.daemon = True
+    timer.start()
+    try:
+        _, status, usage = os.wait4(proc.pid, 0)
+    finally:
+        timer.cancel()
+    proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen must not wait again
+    return proc.returncode, usage, killed.is_set()
 
 
 def _float(value: str | None) -> float:

@@ -13,6 +13,7 @@ from flows.matching import matched_trips_file
 from flows.supply import calibrate_supply, screen_supply
 from tasks import evaluation, inputs, run_folder, run_states, supply
 from tasks.caching import results_in, storage_from_setting
+from tasks.profiling import profiled
 from tasks.runners import evaluation_task_runner, evaluations_on
 
 
@@ -26,8 +27,10 @@ def calibrate(config: RunConfig, overrides: dict[str, Any] | None = None) -> dic
     run_states.close_earlier_attempts()
     if overrides:
         config = run_folder.apply_overrides(config, overrides)
-    # Results and cache records go where the configuration says, for this run and the next.
-    with results_in(storage_from_setting(config.cache_dir, config.result_storage_block)):
+    # Results and cache records go where the configuration says, for this run and the next;
+    # every task's wall time and peak memory go to the run's profile.json.
+    with results_in(storage_from_setting(config.cache_dir, config.result_storage_block)), \
+            profiled(Path(config.output_dir)):
         return calibration_stages(config)
 
 

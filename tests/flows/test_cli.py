@@ -133,6 +133,25 @@ def _check_outputs(run: Path, log: str) -> None:
     assert "where the calibrated model's travel-time error sits" in log and "of the squared error on" in log
 
 
+def _check_profile(run: Path, log: str, *, cached: bool = False) -> dict:
+    """profile.json names every task run the log names, with its wall time, memory and SUMO runs."""
+    profile = json.loads((run / "profile.json").read_text())
+    runs = {re.sub(r"-[0-9a-f]{3}$", "", r["run"]): r for r in profile["runs"]}
+    logged = _states(log)
+    assert set(logged) <= set(runs), set(logged) - set(runs)
+    assert all(runs[name]["state"] == state for name, state in logged.items())
+    assert profile["wall_s"] > 0 and profile["peak_rss_mb"] > 0
+    assert all(r["peak_rss_mb"] > 0 and r["wall_s"] >= 0 for r in profile["runs"])
+    if not cached:
+        assert all(r["wall_s"] > 0 for r in profile["runs"] if r["state"] == "Completed")
+        # every SUMO run of the calibration is charged to a task: screening, SPSA, the scenarios
+        evaluations = profile["stages"]["evaluate_theta"]
+        assert evaluations["sumo_runs"] == evaluations["runs"] and evaluations["sumo_peak_rss_mb"] > 20
+        assert profile["stages"]["simulate_scenario"]["sumo_cpu_s"] > 0 and profile["sumo_runs_outside_tasks"] == 0
+    assert set(profile["stages_s"]) == set(profile["stages"]) and "| evaluate_theta |" in (run / "profile.md").read_text()
+    return profile
+
+
 @pytest.fixture(scope="module")
 def twin_config(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("cli-twin")
@@ -162,6 +181,7 @@ def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_con
     reference_dir = twin_config.parent / "reference-run"
     reference = json.loads((reference_dir / "supply" / "calibrated_parameters.json").read_text())
     _check_outputs(reference_dir, reference_log)
+    _check_profile(reference_dir, reference_log)
 
     # killed while SPSA's second iteration runs: iteration 1's two evaluations are finished;
     # no process is left (checked in _calibrate), SUMO's work folders are (nothing could remove them)
@@ -183,7 +203,9 @@ def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_con
     assert result["parameters"] == reference["parameters"]
 
     # and a run with nothing changed takes every step from the cache, as a second `make demo` does
-    again = _states(_calibrate(twin_config, tmp_path))
+    again_log = _calibrate(twin_config, tmp_path)
+    again = _states(again_log)
+    _check_profile(twin_config.parent / "run", again_log, cached=True)
     uncached = uncached_tasks
     assert {"write_demand", "publish_artifacts"} <= uncached
     computed = {n: s for n, s in again.items() if s != "Cached" and n not in uncached}

@@ -1,0 +1,233 @@
+"""What a run's stages cost: wall time and peak memory of each, its SUMO processes included.
+
+Two measurements, both exact where they can be and sampled where they cannot:
+
+* a SUMO process's own peak resident memory and CPU time come from the kernel when the
+  process is reaped (``os.wait4`` on its process id, in ``calibration.simulation``), so two
+  SUMO runs side by side each get their own figure. ``getrusage(RUSAGE_CHILDREN)`` would
+  give the largest of all children reaped so far, whichever run it was; polling
+  ``/proc/<pid>/status`` misses whatever grows after the last poll.
+* this process's resident memory while a stage runs is sampled (``RssSampler``, every
+  0.1 s by default); a stage shorter than the period is measured at its ends only.
+
+``record_child`` passes each finished SUMO run's figures to whoever listens
+(``add_child_listener``): the orchestration attributes them to the stage that ran them.
+No orchestration is imported here.
+"""
+
+from __future__ import annotations
+
+import bisect
+import os
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+MB = 2**20
+
+
+@dataclass(frozen=True)
+class ChildUsage:
+    """One finished child process (a SUMO run): what it cost, from the kernel's accounting.
+
+    Attributes
+    ----------
+    program : the program's file name (``sumo``).
+    wall_s : from start to reaped, s.
+    cpu_s : user + system CPU time, s.
+    peak_rss_mb : the process's peak resident set, MiB (``ru_maxrss``; the small launcher
+        that execs the program counts too, about 10 MiB, a floor that matters for tiny runs only).
+    returncode : exit code, negative for a signal.
+    """
+
+    program: str
+    wall_s: float
+    cpu_s: float
+    peak_rss_mb: float
+    returncode: int
+
+
+_listeners: list[Callable[[ChildUsage], None]] = []
+_listeners_lock = threading.Lock()
+
+
+def add_child_listener(listener: Callable[[ChildUsage], None]) -> Callable[[], None]:
+    """Call ``listener`` with every finished child's usage from now on; return the function that stops it.
+
+    The listener is called in the thread that waited for the child (the one that started it).
+    """
+    with _listeners_lock:
+        _listeners.append(listener)
+
+    def remove() -> None:
+        with _listeners_lock:
+            if listener in _listeners:
+                _listeners.remove(listener)
+
+    return remove
+
+
+def record_child(usage: ChildUsage) -> None:
+    """Pass a finished child's usage to every listener (none: nothing happens)."""
+    with _listeners_lock:
+        listeners = list(_listeners)
+    for listener in listeners:
+        listener(usage)
+
+
+def current_rss_mb() -> float:
+    """Return this process's resident set now, MiB (NaN where /proc is missing)."""
+    try:
+        with open("/proc/self/statm", "rb") as fh:
+            resident_pages = int(fh.read().split()[1])
+    except OSError:
+        return float("nan")
+    return resident_pages * os.sysconf("SC_PAGE_SIZE") / MB
+
+
+class RssSampler:
+    """Sample this process's resident memory in a background thread; answer the peak over a time window.
+
+    Times are ``time.time()`` seconds, the clock Prefect's task-run timestamps use.
+    Use as a context manager, or ``start()`` / ``stop()``.
+    """
+
+    def __init__(self, period_s: float = 0.1) -> None:
+        self.period_s = period_s
+        self._times: list[float] = []
+        self._rss_mb: list[float] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> RssSampler:
+        """Start sampling (one sample at once); return self."""
+        self._sample()
+        self._thread = threading.Thread(target=self._run, name="rss-sampler", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop sampling (one last sample)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        self._sample()
+
+    def __enter__(self) -> RssSampler:
+        """Start sampling."""
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        """Stop sampling."""
+        self.stop()
+
+    def _sample(self) -> None:
+        with self._lock:
+            self._times.append(time.time())
+            self._rss_mb.append(current_rss_mb())
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self._sample()
+
+    def peak_between(self, begin: float, end: float) -> float:
+        """Return the largest sample from ``begin`` to ``end`` (or the nearest one before, for a short window)."""
+        with self._lock:
+            lo = bisect.bisect_left(self._times, begin)
+            hi = bisect.bisect_right(self._times, end)
+            window = self._rss_mb[max(lo - 1, 0):hi]  # the sample just before covers a window between two
+            return max(window) if window else float("nan")
+
+    @property
+    def peak_mb(self) -> float:
+        """Return the largest sample so far."""
+        with self._lock:
+            return max(self._rss_mb, default=float("nan"))
+
+
+@dataclass(frozen=True)
+class StageRecord:
+    """One run of one stage (a task run): its wall time, memory and the SUMO runs it made.
+
+    Attributes
+    ----------
+    stage : the task's name (``evaluate_theta``); ``run`` the run's own (``evaluate-screen-0-r0``).
+    state : how it ended (``Completed``, ``Cached``, ``Failed``).
+    begin_s : start, seconds after the run began.
+    wall_s : start to end, s.
+    peak_rss_mb : this process's peak resident memory while the stage ran, MiB (sampled).
+    sumo_runs, sumo_wall_s, sumo_cpu_s : its SUMO processes: how many, their wall and CPU time, s.
+    sumo_peak_rss_mb : the largest peak resident memory of one of its SUMO processes, MiB (0: none ran).
+    """
+
+    stage: str
+    run: str
+    state: str
+    begin_s: float
+    wall_s: float
+    peak_rss_mb: float
+    sumo_runs: int = 0
+    sumo_wall_s: float = 0.0
+    sumo_cpu_s: float = 0.0
+    sumo_peak_rss_mb: float = 0.0
+
+
+def stage_record(stage: str, run: str, state: str, *, begin: float, end: float, origin: float,
+                 sampler: RssSampler, children: Iterable[ChildUsage] = ()) -> StageRecord:
+    """Return the record of one stage run from its start and end (``time.time()``) and its SUMO runs."""
+    sumo = list(children)
+    return StageRecord(
+        stage=stage, run=run, state=state, begin_s=begin - origin, wall_s=max(end - begin, 0.0),
+        peak_rss_mb=sampler.peak_between(begin, end), sumo_runs=len(sumo),
+        sumo_wall_s=sum(c.wall_s for c in sumo), sumo_cpu_s=sum(c.cpu_s for c in sumo),
+        sumo_peak_rss_mb=max((c.peak_rss_mb for c in sumo), default=0.0),
+    )
+
+
+def profile_summary(records: Iterable[StageRecord], *, wall_s: float, peak_rss_mb: float,
+                    extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Return the profile of a run: per stage (all its runs together) and per run, ready for JSON.
+
+    Per stage: ``runs``, ``wall_s`` (their sum; runs side by side overlap), ``wall_s_max``,
+    ``peak_rss_mb`` (this process), the SUMO runs' count, wall and CPU time and largest peak.
+    ``stages_s`` maps each stage to its summed wall time; stages are ordered by first start.
+    """
+    runs = sorted(records, key=lambda r: r.begin_s)
+    stages: dict[str, dict[str, Any]] = {}
+    for r in runs:
+        s = stages.setdefault(r.stage, {"runs": 0, "wall_s": 0.0, "wall_s_max": 0.0, "peak_rss_mb": 0.0,
+                                        "sumo_runs": 0, "sumo_wall_s": 0.0, "sumo_cpu_s": 0.0,
+                                        "sumo_peak_rss_mb": 0.0, "states": {}})
+        s["runs"] += 1
+        s["wall_s"] += r.wall_s
+        s["wall_s_max"] = max(s["wall_s_max"], r.wall_s)
+        s["peak_rss_mb"] = max(s["peak_rss_mb"], r.peak_rss_mb)
+        s["sumo_runs"] += r.sumo_runs
+        s["sumo_wall_s"] += r.sumo_wall_s
+        s["sumo_cpu_s"] += r.sumo_cpu_s
+        s["sumo_peak_rss_mb"] = max(s["sumo_peak_rss_mb"], r.sumo_peak_rss_mb)
+        s["states"][r.state] = s["states"].get(r.state, 0) + 1
+    return {
+        "wall_s": wall_s,
+        "peak_rss_mb": peak_rss_mb,
+        "sumo_peak_rss_mb": max((r.sumo_peak_rss_mb for r in runs), default=0.0),
+        "sumo_runs": sum(r.sumo_runs for r in runs),
+        "stages_s": {name: s["wall_s"] for name, s in stages.items()},
+        "stages": stages,
+        "runs": [asdict(r) for r in runs],
+        **dict(extra or {}),
+    }
+
+
+def profile_table(profile: Mapping[str, Any], *, top: int | None = None) -> str:
+    """Return the profile's stages as a Markdown table, the costliest first (``top``: that many)."""
+    stages = sorted(profile["stages"].items(), key=lambda kv: -kv[1]["wall_s"])[:top]
+    lines = ["| stage | runs | wall s | max s | peak MB (trajcal) | SUMO runs | SUMO CPU s | SUMO peak MB |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines += [f"| {name} | {s['runs']} | {s['wall_s']:.1f} | {s['wall_s_max']:.1f} | {s['peak_rss_mb']:.0f} | "
+              f"{s['sumo_runs']} | {s['sumo_cpu_s']:.1f} | {s['sumo_peak_rss_mb']:.0f} |"
+              for name, s in stages]
+    return "\n".join(lines)

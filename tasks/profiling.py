@@ -1,0 +1,153 @@
+"""The run's profile: every task run's wall time and peak memory, its SUMO runs included, in ``profile.json``.
+
+``profiled(out_dir)`` wraps the stages of one run. Inside it, every trajcal task carries
+a Prefect state hook (on Completed and on Failed) that records the task run's start and
+end from Prefect's own timestamps; a sampler thread records this process's
+resident memory, and each SUMO process's own peak RSS and CPU time (``os.wait4``, see
+``calibration.profiling``) is charged to the task run that started it. At the end of the
+block ``profile.json`` (and ``profile.md``, the same as a table) lands in ``out_dir``.
+
+Evaluations that run on a Dask cluster run the hooks there, where no profile is active:
+they appear without their SUMO figures (the cluster's own dashboard has them).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import importlib
+import logging
+import pkgutil
+import resource
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+from uuid import UUID
+
+from prefect import Task
+from prefect.client.schemas.objects import State, TaskRun
+from prefect.context import TaskRunContext
+
+from calibration import io, profiling
+
+PROFILE_FILE = "profile.json"
+PROFILE_TABLE_FILE = "profile.md"
+
+
+class _RunProfile:
+    """The records of one profiled run (task runs and the SUMO runs they made)."""
+
+    def __init__(self) -> None:
+        self.origin = time.time()
+        self.sampler = profiling.RssSampler()
+        self.records: list[profiling.StageRecord] = []
+        self.children: dict[UUID | None, list[profiling.ChildUsage]] = {}
+        self.lock = threading.Lock()
+
+    def add_child(self, usage: profiling.ChildUsage) -> None:
+        context = TaskRunContext.get()  # the thread that waited for SUMO runs the task
+        key = context.task_run.id if context is not None else None
+        with self.lock:
+            self.children.setdefault(key, []).append(usage)
+
+    def add_task_run(self, task: Task, task_run: TaskRun, state: State) -> None:
+        end = (task_run.end_time or state.timestamp).timestamp()
+        begin = task_run.start_time.timestamp() if task_run.start_time is not None else end
+        with self.lock:
+            children = self.children.pop(task_run.id, [])
+            self.records.append(profiling.stage_record(
+                task.name, task_run.name, state.name or state.type.value, begin=begin, end=end,
+                origin=self.origin, sampler=self.sampler, children=children))
+
+    def summary(self) -> dict[str, Any]:
+        with self.lock:
+            records = list(self.records)
+            outside = self.children.get(None, [])
+        return profiling.profile_summary(
+            records, wall_s=time.time() - self.origin, peak_rss_mb=self.sampler.peak_mb,
+            extra={
+                "started": dt.datetime.fromtimestamp(self.origin, dt.UTC).isoformat(timespec="seconds"),
+                "process_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "sumo_runs_outside_tasks": len(outside),
+                "memory": "peak_rss_mb: this process, sampled every "
+                          f"{self.sampler.period_s:g} s; sumo_peak_rss_mb: each SUMO process's own peak (os.wait4)",
+            })
+
+
+_active: _RunProfile | None = None
+_active_lock = threading.Lock()
+
+
+def _record_final(task: Task, task_run: TaskRun, state: State) -> None:
+    """Prefect hook on Completed/Failed: record the task run in the active profile (none: nothing)."""
+    profile = _active
+    if profile is not None:
+        profile.add_task_run(task, task_run, state)
+
+
+class _HookLogFilter(logging.Filter):
+    """Drop the two log lines Prefect writes for each call of the profile's hook (one per task run)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        return "_record_final" not in message
+
+
+def trajcal_tasks() -> list[Task]:
+    """Return every task defined in the ``tasks`` package."""
+    import tasks
+
+    found: dict[int, Task] = {}
+    for module in pkgutil.iter_modules(tasks.__path__):
+        for value in vars(importlib.import_module(f"tasks.{module.name}")).values():
+            if isinstance(value, Task):
+                found[id(value)] = value
+    return list(found.values())
+
+
+@contextmanager
+def profiled(out_dir: Path) -> Iterator[None]:
+    """Profile every trajcal task run inside the block; write ``profile.json`` and ``profile.md`` to ``out_dir``.
+
+    Written when the block ends, also when it fails (where a failed run spent its time),
+    but only into a folder the run has created: a run stopped by bad input writes nothing.
+    One profile at a time per process; an inner ``profiled`` block leaves the outer one
+    recording.
+    """
+    global _active
+    with _active_lock:
+        if _active is not None:  # e.g. the weekly flow calling the calibration flow's body
+            outer = True
+        else:
+            outer, _active = False, _RunProfile()
+    if outer:
+        yield
+        return
+    profile = _active
+    assert profile is not None
+    hooked = [t for t in trajcal_tasks() if _record_final not in t.on_completion_hooks]
+    for t in hooked:
+        t.on_completion_hooks.append(_record_final)
+        t.on_failure_hooks.append(_record_final)
+    log_filter = _HookLogFilter()
+    logging.getLogger("prefect.task_runs").addFilter(log_filter)
+    stop_listening = profiling.add_child_listener(profile.add_child)
+    profile.sampler.start()
+    try:
+        yield
+    finally:
+        profile.sampler.stop()
+        stop_listening()
+        logging.getLogger("prefect.task_runs").removeFilter(log_filter)
+        for t in hooked:
+            t.on_completion_hooks.remove(_record_final)
+            t.on_failure_hooks.remove(_record_final)
+        with _active_lock:
+            _active = None
+        if Path(out_dir).is_dir():
+            summary = profile.summary()
+            io.write_json(Path(out_dir) / PROFILE_FILE, summary)
+            io.write_text(Path(out_dir) / PROFILE_TABLE_FILE,
+                          f"# Where the run's time went\n\n{profiling.profile_table(summary)}\n")

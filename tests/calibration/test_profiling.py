@@ -1,0 +1,70 @@
+"""The profile's arithmetic, and a SUMO run's own usage from the kernel."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from calibration import profiling
+from calibration.simulation import run_simulation
+
+
+def test_sampler_answers_the_peak_of_a_window_and_the_sample_before_a_short_one():
+    sampler = profiling.RssSampler(period_s=0.02).start()
+    time.sleep(0.1)
+    begin = time.time()
+    block = bytearray(200 * profiling.MB)  # resident once written
+    block[::4096] = b"x" * len(block[::4096])
+    time.sleep(0.1)
+    end = time.time()
+    del block
+    sampler.stop()
+    before = sampler.peak_between(sampler._times[0], sampler._times[1])
+    assert sampler.peak_between(begin, end) > before + 150
+    # a window between two samples still gets the sample just before it
+    assert sampler.peak_between(end + 1e-6, end + 2e-6) > 0
+
+
+def test_summary_adds_runs_up_by_stage_in_order_of_first_start():
+    sampler = profiling.RssSampler().start()
+    sampler.stop()
+    t0 = sampler._times[0]
+    sumo = [profiling.ChildUsage("sumo", 2.0, 1.5, 120.0, 0), profiling.ChildUsage("sumo", 3.0, 2.5, 150.0, 0)]
+    records = [
+        profiling.stage_record("evaluate_theta", "evaluate-plus", "Completed", begin=t0 + 1, end=t0 + 4,
+                               origin=t0, sampler=sampler, children=sumo[:1]),
+        profiling.stage_record("load_network", "load_network-1", "Cached", begin=t0, end=t0 + 0.5,
+                               origin=t0, sampler=sampler),
+        profiling.stage_record("evaluate_theta", "evaluate-minus", "Completed", begin=t0 + 1, end=t0 + 5,
+                               origin=t0, sampler=sampler, children=sumo[1:]),
+    ]
+    summary = profiling.profile_summary(records, wall_s=6.0, peak_rss_mb=sampler.peak_mb)
+    assert list(summary["stages_s"]) == ["load_network", "evaluate_theta"]
+    theta = summary["stages"]["evaluate_theta"]
+    assert theta["runs"] == 2 and theta["wall_s"] == pytest.approx(7.0) and theta["wall_s_max"] == pytest.approx(4.0)
+    assert theta["sumo_runs"] == 2 and theta["sumo_cpu_s"] == pytest.approx(4.0) and theta["sumo_peak_rss_mb"] == 150.0
+    assert summary["stages"]["load_network"]["states"] == {"Cached": 1}
+    assert summary["sumo_peak_rss_mb"] == 150.0 and summary["sumo_runs"] == 2
+    assert "| evaluate_theta | 2 | 7.0 | 4.0 |" in profiling.profile_table(summary)
+
+
+@pytest.mark.sumo
+def test_sumo_runs_side_by_side_each_report_their_own_usage(adlershof_file, route_file_factory):
+    from concurrent.futures import ThreadPoolExecutor
+
+    seen: list[profiling.ChildUsage] = []
+    stop = profiling.add_child_listener(seen.append)
+    try:
+        small, large = route_file_factory(50, name="small"), route_file_factory(3000, seed=2, name="large")
+        with ThreadPoolExecutor(2) as pool:
+            results = list(pool.map(lambda r: run_simulation(adlershof_file, [r], record_routes=False),
+                                    [small, large]))
+    finally:
+        stop()
+    assert sorted(u.returncode for u in seen) == [0, 0] and {u.program for u in seen} == {"sumo"}
+    for result in results:
+        assert result.summary["peak_rss_mb"] > 20 and result.summary["cpu_time_s"] > 0
+    # each run its own figure: the bigger demand costs more CPU (RUSAGE_CHILDREN would sum or max them)
+    assert results[1].summary["cpu_time_s"] > results[0].summary["cpu_time_s"]
+    assert sorted(u.peak_rss_mb for u in seen) == sorted(r.summary["peak_rss_mb"] for r in results)
