@@ -24,14 +24,15 @@ def calibrate(config: RunConfig, overrides: dict[str, Any] | None = None) -> dic
     ``overrides`` changes a few settings of ``config`` and keeps the rest, e.g.
     ``{"penetration_rate": 0.15}`` or ``{"supply": {"max_iter": 5}}``.
     """
-    run_states.close_earlier_attempts()
-    if overrides:
-        config = run_folder.apply_overrides(config, overrides)
-    # Results and cache records go where the configuration says, for this run and the next;
-    # every task's wall time and peak memory go to the run's profile.json.
-    with results_in(storage_from_setting(config.cache_dir, config.result_storage_block)), \
-            profiled(Path(config.output_dir)):
-        return calibration_stages(config)
+    # Every task's wall time and peak memory go to the run's profile.json.
+    with profiled() as profile:
+        run_states.close_earlier_attempts()
+        if overrides:
+            config = run_folder.apply_overrides(config, overrides)
+        profile.write_to(Path(config.output_dir))
+        # Results and cache records go where the configuration says, for this run and the next.
+        with results_in(storage_from_setting(config.cache_dir, config.result_storage_block)):
+            return calibration_stages(config)
 
 
 def calibration_stages(config: RunConfig) -> dict:

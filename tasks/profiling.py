@@ -26,9 +26,10 @@ from pathlib import Path
 from typing import Any
 from uuid import UUID
 
-from prefect import Task
+from prefect import Task, get_run_logger
+from prefect.artifacts import create_markdown_artifact
 from prefect.client.schemas.objects import State, TaskRun
-from prefect.context import TaskRunContext
+from prefect.context import FlowRunContext, TaskRunContext
 
 from calibration import io, profiling
 
@@ -107,23 +108,36 @@ def trajcal_tasks() -> list[Task]:
     return list(found.values())
 
 
+class ProfileHandle:
+    """Where the profile of a ``profiled`` block goes: set ``out_dir`` once the run folder is known."""
+
+    def __init__(self, out_dir: Path | None = None) -> None:
+        self.out_dir = out_dir
+
+    def write_to(self, out_dir: Path) -> None:
+        """Write the profile into ``out_dir`` when the block ends."""
+        self.out_dir = Path(out_dir)
+
+
 @contextmanager
-def profiled(out_dir: Path) -> Iterator[None]:
+def profiled(out_dir: Path | None = None) -> Iterator[ProfileHandle]:
     """Profile every trajcal task run inside the block; write ``profile.json`` and ``profile.md`` to ``out_dir``.
 
-    Written when the block ends, also when it fails (where a failed run spent its time),
-    but only into a folder the run has created: a run stopped by bad input writes nothing.
-    One profile at a time per process; an inner ``profiled`` block leaves the outer one
-    recording.
+    ``out_dir`` may be given later, inside the block (``handle.write_to``), e.g. once a run's
+    overrides are applied. Written when the block ends, also when it fails (where a failed run
+    spent its time), but only into a folder the run has created: a run stopped by bad input
+    writes nothing. One profile at a time per process; an inner ``profiled`` block leaves the
+    outer one recording and writes nothing itself.
     """
     global _active
+    handle = ProfileHandle(None if out_dir is None else Path(out_dir))
     with _active_lock:
         if _active is not None:  # e.g. the weekly flow calling the calibration flow's body
             outer = True
         else:
             outer, _active = False, _RunProfile()
     if outer:
-        yield
+        yield handle
         return
     profile = _active
     assert profile is not None
@@ -136,7 +150,7 @@ def profiled(out_dir: Path) -> Iterator[None]:
     stop_listening = profiling.add_child_listener(profile.add_child)
     profile.sampler.start()
     try:
-        yield
+        yield handle
     finally:
         profile.sampler.stop()
         stop_listening()
@@ -146,8 +160,22 @@ def profiled(out_dir: Path) -> Iterator[None]:
             t.on_failure_hooks.remove(_record_final)
         with _active_lock:
             _active = None
-        if Path(out_dir).is_dir():
-            summary = profile.summary()
-            io.write_json(Path(out_dir) / PROFILE_FILE, summary)
-            io.write_text(Path(out_dir) / PROFILE_TABLE_FILE,
-                          f"# Where the run's time went\n\n{profiling.profile_table(summary)}\n")
+        if handle.out_dir is not None and handle.out_dir.is_dir():
+            _write(profile.summary(), handle.out_dir)
+
+
+def _write(summary: dict[str, Any], out_dir: Path) -> None:
+    """Write the profile and its table; say in the run's log and on its page where the time went."""
+    table = profiling.profile_table(summary)
+    io.write_json(out_dir / PROFILE_FILE, summary)
+    io.write_text(out_dir / PROFILE_TABLE_FILE, f"# Where the run's time went\n\n{table}\n")
+    if FlowRunContext.get() is None:
+        return
+    costliest = sorted(summary["stages"].items(), key=lambda kv: -kv[1]["wall_s"])[:3]
+    get_run_logger().info(
+        "profile: %.0f s, peak RSS %.0f MB here, %.0f MB in one SUMO run; costliest %s; %s",
+        summary["wall_s"], summary["peak_rss_mb"], summary["sumo_peak_rss_mb"],
+        ", ".join(f"{name} {s['wall_s']:.0f} s over {s['runs']} run(s)" for name, s in costliest),
+        out_dir / PROFILE_FILE)
+    create_markdown_artifact(key="run-profile", markdown=f"## Where the run's time went\n\n{table}",
+                             description="wall time and peak memory of every stage (profile.json)")
