@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, default=Path("/tmp/trajcal-scale/city"), help="folder of the city")
     parser.add_argument("--grid-number", type=int, default=28, help="junctions per side")
     parser.add_argument("--block-m", type=float, default=150.0, help="block length, m")
-    parser.add_argument("--lanes", type=int, default=1, help="lanes each way")
+    parser.add_argument("--lanes", type=int, default=2, help="lanes each way")
     parser.add_argument("--trips-per-day", type=float, default=280_000.0)
     parser.add_argument("--days", type=int, default=20, help="weekdays of probes (four weeks: 20)")
     parser.add_argument("--penetration-rate", type=float, default=0.075)
