@@ -4,8 +4,9 @@ Birmingham, the paper's city, has about 3,000 edges and 0.28 M trips a day. This
 twin city of that size with the twin machinery (``build_twin``), on a network generated
 here rather than committed:
 
-* a ``netgenerate`` grid of 28 × 28 signalised junctions, 150 m blocks, one lane each way
-  (3,024 drivable edges), geo-referenced at Birmingham, Alabama (UTM 16N, the same
+* a ``netgenerate`` grid of 28 × 28 signalised junctions, 150 m blocks, two lanes each way
+  (3,024 drivable edges; with one lane the truth's AM peak gridlocked: 2,884 teleports by
+  09:00 and 16 % of the 8-9 h trips below 5 mph), geo-referenced at Birmingham, Alabama (UTM 16N, the same
   ``<location>`` as ``bench_demand_scale.py``) so that it opens in QGIS and zoning works on
   longitude and latitude;
 * 280,000 trips a day over 30 hidden zones with 5 access edges each, the twin's AM and PM
