@@ -2,11 +2,12 @@
 
 Two measurements, both exact where they can be and sampled where they cannot:
 
-* a SUMO process's own peak resident memory and CPU time come from the kernel when the
-  process is reaped (``os.wait4`` on its process id, in ``calibration.simulation``), so two
-  SUMO runs side by side each get their own figure. ``getrusage(RUSAGE_CHILDREN)`` would
-  give the largest of all children reaped so far, whichever run it was; polling
-  ``/proc/<pid>/status`` misses whatever grows after the last poll.
+* a SUMO process's own CPU time comes from the kernel when the process is reaped
+  (``os.wait4`` on its process id, in ``calibration.simulation``), so two SUMO runs side by
+  side each get their own figure; ``getrusage(RUSAGE_CHILDREN)`` would sum all children
+  reaped so far and give the largest peak of any of them. Its peak resident memory is the
+  kernel's high-water mark of the SUMO program itself (``VmHWM``, polled while it runs):
+  wait4's ``ru_maxrss`` also counts the copy of trajcal's pages a forked child starts with.
 * this process's resident memory while a stage runs is sampled (``RssSampler``, every
   0.1 s by default); a stage shorter than the period is measured at its ends only.
 
@@ -37,8 +38,7 @@ class ChildUsage:
     program : the program's file name (``sumo``).
     wall_s : from start to reaped, s.
     cpu_s : user + system CPU time, s.
-    peak_rss_mb : the process's peak resident set, MiB (``ru_maxrss``; the small launcher
-        that execs the program counts too, about 10 MiB, a floor that matters for tiny runs only).
+    peak_rss_mb : the program's peak resident set, MiB (``VmHWM``, polled; NaN if never read).
     returncode : exit code, negative for a signal.
     """
 

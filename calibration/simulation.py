@@ -134,7 +134,7 @@ class SimulationResult:
         ``route_length_m``, ``time_loss_s``, ``depart_delay_s``, ``arrived``,
         ``edges`` (list of edge ids driven) and ``exit_times_s`` when routes were recorded.
     summary : loaded, inserted, arrived, running, waiting, teleports, mean figures,
-        ``wall_time_s``, and SUMO's own ``cpu_time_s`` and ``peak_rss_mb`` (from ``os.wait4``).
+        ``wall_time_s``, and SUMO's own ``cpu_time_s`` (``os.wait4``) and ``peak_rss_mb`` (``VmHWM``).
     command : the SUMO command line, for a user who wants to re-run it.
     teleports : one row per teleport (``vehicle_id``, ``time_s``, ``reason``) when the run
         logged them (``run_simulation(log_teleports=True)``), else None.
@@ -341,11 +341,11 @@ def _run(
 
     reader = threading.Thread(target=pump, daemon=True)
     reader.start()
-    returncode, usage, timed_out = _wait_with_usage(proc, timeout_s)
+    program = Path(command[0]).name
+    returncode, usage, peak_rss_mb, timed_out = _wait_with_usage(proc, timeout_s, program)
     wall_time_s = time.perf_counter() - start
-    child = profiling.ChildUsage(
-        program=Path(command[0]).name, wall_s=wall_time_s, cpu_s=usage.ru_utime + usage.ru_stime,
-        peak_rss_mb=usage.ru_maxrss * 1024 / profiling.MB, returncode=returncode)  # ru_maxrss: KiB on Linux
+    child = profiling.ChildUsage(program=program, wall_s=wall_time_s, cpu_s=usage.ru_utime + usage.ru_stime,
+                                 peak_rss_mb=peak_rss_mb, returncode=returncode)
     profiling.record_child(child)
     if timed_out:
         reader.join(timeout=5)
@@ -368,30 +368,45 @@ def _run(
     return wall_time_s, b"".join(tail).decode(errors="replace"), child
 
 
-def _wait_with_usage(proc: subprocess.Popen, timeout_s: float) -> tuple[int, resource.struct_rusage, bool]:
-    """Wait for ``proc``; return its exit code, its own resource usage and whether it was killed at ``timeout_s``.
+def _wait_with_usage(proc: subprocess.Popen, timeout_s: float,
+                     program: str) -> tuple[int, resource.struct_rusage, float, bool]:
+    """Wait for ``proc``; return its exit code, resource usage, peak RSS (MiB) and whether the timeout killed it.
 
-    ``os.wait4`` on the child's id gives that child's figures (peak RSS, CPU time), exact
-    however many SUMO runs go side by side; a timer kills the child's session at the timeout.
+    CPU time comes from ``os.wait4`` on the child's id: that child's alone, however many
+    SUMO runs go side by side (``getrusage(RUSAGE_CHILDREN)`` mixes them all). Its
+    ``ru_maxrss`` cannot serve for memory: a child forked from this process starts with a
+    copy of this process's resident pages, and the kernel keeps that copy's high-water mark
+    across exec, so it reads as trajcal's own size whenever SUMO is smaller. The peak is
+    therefore ``VmHWM`` of ``/proc/<pid>/status``, polled while the process runs as
+    ``program`` (after its exec; the high-water mark starts afresh there), every twentieth
+    of the run's time so far (5 ms to 0.5 s); growth in a run's last half-second is missed. NaN where
+    ``/proc`` is missing or the run ended before the first poll.
     """
-    killed = threading.Event()
-
-    def kill() -> None:
-        killed.set()
+    started = time.monotonic()
+    deadline = started + timeout_s
+    status_file = Path(f"/proc/{proc.pid}/status")
+    peak_kib, period_s, killed = -1, 0.005, False
+    while True:
+        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+        if pid == proc.pid:
+            break
         try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
+            fields = dict(line.split(":", 1) for line in status_file.read_text().splitlines() if ":" in line)
+            if fields.get("Name", "").strip() == program[:15] and "VmHWM" in fields:
+                peak_kib = max(peak_kib, int(fields["VmHWM"].split()[0]))
+        except (OSError, ValueError):
             pass
-
-    timer = threading.Timer(timeout_s, kill)
-    timer.daemon = True
-    timer.start()
-    try:
-        _, status, usage = os.wait4(proc.pid, 0)
-    finally:
-        timer.cancel()
+        if not killed and time.monotonic() > deadline:
+            killed = True
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        # a poll's delay stays a twentieth of the time run so far (short runs end on time)
+        time.sleep(period_s)
+        period_s = min(0.5, max(0.005, 0.05 * (time.monotonic() - started)))
     proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen must not wait again
-    return proc.returncode, usage, killed.is_set()
+    return proc.returncode, usage, peak_kib / 1024 if peak_kib >= 0 else float("nan"), killed
 
 
 def _float(value: str | None) -> float:

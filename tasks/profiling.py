@@ -3,8 +3,8 @@
 ``profiled(out_dir)`` wraps the stages of one run. Inside it, every trajcal task carries
 a Prefect state hook (on Completed and on Failed) that records the task run's start and
 end from Prefect's own timestamps; a sampler thread records this process's
-resident memory, and each SUMO process's own peak RSS and CPU time (``os.wait4``, see
-``calibration.profiling``) is charged to the task run that started it. At the end of the
+resident memory, and each SUMO process's own peak RSS (``VmHWM``) and CPU time (``os.wait4``,
+see ``calibration.profiling``) is charged to the task run that started it. At the end of the
 block ``profile.json`` (and ``profile.md``, the same as a table) lands in ``out_dir``.
 
 Evaluations that run on a Dask cluster run the hooks there, where no profile is active:
@@ -72,8 +72,8 @@ class _RunProfile:
                 "started": dt.datetime.fromtimestamp(self.origin, dt.UTC).isoformat(timespec="seconds"),
                 "process_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                 "sumo_runs_outside_tasks": len(outside),
-                "memory": "peak_rss_mb: this process, sampled every "
-                          f"{self.sampler.period_s:g} s; sumo_peak_rss_mb: each SUMO process's own peak (os.wait4)",
+                "memory": f"peak_rss_mb: this process, sampled every {self.sampler.period_s:g} s; "
+                          "sumo_peak_rss_mb: each SUMO program's own peak (VmHWM, polled); CPU from os.wait4",
             })
 
 

@@ -63,8 +63,12 @@ def test_sumo_runs_side_by_side_each_report_their_own_usage(adlershof_file, rout
     finally:
         stop()
     assert sorted(u.returncode for u in seen) == [0, 0] and {u.program for u in seen} == {"sumo"}
+    ballast = bytearray(600 * profiling.MB)  # this process far bigger than a SUMO run: not what SUMO reports
+    ballast[::4096] = b"x" * len(ballast[::4096])
+    results.append(run_simulation(adlershof_file, [small], record_routes=False))
+    assert profiling.current_rss_mb() > 600 and results[-1].summary["peak_rss_mb"] < 400
     for result in results:
         assert result.summary["peak_rss_mb"] > 20 and result.summary["cpu_time_s"] > 0
     # each run its own figure: the bigger demand costs more CPU (RUSAGE_CHILDREN would sum or max them)
     assert results[1].summary["cpu_time_s"] > results[0].summary["cpu_time_s"]
-    assert sorted(u.peak_rss_mb for u in seen) == sorted(r.summary["peak_rss_mb"] for r in results)
+    assert sorted(u.peak_rss_mb for u in seen[:2]) == sorted(r.summary["peak_rss_mb"] for r in results[:2])
