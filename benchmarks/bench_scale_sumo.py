@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import json
 import os
 import sys
 import time
@@ -96,9 +97,26 @@ def evaluate(name: str, net_file: Path, route_file: Path, trips_file: Path, *, s
            "vehicles": sim.summary.get("loaded"), "throughput": sim.throughput,
            "teleports": sim.summary.get("teleports"), "gridlocked": sim.summary.get("gridlocked"),
            "sumo_wall_s": sim.summary["wall_time_s"], "sumo_cpu_s": sim.summary["cpu_time_s"],
-           "peak_rss_mb": sim.summary["peak_rss_mb"]}
+           "peak_rss_mb": sim.summary["peak_rss_mb"], "peak_rss_source": "VmHWM"}
     print(f"  {name}: {run}", flush=True)
     return run
+
+
+def _earlier_runs(results: Path) -> dict[str, dict[str, Any]]:
+    """Return the cases recorded in ``results`` before; a peak RSS not read from VmHWM is dropped.
+
+    Before ``peak_rss_source`` was recorded the peak came from wait4's ``ru_maxrss``, which
+    counts the copy of this process's pages a forked child starts with (here ~250 MB, the
+    size of SUMO's own): no SUMO figure.
+    """
+    if not results.exists():
+        return {}
+    runs = json.loads(results.read_text()).get("sumo_eval", {}).get("runs", {})
+    for run in runs.values():
+        if run.get("peak_rss_source") != "VmHWM":
+            run["peak_rss_mb"] = None
+            run["peak_rss_source"] = "not measured (wait4 ru_maxrss, which counts the parent's pages)"
+    return runs
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -119,20 +137,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         futures = {name: pool.submit(evaluate, name, net_file, route_file, trips_file, **common)
                    for name in args.cases}
         runs = {name: future.result() for name, future in futures.items()}
+    # Cases run earlier stay, a case run again replaces its earlier figures.
+    earlier = _earlier_runs(args.results)
+    runs = earlier | runs
     figures: dict[str, Any] = {}
     plain = [n for n in ("with_rerouting", "without_rerouting") if n in runs]
     if plain:
         figures["sumo_eval_s"] = {n: runs[n]["eval_s"] for n in plain}
         figures["sumo_eval_cpu_s"] = {n: runs[n]["sumo_cpu_s"] for n in plain}
-        figures["peak_rss_mb"] = max(runs[n]["peak_rss_mb"] for n in plain)
+        peaks = [runs[n]["peak_rss_mb"] for n in plain if runs[n].get("peak_rss_mb") is not None]
+        if peaks:
+            figures["peak_rss_mb"] = max(peaks)
     reference = runs.get("with_rerouting")
     figures["sumo_eval"] = {
         "started": started,
         "command": "nice -n 10 .venv/bin/python benchmarks/bench_scale_sumo.py " + " ".join(argv or sys.argv[1:]),
         "what": "one evaluation as SPSA makes it (SUMO meso run of the truth's day 0, all its trips; its tripinfo "
-                "read back; the loss against day 0's probes when they exist), per case; peak_rss_mb is that SUMO "
-                "process's own (os.wait4). eval_s is wall time under the load below; sumo_cpu_s is what a core of "
-                "its own would take",
+                "read back; the loss against day 0's probes when they exist), per case; peak_rss_mb is the SUMO "
+                "program's own high-water mark (VmHWM). eval_s is wall time under the load below; sumo_cpu_s "
+                "(os.wait4) is what a core of its own would take",
         "side_by_side": not args.one_at_a_time, "sumo_version": sumo_version(),
         "load_average_at_start": load_at_start, "load_average_at_end": os.getloadavg(),
         "rerouting": REROUTING, "runs": runs,
