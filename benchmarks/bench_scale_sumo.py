@@ -126,19 +126,24 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--timeout-s", type=float, default=14_400.0)
     parser.add_argument("--one-at-a-time", action="store_true", help="run the cases in turn, not side by side")
-    parser.add_argument("--cases", nargs="+", choices=list(CASES), default=list(CASES))
+    parser.add_argument("--cases", nargs="*", choices=list(CASES), default=list(CASES),
+                        help="cases to run (none: only merge what is recorded)")
+    parser.add_argument("--merge-from", type=Path, action="append", default=[],
+                        help="results of another run of this benchmark whose cases replace these")
     parser.add_argument("--results", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
     net_file, route_file, trips_file = city_inputs(args.city.resolve())
     common = {"seed": args.seed, "timeout_s": args.timeout_s}
     load_at_start = os.getloadavg()
     started = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
-    with ThreadPoolExecutor(1 if args.one_at_a_time else len(args.cases)) as pool:
+    with ThreadPoolExecutor(1 if args.one_at_a_time else max(len(args.cases), 1)) as pool:
         futures = {name: pool.submit(evaluate, name, net_file, route_file, trips_file, **common)
                    for name in args.cases}
         runs = {name: future.result() for name, future in futures.items()}
     # Cases run earlier stay, a case run again replaces its earlier figures.
     earlier = _earlier_runs(args.results)
+    for other in args.merge_from:
+        earlier |= _earlier_runs(other)
     runs = earlier | runs
     figures: dict[str, Any] = {}
     plain = [n for n in ("with_rerouting", "without_rerouting") if n in runs]
