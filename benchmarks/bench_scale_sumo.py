@@ -150,8 +150,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if plain:
         figures["sumo_eval_s"] = {n: runs[n]["eval_s"] for n in plain}
         figures["sumo_eval_cpu_s"] = {n: runs[n]["sumo_cpu_s"] for n in plain}
-        peaks = [runs[n]["peak_rss_mb"] for n in plain if runs[n].get("peak_rss_mb") is not None]
-        if peaks:
+        peaks = [runs[n].get("peak_rss_mb") for n in plain]
+        if len(plain) == 2 and None not in peaks:  # the larger of the two, or nothing
             figures["peak_rss_mb"] = max(peaks)
     reference = runs.get("with_rerouting")
     figures["sumo_eval"] = {
