@@ -134,7 +134,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                        penetration_rate=spec.penetration_rate, seed=spec.seed)
     write_text(out / "config.yaml", dump_config(config))
     build_s = time.perf_counter() - start
-    # Children are waited for one at a time here: the largest is the biggest SUMO day.
+    # SUMO's own CPU time over the days (getrusage's children peak RSS is no SUMO figure: a
+    # forked child starts with a copy of this process's pages, 2 GB here).
     children = resource.getrusage(resource.RUSAGE_CHILDREN)
     figures = {
         "edges": edges,
@@ -148,7 +149,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "trips_simulated": result.n_vehicles, "probe_trips": result.n_probes,
             "abnormal_probes": result.n_abnormal,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "sumo_peak_rss_mb": children.ru_maxrss / 1024,
+            "sumo_cpu_s": children.ru_utime + children.ru_stime,
             "spec": spec.model_dump(mode="json", exclude={"true_parameters", "truck_attributes"}),
             "congestion": congestion_figures(result.congestion),
         },
