@@ -32,7 +32,7 @@ import pandas as pd
 from calibration._errors import InputError
 
 VCLASS = "passenger"
-MatcherKind = Literal["fastmm", "sumolib"]
+MatcherKind = Literal["hmm", "fastmm", "sumolib"]
 
 # Reasons a trip is rejected after matching (the quality table's ``reason``).
 NO_CANDIDATES = "no road within the search radius of its fixes"
@@ -46,7 +46,8 @@ class MatchSettings:
 
     Attributes
     ----------
-    matcher : ``fastmm`` (default) or ``sumolib`` (``sumolib.route.mapTrace``).
+    matcher : ``hmm`` (default: `calibration.hmm_matching`, on SUMO's connections), ``fastmm`` or
+        ``sumolib`` (``sumolib.route.mapTrace``).
     gps_error_m : standard deviation of a fix's position (m); the HMM's emission width.
     search_radius_m : candidate roads around a fix (m); None: max(50, 4 x gps_error_m).
     max_candidates : candidate roads per fix.
@@ -62,9 +63,11 @@ class MatchSettings:
         is a matching spur, cut (m).
     end_tolerance_m : a trip's first (last) fix this close to its edge's end (start) puts the
         trip's start (end) on the next (previous) edge (m); None: 2.5 x gps_error_m.
+    transition_beta_m : ``hmm``: scale of the transition cost |road - straight distance| (m).
+    u_turn_penalty_m : ``hmm``: what a turnaround costs beyond its length (m).
     """
 
-    matcher: MatcherKind = "fastmm"
+    matcher: MatcherKind = "hmm"
     gps_error_m: float = 10.0
     search_radius_m: float | None = None
     max_candidates: int = 8
@@ -76,6 +79,12 @@ class MatchSettings:
     max_loop_m: float = 400.0
     max_spur_m: float = 150.0
     end_tolerance_m: float | None = None
+    transition_beta_m: float = 10.0
+    u_turn_penalty_m: float = 60.0
+    end_scale_m: float = 10.0
+    outlier_cost: float = 5.0
+    min_end_edge_m: float = 20.0
+    hmm_cleanup: bool = False
 
     @property
     def radius_m(self) -> float:
@@ -84,6 +93,16 @@ class MatchSettings:
     @property
     def reverse_m(self) -> float:
         return self.reverse_tolerance_m if self.reverse_tolerance_m is not None else self.gps_error_m
+
+    def hmm_settings(self):
+        """Return the numbers of `calibration.hmm_matching`'s HMM."""
+        from calibration.hmm_matching import HmmSettings
+
+        reverse = self.reverse_tolerance_m if self.reverse_tolerance_m is not None else 2.0 * self.gps_error_m
+        return HmmSettings(gps_error_m=self.gps_error_m, radius_m=self.radius_m, max_candidates=self.max_candidates,
+                           beta_m=self.transition_beta_m, u_turn_penalty_m=self.u_turn_penalty_m, reverse_m=reverse,
+                           end_scale_m=self.end_scale_m, outlier_cost=self.outlier_cost,
+                           min_end_edge_m=self.min_end_edge_m)
 
 
 def table_bound_for(sampling_interval_s: float, *, speed_mps: float = 25.0, factor: float = 2.0,
@@ -599,7 +618,7 @@ def match_trips(points: pd.DataFrame, net_file: Path, settings: MatchSettings = 
     graph = graph or _graph(str(net_file))
     bound = table_bound_m or settings.table_bound_m or table_bound_for(sampling_interval_s(points))
     start = time.perf_counter()
-    matcher = build_fastmm_matcher(graph, bound, cache_dir) if settings.matcher == "fastmm" else None
+    matcher = _matcher(graph, settings, bound, cache_dir)
     table_s = time.perf_counter() - start
     x, y = graph.lonlat_to_xy(points["lon"].to_numpy(), points["lat"].to_numpy())
     t = points["time_s"].to_numpy(float)
@@ -610,11 +629,14 @@ def match_trips(points: pd.DataFrame, net_file: Path, settings: MatchSettings = 
     trips, quality = [], []
     start = time.perf_counter()
     for a, b in zip(cut[:-1], cut[1:], strict=True):
-        if matcher is not None:
-            trace = match_fastmm(matcher, x[a:b], y[a:b], t[a:b], settings)
+        if settings.matcher == "hmm":
+            trace = match_hmm(matcher, x[a:b], y[a:b])
+        elif settings.matcher == "fastmm":
+            trace = place_lone_fixes(graph, match_fastmm(matcher, x[a:b], y[a:b], t[a:b], settings), x[a:b], y[a:b],
+                                     settings)
         else:
-            trace = match_sumolib(graph, x[a:b], y[a:b], settings, bound)
-        trace = place_lone_fixes(graph, trace, x[a:b], y[a:b], settings)
+            trace = place_lone_fixes(graph, match_sumolib(graph, x[a:b], y[a:b], settings, bound), x[a:b], y[a:b],
+                                     settings)
         trip, row = _trip_from_trace(graph, trace, t[a:b], settings)
         row |= {"trip_id": ids[a], "date": dates[a], "lon": lon[a], "lat": lat[a]}
         quality.append(row)
@@ -629,6 +651,25 @@ def match_trips(points: pd.DataFrame, net_file: Path, settings: MatchSettings = 
                        "inserted_edges", "dropped_edges", "pieces", "status", "reason", "lon", "lat"]
     return MatchResult(trips=trip_frame, quality=pd.DataFrame(quality, columns=quality_columns),
                        match_s=match_s, table_build_s=table_s, table_bound_m=bound)
+
+
+def _matcher(graph: MatchGraph, settings: MatchSettings, bound_m: float, cache_dir: Path):
+    """Return the matcher ``settings`` name on ``graph`` (None for sumolib, which needs none)."""
+    if settings.matcher == "hmm":
+        from calibration.hmm_matching import build_hmm_matcher
+
+        return build_hmm_matcher(graph, settings.hmm_settings(), bound_m, cache_dir, max_gap_m=settings.max_repair_m)
+    if settings.matcher == "fastmm":
+        return build_fastmm_matcher(graph, bound_m, cache_dir)
+    return None
+
+
+def match_hmm(matcher, x: np.ndarray, y: np.ndarray) -> MatchedTrace:
+    """Return the `calibration.hmm_matching` match of one trace (network x/y in m)."""
+    from calibration.hmm_matching import match_trace
+
+    path = match_trace(matcher, x, y)
+    return MatchedTrace(path.pieces, path.fix_piece, path.fix_edge, path.fix_offset_m, path.fix_distance_m)
 
 
 @lru_cache(maxsize=2)
@@ -677,10 +718,12 @@ def _trip_from_trace(graph: MatchGraph, trace: MatchedTrace, t: np.ndarray,
     # Matching artefacts out: short loops, then short out-and-back spurs. A fix on a cut edge
     # stands at the end of the last kept edge before it (on a loop's repeated edge, at its own offset).
     edges = list(repair.edges)
-    _, keep = remove_short_loops(edges, lengths, settings.max_loop_m)
-    edges, lengths, fix_route, offsets = _drop_edges(keep, edges, lengths, fix_route, offsets)
-    keep = remove_short_spurs(graph, edges, settings.max_spur_m)
-    edges, lengths, fix_route, offsets = _drop_edges(keep, edges, lengths, fix_route, offsets)
+    cleanup = settings.matcher != "hmm"
+    if cleanup or settings.hmm_cleanup:
+        _, keep = remove_short_loops(edges, lengths, settings.max_loop_m)
+        edges, lengths, fix_route, offsets = _drop_edges(keep, edges, lengths, fix_route, offsets)
+        keep = remove_short_spurs(graph, edges, settings.max_spur_m)
+        edges, lengths, fix_route, offsets = _drop_edges(keep, edges, lengths, fix_route, offsets)
     repair.edges = edges
     # A trip's ends: a fix within end_tolerance_m of an edge's far end at the start (or of its
     # near end at the finish) is on the next (previous) edge as far as noise can tell.
@@ -688,10 +731,12 @@ def _trip_from_trace(graph: MatchGraph, trace: MatchedTrace, t: np.ndarray,
     tol = settings.end_tolerance_m if settings.end_tolerance_m is not None else 2.5 * settings.gps_error_m
     first_i, last_i = order[0], order[-1]
     first_length, last_length = lengths[fix_route[first_i]], lengths[fix_route[last_i]]
-    if fix_route[last_i] > fix_route[first_i] and offsets[first_i] > max(first_length - tol, first_length / 2):
+    trim = cleanup or settings.end_tolerance_m is not None
+    if trim and fix_route[last_i] > fix_route[first_i] and offsets[first_i] > max(first_length - tol,
+                                                                                      first_length / 2):
         at = fix_route == fix_route[first_i]
         offsets = np.where(at, lengths[fix_route[first_i]], offsets)
-    if fix_route[last_i] > fix_route[first_i] and offsets[last_i] < min(tol, last_length / 2):
+    if trim and fix_route[last_i] > fix_route[first_i] and offsets[last_i] < min(tol, last_length / 2):
         at = fix_route == fix_route[last_i]
         fix_route = np.where(at, fix_route[last_i] - 1, fix_route)
         offsets = np.where(at, lengths[fix_route[last_i]], offsets)
@@ -762,8 +807,7 @@ def match_trips_parallel(points: pd.DataFrame, net_file: Path, settings: MatchSe
     bound = settings.table_bound_m or table_bound_for(sampling_interval_s(points))
     start = time.perf_counter()
     graph = _graph(str(net_file))
-    if settings.matcher == "fastmm":
-        build_fastmm_matcher(graph, bound, cache_dir)
+    _matcher(graph, settings, bound, cache_dir)
     table_s = time.perf_counter() - start
     ids = points["trip_id"].to_numpy()
     trip_start = np.flatnonzero(np.concatenate([[True], ids[1:] != ids[:-1]]))
