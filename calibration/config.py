@@ -268,12 +268,14 @@ class MatchingConfig(_Section):
     ``lon``, ``lat`` and ``trip_id`` or ``vehicle_id``, no ``edges``).
     """
 
-    matcher: Literal["fastmm", "sumolib"] = Field(
-        "fastmm", description="fastmm (HMM with a precomputed shortest-path table) or sumolib's mapTrace")
+    matcher: Literal["hmm", "fastmm", "sumolib"] = Field(
+        "hmm", description="hmm (HMM on SUMO's connections, U-turns at a cost), fastmm (HMM on a node graph "
+                           "with a precomputed shortest-path table) or sumolib's mapTrace")
     gps_error_m: float = Field(10.0, gt=0, description="std. dev. of a fix's position, m")
     search_radius_m: float | None = Field(None, gt=0, description="candidate roads around a fix, m; "
                                                                  "None: max(50, 4 x gps_error_m)")
     max_candidates: int = Field(8, ge=1, le=32)
+    u_turn_penalty_m: float = Field(30.0, ge=0, description="hmm: what a turnaround costs beyond its length, m")
     table_bound_m: float | None = Field(None, gt=0, description="shortest-path table bound, m; None: sized "
                                                                "from the sampling interval")
     max_mean_distance_m: float = Field(40.0, gt=0, description="trips matched further from the road on "
@@ -304,6 +306,7 @@ class MatchingConfig(_Section):
 
         return MatchSettings(matcher=self.matcher, gps_error_m=self.gps_error_m,
                              search_radius_m=self.search_radius_m, max_candidates=self.max_candidates,
+                             u_turn_penalty_m=self.u_turn_penalty_m,
                              table_bound_m=self.table_bound_m, max_mean_distance_m=self.max_mean_distance_m,
                              min_matched_share=self.min_matched_share)
 

@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 # Segments of edge shapes are cut to this length at most, so a KD-tree over their
 # midpoints finds every segment within the search radius plus half of it.
 _SEGMENT_M = 20.0
-_NEAREST_SEGMENTS = 32
+_NEAREST_SEGMENTS = 24
 
 
 @dataclass(frozen=True)
@@ -62,9 +62,9 @@ class HmmSettings:
     radius_m: float = 50.0
     max_candidates: int = 8
     beta_m: float = 10.0
-    u_turn_penalty_m: float = 60.0
+    u_turn_penalty_m: float = 30.0
     reverse_m: float = 20.0
-    end_scale_m: float = 10.0
+    end_scale_m: float = 5.0
     outlier_cost: float = 5.0
     min_end_edge_m: float = 20.0
     short_end_cost: float = 5.0
@@ -317,12 +317,18 @@ class HmmPath:
     fix_distance_m: np.ndarray
 
 
-def match_trace(matcher: HmmMatcher, x: np.ndarray, y: np.ndarray) -> HmmPath:
-    """Return the Viterbi path of one trace (network x/y, m) on the connection graph."""
+def match_trace(matcher: HmmMatcher, x: np.ndarray, y: np.ndarray,
+                found: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> HmmPath:
+    """Return the Viterbi path of one trace (network x/y, m) on the connection graph.
+
+    ``found`` are the trace's `candidates` if already searched (for many traces at once).
+    """
     s = matcher.settings
     n = len(x)
     out = HmmPath([], np.full(n, -1), np.full(n, -1), np.full(n, np.nan), np.full(n, np.nan))
-    c_fix, c_edge, c_off, c_dist = candidates(matcher.index, x, y, s.radius_m, s.max_candidates)
+    if found is None:
+        found = candidates(matcher.index, x, y, s.radius_m, s.max_candidates)
+    c_fix, c_edge, c_off, c_dist = found
     if len(c_fix) == 0:
         return out
     fixes = np.unique(c_fix)  # fixes with candidates, in time order
@@ -341,22 +347,30 @@ def match_trace(matcher: HmmMatcher, x: np.ndarray, y: np.ndarray) -> HmmPath:
     log_t, pair_start = _layer_transitions(matcher, x, y, fixes, start, count, c_edge, c_off, 1)
     log_t2, pair_start2 = _layer_transitions(matcher, x, y, fixes, start, count, c_edge, c_off, 2)
     # Viterbi, one layer at a time; a layer no finite transition reaches starts a new piece.
+    # The way round a fix (an outlier) is tried only where that fix looks like one: far from
+    # every road, or badly joined to the fix before or after it.
+    best_t = _layer_max(log_t, pair_start)
+    best_e = _layer_max(emission, np.concatenate([start, [len(emission)]]))
+    suspect = best_e < -0.5 * s.outlier_cost
+    suspect[1:] |= best_t < -0.5 * s.outlier_cost
+    suspect[:-1] |= best_t < -0.5 * s.outlier_cost
     scores = [emission[start[0]:start[0] + count[0]]]
     back: list[np.ndarray | None] = [None]
     via: list[np.ndarray | None] = [None]  # True where the best way came from two layers back
     fallback: dict[int, dict[int, dict[int, int]]] = {}
     for j in range(m - 1):
         na, nb = count[j], count[j + 1]
-        t = log_t[pair_start[j]:pair_start[j + 1]].reshape(na, nb)
-        if not np.isfinite(t).any():
-            t, preds = _searched_transition(matcher, c_edge, c_off, start, count, j, straight_j=float(
+        if np.isfinite(best_t[j]):
+            t = log_t[pair_start[j]:pair_start[j + 1]].reshape(na, nb)
+        else:
+            t, preds = _searched_transition(matcher, c_edge, c_off, start, count, j, scores[j], straight_j=float(
                 np.hypot(x[fixes[j + 1]] - x[fixes[j]], y[fixes[j + 1]] - y[fixes[j]])))
             fallback[j + 1] = preds
         total = scores[j][:, None] + t
         best = np.argmax(total, axis=0)
         new = total[best, np.arange(nb)]
-        skip = np.zeros(nb, dtype=bool)
-        if j >= 1 and back[j] is not None:
+        skip = None
+        if j >= 1 and suspect[j] and back[j] is not None:
             total2 = scores[j - 1][:, None] + log_t2[pair_start2[j - 1]:pair_start2[j]].reshape(count[j - 1], nb)
             best2 = np.argmax(total2, axis=0)
             new2 = total2[best2, np.arange(nb)] - s.outlier_cost
@@ -382,13 +396,22 @@ def match_trace(matcher: HmmMatcher, x: np.ndarray, y: np.ndarray) -> HmmPath:
         if b is None:
             j, state = j - 1, int(np.argmax(scores[j - 1]))
         else:
-            j, state = (j - 2 if v[state] else j - 1), int(b[state])
+            j, state = (j - 2 if v is not None and v[state] else j - 1), int(b[state])
     chosen.reverse()
     layers = np.array([c[0] for c in chosen])
     cand = start[layers] + np.array([c[1] for c in chosen])
     breaks = [back[j] is None for j in layers]
     _assemble(matcher, out, fixes[layers], c_edge[cand], c_off[cand], c_dist[cand], breaks,
               [fallback.get(int(j)) for j in layers])
+    return out
+
+
+def _layer_max(values: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """Return the largest of ``values`` between each pair of consecutive ``bounds`` (-inf where empty)."""
+    out = np.full(len(bounds) - 1, -np.inf)
+    nonempty = bounds[1:] > bounds[:-1]
+    if values.size:
+        out[nonempty] = np.maximum.reduceat(values, bounds[:-1][nonempty])
     return out
 
 
@@ -424,8 +447,12 @@ def _transition(matcher: HmmMatcher, ea: np.ndarray, oa: np.ndarray, eb: np.ndar
 
 
 def _searched_transition(matcher: HmmMatcher, c_edge: np.ndarray, c_off: np.ndarray, start: np.ndarray,
-                         count: np.ndarray, j: int, *, straight_j: float) -> tuple[np.ndarray, dict]:
-    """Return the transitions of layer ``j`` found by searching the road anew (fixes beyond the table's bound)."""
+                         count: np.ndarray, j: int, score: np.ndarray, *, straight_j: float
+                         ) -> tuple[np.ndarray, dict]:
+    """Return the transitions of layer ``j`` found by searching the road anew (fixes beyond the table's bound).
+
+    Searched from the three likeliest candidates only: a search is the price of a dropout.
+    """
     ea = c_edge[start[j]:start[j] + count[j]]
     oa = c_off[start[j]:start[j] + count[j]]
     eb = c_edge[start[j + 1]:start[j + 1] + count[j + 1]]
@@ -434,9 +461,12 @@ def _searched_transition(matcher: HmmMatcher, c_edge: np.ndarray, c_off: np.ndar
     length = matcher.connections.length_m
     t = np.full((len(ea), len(eb)), -np.inf)
     preds: dict[int, dict[int, int]] = {}
-    for a_i, e in enumerate(ea):
-        cost, pred = _search(matcher.connections, int(e), bound)
-        preds[int(e)] = pred
+    costs: dict[int, dict[int, float]] = {}
+    for a_i in np.argsort(-score)[:3]:
+        e = int(ea[a_i])
+        if e not in costs:
+            costs[e], preds[e] = _search(matcher.connections, e, bound)
+        cost = costs[e]
         road = np.array([cost.get(int(f), np.inf) for f in eb]) + (length[e] - oa[a_i]) + ob
         road = np.where(eb == e, np.where(ob >= oa[a_i] - matcher.settings.reverse_m, np.abs(ob - oa[a_i]), np.inf),
                         road)

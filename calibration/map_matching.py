@@ -80,11 +80,11 @@ class MatchSettings:
     max_spur_m: float = 150.0
     end_tolerance_m: float | None = None
     transition_beta_m: float = 10.0
-    u_turn_penalty_m: float = 60.0
-    end_scale_m: float = 10.0
+    u_turn_penalty_m: float = 30.0
+    end_scale_m: float = 5.0
     outlier_cost: float = 5.0
     min_end_edge_m: float = 20.0
-    hmm_cleanup: bool = False
+    hmm_cleanup: bool = True
 
     @property
     def radius_m(self) -> float:
@@ -628,9 +628,16 @@ def match_trips(points: pd.DataFrame, net_file: Path, settings: MatchSettings = 
     lon, lat = points["lon"].to_numpy(float), points["lat"].to_numpy(float)
     trips, quality = [], []
     start = time.perf_counter()
-    for a, b in zip(cut[:-1], cut[1:], strict=True):
+    if settings.matcher == "hmm":  # the candidates of every fix in one search
+        from calibration.hmm_matching import candidates
+
+        found = candidates(matcher.index, x, y, matcher.settings.radius_m, matcher.settings.max_candidates)
+        c_cut = np.searchsorted(found[0], cut)
+    for k, (a, b) in enumerate(zip(cut[:-1], cut[1:], strict=True)):
         if settings.matcher == "hmm":
-            trace = match_hmm(matcher, x[a:b], y[a:b])
+            lo, hi = c_cut[k], c_cut[k + 1]
+            trace = match_hmm(matcher, x[a:b], y[a:b], (found[0][lo:hi] - a, found[1][lo:hi], found[2][lo:hi],
+                                                        found[3][lo:hi]))
         elif settings.matcher == "fastmm":
             trace = place_lone_fixes(graph, match_fastmm(matcher, x[a:b], y[a:b], t[a:b], settings), x[a:b], y[a:b],
                                      settings)
@@ -664,11 +671,11 @@ def _matcher(graph: MatchGraph, settings: MatchSettings, bound_m: float, cache_d
     return None
 
 
-def match_hmm(matcher, x: np.ndarray, y: np.ndarray) -> MatchedTrace:
-    """Return the `calibration.hmm_matching` match of one trace (network x/y in m)."""
+def match_hmm(matcher, x: np.ndarray, y: np.ndarray, found: tuple | None = None) -> MatchedTrace:
+    """Return the `calibration.hmm_matching` match of one trace (network x/y in m; ``found``: its candidates)."""
     from calibration.hmm_matching import match_trace
 
-    path = match_trace(matcher, x, y)
+    path = match_trace(matcher, x, y, found)
     return MatchedTrace(path.pieces, path.fix_piece, path.fix_edge, path.fix_offset_m, path.fix_distance_m)
 
 

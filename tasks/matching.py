@@ -31,7 +31,7 @@ class MatchedGps:
     summary: dict
 
 
-# The table folder only holds fastmm's cache (named by network content): not part of the key.
+# The table folder only holds the matchers' road tables (named by network content): not part of the key.
 @task(cache_policy=ContentInputs(exclude=["table_dir"]), persist_result=True, result_serializer=COMPACT_PICKLE)
 def match_gps(gps_file: Path, net_file: Path, settings: MatchingConfig, workers: int, table_dir: str) -> MatchedGps:
     """Return the GPS points of ``gps_file`` validated and matched onto ``net_file`` (chunks on ``workers``)."""

@@ -1,4 +1,5 @@
-"""Map matching on constructed traces with known routes: straight, a U-turn, a parallel service road, a gap."""
+"""Map matching on constructed traces with known routes: straight, U-turns, a parallel service road, a gap,
+a standing car, an outlier; the HMM's road table against SUMO's connections."""
 
 from __future__ import annotations
 
@@ -119,9 +120,97 @@ def test_a_gap_is_filled_by_the_router(graph, tmp_path):
     t0 = float(trip["depart_s"].iloc[0])
     # 100 s without fixes in the middle (1 km at 10 m/s, past the table's 300 m)
     result, _ = _match(graph, trip, tmp_path, keep=lambda p: ~p["time_s"].between(t0 + 40, t0 + 140))
+    # the HMM searches the road between the fixes either side of the gap anew: one piece
+    assert result.quality.iloc[0]["pieces"] == 1
+    assert list(result.trips.iloc[0]["edges"]) == route
+    # fastmm's table ends at its bound: two pieces, joined by SUMO's router
+    result, _ = _match(graph, trip, tmp_path, keep=lambda p: ~p["time_s"].between(t0 + 40, t0 + 140),
+                       matcher="fastmm")
     quality = result.quality.iloc[0]
     assert quality["pieces"] >= 2 or quality["inserted_edges"] > 0
     assert list(result.trips.iloc[0]["edges"]) == route
+
+
+def _u_turn_start(graph: mm.MatchGraph, route: list[str]) -> list[str] | None:
+    """``route`` begun by driving the reverse of its first edge and turning round, if SUMO allows it."""
+    first, second = graph.index[route[0]], graph.index[route[1]]
+    if graph.from_node[second] == graph.to_node[first] and graph.to_node[second] == graph.from_node[first]:
+        return None  # turns round already
+    for r in graph.edge_ids:
+        j = graph.index[r]
+        if (graph.from_node[j] == graph.to_node[first] and graph.to_node[j] == graph.from_node[first]
+                and route[0] in graph.successors[r] and graph.shape_length_m[j] >= 40):
+            return [r, *route]
+    return None
+
+
+def test_a_trip_that_turns_round_at_its_start_keeps_its_u_turn(graph, tmp_path):
+    # SUMO's trips often do: the departure edge points away from the destination
+    ids = sorted(graph.edge_ids)
+    paths = (graph.net.getShortestPath(graph.net.getEdge(a), graph.net.getEdge(b), vClass="passenger")[0]
+             for a in ids[::13] for b in ids[::-17] if a != b)
+    routes = ([e.getID() for e in p] for p in paths if p and len(p) >= 6)
+    route = next(u for r in routes if (u := _u_turn_start(graph, r)) is not None)
+    for seed in range(3):
+        result, _ = _match(graph, _trip(graph, route), tmp_path, noise_m=10.0, seed=seed)
+        assert list(result.trips.iloc[0]["edges"]) == route
+
+
+def test_a_standing_car_does_not_turn_round_or_loop(graph, tmp_path):
+    route = _long_route(graph, 1200.0)
+    trip = _trip(graph, route)
+    # a minute standing at the end of the third edge (a red light, a queue): its fixes drift
+    exits = np.asarray(trip["exit_times_s"].iloc[0])
+    exits[2:] += 60.0
+    trip = trip.assign(exit_times_s=[list(exits)], arrival_s=exits[-1])
+    for seed in range(3):
+        result, _ = _match(graph, trip, tmp_path, noise_m=10.0, interval_s=1.0, seed=seed)
+        assert list(result.trips.iloc[0]["edges"]) == route
+
+
+def test_an_outlier_fix_is_passed_by(graph, tmp_path):
+    route = _long_route(graph, 1200.0)
+    trip = _trip(graph, route)
+    spec = twin_gps.GpsTraceSpec(interval_s=5.0, noise_m=5.0, seed=0, **QUIET)
+    points = twin_gps.synthesize_gps(trip, graph, spec)
+    # one fix in the middle thrown 45 m sideways (multipath): within the search radius of other roads
+    k = len(points) // 2
+    x, y = graph.lonlat_to_xy(points["lon"].to_numpy(), points["lat"].to_numpy())
+    dx, dy = x[k + 1] - x[k - 1], y[k + 1] - y[k - 1]
+    norm = max(float(np.hypot(dx, dy)), 1e-6)
+    x[k], y[k] = x[k] - 45.0 * dy / norm, y[k] + 45.0 * dx / norm
+    lon, lat = graph.xy_to_lonlat(x, y)
+    points = points.assign(lon=lon, lat=lat)
+    result = mm.match_trips(points, graph.net_file, mm.MatchSettings(gps_error_m=5.0), cache_dir=tmp_path / "t",
+                            graph=graph)
+    assert list(result.trips.iloc[0]["edges"]) == route
+
+
+def test_the_hmm_turns_only_where_sumo_connects_and_its_table_reads_back_paths(graph, tmp_path):
+    from calibration import hmm_matching as hmm
+
+    cg = hmm.connection_graph(graph, u_turn_penalty_m=30.0)
+    table = hmm.build_road_table(cg, 300.0, tmp_path)
+    # read back from the cache: the same table
+    again = hmm.build_road_table(cg, 300.0, tmp_path)
+    assert np.array_equal(table.key, again.key) and np.allclose(table.cost_m, again.cost_m)
+    weight = {(int(a), int(b)): float(w) for a in range(cg.n_edges)
+              for b, w in zip(cg.target[cg.indptr[a]:cg.indptr[a + 1]], cg.weight_m[cg.indptr[a]:cg.indptr[a + 1]],
+                              strict=True)}
+    rng = np.random.default_rng(0)
+    for k in rng.choice(len(table.key), size=200, replace=False):
+        src, dst = divmod(int(table.key[k]), cg.n_edges)
+        path = table.path(src, dst)
+        chain = [src, *path]
+        # every step is a connection SUMO has, and the cost is what its arcs add up to (to dst's start)
+        assert all(graph.edge_ids[b] in graph.successors[graph.edge_ids[a]] for a, b in zip(chain, chain[1:]))
+        cost = sum(weight[(a, b)] for a, b in zip(chain, chain[1:])) - graph.shape_length_m[dst]
+        assert cost == pytest.approx(table.cost_m[k]) and cost <= 300.0 + 1e-6
+    # and a turnaround costs its penalty: an edge and its reverse, joined by a U-turn connection
+    a, b = next((a, b) for (a, b) in weight if graph.from_node[b] == graph.to_node[a]
+                and graph.to_node[b] == graph.from_node[a])
+    gap = float(np.hypot(*(graph.shapes_xy[b][0] - graph.shapes_xy[a][-1])))
+    assert table.lookup(np.array([a]), np.array([b]))[0] == pytest.approx(gap + 30.0)
 
 
 @pytest.fixture(scope="module")
