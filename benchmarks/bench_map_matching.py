@@ -1,6 +1,7 @@
 """Map matching of the twin's raw GPS against its true routes: accuracy by sampling interval, speed, scale.
 
     .venv/bin/python benchmarks/bench_map_matching.py [--twin DIR] [--week | --week-only] [--sumolib-trips 150]
+                                                      [--seeds 0 1 2]
 
 Without ``--twin`` the small twin is built in a temporary folder (real SUMO, about a
 minute). For each sampling interval (1, 5, 15, 30 s; noise σ = 10 m, outliers, dropouts
@@ -13,8 +14,11 @@ matched route is compared with the true one:
 - exact route share: matched edge list identical to the true one;
 - travel-time error: |matched arrival − departure − true| / true (median).
 
-At 5 s, sumolib's mapTrace runs on the first ``--sumolib-trips`` trips beside fastmm
-on the same trips (one process each): speed and accuracy side by side. ``--week`` tiles
+At 5 s, for each GPS noise seed of ``--seeds``, the HMM on SUMO's connections (``hmm``,
+the default) and fastmm match the same fixes, one process each, side by side: accuracy,
+fixes/s, and the routes that are not exact sorted into classes of miss (`miss_classes`).
+sumolib's mapTrace runs on the first ``--sumolib-trips`` trips beside fastmm (0: skip, the
+previous figures kept). ``--week`` tiles
 the twin's traces into ≥ 5 M fixes and times validation plus matching on two workers,
 with the peak RSS. Results go to benchmarks/results/map_matching.json (keys kept when
 this run does not measure them, e.g. ``end_to_end``).
@@ -63,6 +67,45 @@ def route_scores(matched: pd.DataFrame, truth: pd.DataFrame, length_m: pd.Series
     return pd.DataFrame(rows)
 
 
+def _reverse(graph: mm.MatchGraph, a: str, b: str) -> bool:
+    i, j = graph.index[a], graph.index[b]
+    return bool(graph.from_node[i] == graph.to_node[j] and graph.to_node[i] == graph.from_node[j])
+
+
+def miss_classes(matched: pd.DataFrame, truth: pd.DataFrame, graph: mm.MatchGraph) -> dict[str, int]:
+    """Return, over the trips whose matched route is not the true one, how often each kind of difference occurs.
+
+    The two edge lists are aligned (difflib); each differing stretch is named by where it is
+    (``start``, ``end``, ``middle``) and what it is: ``missing`` true edges (a ``u-turn`` if the
+    true stretch turns round), ``extra`` edges (``u-turn`` likewise), ``opposite`` (the reverse
+    of true edges) or ``other`` (a parallel or wrong street).
+    """
+    import difflib
+    from collections import Counter
+
+    counts: Counter = Counter()
+    for trip_id, edges in zip(matched["trip_id"], matched["edges"], strict=True):
+        true, mine = list(truth.at[trip_id, "edges"]), list(edges)
+        if true == mine:
+            continue
+        counts["trips"] += 1
+        for tag, i1, i2, j1, j2 in difflib.SequenceMatcher(a=true, b=mine, autojunk=False).get_opcodes():
+            if tag == "equal":
+                continue
+            where = "start" if i1 == 0 and j1 == 0 else "end" if i2 == len(true) and j2 == len(mine) else "middle"
+            if tag == "delete":
+                turn = any(_reverse(graph, a, b) for a, b in zip(true[max(i1 - 1, 0):i2], true[i1:i2 + 1]))
+                kind = "missing u-turn" if turn else "missing"
+            elif tag == "insert":
+                turn = any(_reverse(graph, a, b) for a, b in zip(mine[max(j1 - 1, 0):j2], mine[j1:j2 + 1]))
+                kind = "extra u-turn" if turn else "extra"
+            else:
+                opposite = all(any(_reverse(graph, a, b) for b in true[i1:i2]) for a in mine[j1:j2])
+                kind = "opposite" if opposite else "other"
+            counts[f"{where} {kind}"] += 1
+    return dict(counts.most_common())
+
+
 def summarise(scores: pd.DataFrame, n_trips: int) -> dict:
     return {"recall": round(float(scores["recall"].median()), 4),
             "precision": round(float(scores["precision"].median()), 4),
@@ -86,7 +129,7 @@ def gps_of(trips: pd.DataFrame, graph: mm.MatchGraph, interval_s: float, noise_m
     return gps.validate_points(gps.read_gps_table(path), bounds), synth_s
 
 
-def accuracy(twin: Path, folder: Path, sumolib_trips: int) -> dict:
+def accuracy(twin: Path, folder: Path, sumolib_trips: int, seeds: list[int]) -> dict:
     net_file = twin / "input" / "network.net.xml"
     truth = io.read_trips(twin / "input" / "trips.parquet")
     graph = mm.build_graph(net_file)
@@ -110,10 +153,38 @@ def accuracy(twin: Path, folder: Path, sumolib_trips: int) -> dict:
             out["points_per_s"] = row["points_per_s"]
             out["table_build_s"] = row["table_build_s"]
             out["twin"] = {k: row[k] for k in ("recall", "precision", "exact_route_share", "tt_error_median")} | {
-                "sampling_s": 5.0, "noise_m": 10.0}
-            out["comparison_5s"] = side_by_side(valid.points, net_file, graph, truth_by_id, length_m, folder,
-                                                sumolib_trips)
+                "sampling_s": 5.0, "noise_m": 10.0, "matcher": "hmm"}
+            if sumolib_trips > 0:
+                out["comparison_5s"] = side_by_side(valid.points, net_file, graph, truth_by_id, length_m, folder,
+                                                    sumolib_trips)
     out["twin"]["by_sampling"] = by_sampling
+    out["matchers_5s"] = matchers_by_seed(truth, graph, net_file, length_m, folder, seeds)
+    return out
+
+
+def matchers_by_seed(truth: pd.DataFrame, graph: mm.MatchGraph, net_file: Path, length_m: pd.Series,
+                     folder: Path, seeds: list[int]) -> dict:
+    """Return hmm and fastmm on the same 5 s fixes of each noise seed, one process each: accuracy, speed, misses."""
+    truth_by_id = truth.set_index("trip_id")
+    out: dict = {"noise_m": 10.0, "sampling_s": 5.0, "seeds": seeds, "by_seed": {}}
+    for seed in seeds:
+        valid, _ = gps_of(truth, graph, 5.0, 10.0, folder, seed=seed)
+        row = {}
+        for matcher in ("fastmm", "hmm"):
+            result = mm.match_trips(valid.points, net_file, mm.MatchSettings(matcher=matcher, gps_error_m=10.0),
+                                    cache_dir=folder / "tables_seeds", graph=graph)
+            scores = route_scores(result.trips, truth_by_id, length_m)
+            row[matcher] = summarise(scores, len(truth)) | {
+                "points_per_s": round(len(valid.points) / result.match_s),
+                "misses": miss_classes(result.trips, truth_by_id, graph)}
+            print(f"  seed {seed} {matcher}: {row[matcher]}", flush=True)
+        out["by_seed"][str(seed)] = row
+    for matcher in ("fastmm", "hmm"):
+        rows = [out["by_seed"][str(seed)][matcher] for seed in seeds]
+        out[matcher] = {key: round(float(np.median([r[key] for r in rows])), 4)
+                        for key in ("recall", "precision", "recall_mean", "precision_mean", "exact_route_share",
+                                    "tt_error_median", "points_per_s")}
+    out["note"] = "medians over the seeds; fixes/s of one process each, measured one after the other on one machine"
     return out
 
 
@@ -175,7 +246,8 @@ def main() -> None:
     parser.add_argument("--week", action="store_true", help="also the week-scale run (>= 5M fixes)")
     parser.add_argument("--week-points", type=int, default=5_000_000)
     parser.add_argument("--week-only", action="store_true", help="only the week-scale run (keeps the rest)")
-    parser.add_argument("--sumolib-trips", type=int, default=150)
+    parser.add_argument("--sumolib-trips", type=int, default=150, help="0: skip (keeps the previous comparison)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="GPS noise seeds at 5 s")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -188,7 +260,7 @@ def main() -> None:
             build_twin(TwinSpec.small(), twin, workers=2)
         results = json.loads(args.out.read_text()) if args.out.exists() else {}
         if not args.week_only:
-            results |= accuracy(twin, folder, args.sumolib_trips)
+            results |= accuracy(twin, folder, args.sumolib_trips, args.seeds)
             results["twin"]["source"] = "small twin (TwinSpec.small())"
         if args.week or args.week_only:
             results["week_scale"] = week_scale(twin, folder, args.week_points)

@@ -307,8 +307,12 @@ def build_hmm_matcher(graph: MatchGraph, settings: HmmSettings, table_bound_m: f
 
 @dataclass
 class HmmPath:
-    """The most likely states of one trace: per fix its edge, offset and distance (-1/NaN if unmatched),
-    and the pieces of route (edge indices) with each matched fix's position in its piece."""
+    """The most likely route of one trace, and where each fix sits on it.
+
+    ``pieces`` are the connected stretches of route (edge indices, in order); per fix,
+    ``fix_piece``, ``fix_edge`` (position in its piece), ``fix_offset_m`` (along the edge) and
+    ``fix_distance_m`` (fix to road) are -1 / NaN for a fix left out (no road near, or an outlier).
+    """
 
     pieces: list[list[int]]
     fix_piece: np.ndarray
@@ -418,7 +422,7 @@ def _layer_max(values: np.ndarray, bounds: np.ndarray) -> np.ndarray:
 def _layer_transitions(matcher: HmmMatcher, x: np.ndarray, y: np.ndarray, fixes: np.ndarray, start: np.ndarray,
                        count: np.ndarray, c_edge: np.ndarray, c_off: np.ndarray, step: int
                        ) -> tuple[np.ndarray, np.ndarray]:
-    """Return the log transition of every candidate pair of fixes ``step`` layers apart, and where each layer's start."""
+    """Return the log transition of each candidate pair of fixes ``step`` layers apart, and where each layer starts."""
     m = len(fixes)
     if m <= step:
         return np.zeros(0), np.zeros(1, dtype=np.int64)
