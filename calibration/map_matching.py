@@ -63,7 +63,8 @@ class MatchSettings:
         is a matching spur, cut (m).
     end_tolerance_m : a trip's first (last) fix this close to its edge's end (start) puts the
         trip's start (end) on the next (previous) edge (m); None: 2.5 x gps_error_m.
-    transition_beta_m : ``hmm``: scale of the transition cost |road - straight distance| (m).
+    transition_beta_m : ``hmm``: scale of the transition cost |road - straight distance| (m); None:
+        max(10, 2 x the sampling interval in s), as the difference grows with the distance between fixes.
     u_turn_penalty_m : ``hmm``: what a turnaround costs beyond its length (m).
     """
 
@@ -79,7 +80,7 @@ class MatchSettings:
     max_loop_m: float = 400.0
     max_spur_m: float = 150.0
     end_tolerance_m: float | None = None
-    transition_beta_m: float = 10.0
+    transition_beta_m: float | None = None
     u_turn_penalty_m: float = 30.0
     end_scale_m: float = 5.0
     outlier_cost: float = 5.0
@@ -94,13 +95,14 @@ class MatchSettings:
     def reverse_m(self) -> float:
         return self.reverse_tolerance_m if self.reverse_tolerance_m is not None else self.gps_error_m
 
-    def hmm_settings(self):
-        """Return the numbers of `calibration.hmm_matching`'s HMM."""
+    def hmm_settings(self, sampling_interval_s: float = 5.0):
+        """Return the numbers of `calibration.hmm_matching`'s HMM for fixes every ``sampling_interval_s``."""
         from calibration.hmm_matching import HmmSettings
 
+        beta = self.transition_beta_m if self.transition_beta_m is not None else max(10.0, 2.0 * sampling_interval_s)
         reverse = self.reverse_tolerance_m if self.reverse_tolerance_m is not None else 2.0 * self.gps_error_m
         return HmmSettings(gps_error_m=self.gps_error_m, radius_m=self.radius_m, max_candidates=self.max_candidates,
-                           beta_m=self.transition_beta_m, u_turn_penalty_m=self.u_turn_penalty_m, reverse_m=reverse,
+                           beta_m=beta, u_turn_penalty_m=self.u_turn_penalty_m, reverse_m=reverse,
                            end_scale_m=self.end_scale_m, outlier_cost=self.outlier_cost,
                            min_end_edge_m=self.min_end_edge_m)
 
@@ -616,9 +618,10 @@ def match_trips(points: pd.DataFrame, net_file: Path, settings: MatchSettings = 
     import time
 
     graph = graph or _graph(str(net_file))
-    bound = table_bound_m or settings.table_bound_m or table_bound_for(sampling_interval_s(points))
+    interval_s = sampling_interval_s(points)
+    bound = table_bound_m or settings.table_bound_m or table_bound_for(interval_s)
     start = time.perf_counter()
-    matcher = _matcher(graph, settings, bound, cache_dir)
+    matcher = _matcher(graph, settings, bound, cache_dir, interval_s)
     table_s = time.perf_counter() - start
     x, y = graph.lonlat_to_xy(points["lon"].to_numpy(), points["lat"].to_numpy())
     t = points["time_s"].to_numpy(float)
@@ -660,12 +663,14 @@ def match_trips(points: pd.DataFrame, net_file: Path, settings: MatchSettings = 
                        match_s=match_s, table_build_s=table_s, table_bound_m=bound)
 
 
-def _matcher(graph: MatchGraph, settings: MatchSettings, bound_m: float, cache_dir: Path):
+def _matcher(graph: MatchGraph, settings: MatchSettings, bound_m: float, cache_dir: Path,
+             sampling_interval_s: float = 5.0):
     """Return the matcher ``settings`` name on ``graph`` (None for sumolib, which needs none)."""
     if settings.matcher == "hmm":
         from calibration.hmm_matching import build_hmm_matcher
 
-        return build_hmm_matcher(graph, settings.hmm_settings(), bound_m, cache_dir, max_gap_m=settings.max_repair_m)
+        return build_hmm_matcher(graph, settings.hmm_settings(sampling_interval_s), bound_m, cache_dir,
+                                 max_gap_m=settings.max_repair_m)
     if settings.matcher == "fastmm":
         return build_fastmm_matcher(graph, bound_m, cache_dir)
     return None
