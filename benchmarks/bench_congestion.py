@@ -54,10 +54,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from calibration import metrics  # noqa: E402
-from calibration.baselines import twin_floor_case, twin_truth_dir  # noqa: E402
 from calibration.cleaning import MPS_PER_MPH  # noqa: E402
 from calibration.scenario import read_route_vehicles  # noqa: E402
 from calibration.network import read_network  # noqa: E402
+from twincity.floor import floor_case  # noqa: E402
 from calibration.simulation import SimulationResult, run_simulation, trip_time_s  # noqa: E402
 from calibration.supply import travel_time_loss  # noqa: E402
 
@@ -235,7 +235,7 @@ def measure_draw(twin_dir: Path, probe_seed: int | None) -> dict[str, Any]:
                          record_routes=True, timeout_s=3600.0)
     scheduled = vehicles.set_index("vehicle_id")["depart_s"]
     observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
-    day = twin_floor_case(truth.truth_dir, observed).day
+    day = floor_case(truth.truth_dir, observed).day
     measured = measure_scenario(sim, scheduled, truth, intervals_s, reference_day=day)
 
     def figures(name: str) -> dict[str, Any]:
@@ -362,7 +362,7 @@ def diagnose(args: argparse.Namespace) -> None:
     truth = TwinTruth(twin_dir)
     files = run_files(run)
     observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
-    floor = twin_floor_case(twin_truth_dir(twin_dir / "input" / "trips.parquet"), observed)
+    floor = floor_case(truth.truth_dir, observed)
     vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
     method_sched = vehicles.set_index("vehicle_id")["depart_s"]
     true_day = read_route_vehicles(floor.route_file)

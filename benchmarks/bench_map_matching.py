@@ -4,7 +4,7 @@
 
 Without ``--twin`` the small twin is built in a temporary folder (real SUMO, about a
 minute). For each sampling interval (1, 5, 15, 30 s; noise σ = 10 m, outliers, dropouts
-and gaps as `calibration.twin_gps.GpsTraceSpec`) the probes' GPS is synthesised from
+and gaps as `twincity.gps.GpsTraceSpec`) the probes' GPS is synthesised from
 their true trip records, validated and matched with fastmm on both workers; each
 matched route is compared with the true one:
 
@@ -36,7 +36,8 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from calibration import gps, io, map_matching as mm, twin_gps  # noqa: E402
+from calibration import gps, io, map_matching as mm  # noqa: E402
+from twincity.gps import GpsTraceSpec, synthesize_gps  # noqa: E402
 from calibration.network import read_network  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "map_matching.json"
@@ -78,7 +79,7 @@ def gps_of(trips: pd.DataFrame, graph: mm.MatchGraph, interval_s: float, noise_m
            seed: int = 0) -> tuple[gps.GpsPoints, float]:
     """Return the validated GPS points of ``trips`` at ``interval_s`` and the synthesis time."""
     start = time.perf_counter()
-    points = twin_gps.synthesize_gps(trips, graph, twin_gps.GpsTraceSpec(interval_s=interval_s, noise_m=noise_m,
+    points = synthesize_gps(trips, graph, GpsTraceSpec(interval_s=interval_s, noise_m=noise_m,
                                                                          seed=seed))
     synth_s = time.perf_counter() - start
     path = gps.write_gps_points(folder / f"gps_{interval_s:g}s.parquet", points)
@@ -138,7 +139,7 @@ def week_scale(twin: Path, folder: Path, target_points: int) -> dict:
     net_file = twin / "input" / "network.net.xml"
     truth = io.read_trips(twin / "input" / "trips.parquet")
     graph = mm.build_graph(net_file)
-    base = twin_gps.synthesize_gps(truth, graph, twin_gps.GpsTraceSpec(interval_s=5.0, noise_m=10.0, seed=7))
+    base = synthesize_gps(truth, graph, GpsTraceSpec(interval_s=5.0, noise_m=10.0, seed=7))
     copies = int(np.ceil(target_points / len(base)))
     # A city's week: the twin's traces again and again under new trip ids (matching costs per fix).
     frames = [base.assign(trip_id=base["trip_id"] + f"_w{k}") for k in range(copies)]
@@ -182,7 +183,8 @@ def main() -> None:
         folder = Path(tmp)
         twin = args.twin
         if twin is None:
-            from calibration.twin import TwinSpec, build_twin
+            from twincity.spec import TwinSpec
+            from twincity.twin import build_twin
 
             twin = folder / "twin"
             build_twin(TwinSpec.small(), twin, workers=2)

@@ -35,7 +35,8 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from calibration import io  # noqa: E402
-from calibration.twin import TwinSpec, build_twin, outside_model_class  # noqa: E402
+from twincity.spec import TwinSpec, outside_model_class  # noqa: E402
+from twincity.twin import build_twin  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "twin_congestion.json"
 

@@ -5,7 +5,8 @@
   with the link and node capacity raised so that as many trips as possible get through
   (``raised_capacity_parameters``).
 * **Baseline 2** — the same up-sampled demand with the calibrated parameters.
-* **Floor** — where a truth exists (the twin city): the true demand with the true
+* **Floor** — where a truth exists (a twin city, whose configuration names its
+  ``truth_dir``; the cases are built by ``twincity.floor``): the true demand with the true
   parameters, simulated with another seed and the way the truth was (its trucks, which
   the true route files define, its rerouting drivers, micro if the truth was micro),
   not with trajcal's model. Under congestion trip travel times are
@@ -19,25 +20,23 @@
   depends on that day's trips. Built for every other day; the day with the median
   MSE is reported (:func:`typical_day_floor`).
 
+A real city has no truth and so no floor; this module reads no truth files.
+
 Every scenario is run and scored the same way (:func:`simulate_and_evaluate`), with
 the same insertion and teleport rules, so the throughputs are comparable.
 """
 
 from __future__ import annotations
 
-import json
-import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from calibration import io
 from calibration import parameters as param_space
 from calibration._errors import InputError
-from calibration.demand import PROBE_PREFIX, Demand, upsample_probes
+from calibration.demand import Demand, upsample_probes
 from calibration.evaluation import ScenarioFit, evaluate_scenario
 from calibration.scenario import read_route_vehicles
 from calibration.simulation import SimulationResult, run_simulation
@@ -51,14 +50,10 @@ __all__ = [
     "HEADWAY_SCALE",
     "MIN_GAP_SCALE",
     "SPEED_FACTOR_SCALE",
-    "TwinFloorCase",
     "floor_fit",
     "raised_capacity_parameters",
     "simulate_and_evaluate",
-    "twin_floor_case",
     "typical_day_floor",
-    "typical_day_route_files",
-    "twin_truth_dir",
     "upsampled_demand",
 ]
 
@@ -174,75 +169,6 @@ def simulate_and_evaluate(
 
 # --- the floor, where a truth exists ------------------------------------------------------
 
-@dataclass(frozen=True, eq=False)
-class TwinFloorCase:
-    """What the floor needs from a twin city.
-
-    Attributes
-    ----------
-    route_file : the true demand of the tagged trips' day (``truth/routes/day{d}.rou.xml``);
-        it defines the truth's other vehicle types (trucks) itself.
-    parameters : the true supply parameters (the rerouting device among them).
-    seed : a SUMO seed the twin's own run of that day did not use.
-    observed : the observed table re-keyed to the vehicle ids of ``route_file``.
-    day : the twin day (0-based).
-    microscopic : the truth was simulated with SUMO micro; so is the floor.
-    """
-
-    route_file: Path
-    parameters: dict
-    seed: int
-    observed: pd.DataFrame
-    day: int
-    microscopic: bool = False
-
-
-def twin_truth_dir(trips_file: Path) -> Path | None:
-    """Return the twin city's ``truth/`` folder if ``trips_file`` is a twin's input, else None."""
-    candidate = Path(trips_file).resolve().parent.parent / "truth"
-    return candidate if (candidate / "parameters.json").exists() else None
-
-
-def twin_floor_case(truth_dir: Path, observed: pd.DataFrame, *, seed: int | None = None) -> TwinFloorCase:
-    """Return the floor's inputs for the twin: the tagged trips' true day, its route file, the truth.
-
-    The tagged vehicles of the method's demand are ``probe_<trip_id>``; a twin probe's
-    trip id names its day and vehicle, so each observation is matched to the true
-    vehicle it came from. ``seed`` defaults to one the twin's own run of that day did
-    not use.
-
-    Raises
-    ------
-    InputError
-        The tagged trips are not twin probes, or come from more than one day.
-    """
-    truth_dir = Path(truth_dir)
-    meta = json.loads((truth_dir / "parameters.json").read_text())
-    truth = pd.read_parquet(truth_dir / "trips.parquet", columns=["day", "vehicle_id", "trip_id"])
-    truth = truth[truth["trip_id"].notna()]
-    trip_id = observed["vehicle_id"].astype(str).str.removeprefix(PROBE_PREFIX)
-    slow = observed["slow"].to_numpy(bool) if "slow" in observed.columns else False
-    matched = pd.DataFrame({"trip_id": trip_id.to_numpy(), "depart_s": observed["depart_s"].to_numpy(),
-                            "observed_s": observed["observed_s"].to_numpy(), "slow": slow}).merge(truth, on="trip_id")
-    if matched.empty:
-        msg = f"none of the tagged trips is a probe of the twin in {truth_dir}; no floor can be built."
-        raise InputError(msg)
-    days = matched["day"].unique()
-    if len(days) != 1:
-        msg = f"the tagged trips come from {len(days)} twin days ({sorted(days)}); the floor needs one."
-        raise InputError(msg)
-    day = int(days[0])
-    twin_seed = int(meta["spec"]["seed"]) * 1000 + day  # the seed build_twin simulated the day with
-    return TwinFloorCase(
-        route_file=truth_dir / "routes" / f"day{day}.rou.xml",
-        parameters=dict(meta["true_parameters"]),
-        seed=twin_seed + 1 if seed is None else seed,
-        observed=matched[["vehicle_id", "depart_s", "observed_s", "slow"]].reset_index(drop=True),
-        day=day,
-        microscopic=bool(meta.get("truth", {}).get("microscopic", False)),
-    )
-
-
 def floor_fit(
     net_file: Path,
     route_file: Path,
@@ -260,8 +186,8 @@ def floor_fit(
     """Return the floor: the fit of the true demand ``route_file`` with the true ``parameters``.
 
     ``observed`` must be keyed by the vehicle ids of ``route_file`` (see
-    :func:`twin_floor_case`), and ``seed`` differ from the one the observations were
-    simulated with; ``microscopic`` as the truth was (``TwinFloorCase.microscopic``).
+    ``twincity.floor.floor_case``), and ``seed`` differ from the one the observations were
+    simulated with; ``microscopic`` as the truth was (``FloorCase.microscopic``).
     """
     fit, _ = simulate_and_evaluate(
         net_file, route_file, parameters, observed=observed, counts=counts, vehicles=None,
@@ -272,57 +198,6 @@ def floor_fit(
 
 
 # --- the typical-day floor ----------------------------------------------------------------
-
-def typical_day_route_files(truth_dir: Path, case: TwinFloorCase, out_dir: Path) -> dict[int, Path]:
-    """Write, for every twin day but the reference one, its true demand with ``case``'s probe trips.
-
-    Each other day's probe vehicles leave (so that the total stays a day's); every probe
-    vehicle of the reference day comes in with its true route and departure and its own
-    id — the tagged trips, which ``case.observed`` scores, and the probes cleaning kept
-    out of the travel-time comparison, which the method's demand carries as vehicles too.
-    The others are renamed ``d<day>_<id>`` to keep ids unique; the vehicle types the
-    true route files define (the truth's trucks) open each file, so trucks stay trucks.
-    Returns day → ``floor_day<day>.rou.xml``.
-    """
-    truth_dir, out_dir = Path(truth_dir), Path(out_dir)
-    n_days = len(json.loads((truth_dir / "parameters.json").read_text())["dates"])
-    truth = pd.read_parquet(truth_dir / "trips.parquet", columns=["day", "vehicle_id", "is_probe"])
-    tagged = set(case.observed["vehicle_id"])
-    probes = set(truth.loc[(truth["day"] == case.day) & truth["is_probe"], "vehicle_id"]) | tagged
-    reference_root = ET.parse(case.route_file).getroot()
-    reference = [v for v in reference_root.iter("vehicle") if v.get("id") in probes]
-    vehicle_types = {t.get("id"): t for t in reference_root.iter("vType")}
-    missing = tagged - {v.get("id") for v in reference}
-    if missing:
-        msg = (f"{case.route_file}: {len(missing)} of the {len(tagged)} tagged trips "
-               "are not in the reference day's true route file.")
-        raise InputError(msg)
-    written = {}
-    for day in range(n_days):
-        if day == case.day:
-            continue
-        day_file = truth_dir / "routes" / f"day{day}.rou.xml"
-        if not day_file.exists():
-            msg = f"{day_file}: no true route file for twin day {day}."
-            raise InputError(msg)
-        day_probes = set(truth.loc[(truth["day"] == day) & truth["is_probe"], "vehicle_id"])
-        day_root = ET.parse(day_file).getroot()
-        vehicles = [v for v in day_root.iter("vehicle") if v.get("id") not in day_probes]
-        types = vehicle_types | {t.get("id"): t for t in day_root.iter("vType")}
-        for vehicle in vehicles:
-            vehicle.set("id", f"d{day}_{vehicle.get('id')}")
-        root = ET.Element("routes")
-        root.append(ET.Comment(f" true demand of twin day {day} with the {len(reference)} probe trips "
-                               f"of day {case.day} ({len(tagged)} of them tagged) "))
-        root.extend(types.values())
-        root.extend(sorted(vehicles + reference, key=lambda v: float(v.get("depart"))))
-        ET.indent(root, space="    ")
-        out_file = out_dir / f"floor_day{day}.rou.xml"
-        with io.atomic_path(out_file) as tmp:
-            ET.ElementTree(root).write(tmp, encoding="utf-8", xml_declaration=True)
-        written[day] = out_file
-    return written
-
 
 def typical_day_floor(fits: Mapping[str, ScenarioFit]) -> tuple[ScenarioFit, dict[str, float]]:
     """Return the typical-day floor among ``fits`` (one per other day) and every day's MSE.

@@ -25,7 +25,7 @@ PAPER_INTERVALS_H: list[tuple[float, float]] = [(0, 7), (7, 10), (10, 15), (15, 
 
 # The Prefect form orders fields by their "position": a run's files and names first (the
 # required ones at the top), then the settings a modeller changes most, the rest after.
-FORM_ORDER = ("trips", "counts", "network", "city", "partitions_dir", "output_dir", "root_dir", "timezone",
+FORM_ORDER = ("trips", "counts", "network", "truth_dir", "city", "partitions_dir", "output_dir", "root_dir", "timezone",
               "week", "weeks", "weekdays", "max_missing_days", "result_storage", "result_storage_block",
               "penetration_rate", "intervals_h", "seed", "supply", "simulation")
 
@@ -382,6 +382,9 @@ class RunConfig(MethodSettings):
                                     "recognised by their columns; see README)")
     counts: Path = Field(description="link counts (Parquet, see README)")
     network: Path = Field(description="SUMO .net.xml(.gz) or OpenStreetMap .osm(.gz)")
+    truth_dir: Path | None = Field(
+        None, description="a twin city's truth/ folder (`trajcal twin` writes it): the run adds the floors, "
+                          "the true demand simulated with the true parameters; None for a real city (no floors)")
     output_dir: Path = Field(Path("runs/latest"), description="where this run's outputs go")
     result_storage: Path | None = Field(
         None, description="Prefect result/cache folder; default: .trajcal-cache beside the output folder")
@@ -413,7 +416,7 @@ def load_config(path: Path, overrides: dict[str, Any] | None = None) -> RunConfi
         msg = f"{path}: the configuration must be a mapping of keys to values."
         raise ConfigError(msg)
     raw.update(overrides or {})
-    for key in ("trips", "counts", "network", "output_dir", "result_storage"):
+    for key in ("trips", "counts", "network", "truth_dir", "output_dir", "result_storage"):
         if isinstance(raw.get(key), str) and not Path(raw[key]).is_absolute():
             raw[key] = str((path.parent / raw[key]).resolve())
     return validate_config(raw, source=str(path))

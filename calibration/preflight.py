@@ -17,7 +17,7 @@ from pathlib import Path
 import pandas as pd
 
 from calibration import gps, io, network
-from calibration._errors import EnvironmentProblem
+from calibration._errors import EnvironmentProblem, InputError
 from calibration.config import RunConfig
 from calibration.plausibility import PenetrationCheck, check_penetration
 
@@ -57,10 +57,13 @@ def check_run(config: RunConfig) -> CheckedInputs:
     InputError
         The network is missing, not a SUMO network (or OSM extract), or too big to read;
         a trip or count breaks its contract (see ``io.read_trips``, ``io.read_counts``).
+        ``truth_dir`` names no twin's truth folder (:func:`check_truth_dir`).
     EnvironmentProblem
         An output or cache folder cannot be created or written, or its disk has less
         free space than the run's known outputs need.
     """
+    if config.truth_dir is not None:
+        check_truth_dir(config.truth_dir)
     net = None
     network.sniff_network(config.network)
     if not network.is_osm_file(config.network):
@@ -85,6 +88,27 @@ def check_run(config: RunConfig) -> CheckedInputs:
                    if trips is not None else None)
     return CheckedInputs(network=net, trips=trips, counts=counts, trips_summary=summary, needed_bytes=needed,
                          penetration=penetration, warnings=list(penetration.warnings) if penetration else [])
+
+
+def check_truth_dir(truth_dir: Path) -> Path:
+    """Return ``truth_dir`` when it is a twin city's truth folder (one with ``parameters.json``).
+
+    Raises
+    ------
+    InputError
+        The folder does not exist, or holds no ``parameters.json``; the message names the
+        configuration entry ``truth_dir`` and the folder.
+    """
+    truth_dir = Path(truth_dir)
+    if not truth_dir.is_dir():
+        msg = (f"truth_dir: the folder {truth_dir} does not exist; give the truth/ folder `trajcal twin` "
+               "wrote beside input/, or remove the entry (a real city has no truth, and no floors).")
+        raise InputError(msg)
+    if not (truth_dir / "parameters.json").is_file():
+        msg = (f"truth_dir: {truth_dir} holds no parameters.json, so it is no twin city's truth/ folder "
+               "(`trajcal twin` writes one beside input/).")
+        raise InputError(msg)
+    return truth_dir
 
 
 def _gps_summary(config: RunConfig, net: network.Network | None) -> str:

@@ -63,14 +63,14 @@ def calibration_stages(config: RunConfig) -> dict:
                                    config.simulation, config.seed, fixed=measured, intervals_s=config.intervals_s,
                                    score_slow=config.cleaning.score_slow_trips)
     supply_files = {**screening_files, **supply.write_supply(spsa, out / "supply", measured)}
-    # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
+    # Stage 10: the calibrated model beside the paper's two baselines (and the floors, for a twin's truth_dir).
     upsampled = evaluation.build_baseline_demand(demand["counted"].trips, config.intervals_s,
                                                  demand["rates"], demand["weekday"].reference_date,
                                                  config.seed)
     baseline_files = evaluation.write_baseline_demand(upsampled, out / "baselines")
     cases = evaluation.plan_scenarios(demand["network"], demand["demand"], baseline_files, spsa, observed,
                                       config.seed, measured)
-    floor = evaluation.plan_floor(config.trips, net_file, observed, out / "evaluation")
+    floor = evaluation.plan_floor(config.truth_dir, net_file, observed, out / "evaluation")
     fits = evaluation.evaluate_scenarios({**cases, **floor}, counts=counts, intervals_s=config.intervals_s,
                                          simulation=config.simulation)
     fits, floor_by_day = evaluation.select_typical_day_floor(fits)

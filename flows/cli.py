@@ -13,7 +13,8 @@ from calibration._errors import TrajcalError
 
 
 def _twin(args: argparse.Namespace) -> int:
-    from calibration import twin
+    from twincity import spec as twin_spec
+    from twincity import twin
     from calibration.config import RunConfig, dump_config
     from calibration.io import write_text
 
@@ -23,7 +24,7 @@ def _twin(args: argparse.Namespace) -> int:
                                    "truck_share": args.truck_share,
                                    "microscopic": args.microscopic or None}.items()
                  if v is not None}
-    spec = twin.TwinSpec.preset(args.preset, **overrides)
+    spec = twin_spec.TwinSpec.preset(args.preset, **overrides)
     out = Path(args.out)
     start = time.perf_counter()
     result = twin.build_twin(spec, out, workers=args.workers,
@@ -31,7 +32,7 @@ def _twin(args: argparse.Namespace) -> int:
     # A ready-to-run configuration beside the inputs, with paths relative to it.
     config = RunConfig(
         trips=Path("input/trips.parquet"), counts=Path("input/counts.parquet"),
-        network=Path("input/network.net.xml"), output_dir=Path("run"),
+        network=Path("input/network.net.xml"), truth_dir=Path("truth"), output_dir=Path("run"),
         result_storage=Path(".trajcal-cache"), city=args.city,
         penetration_rate=spec.penetration_rate, seed=spec.seed,
     )
@@ -43,7 +44,7 @@ def _twin(args: argparse.Namespace) -> int:
     print(f"  inputs: {out / 'input'}   truth: {out / 'truth'}   config: {out / 'config.yaml'}")
     print(f"  {result.n_vehicles} vehicles simulated, {result.n_probes} probe trips "
           f"({result.n_abnormal} abnormal)")
-    reasons = twin.outside_model_class(spec)
+    reasons = twin_spec.outside_model_class(spec)
     print("  truth outside the model class: " + ("; ".join(reasons) if reasons else "no (one vehicle type, meso)"))
     for row in result.congestion.get("intervals", []):
         print(f"  {row['begin_h']:>2}-{row['end_h']:<2} h: {row['trips_per_day']:8.0f} trips/day, "

@@ -16,7 +16,7 @@ import hashlib
 import io
 import os
 import pickle
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -41,6 +41,7 @@ from scipy import sparse
 import calibration
 from calibration.cleaning import _arrow_lists
 
+# The product's code a cache key carries; flows/ only composes, twincity/ is test data.
 _PACKAGES = ("calibration", "tasks")
 _digests: dict[tuple[str, int, int], str] = {}
 
@@ -68,11 +69,19 @@ def file_digest(path: Path) -> str:
 
 @lru_cache(maxsize=1)
 def code_version() -> str:
-    """Return a digest of trajcal's version and the source of its numeric core and tasks."""
+    """Return a digest of trajcal's version and the source of its numeric core and tasks.
+
+    The twin city (``twincity/``) is test data, not part of the product: an edit to it
+    leaves every cached stage of a real city's run valid.
+    """
+    return source_digest(Path(calibration.__file__).resolve().parent.parent)
+
+
+def source_digest(root: Path, packages: Sequence[str] = _PACKAGES) -> str:
+    """Return the digest of trajcal's version and every ``.py`` file of ``packages`` under ``root``."""
     h = hashlib.sha256(calibration.__version__.encode())
-    root = Path(calibration.__file__).resolve().parent.parent
-    for package in _PACKAGES:
-        for source in sorted((root / package).rglob("*.py")):
+    for package in packages:
+        for source in sorted((Path(root) / package).rglob("*.py")):
             h.update(str(source.relative_to(root)).encode())
             h.update(source.read_bytes())
     return h.hexdigest()

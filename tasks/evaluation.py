@@ -90,25 +90,27 @@ def plan_scenarios(net_file: Path, demand_files: Mapping[str, Path], baseline_fi
 
 
 @task(cache_policy=NO_CACHE)
-def plan_floor(trips_file: Path, net_file: Path, observed_file: Path, out_dir: Path) -> dict[str, ScenarioCase]:
-    """Return the floors when the trips are a twin city's (true demand and parameters), else nothing.
+def plan_floor(truth_dir: Path | None, net_file: Path, observed_file: Path, out_dir: Path) -> dict[str, ScenarioCase]:
+    """Return the floors when the configuration names a twin city's truth (``truth_dir``), else nothing.
 
     The floor re-simulates the reference day's true demand; the typical-day floor runs
     once per other twin day (``Floor (typical day) d<day>``), of which
     `select_typical_day_floor` keeps the median. ``net_file`` is the city's own network
-    (the truth was simulated on it, not on the speed-patched one).
+    (the truth was simulated on it, not on the speed-patched one). Only here does a run
+    import the twin package, and only for a twin: a real city's run never does.
     """
-    truth_dir = baselines.twin_truth_dir(Path(trips_file))
     if truth_dir is None:
         return {}
+    from twincity import floor as twin_floor
+
     out_dir = Path(out_dir)
-    case = baselines.twin_floor_case(truth_dir, pd.read_parquet(observed_file))
+    case = twin_floor.floor_case(Path(truth_dir), pd.read_parquet(observed_file))
     observed = io.write_table(out_dir / "floor_observed_travel_times.parquet", case.observed)
     get_run_logger().info("floor: twin day %d, true parameters, seed %d%s", case.day, case.seed,
                           ", SUMO micro as the truth" if case.microscopic else "")
     cases = {baselines.FLOOR: ScenarioCase(Path(net_file), case.route_file, None, case.parameters, observed,
                                            case.seed, microscopic=case.microscopic)}
-    for day, routes in baselines.typical_day_route_files(truth_dir, case, out_dir).items():
+    for day, routes in twin_floor.typical_day_route_files(Path(truth_dir), case, out_dir).items():
         cases[f"{baselines.TYPICAL_DAY_FLOOR} d{day}"] = ScenarioCase(
             Path(net_file), routes, None, case.parameters, observed, case.seed, microscopic=case.microscopic)
     return cases

@@ -93,7 +93,8 @@ def prefect_harness(tmp_path_factory):
 @pytest.fixture(scope="session")
 def small_twin(tmp_path_factory) -> Path:
     """The twin city at its small preset, built once per session with real SUMO."""
-    from calibration.twin import TwinSpec, build_twin
+    from twincity.spec import TwinSpec
+    from twincity.twin import build_twin
 
     out = tmp_path_factory.mktemp("twin-small")
     build_twin(TwinSpec.small(), out)

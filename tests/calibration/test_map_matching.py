@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from calibration import map_matching as mm
-from calibration import twin_gps
+from twincity.gps import GpsTraceSpec, synthesize_gps
 from calibration.network import bundled_network
 from calibration.simulation import sumo_binary
 
@@ -36,8 +36,8 @@ def _shortest(graph: mm.MatchGraph, a: str, b: str) -> list[str]:
 
 
 def _match(graph, trip, tmp_path, *, noise_m=5.0, interval_s=5.0, keep=None, seed=0, **settings):
-    spec = twin_gps.GpsTraceSpec(interval_s=interval_s, noise_m=noise_m, seed=seed, **QUIET)
-    points = twin_gps.synthesize_gps(trip, graph, spec)
+    spec = GpsTraceSpec(interval_s=interval_s, noise_m=noise_m, seed=seed, **QUIET)
+    points = synthesize_gps(trip, graph, spec)
     if keep is not None:
         points = points[keep(points)].reset_index(drop=True)
     result = mm.match_trips(points, graph.net_file, mm.MatchSettings(gps_error_m=max(noise_m, 5.0), **settings),

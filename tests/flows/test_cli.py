@@ -142,6 +142,7 @@ def twin_config(tmp_path_factory) -> Path:
     assert "twin city written to" in done.stdout
     config = out / "twin" / "config.yaml"
     raw = yaml.safe_load(config.read_text())
+    assert raw["truth_dir"] == "truth"  # the floors find the truth by this entry alone
     raw["supply"]["max_iter"] = 3
     raw["supply"]["tol"] = 0.0
     # the screening as the default runs it, over four parameters (speed_factor is measured): 5 runs

@@ -1,4 +1,4 @@
-"""Known-answer tests for calibration.baselines: the typical-day floor's route files."""
+"""Known-answer tests for twincity.floor: the typical-day floor's route files, the truth folder's errors."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from calibration._errors import InputError
-from calibration.baselines import TwinFloorCase, typical_day_route_files
+from twincity.floor import FloorCase, floor_case, typical_day_route_files
 
 
 def write_routes(path, vehicles: list[tuple[str, float]]) -> None:
@@ -32,8 +32,8 @@ def truth(tmp_path):
     return tmp_path
 
 
-def case(truth, tagged: list[str]) -> TwinFloorCase:
-    return TwinFloorCase(route_file=truth / "routes" / "day0.rou.xml", parameters={}, seed=1,
+def case(truth, tagged: list[str]) -> FloorCase:
+    return FloorCase(route_file=truth / "routes" / "day0.rou.xml", parameters={}, seed=1,
                          observed=pd.DataFrame({"vehicle_id": tagged, "depart_s": 0.0, "observed_s": 1.0}), day=0)
 
 
@@ -65,3 +65,11 @@ def test_the_true_vehicle_types_open_every_typical_day_file(truth, tmp_path):
     assert list(root).index(next(root.iter("vType"))) < list(root).index(next(root.iter("vehicle")))
     assert {v.get("id"): v.get("type") for v in root.iter("vehicle")} == {
         "d1_w1": None, "p1": None, "d1_w2": "truck", "p2": "truck"}
+
+
+def test_a_floor_from_a_folder_that_is_no_truth_names_the_entry_and_the_folder(tmp_path):
+    observed = pd.DataFrame({"vehicle_id": ["probe_d0_p1"], "depart_s": 0.0, "observed_s": 1.0})
+    with pytest.raises(InputError, match=r"^truth_dir: the folder \S*nowhere does not exist"):
+        floor_case(tmp_path / "nowhere", observed)
+    with pytest.raises(InputError, match=r"^truth_dir: \S* holds no parameters.json"):
+        typical_day_route_files(tmp_path, case(tmp_path, ["p1"]), tmp_path / "out")

@@ -14,18 +14,11 @@ import pytest
 
 from calibration import parameters as param_space
 from calibration._errors import ConfigError
-from calibration.baselines import twin_floor_case, typical_day_route_files
+from twincity.floor import floor_case, typical_day_route_files
 from calibration.demand import PROBE_PREFIX
 from calibration.simulation import run_simulation
-from calibration.twin import (
-    CAR_TYPE,
-    MODEL_CLASS_PARAMETERS,
-    TRUCK_TYPE,
-    TRUE_PARAMETERS,
-    TwinSpec,
-    build_twin,
-    outside_model_class,
-)
+from twincity.spec import CAR_TYPE, MODEL_CLASS_PARAMETERS, TRUCK_TYPE, TRUE_PARAMETERS, TwinSpec, outside_model_class
+from twincity.twin import build_twin
 
 pytestmark = pytest.mark.sumo
 
@@ -117,7 +110,7 @@ def test_trucks_are_their_own_longer_slower_type(meso_twin, truth):
 
 
 def test_floors_replay_the_truth_with_its_trucks_and_rerouting(meso_twin, truth, tmp_path):
-    case = twin_floor_case(meso_twin.truth_dir, observed_of_day(truth, 0, 60))
+    case = floor_case(meso_twin.truth_dir, observed_of_day(truth, 0, 60))
     assert case.parameters == TRUE_PARAMETERS and case.microscopic is False
     ((other_day, routes),) = typical_day_route_files(meso_twin.truth_dir, case, tmp_path).items()
     assert [t.get("id") for t in ET.parse(routes).getroot().iter("vType")] == [TRUCK_TYPE]
@@ -163,5 +156,5 @@ def test_a_microscopic_truth_is_built_and_its_floor_is_micro(tmp_path):
     truth = pd.read_parquet(result.truth_dir / "trips.parquet")
     assert truth["arrived"].mean() > 0.99
     assert {CAR_TYPE, TRUCK_TYPE} == set(truth["vehicle_type"])
-    case = twin_floor_case(result.truth_dir, observed_of_day(truth, 0, 20))
+    case = floor_case(result.truth_dir, observed_of_day(truth, 0, 20))
     assert case.microscopic is True

@@ -14,7 +14,8 @@ from calibration import io
 from calibration.cleaning import IMPLAUSIBLE_REASONS, clean_trips
 from calibration.network import read_network
 from calibration.simulation import sumo_binary
-from calibration.twin import FAST_LIMIT_MPS, SLOW_LIMIT_MPS, TwinSpec, build_twin
+from twincity.spec import FAST_LIMIT_MPS, SLOW_LIMIT_MPS, TwinSpec
+from twincity.twin import build_twin
 
 pytestmark = pytest.mark.sumo
 
@@ -241,7 +242,7 @@ def test_dates_skip_weekends():
 def test_probe_probability_over_represents_long_trips_and_keeps_the_rate():
     import numpy as np
 
-    from calibration.twin import probe_probability
+    from twincity.twin import probe_probability
 
     rng = np.random.default_rng(0)
     length = rng.lognormal(7.0, 0.6, 5000)

@@ -1,4 +1,4 @@
-"""The twin's raw GPS: fixes along each probe trip's true route, as a connected car records them.
+"""The twin's raw GPS sampler: fixes along each probe trip's true route, as a connected car records them.
 
 Each probe trip record (``depart_s`` .. ``arrival_s``, ``edges``, ``exit_times_s``) is
 turned into fixes every ``interval_s`` seconds: the vehicle's position at that time
@@ -40,9 +40,11 @@ class GpsTraceSpec(BaseModel):
 def route_positions(lengths_m: np.ndarray, depart_s: float, exit_times_s: np.ndarray,
                     times_s: np.ndarray) -> np.ndarray:
     """Return the distance along the route at ``times_s`` (linear in time within each edge)."""
+    # each edge is entered when the one before is left; its start and end along the route, m
     entry = np.concatenate([[depart_s], exit_times_s[:-1]])
     ends = np.cumsum(lengths_m)
     starts = ends - lengths_m
+    # the edge driven at each time, and the fraction of its time spent on it so far
     k = np.clip(np.searchsorted(exit_times_s, times_s, side="left"), 0, len(lengths_m) - 1)
     span = np.maximum(exit_times_s[k] - entry[k], 1e-9)
     u = np.clip((times_s - entry[k]) / span, 0.0, 1.0)
@@ -51,11 +53,13 @@ def route_positions(lengths_m: np.ndarray, depart_s: float, exit_times_s: np.nda
 
 def _points_on(shapes: list[np.ndarray], lengths: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Return x/y at distances ``s`` along the concatenated shapes."""
+    # length of every segment of the concatenated shapes, m
     pts = np.concatenate(shapes)
     seg = np.hypot(*np.diff(pts, axis=0).T)
     # the jump between one edge's end and the next's start is no distance driven
     edge_of_point = np.repeat(np.arange(len(shapes)), [len(sh) for sh in shapes])
     seg[edge_of_point[1:] != edge_of_point[:-1]] = 0.0
+    # distance driven at each shape point; x and y interpolated at the distances asked for
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     s = np.clip(s, 0.0, cum[-1])
     return np.column_stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])])
@@ -90,12 +94,15 @@ def synthesize_gps(trips: pd.DataFrame, graph: MatchGraph, spec: GpsTraceSpec = 
         lengths = graph.shape_length_m[idx]
         exits = np.asarray(trip.exit_times_s, dtype=float)
         depart, arrival = float(trip.depart_s), float(trip.arrival_s)
+        # a fix every interval_s from the first record, and one at the last
         times = np.arange(depart, arrival, spec.interval_s)
         times = np.append(times, arrival) if arrival - times[-1] > 1e-6 else times
+        # the true position (distance along the route, then x/y) and speed at each fix
         s = route_positions(lengths, depart, exits, times)
         xy = _points_on([graph.shapes_xy[j] for j in idx], lengths, s)
         speed = np.concatenate([[0.0], np.diff(s) / np.maximum(np.diff(times), 1e-9)])
         xy = xy + _drifting_noise(rng, times, spec.noise_m, spec.noise_correlation_s)
+        # outliers thrown 50-150 m in a random direction; dropouts and gaps spare the first and last fix
         n = len(times)
         inner = np.zeros(n, dtype=bool)
         inner[1:-1] = True
@@ -115,7 +122,7 @@ def synthesize_gps(trips: pd.DataFrame, graph: MatchGraph, spec: GpsTraceSpec = 
     return pd.concat(rows, ignore_index=True)
 
 
-def write_twin_gps(trips: pd.DataFrame, net_file: Path, out_file: Path, spec: GpsTraceSpec, *,
+def write_probe_gps(trips: pd.DataFrame, net_file: Path, out_file: Path, spec: GpsTraceSpec, *,
                    probe_seed: int) -> Path:
     """Write the raw GPS fixes of the twin's probe ``trips`` to ``out_file`` (the GPS contract); return it.
 

@@ -10,7 +10,7 @@ import pytest
 from shapely.geometry import LineString, Point
 
 from calibration import map_matching as mm
-from calibration import twin_gps
+from twincity.gps import GpsTraceSpec, synthesize_gps
 from calibration.network import bundled_network
 
 
@@ -40,8 +40,8 @@ def _distance_to_route(graph, route, points):
 
 def test_fixes_start_and_end_with_the_trip_and_lie_on_its_route(graph):
     trip, route = _trip(graph)
-    spec = twin_gps.GpsTraceSpec(interval_s=5.0, noise_m=0.0, outlier_share=0, dropout_share=0, gap_share=0)
-    points = twin_gps.synthesize_gps(trip, graph, spec)
+    spec = GpsTraceSpec(interval_s=5.0, noise_m=0.0, outlier_share=0, dropout_share=0, gap_share=0)
+    points = synthesize_gps(trip, graph, spec)
     t = points["time_s"].to_numpy()
     assert t[0] == 1000.0 and t[-1] == pytest.approx(trip["arrival_s"].iloc[0])
     assert np.allclose(np.diff(t)[:-1], 5.0)
@@ -50,13 +50,13 @@ def test_fixes_start_and_end_with_the_trip_and_lie_on_its_route(graph):
 
 def test_noise_outliers_and_dropouts_are_as_configured(graph):
     trip, route = _trip(graph, 40)
-    quiet = twin_gps.GpsTraceSpec(interval_s=1.0, noise_m=10.0, noise_correlation_s=0.0, outlier_share=0,
+    quiet = GpsTraceSpec(interval_s=1.0, noise_m=10.0, noise_correlation_s=0.0, outlier_share=0,
                                   dropout_share=0, gap_share=0)
-    points = twin_gps.synthesize_gps(trip, graph, quiet)
+    points = synthesize_gps(trip, graph, quiet)
     # the distance to the road is |N(0, σ)| across it: its RMS is σ
     rms = np.sqrt(np.mean(_distance_to_route(graph, route, points) ** 2))
     assert 7.0 < rms < 11.0
-    noisy = twin_gps.synthesize_gps(trip, graph, quiet.model_copy(update={"outlier_share": 0.05,
+    noisy = synthesize_gps(trip, graph, quiet.model_copy(update={"outlier_share": 0.05,
                                                                           "dropout_share": 0.1}))
     assert 0.85 * len(points) < len(noisy) < 0.95 * len(points)
     assert (_distance_to_route(graph, route, noisy) > 40).mean() > 0.02
