@@ -79,6 +79,8 @@ def _validate(args: argparse.Namespace) -> int:
     print(f"  counts: {len(counts)} rows on {counts['edge_id'].nunique()} links ({config.counts})")
     if net is not None:
         print(f"  network: {len(net.edges)} drivable edges ({config.network})")
+    if config.truth_dir is not None:
+        print(f"  truth:  a twin city's, the floors will run ({config.truth_dir})")
     if checked.warnings:
         print(f"  {len(checked.warnings)} warning(s) above: the inputs can run, but look at them first")
     return 0
