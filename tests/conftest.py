@@ -103,7 +103,10 @@ def small_twin(tmp_path_factory) -> Path:
 
 @pytest.fixture()
 def small_twin_config(small_twin, tmp_path):
-    """A RunConfig on the small twin with its own output and cache folders."""
+    """A RunConfig on the small twin with its own output and cache folders.
+
+    It names no ``truth_dir``: the run treats the twin as a real city, without floors.
+    """
     import json
 
     from calibration.config import RunConfig

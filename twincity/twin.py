@@ -139,8 +139,8 @@ def _gps_points(net: Network, edges: pd.Series, rng: np.random.Generator,
     shapes = net.edges["shape_lonlat"]
     pts = np.array([_point_on(shapes[e], u) for e, u in zip(edges, rng.uniform(size=len(edges)),
                                                              strict=True)]).reshape(-1, 2)
-    metres = rng.normal(0.0, noise_m, size=pts.shape)
     # Gaussian noise in metres, east and north, turned into degrees at each point's latitude
+    metres = rng.normal(0.0, noise_m, size=pts.shape)
     lat0 = np.deg2rad(pts[:, 1])
     lon = pts[:, 0] + np.rad2deg(metres[:, 0] / (6_371_000 * np.cos(lat0)))
     lat = pts[:, 1] + np.rad2deg(metres[:, 1] / 6_371_000)
