@@ -21,6 +21,8 @@ import pandas as pd
 import scipy.sparse as sp
 
 from calibration._errors import InputError
+from calibration._validate import require_columns
+from calibration.units import HOUR_S, PAPER_INTERVALS_S
 
 __all__ = [
     "DEFAULT_INTERVALS_S",
@@ -29,17 +31,8 @@ __all__ = [
     "format_interval",
 ]
 
-_HOUR_S = 3600.0
-
 #: The paper's six time-of-day intervals, (begin_s, end_s) since midnight.
-DEFAULT_INTERVALS_S: tuple[tuple[float, float], ...] = (
-    (0.0, 7 * _HOUR_S),
-    (7 * _HOUR_S, 10 * _HOUR_S),
-    (10 * _HOUR_S, 15 * _HOUR_S),
-    (15 * _HOUR_S, 19 * _HOUR_S),
-    (19 * _HOUR_S, 22 * _HOUR_S),
-    (22 * _HOUR_S, 24 * _HOUR_S),
-)
+DEFAULT_INTERVALS_S: tuple[tuple[float, float], ...] = PAPER_INTERVALS_S
 
 # A count window covering less than this share of an interval earns a note.
 _FULL_COVERAGE = 1.0 - 1e-9
@@ -175,7 +168,7 @@ class IntervalSystem:
     @property
     def duration_h(self) -> float:
         """Return the interval length in hours."""
-        return (self.end_s - self.begin_s) / _HOUR_S
+        return (self.end_s - self.begin_s) / HOUR_S
 
     @property
     def path_od_index(self) -> np.ndarray:
@@ -378,7 +371,7 @@ def build_interval_systems(
         upscale = 1.0 / (n_days * rates[k])
         od_upper = _upper_bound(observed_od, od_upper_factor, upscale)
         path_upper = _upper_bound(observed_path, path_upper_factor, upscale)
-        duration_h = (end_s - begin_s) / _HOUR_S
+        duration_h = (end_s - begin_s) / HOUR_S
         capacity = lanes * saturation_flow_vph_per_lane * duration_h
 
         link_count, link_weight, count_notes = count_prior[k]
@@ -450,19 +443,12 @@ def _validate_penetration(penetration_rate: float | Sequence[float], n_intervals
     return rates
 
 
-def _require_columns(frame: pd.DataFrame, columns: Sequence[str], name: str) -> None:
-    missing = [c for c in columns if c not in frame.columns]
-    if missing:
-        msg = f"`{name}` lacks column(s) {missing}; it has {list(frame.columns)}."
-        raise InputError(msg)
-
-
 def _index_paths(
     paths: pd.DataFrame, od_pairs: pd.DataFrame
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return path ids, the OD ids that have paths, and each path's OD position."""
-    _require_columns(paths, ["path_id", "origin_zone", "destination_zone", "edges"], "paths")
-    _require_columns(od_pairs, ["od_id", "origin_zone", "destination_zone"], "od_pairs")
+    require_columns(paths, ["path_id", "origin_zone", "destination_zone", "edges"], "paths")
+    require_columns(od_pairs, ["od_id", "origin_zone", "destination_zone"], "od_pairs")
     if paths.empty:
         msg = "`paths` is empty; build the path set before the assignment mapping."
         raise InputError(msg)
@@ -514,7 +500,7 @@ def _link_path_incidence(paths: pd.DataFrame, path_ids: np.ndarray) -> tuple[np.
 
 def _lanes(edges: pd.DataFrame, edge_ids: np.ndarray) -> np.ndarray:
     """Return the passenger lanes of each link, checked to be positive."""
-    _require_columns(edges, ["lanes"], "edges")
+    require_columns(edges, ["lanes"], "edges")
     index = edges.index.astype(str)
     if index.duplicated().any():
         dup = index[index.duplicated()][:5].tolist()
@@ -541,7 +527,7 @@ def _lanes(edges: pd.DataFrame, edge_ids: np.ndarray) -> np.ndarray:
 
 def _index_trips(trips: pd.DataFrame, path_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Return each usable trip's path position, departure and weight, and the number of dates."""
-    _require_columns(trips, ["trip_id", "date", "depart_s", "path_id"], "trips_with_paths")
+    require_columns(trips, ["trip_id", "date", "depart_s", "path_id"], "trips_with_paths")
     n_dates = int(trips["date"].nunique())
     depart_s = pd.to_numeric(trips["depart_s"], errors="coerce").to_numpy(dtype=float)
     if not np.isfinite(depart_s).all():
@@ -616,7 +602,7 @@ def _counts_by_interval(
     empty = [(np.zeros(n_links), np.zeros(n_links), []) for _ in bounds]
     if counts is None or counts.empty:
         return empty
-    _require_columns(counts, ["edge_id", "begin_s", "end_s", "count"], "counts")
+    require_columns(counts, ["edge_id", "begin_s", "end_s", "count"], "counts")
     frame = counts.copy()
     frame["edge_id"] = frame["edge_id"].astype(str)
     if "weight" not in frame.columns:
@@ -680,8 +666,8 @@ def _counts_by_interval(
         partial = (covered_s > 0) & (covered_s < _FULL_COVERAGE * (end_s - begin_s))
         for e in np.flatnonzero(partial):
             notes.append(
-                f"counts on edge {edge_ids[e]!r} cover {covered_s[e] / _HOUR_S:.2f} h of the "
-                f"interval's {(end_s - begin_s) / _HOUR_S:.2f} h; z̃ is the count of the covered "
+                f"counts on edge {edge_ids[e]!r} cover {covered_s[e] / HOUR_S:.2f} h of the "
+                f"interval's {(end_s - begin_s) / HOUR_S:.2f} h; z̃ is the count of the covered "
                 "part only and pulls the link flow low. Give counts for the whole interval."
             )
         result.append((link_count, link_weight, notes))

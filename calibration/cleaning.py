@@ -19,14 +19,13 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from itertools import chain
 
 import numpy as np
 import pandas as pd
-import pyarrow as pa
-import pyarrow.compute as pc
 
+from calibration._arrays import flat_values, index_codes, list_offsets, route_codes
 from calibration._errors import InputError
+from calibration._validate import reject_trips, require_columns
 
 MPS_PER_MPH = 0.44704
 """Metres per second in one mile per hour (exact)."""
@@ -205,8 +204,8 @@ def clean_trips(
         If a required column is missing, ``depart_s`` or ``arrival_s`` is not finite,
         or the speed bounds are not ``0 <= min_speed_mph < max_speed_mph``.
     """
-    _require_columns(trips, ("trip_id", "depart_s", "arrival_s", "edges"), "trips")
-    _require_columns(edges, ("length_m",), "edges")
+    require_columns(trips, ("trip_id", "depart_s", "arrival_s", "edges"), "trips")
+    require_columns(edges, ("length_m",), "edges")
     if not 0 <= min_speed_mph < max_speed_mph:
         msg = (
             f"speed bounds must satisfy 0 <= min_speed_mph < max_speed_mph, got "
@@ -215,13 +214,13 @@ def clean_trips(
         raise InputError(msg)
     depart_s = trips["depart_s"].to_numpy(dtype=float)
     arrival_s = trips["arrival_s"].to_numpy(dtype=float)
-    _reject_trips(trips, ~(np.isfinite(depart_s) & np.isfinite(arrival_s)),
-                  "have a missing or infinite depart_s/arrival_s",
-                  "fill in the times or drop these trips before cleaning")
+    reject_trips(trips, ~(np.isfinite(depart_s) & np.isfinite(arrival_s)),
+                 "have a missing or infinite depart_s/arrival_s",
+                 "fill in the times or drop these trips before cleaning")
 
     edge_ids = edges.index.astype(str)
     routes = trips["edges"]
-    codes, offsets = _route_codes(routes, edge_ids)
+    codes, offsets = route_codes(routes, edge_ids)
     n_trips = len(trips)
     n_edges = np.diff(offsets)
     trip_of = np.repeat(np.arange(n_trips), n_edges)
@@ -297,12 +296,12 @@ def _check_exit_times(
     ``routable`` in place and get their reason in ``dropped``.
     """
     exits_col = trips["exit_times_s"]
-    n_exits = np.diff(_list_offsets(exits_col))
+    n_exits = np.diff(list_offsets(exits_col))
     has = routable & (n_exits == np.diff(offsets)) & (n_exits > 0)
     if not has.any():
         return
-    flat = np.asarray(_flat_values(exits_col), dtype=float)
-    exit_offsets = _list_offsets(exits_col)
+    flat = np.asarray(flat_values(exits_col), dtype=float)
+    exit_offsets = list_offsets(exits_col)
     trip_of = np.repeat(np.arange(len(trips)), n_exits)
     use = has[trip_of]
     first = np.zeros(len(flat), dtype=bool)
@@ -338,7 +337,7 @@ def _successor_keys(successors: Mapping[str, Iterable[str]], edge_ids: pd.Index)
     """Return every connection ``from -> to`` between known edges as ``from * N + to``."""
     frm = [edge for edge, targets in successors.items() for _ in targets]
     to = [nxt for targets in successors.values() for nxt in targets]
-    frm_code, to_code = _index_codes(frm, edge_ids), _index_codes(to, edge_ids)
+    frm_code, to_code = index_codes(frm, edge_ids), index_codes(to, edge_ids)
     known = (frm_code >= 0) & (to_code >= 0)
     return frm_code[known] * len(edge_ids) + to_code[known]
 
@@ -347,117 +346,3 @@ def _first_per_trip(trip_of_hit: np.ndarray, flat_at: np.ndarray) -> dict[int, i
     """Return trip → the first flat position among its hits (``flat_at`` is ascending)."""
     trips, first = np.unique(trip_of_hit, return_index=True)
     return dict(zip(trips.tolist(), flat_at[first].tolist(), strict=True))
-
-
-# --- route helpers shared by the stages that read edge lists -------------------------------
-
-def _require_columns(frame: pd.DataFrame, columns: Sequence[str], what: str) -> None:
-    """Raise an InputError naming the columns of ``columns`` that ``frame`` lacks."""
-    missing = [c for c in columns if c not in frame.columns]
-    if missing:
-        msg = (
-            f"{what} lacks column(s) {missing}; it has {list(frame.columns)}. "
-            f"Give a table with {list(columns)}."
-        )
-        raise InputError(msg)
-
-
-def _reject_trips(trips: pd.DataFrame, bad: np.ndarray, problem: str, fix: str) -> None:
-    """Raise an InputError naming the first trips where ``bad`` holds, if there are any."""
-    if bad.any():
-        shown = trips["trip_id"].iloc[np.flatnonzero(bad)[:5]].tolist()
-        msg = f"{int(bad.sum())} trip(s) {problem}, e.g. trip_id {shown}; {fix}."
-        raise InputError(msg)
-
-
-def _arrow_lists(lists: pd.Series) -> pa.ChunkedArray | None:
-    """Return the Arrow data of an Arrow-backed list column (as ``io.read_trips`` gives), else None."""
-    dtype = lists.dtype
-    if isinstance(dtype, pd.ArrowDtype) and (pa.types.is_list(dtype.pyarrow_dtype)
-                                             or pa.types.is_large_list(dtype.pyarrow_dtype)):
-        return lists.array.__arrow_array__()  # the column's own chunks, no copy
-    return None
-
-
-def _flat_values(lists: pd.Series) -> Sequence:
-    """Return the items of a column of lists, concatenated in row order."""
-    arrow = _arrow_lists(lists)
-    if arrow is not None:
-        # Arrow-backed: one flatten, no Python object per item.
-        return pc.list_flatten(arrow).to_numpy(zero_copy_only=False)
-    return list(chain.from_iterable(v if _is_list(v) else () for v in lists))
-
-
-def _list_offsets(lists: pd.Series) -> np.ndarray:
-    """Return where each row's items start in the concatenation; row ``r`` is ``[o[r], o[r + 1])``.
-
-    A missing list counts as empty.
-    """
-    arrow = _arrow_lists(lists)
-    if arrow is not None:
-        n_items = pc.fill_null(pc.list_value_length(arrow), 0).to_numpy().astype(np.int64)
-    else:
-        n_items = np.fromiter((len(v) if _is_list(v) else 0 for v in lists), dtype=np.int64,
-                              count=len(lists))
-    offsets = np.zeros(len(lists) + 1, dtype=np.int64)
-    np.cumsum(n_items, out=offsets[1:])
-    return offsets
-
-
-def _route_codes(routes: pd.Series, edge_ids: pd.Index) -> tuple[np.ndarray, np.ndarray]:
-    """Return the position of every route edge in ``edge_ids`` (-1 if unknown) and the offsets.
-
-    The edges of row ``r`` are ``codes[offsets[r]:offsets[r + 1]]``.
-    """
-    arrow = _arrow_lists(routes)
-    if arrow is None:
-        return _index_codes(_flat_values(routes), edge_ids), _list_offsets(routes)
-    # Arrow-backed: dictionary-encode each chunk, so each distinct edge id is looked up once
-    # and no Python string is made per item.
-    parts = []
-    for chunk in pc.list_flatten(arrow).chunks:
-        encoded = pc.dictionary_encode(chunk)
-        lookup = edge_ids.get_indexer(encoded.dictionary.to_numpy(zero_copy_only=False)).astype(np.int64)
-        parts.append(lookup[encoded.indices.to_numpy(zero_copy_only=False)])
-    codes = np.concatenate(parts) if parts else np.empty(0, dtype=np.int64)
-    return codes, _list_offsets(routes)
-
-
-def _first_and_last(routes: pd.Series) -> tuple[np.ndarray, np.ndarray]:
-    """Return the first and the last item of every row (object arrays); an empty row raises IndexError."""
-    arrow = _arrow_lists(routes)
-    if arrow is not None:
-        offsets = _list_offsets(routes)
-        if not (np.diff(offsets) > 0).all():
-            msg = "list index out of range"  # what r[0] says of an empty list
-            raise IndexError(msg)
-        flat = pc.list_flatten(arrow)
-        first = flat.take(pa.array(offsets[:-1])).to_numpy(zero_copy_only=False)
-        last = flat.take(pa.array(offsets[1:] - 1)).to_numpy(zero_copy_only=False)
-        return first.astype(object), last.astype(object)
-    return (np.array([r[0] for r in routes], dtype=object),
-            np.array([r[-1] for r in routes], dtype=object))
-
-
-def as_python_lists(lists: pd.Series) -> np.ndarray:
-    """Return a column of lists as an object array of Python lists (for the few rows that leave as vehicles)."""
-    if _arrow_lists(lists) is None:
-        return lists.to_numpy()
-    values = lists.tolist()
-    out = np.empty(len(values), dtype=object)
-    for i, v in enumerate(values):  # item by item: numpy would make a 2-D array of equal-length lists
-        out[i] = v
-    return out
-
-
-def _index_codes(values: Sequence[str], index: pd.Index) -> np.ndarray:
-    """Return the position of each value in ``index``, -1 where it is absent."""
-    # Factorising first looks up each distinct value once, not every occurrence.
-    local, distinct = pd.factorize(np.asarray(values, dtype=object))
-    if not len(local):
-        return np.empty(0, dtype=np.int64)
-    return index.get_indexer(distinct).astype(np.int64)[local]
-
-
-def _is_list(value: object) -> bool:
-    return isinstance(value, (list, tuple, np.ndarray))

@@ -17,10 +17,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from calibration import parameters as param_space
 from calibration.supply import MAX_TELEPORTS
 from calibration._errors import ConfigError
+from calibration.units import HOUR_S, PAPER_INTERVALS_H
 
-HOUR_S = 3600.0
-# The paper's six time-of-day intervals (hours): warm-up, AM peak, midday, PM peak, PM late, night.
-PAPER_INTERVALS_H: list[tuple[float, float]] = [(0, 7), (7, 10), (10, 15), (15, 19), (19, 22), (22, 24)]
 
 
 # The Prefect form orders fields by their "position": a run's files and names first (the

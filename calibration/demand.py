@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from calibration import io
-from calibration.cleaning import as_python_lists
+from calibration._arrays import as_python_lists
 
 PROBE_PREFIX = "probe_"
 

@@ -22,8 +22,9 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from calibration._arrays import flat_values, route_codes
 from calibration._errors import InputError
-from calibration.cleaning import _flat_values, _route_codes
+from calibration._validate import require_columns
 
 __all__ = ["count_profile_factors", "counts_by_departure", "window_factors"]
 
@@ -160,10 +161,7 @@ def counts_by_departure(
 
 def _windows_inside_intervals(counts: pd.DataFrame, intervals_s: Sequence[tuple[float, float]]) -> pd.DataFrame:
     """Return the count windows that lie inside one interval, with that interval's index."""
-    missing = {"edge_id", "begin_s", "end_s", "count"} - set(counts.columns)
-    if missing:
-        msg = f"counts lack column(s) {sorted(missing)}; expected edge_id, begin_s, end_s, count."
-        raise InputError(msg)
+    require_columns(counts, ("edge_id", "begin_s", "end_s", "count"), "counts")
     if "weight" in counts.columns:  # a count its user gave no confidence says nothing about the profile
         counts = counts[counts["weight"] > 0]
     windows = counts[["edge_id", "begin_s", "end_s", "count"]].copy()
@@ -181,12 +179,12 @@ def _entries(trips: pd.DataFrame, edges: set) -> pd.DataFrame:
     """Return ``trip`` (row position), ``edge_id``, ``entry_s`` for each entry of a trip onto one of ``edges``."""
     counted = pd.Index(sorted(edges))
     # Codes into the counted links (−1 elsewhere): no Python string per route item.
-    codes, offsets = _route_codes(trips["edges"], counted)
+    codes, offsets = route_codes(trips["edges"], counted)
     at = np.flatnonzero(codes >= 0)  # route positions on a counted link
     trip = np.searchsorted(offsets, at, side="right") - 1
     depart_s = trips["depart_s"].to_numpy(float)[trip]
     if "exit_times_s" in trips.columns:
-        exits = np.asarray(_flat_values(trips["exit_times_s"]), dtype=float)
+        exits = np.asarray(flat_values(trips["exit_times_s"]), dtype=float)
         if len(exits) != len(codes):
             msg = "trips need one exit time per edge (`exit_times_s` as long as `edges`)."
             raise InputError(msg)

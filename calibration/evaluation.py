@@ -37,8 +37,10 @@ import pandas as pd
 
 from calibration import metrics
 from calibration._errors import InputError
+from calibration._validate import require_columns
 from calibration.simulation import SimulationResult, trip_time_s
 from calibration.supply import travel_time_loss
+from calibration.units import HOUR_S
 
 __all__ = [
     "DEFAULT_DESCRIPTIONS",
@@ -53,7 +55,6 @@ __all__ = [
     "main_window",
 ]
 
-HOUR_S = 3600.0
 GEH_THRESHOLD = metrics.GEH_THRESHOLD
 GEH_TARGET_SHARE = 0.85  # the usual acceptance rule: GEH < 5 on at least 85% of counted link-hours
 
@@ -197,9 +198,9 @@ def evaluate_scenario(
         A table lacks a column, no tagged trip departs in the main intervals, or
         none of them is in the simulation's output.
     """
-    _require(observed, ("vehicle_id", "depart_s", "observed_s"), "observed")
-    _require(counts, ("edge_id", "begin_s", "end_s", "count"), "counts")
-    _require(vehicles, ("vehicle_id", "depart_s", "edges"), "vehicles")
+    require_columns(observed, ("vehicle_id", "depart_s", "observed_s"), "observed")
+    require_columns(counts, ("edge_id", "begin_s", "end_s", "count"), "counts")
+    require_columns(vehicles, ("vehicle_id", "depart_s", "edges"), "vehicles")
     window_s = main_window(intervals_s)
     horizon_s = float(intervals_s[-1][1]) + grace_s
     n_intervals = len(intervals_s)
@@ -535,11 +536,4 @@ def _geh_share(geh: pd.Series) -> float:
 
 def _ratio(numerator: float, denominator: float) -> float:
     return float(numerator) / denominator if denominator else float("nan")
-
-
-def _require(frame: pd.DataFrame, columns: Sequence[str], what: str) -> None:
-    missing = [c for c in columns if c not in frame.columns]
-    if missing:
-        msg = f"the {what} table lacks column(s) {missing}; it has {list(frame.columns)}."
-        raise InputError(msg)
 

@@ -24,6 +24,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from calibration._errors import DiskFullError, InputError
+from calibration.units import DAY_S
 
 TRIP_SCHEMA = pa.schema([
     ("trip_id", pa.string()),
@@ -50,8 +51,9 @@ COUNT_OPTIONAL = pa.schema([("weight", pa.float64())])
 
 # --- atomic writes -----------------------------------------------------------------------
 
-_UMASK = os.umask(0o022)  # read the process umask (os.umask can only read it by setting it)
-os.umask(_UMASK)
+UMASK = os.umask(0o022)  # read the process umask (os.umask can only read it by setting it)
+os.umask(UMASK)
+"""The process umask, read once at import: files written here get the permissions ``open`` would give."""
 
 # Below this many free bytes a failed write is taken for a full disk: pyarrow, GDAL and SUMO
 # report one in words of their own, without errno 28.
@@ -98,7 +100,7 @@ def atomic_path(path: Path) -> Iterator[Path]:
     os.close(fd)
     tmp = Path(tmp_name)
     # mkstemp makes the file owner-only (0600); give it the mode a plain open() would.
-    os.chmod(tmp, 0o666 & ~_UMASK)
+    os.chmod(tmp, 0o666 & ~UMASK)
     try:
         yield tmp
         tmp.replace(path)
@@ -221,7 +223,6 @@ def _row_error(path: Path, df: pd.DataFrame, bad: pd.Series, what: str, id_colum
     raise InputError(msg)
 
 
-DAY_S = 86_400.0
 # A trip may arrive after midnight, never a day after it.
 LATEST_ARRIVAL_S = 2 * DAY_S
 # Exit times are SUMO's or a map matcher's, written with rounding; a step back smaller than this is not one.

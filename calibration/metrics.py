@@ -25,6 +25,8 @@ import pandas as pd
 from numpy.typing import ArrayLike
 
 from calibration._errors import InputError
+from calibration._validate import require_columns
+from calibration.units import DAY_S, HOUR_S
 
 __all__ = [
     "GEH_THRESHOLD",
@@ -44,7 +46,6 @@ __all__ = [
 GEH_THRESHOLD = 5.0
 """A link-hour fits when its GEH is below this (the usual acceptance rule)."""
 
-_HOUR_S = 3600.0
 _WITHIN_SHARE = 0.15
 
 
@@ -92,8 +93,8 @@ def link_hour_flows(
     *,
     edges: Sequence[str] | None = None,
     begin_s: float = 0.0,
-    end_s: float = 86_400.0,
-    period_s: float = _HOUR_S,
+    end_s: float = DAY_S,
+    period_s: float = HOUR_S,
 ) -> pd.DataFrame:
     """Return the vehicles entering each edge in each period: ``edge_id``, ``hour``, ``flow``.
 
@@ -121,11 +122,8 @@ def link_hour_flows(
         ``edge_id`` (str), ``hour`` (int), ``flow`` (float, vehicles in the period),
         sorted by edge and period.
     """
-    for column in ("depart_s", "edges", "exit_times_s"):
-        if column not in trips.columns:
-            msg = (f"trips lack column {column!r}; they have {list(trips.columns)}. Run the "
-                   f"simulation with recorded routes (record_routes=True).")
-            raise InputError(msg)
+    require_columns(trips, ("depart_s", "edges", "exit_times_s"), "trips",
+                    fix="Run the simulation with recorded routes (record_routes=True)")
     if not (period_s > 0 and end_s > begin_s):
         msg = f"need period_s > 0 and end_s > begin_s, got {period_s}, {begin_s}, {end_s}."
         raise InputError(msg)
@@ -185,7 +183,7 @@ def interval_of(time_s: ArrayLike, intervals_s: Sequence[tuple[float, float]]) -
 
 
 def interval_flows(flows: pd.DataFrame, *, intervals_s: Sequence[tuple[float, float]],
-                   period_s: float = _HOUR_S) -> pd.DataFrame:
+                   period_s: float = HOUR_S) -> pd.DataFrame:
     """Return link flows summed into time-of-day intervals, with their mean hourly rate.
 
     Parameters
@@ -211,7 +209,7 @@ def interval_flows(flows: pd.DataFrame, *, intervals_s: Sequence[tuple[float, fl
     bounds = np.asarray(intervals_s, dtype=float)
     result["begin_s"] = bounds[result["interval"], 0]
     result["end_s"] = bounds[result["interval"], 1]
-    result["flow_vph"] = result["flow"] / ((result["end_s"] - result["begin_s"]) / _HOUR_S)
+    result["flow_vph"] = result["flow"] / ((result["end_s"] - result["begin_s"]) / HOUR_S)
     return result[["edge_id", "interval", "begin_s", "end_s", "flow", "flow_vph"]]
 
 
@@ -221,7 +219,7 @@ def geh_share_by_interval(
     *,
     intervals_s: Sequence[tuple[float, float]],
     threshold: float = GEH_THRESHOLD,
-    period_s: float = _HOUR_S,
+    period_s: float = HOUR_S,
 ) -> pd.DataFrame:
     """Return, per interval, the share of link-hours with GEH below ``threshold``.
 
@@ -299,9 +297,7 @@ def throughput(result: Any) -> float:
         arrived = float(result.trips["arrived"].sum())
         return arrived / loaded if loaded else float("nan")
     if isinstance(result, pd.DataFrame):
-        if "arrived" not in result.columns:
-            msg = f"trips lack column 'arrived'; they have {list(result.columns)}."
-            raise InputError(msg)
+        require_columns(result, ("arrived",), "trips")
         return float(result["arrived"].astype(bool).mean()) if len(result) else float("nan")
     msg = f"throughput takes a SimulationResult or a trip table, got {type(result).__name__}."
     raise InputError(msg)

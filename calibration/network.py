@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from calibration._arrays import first_and_last
 from calibration._errors import InputError
-from calibration.cleaning import _first_and_last
 from calibration.io import atomic_path
 from calibration.simulation import sumo_binary, sumo_home
 
@@ -305,7 +305,7 @@ def fill_trip_end_points(trips: pd.DataFrame, network: Network) -> pd.DataFrame:
     if all(c in trips.columns for c in columns) and not trips[columns].isna().any().any():
         return trips
     shapes = network.edges["shape_lonlat"]
-    first, last = _first_and_last(trips["edges"])
+    first, last = first_and_last(trips["edges"])
     start = pd.Series(first, index=trips.index).map(lambda e: shapes.at[e][0])
     end = pd.Series(last, index=trips.index).map(lambda e: shapes.at[e][-1])
     fill = {

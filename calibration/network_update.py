@@ -26,14 +26,14 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from calibration._arrays import flat_values, list_offsets, route_codes
 from calibration._errors import InputError
-from calibration.cleaning import _flat_values, _list_offsets, _reject_trips, _require_columns, _route_codes
-
-DAY_S = 86_400.0
+from calibration._validate import reject_trips, require_columns
+from calibration.units import DAY_S, HOUR_S
 
 FREE_FLOW_INTERVALS_S: tuple[tuple[float, float], ...] = (
-    (22 * 3600.0, 6 * 3600.0),
-    (10 * 3600.0, 15 * 3600.0),
+    (22 * HOUR_S, 6 * HOUR_S),
+    (10 * HOUR_S, 15 * HOUR_S),
 )
 """Off-peak windows as (start_s, end_s) since midnight: night 22:00-06:00 and midday 10:00-15:00."""
 
@@ -168,18 +168,18 @@ def free_flow_speed_limits(
         If a column is missing, a trip's ``exit_times_s`` does not hold one time per
         edge, a trip uses an edge not in ``edges``, or an option is out of range.
     """
-    _require_columns(trips, ("trip_id", "edges", "exit_times_s"), "trips")
-    _require_columns(edges, ("length_m", "speed_limit_mps"), "edges")
+    require_columns(trips, ("trip_id", "edges", "exit_times_s"), "trips")
+    require_columns(edges, ("length_m", "speed_limit_mps"), "edges")
     _check_options(percentile, min_observations, free_flow_intervals_s, max_speed_ratio, tolerance)
     if min_kind_edges < 1:
         msg = f"min_kind_edges must be at least 1, got {min_kind_edges}."
         raise InputError(msg)
 
     edge_ids = edges.index.astype(str)
-    codes, offsets = _route_codes(trips["edges"], edge_ids)
+    codes, offsets = route_codes(trips["edges"], edge_ids)
     n_edges = np.diff(offsets)
-    _reject_trips(trips, n_edges != np.diff(_list_offsets(trips["exit_times_s"])),
-                  "have exit_times_s of another length than edges", "give one exit time per edge")
+    reject_trips(trips, n_edges != np.diff(list_offsets(trips["exit_times_s"])),
+                 "have exit_times_s of another length than edges", "give one exit time per edge")
     trip_of = np.repeat(np.arange(len(trips)), n_edges)
     if (codes < 0).any():
         at = int(np.flatnonzero(codes < 0)[0])
@@ -191,7 +191,7 @@ def free_flow_speed_limits(
         )
         raise InputError(msg)
 
-    exit_s = np.asarray(_flat_values(trips["exit_times_s"]), dtype=float)
+    exit_s = np.asarray(flat_values(trips["exit_times_s"]), dtype=float)
     position = np.arange(len(codes)) - offsets[trip_of]
     interior = np.flatnonzero((position >= 1) & (position <= n_edges[trip_of] - 2))
     entry_s = exit_s[interior - 1]

@@ -17,8 +17,9 @@ from scipy import sparse
 from scipy.cluster import hierarchy
 from scipy.spatial.distance import squareform
 
+from calibration._arrays import route_codes
 from calibration._errors import InputError
-from calibration.cleaning import _reject_trips, _require_columns, _route_codes
+from calibration._validate import reject_trips, require_columns
 
 LINKAGES = ("average", "complete", "single", "weighted")
 """Linkage methods that are sound for a non-Euclidean distance such as ``1 - J``."""
@@ -61,7 +62,7 @@ def path_similarity(
     """
     lengths = _length_lookup(edge_length_m)
     routes = pd.Series([list(edges_a), list(edges_b)], dtype=object)
-    codes, offsets = _route_codes(routes, lengths.index)
+    codes, offsets = route_codes(routes, lengths.index)
     _check_routes(codes, offsets, routes, lengths, label=("edges_a", "edges_b").__getitem__)
     a, b = set(codes[:offsets[1]].tolist()), set(codes[offsets[1]:].tolist())
     length_m = lengths.to_numpy()
@@ -79,7 +80,7 @@ def similarity_matrix(
     """
     routes = pd.Series(list(paths), dtype=object)
     lengths = _length_lookup(edge_length_m)
-    codes, offsets = _route_codes(routes, lengths.index)
+    codes, offsets = route_codes(routes, lengths.index)
     _check_routes(codes, offsets, routes, lengths, label=lambda row: f"path {row}")
     shared, total = _shared_length(codes, offsets, lengths.to_numpy())
     return _similarity(shared.toarray(), total)
@@ -142,7 +143,7 @@ def build_path_set(
         If a column is missing or has missing zones, a trip has no edges or uses an
         edge without a positive length, or an option is out of range.
     """
-    _require_columns(trips, ("trip_id", "edges", "origin_zone", "destination_zone"), "trips")
+    require_columns(trips, ("trip_id", "edges", "origin_zone", "destination_zone"), "trips")
     if linkage not in LINKAGES:
         msg = f"linkage must be one of {LINKAGES} (a non-Euclidean distance), got {linkage!r}."
         raise InputError(msg)
@@ -156,10 +157,10 @@ def build_path_set(
         msg = "trips is empty; a path set needs at least one trip."
         raise InputError(msg)
     zones = trips[["origin_zone", "destination_zone"]]
-    _reject_trips(trips, zones.isna().any(axis=1).to_numpy(), "have no origin or destination zone",
-                  "assign zones to every trip")
+    reject_trips(trips, zones.isna().any(axis=1).to_numpy(), "have no origin or destination zone",
+                 "assign zones to every trip")
     lengths = _length_lookup(edge_length_m)
-    codes, offsets = _route_codes(trips["edges"], lengths.index)
+    codes, offsets = route_codes(trips["edges"], lengths.index)
     _check_routes(codes, offsets, trips["edges"], lengths,
                   label=lambda row: f"trip_id {trips['trip_id'].iloc[row]!r}")
     length_m = lengths.to_numpy()
@@ -180,8 +181,8 @@ def build_path_set(
     od_start = np.searchsorted(variant_od[order], np.arange(variant_od.max() + 2))
 
     # One block-diagonal product gives the shared lengths within every OD pair at once.
-    route_codes, route_offsets = _gather(codes, offsets, first_trip[order])
-    shared, total = _shared_length(route_codes, route_offsets, length_m, group=variant_od[order])
+    variant_codes, variant_offsets = _gather(codes, offsets, first_trip[order])
+    shared, total = _shared_length(variant_codes, variant_offsets, length_m, group=variant_od[order])
     cluster_of_variant = np.empty(n_variants, dtype=np.int64)
     representative: list[int] = []
     for od in range(len(od_start) - 1):

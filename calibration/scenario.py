@@ -108,7 +108,7 @@ def write_scenario(
     # Built in a folder of its own beside the target and renamed whole: a failed or killed
     # write leaves the previous scenario (or none), never a network without its sumocfg.
     building = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".part", dir=out_dir.parent))
-    os.chmod(building, 0o777 & ~io._UMASK)  # mkdtemp's folder is owner-only
+    os.chmod(building, 0o777 & ~io.UMASK)  # mkdtemp's folder is owner-only
     try:
         _write_scenario_files(building, Path(net_file), Path(route_file), values, additional_files, taz_file,
                               extra_names, begin_s=begin_s, end_s=end_s, seed=seed,

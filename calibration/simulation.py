@@ -34,8 +34,6 @@ import pandas as pd
 from calibration import parameters as param_space
 from calibration._errors import SimulationError
 
-DAY_S = 86_400.0
-
 
 def sumo_binary(name: str = "sumo") -> str:
     """Return the path of a SUMO binary, preferring the one of the installed eclipse-sumo wheel."""

@@ -25,8 +25,8 @@ from calibration import parameters as param_space
 from calibration._errors import InputError
 from calibration.simulation import SimulationResult, run_simulation, trip_time_s
 from calibration.spsa import Evaluation
+from calibration.units import MAIN_WINDOW_S
 
-MAIN_WINDOW_S = (7 * 3600.0, 22 * 3600.0)
 
 #: The error charged to a tagged trip that does not arrive, in seconds (30 min late).
 #: Charging the lower bound of its travel time instead (departure to the end of the

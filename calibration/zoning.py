@@ -20,8 +20,9 @@ from sklearn.mixture import GaussianMixture
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
 
+from calibration._arrays import first_and_last, index_codes, list_offsets
 from calibration._errors import InputError
-from calibration.cleaning import _first_and_last, _index_codes, _list_offsets, _reject_trips, _require_columns
+from calibration._validate import reject_trips, require_columns
 
 EARTH_RADIUS_M = 6_371_008.8
 """Mean Earth radius (IUGG), for the local equirectangular frame."""
@@ -172,11 +173,11 @@ def assign_edge_zones(edges: pd.DataFrame, trips: pd.DataFrame, model: ZoneModel
     pandas.Series
         Zone of every edge of ``edges``, indexed by ``edge_id``, named ``zone``.
     """
-    _require_columns(edges, ("lon", "lat"), "edges")
-    _require_columns(trips, ("trip_id", "edges", "origin_lon", "origin_lat",
-                             "destination_lon", "destination_lat"), "trips")
+    require_columns(edges, ("lon", "lat"), "edges")
+    require_columns(trips, ("trip_id", "edges", "origin_lon", "origin_lat",
+                            "destination_lon", "destination_lat"), "trips")
     end_edge = np.concatenate(_end_edges(trips))
-    point_edge = _index_codes(end_edge, edges.index.astype(str))
+    point_edge = index_codes(end_edge, edges.index.astype(str))
     if (point_edge < 0).any():
         at = int(np.flatnonzero(point_edge < 0)[0])
         msg = (
@@ -199,10 +200,10 @@ def trip_zones(trips: pd.DataFrame, edge_zone: pd.Series) -> pd.DataFrame:
 
     The result has the index of ``trips``, so its columns can be assigned to it directly.
     """
-    _require_columns(trips, ("trip_id", "edges"), "trips")
+    require_columns(trips, ("trip_id", "edges"), "trips")
     first, last = _end_edges(trips)
     index = edge_zone.index.astype(str)
-    origin_code, destination_code = _index_codes(first, index), _index_codes(last, index)
+    origin_code, destination_code = index_codes(first, index), index_codes(last, index)
     missing = (origin_code < 0) | (destination_code < 0)
     if missing.any():
         at = int(np.flatnonzero(missing)[0])
@@ -240,7 +241,7 @@ def zone_polygons(edges: pd.DataFrame, edge_zone: pd.Series, *, buffer_m: float 
     geopandas.GeoDataFrame
         ``zone_id``, ``n_edges`` and ``geometry`` (valid polygons), sorted by zone_id.
     """
-    _require_columns(edges, ("lon", "lat"), "edges")
+    require_columns(edges, ("lon", "lat"), "edges")
     if buffer_m <= 0:
         msg = f"buffer_m must be positive, got {buffer_m}."
         raise InputError(msg)
@@ -285,9 +286,9 @@ def zone_polygons(edges: pd.DataFrame, edge_zone: pd.Series, *, buffer_m: float 
 def _end_edges(trips: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     """Return the first and the last edge id of every trip; raise on an empty route."""
     routes = trips["edges"]
-    _reject_trips(trips, np.diff(_list_offsets(routes)) == 0,
-                  "have no edges", "drop them with calibration.cleaning.clean_trips")
-    return _first_and_last(routes)
+    reject_trips(trips, np.diff(list_offsets(routes)) == 0,
+                 "have no edges", "drop them with calibration.cleaning.clean_trips")
+    return first_and_last(routes)
 
 
 def _majority(

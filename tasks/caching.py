@@ -39,7 +39,7 @@ from pydantic import BaseModel, Field
 from scipy import sparse
 
 import calibration
-from calibration.cleaning import _arrow_lists
+from calibration._arrays import arrow_lists
 
 _PACKAGES = ("calibration", "tasks")
 _digests: dict[tuple[str, int, int], str] = {}
@@ -93,7 +93,7 @@ def _cell_text(value: Any) -> str:
 
 def _digest_arrow_lists(series: pd.Series) -> str | None:
     """Digest an Arrow-backed list column by its lengths and flattened values; None if it is not one."""
-    arrow = _arrow_lists(series)
+    arrow = arrow_lists(series)
     if arrow is None:
         return None
     lengths = pc.fill_null(pc.list_value_length(arrow), -1).to_numpy().astype(np.int64)

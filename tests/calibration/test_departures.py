@@ -92,7 +92,7 @@ def test_the_drawn_vehicles_follow_the_counts_profile():
 
 
 def test_counts_without_their_columns_are_an_input_error():
-    with pytest.raises(InputError, match=r"counts lack column\(s\) \['count'\]"):
+    with pytest.raises(InputError, match=r"counts table lacks column\(s\) \['count'\]"):
         window_factors(trips([7.5]), pd.DataFrame({"edge_id": ["a"], "begin_s": [0.0], "end_s": [H]}), INTERVALS)
     with pytest.raises(InputError, match="max_factor"):
         window_factors(trips([7.5]), counts("a", {7: 1.0}), INTERVALS, max_factor=0.5)
