@@ -176,6 +176,44 @@ def free_flow_speed_limits(
         raise InputError(msg)
 
     edge_ids = edges.index.astype(str)
+    lengths_m = edges["length_m"].to_numpy(dtype=float)
+    old_mps = edges["speed_limit_mps"].to_numpy(dtype=float)
+    signalised = (edges["signalised"].to_numpy(dtype=bool) if "signalised" in edges
+                  else np.zeros(len(edge_ids), dtype=bool))
+
+    edge_code, speed_mps = _off_peak_traversals(trips, edge_ids, lengths_m, free_flow_intervals_s)
+    observations, free_flow_mps = _edge_percentiles(edge_code, speed_mps, len(edge_ids), percentile)
+    # An edge is read when it has enough traversals and takes long enough to time at its limit.
+    timeable = lengths_m / np.maximum(old_mps, 1e-9) >= min_edge_time_s
+    eligible = (observations >= min_observations) & timeable
+    ratio = free_flow_mps / np.maximum(old_mps, 1e-9)
+    typical_ratios, typical, eligible = _typical_ratios(ratio, eligible, signalised, min_kind_edges=min_kind_edges,
+                                                        relative=relative)
+    new_mps, updated = _new_limits(old_mps, ratio, typical, eligible, max_speed_ratio=max_speed_ratio,
+                                   min_speed_ratio=min_speed_ratio, tolerance=tolerance)
+    speeds = pd.DataFrame({
+        "edge_id": np.asarray(edge_ids, dtype=object),
+        "observations": observations.astype(np.int64),
+        "free_flow_speed_mps": free_flow_mps,
+        "signalised": signalised,
+        "typical_ratio": typical,
+        "relative_speed": ratio / typical,
+        "old_speed_mps": old_mps,
+        "new_speed_mps": new_mps,
+        "updated": updated,
+    })
+    return SpeedUpdate(speeds=speeds, percentile=float(percentile), min_observations=min_observations,
+                       typical_ratios=typical_ratios)
+
+
+def _off_peak_traversals(
+    trips: pd.DataFrame, edge_ids: pd.Index, lengths_m: np.ndarray,
+    free_flow_intervals_s: Sequence[tuple[float, float]],
+) -> tuple[np.ndarray, pd.Series]:
+    """Return the edge (position in ``edge_ids``) and speed in m/s of every off-peak interior traversal.
+
+    Raises an InputError when a trip's exit times are not one per edge or it uses an unknown edge.
+    """
     codes, offsets = route_codes(trips["edges"], edge_ids)
     n_edges = np.diff(offsets)
     reject_trips(trips, n_edges != np.diff(list_offsets(trips["exit_times_s"])),
@@ -192,6 +230,7 @@ def free_flow_speed_limits(
         raise InputError(msg)
 
     exit_s = np.asarray(flat_values(trips["exit_times_s"]), dtype=float)
+    # Interior edges only (not a trip's first or last): a traversal runs from the previous edge's exit.
     position = np.arange(len(codes)) - offsets[trip_of]
     interior = np.flatnonzero((position >= 1) & (position <= n_edges[trip_of] - 2))
     entry_s = exit_s[interior - 1]
@@ -199,20 +238,29 @@ def free_flow_speed_limits(
     timed = np.isfinite(duration_s) & (duration_s > 0)
     off_peak = timed & _in_intervals(np.mod(entry_s, DAY_S), free_flow_intervals_s)
     edge_code = codes[interior[off_peak]]
-    lengths_m = edges["length_m"].to_numpy(dtype=float)
-    speed_mps = pd.Series(lengths_m[edge_code] / duration_s[off_peak])
+    return edge_code, pd.Series(lengths_m[edge_code] / duration_s[off_peak])
 
+
+def _edge_percentiles(edge_code: np.ndarray, speed_mps: pd.Series, n_edges: int,
+                      percentile: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return per edge the number of traversals and the ``percentile`` of their speeds (NaN without any)."""
     by_edge = speed_mps.groupby(edge_code)
-    observations = by_edge.size().reindex(range(len(edge_ids)), fill_value=0).to_numpy()
-    free_flow_mps = by_edge.quantile(percentile / 100).reindex(range(len(edge_ids))).to_numpy()
-    old_mps = edges["speed_limit_mps"].to_numpy(dtype=float)
-    timeable = lengths_m / np.maximum(old_mps, 1e-9) >= min_edge_time_s
-    eligible = (observations >= min_observations) & timeable
-    ratio = free_flow_mps / np.maximum(old_mps, 1e-9)
-    signalised = (edges["signalised"].to_numpy(dtype=bool) if "signalised" in edges
-                  else np.zeros(len(edge_ids), dtype=bool))
+    observations = by_edge.size().reindex(range(n_edges), fill_value=0).to_numpy()
+    free_flow_mps = by_edge.quantile(percentile / 100).reindex(range(n_edges)).to_numpy()
+    return observations, free_flow_mps
+
+
+def _typical_ratios(
+    ratio: np.ndarray, eligible: np.ndarray, signalised: np.ndarray, *, min_kind_edges: int, relative: bool,
+) -> tuple[dict[str, float], np.ndarray, np.ndarray]:
+    """Return each kind's median free-flow ratio, the ratio every edge is read against, and the edges still eligible.
+
+    Under the relative rule an edge is read against its kind's median, and a kind with fewer than
+    ``min_kind_edges`` eligible edges is not updated; under the absolute rule every edge is read against 1.
+    """
     typical_ratios: dict[str, float] = {}
-    typical = np.ones(len(edge_ids))
+    typical = np.ones(len(ratio))
+    eligible = eligible.copy()
     for kind, members in (("unsignalised", ~signalised), ("signalised", signalised)):
         if not members.any():
             continue
@@ -222,25 +270,26 @@ def free_flow_speed_limits(
             typical[members] = typical_ratios[kind]
             if known.sum() < min_kind_edges:
                 eligible &= ~members
+    return typical_ratios, typical, eligible
+
+
+def _new_limits(
+    old_mps: np.ndarray, ratio: np.ndarray, typical: np.ndarray, eligible: np.ndarray, *,
+    max_speed_ratio: float | None, min_speed_ratio: float | None, tolerance: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return every edge's limit after the update (m/s) and whether it changed.
+
+    The target is the old limit × ``ratio`` ÷ ``typical``, clipped to ``[min_speed_ratio,
+    max_speed_ratio]`` times the old limit; an eligible edge takes it when it differs from
+    the old limit by more than ``tolerance``.
+    """
     target_mps = old_mps * ratio / typical
     capped_mps = target_mps if max_speed_ratio is None else np.minimum(target_mps, max_speed_ratio * old_mps)
     if min_speed_ratio is not None:
         capped_mps = np.maximum(capped_mps, min_speed_ratio * old_mps)
     with np.errstate(invalid="ignore"):
         updated = eligible & (np.abs(capped_mps / old_mps - 1.0) > tolerance)
-    speeds = pd.DataFrame({
-        "edge_id": np.asarray(edge_ids, dtype=object),
-        "observations": observations.astype(np.int64),
-        "free_flow_speed_mps": free_flow_mps,
-        "signalised": signalised,
-        "typical_ratio": typical,
-        "relative_speed": ratio / typical,
-        "old_speed_mps": old_mps,
-        "new_speed_mps": np.where(updated, capped_mps, old_mps),
-        "updated": updated,
-    })
-    return SpeedUpdate(speeds=speeds, percentile=float(percentile), min_observations=min_observations,
-                       typical_ratios=typical_ratios)
+    return np.where(updated, capped_mps, old_mps), updated
 
 
 def _in_intervals(time_of_day_s: np.ndarray, intervals_s: Sequence[tuple[float, float]]) -> np.ndarray:
