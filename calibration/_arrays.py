@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
+from numpy.typing import ArrayLike
 
 
 def arrow_lists(lists: pd.Series) -> pa.ChunkedArray | None:
@@ -109,3 +110,20 @@ def index_codes(values: Sequence[str], index: pd.Index) -> np.ndarray:
 def is_list(value: object) -> bool:
     """Return whether ``value`` is one row's list (a list, tuple or array; None and NaN are not)."""
     return isinstance(value, (list, tuple, np.ndarray))
+
+
+def interval_of(time_s: ArrayLike, intervals_s: Sequence[tuple[float, float]]) -> np.ndarray:
+    """Return the index of the interval ``[begin_s, end_s)`` each time falls in, −1 if none (intervals in order)."""
+    times = np.asarray(time_s, dtype=float)
+    begins = np.array([b for b, _ in intervals_s], dtype=float)
+    ends = np.array([e for _, e in intervals_s], dtype=float)
+    # The last interval beginning at or before each time; inside it if the time is before its end.
+    k = np.searchsorted(begins, times, side="right") - 1
+    inside = (k >= 0) & (times < ends[np.clip(k, 0, None)])
+    return np.where(inside, k, -1)
+
+
+def interval_by_end(time_s: ArrayLike, intervals_s: Sequence[tuple[float, float]]) -> np.ndarray:
+    """Return the index of the first interval ending after each time; times past the last end go to the last."""
+    ends = np.array([e for _, e in intervals_s], dtype=float)
+    return np.minimum(np.searchsorted(ends, np.asarray(time_s, float), side="right"), len(ends) - 1)

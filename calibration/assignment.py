@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 import scipy.sparse as sp
 
+from calibration._arrays import interval_of
 from calibration._errors import InputError
 from calibration._validate import require_columns
 from calibration.units import HOUR_S, PAPER_INTERVALS_S
@@ -320,7 +321,7 @@ def build_interval_systems(
         msg = f"`n_days` must be a positive whole number of observed days, got {n_days!r}."
         raise InputError(msg)
 
-    trip_interval = _interval_of(trip_depart_s, bounds)
+    trip_interval = interval_of(trip_depart_s, bounds)
     outside = int((trip_interval < 0).sum())
     if outside:
         msg = (
@@ -556,15 +557,6 @@ def _index_trips(trips: pd.DataFrame, path_ids: np.ndarray) -> tuple[np.ndarray,
     return trip_path.to_numpy(dtype=np.int64), depart_s[has_path], weight[has_path], n_dates
 
 
-def _interval_of(depart_s: np.ndarray, bounds: list[tuple[float, float]]) -> np.ndarray:
-    """Return the interval index of each departure, -1 if it is in none."""
-    begins = np.array([b for b, _ in bounds])
-    ends = np.array([e for _, e in bounds])
-    k = np.searchsorted(begins, depart_s, side="right") - 1
-    inside = (k >= 0) & (depart_s < ends[np.clip(k, 0, None)])
-    return np.where(inside, k, -1)
-
-
 def _path_shares(
     observed_path: np.ndarray,
     observed_od: np.ndarray,
@@ -624,6 +616,7 @@ def _counts_by_interval(
             row = int(np.flatnonzero(condition.to_numpy())[0])
             msg = f"counts row {row} (edge {frame['edge_id'].iloc[row]!r}) has {what}."
             raise InputError(msg)
+    # Sorted by edge and start, a window overlaps the next one of its edge when that starts before it ends.
     ordered = frame.sort_values(["edge_id", "begin_s"])
     same_edge = ordered["edge_id"].to_numpy()[1:] == ordered["edge_id"].to_numpy()[:-1]
     overlaps = same_edge & (ordered["begin_s"].to_numpy()[1:] < ordered["end_s"].to_numpy()[:-1])
@@ -637,6 +630,7 @@ def _counts_by_interval(
         )
         raise InputError(msg)
 
+    # Each count row's link position (NaN: a counted edge that no path uses).
     position = pd.Series(np.arange(n_links), index=pd.Index(edge_ids.astype(str)))
     link = position.reindex(frame["edge_id"].to_numpy()).to_numpy()
     used = ~np.isnan(link)
@@ -655,6 +649,7 @@ def _counts_by_interval(
                 f"{int(unused.sum())} count(s) on edge(s) {names[:5]} that no path uses "
                 "cannot be fit; add paths through them or drop the counts."
             )
+        # A window counts pro rata to its overlap with the interval; W is the mean weight over the covered time.
         rows = touches & used
         idx = link[rows].astype(np.int64)
         share = overlap_s[rows] / (end[rows] - begin[rows])

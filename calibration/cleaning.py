@@ -304,6 +304,7 @@ def _check_exit_times(
     exit_offsets = list_offsets(exits_col)
     trip_of = np.repeat(np.arange(len(trips)), n_exits)
     use = has[trip_of]
+    # Each exit time's step from the one before it; a trip's first edge steps from the departure.
     first = np.zeros(len(flat), dtype=bool)
     first[exit_offsets[:-1][n_exits > 0]] = True
     previous = np.empty_like(flat)

@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from calibration import io
-from calibration._arrays import as_python_lists
+from calibration._arrays import as_python_lists, interval_by_end
 
 PROBE_PREFIX = "probe_"
 
@@ -45,11 +45,6 @@ class Demand:
 
     def per_interval(self) -> pd.Series:
         return self.vehicles.groupby("interval").size()
-
-
-def _interval_of(depart_s: np.ndarray, intervals_s: Sequence[tuple[float, float]]) -> np.ndarray:
-    ends = np.array([e for _, e in intervals_s])
-    return np.minimum(np.searchsorted(ends, depart_s, side="right"), len(ends) - 1)
 
 
 def _draw_from_pools(
@@ -128,7 +123,7 @@ def build_demand(
     """
     rng = np.random.default_rng(seed)
     trips = trips.copy()
-    trips["interval"] = _interval_of(trips["depart_s"].to_numpy(float), intervals_s)
+    trips["interval"] = interval_by_end(trips["depart_s"].to_numpy(float), intervals_s)
     if reference_date is None:
         reference_date = trips["date"].value_counts().idxmax()
     reference = trips[trips["date"] == reference_date] if reference_date is not False else trips.iloc[:0]
@@ -205,7 +200,7 @@ def upsample_probes(
     n_days = n_days or int(trips["date"].nunique())
     if reference_date is None:
         reference_date = trips["date"].value_counts().idxmax()
-    intervals = _interval_of(trips["depart_s"].to_numpy(float), intervals_s)
+    intervals = interval_by_end(trips["depart_s"].to_numpy(float), intervals_s)
     factor = 1.0 / (np.asarray(penetration_rates, dtype=float)[intervals] * n_days)
     # stochastic rounding keeps the expected total exact
     copies = np.floor(factor).astype(int) + (rng.random(len(trips)) < factor % 1)

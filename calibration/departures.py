@@ -22,7 +22,7 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
-from calibration._arrays import flat_values, route_codes
+from calibration._arrays import flat_values, interval_of, route_codes
 from calibration._errors import InputError
 from calibration._validate import require_columns
 
@@ -131,16 +131,10 @@ def counts_by_departure(
     if counts.empty or trips.empty:
         return out, pd.DataFrame(columns=columns)
     entries = _entries(trips, set(counts["edge_id"].astype(str)))
-    bounds = np.asarray(intervals_s, dtype=float)
     depart_s = trips["depart_s"].to_numpy(float)[entries["trip"].to_numpy()]
-
-    def interval_of(t: np.ndarray) -> np.ndarray:
-        k = np.searchsorted(bounds[:, 0], t, side="right") - 1
-        return np.where((k >= 0) & (t < bounds[np.maximum(k, 0), 1]), k, -1)
-
     frame = pd.DataFrame({"edge_id": entries["edge_id"].to_numpy(),
-                          "by_departure": interval_of(depart_s),
-                          "by_entry": interval_of(entries["entry_s"].to_numpy(float))})
+                          "by_departure": interval_of(depart_s, intervals_s),
+                          "by_entry": interval_of(entries["entry_s"].to_numpy(float), intervals_s)})
     departing = frame[frame["by_departure"] >= 0].groupby(["edge_id", "by_departure"]).size()
     entering = frame[frame["by_entry"] >= 0].groupby(["edge_id", "by_entry"]).size()
     table = pd.concat([departing.rename_axis(["edge_id", "interval"]).rename("departing"),
@@ -151,8 +145,9 @@ def counts_by_departure(
         ratio = table["departing"] / table["entering"]
     table["factor"] = np.where(enough, np.clip(ratio, 1 / max_factor, max_factor), 1.0)
     windows = out[["edge_id", "begin_s", "end_s"]].astype({"edge_id": str})
-    k_begin = interval_of(windows["begin_s"].to_numpy(float))
-    k_end = interval_of(np.nextafter(windows["end_s"].to_numpy(float), -np.inf))
+    # A window is re-timed by its interval's factor when it begins and ends in one interval.
+    k_begin = interval_of(windows["begin_s"].to_numpy(float), intervals_s)
+    k_end = interval_of(np.nextafter(windows["end_s"].to_numpy(float), -np.inf), intervals_s)
     key = pd.MultiIndex.from_arrays([windows["edge_id"], np.where(k_begin == k_end, k_begin, -1)])
     factor = table.set_index(["edge_id", "interval"])["factor"].reindex(key).fillna(1.0).to_numpy()
     out["count"] = out["count"].to_numpy(float) * factor

@@ -36,6 +36,7 @@ import numpy as np
 import pandas as pd
 
 from calibration import metrics
+from calibration._arrays import interval_by_end
 from calibration._errors import InputError
 from calibration._validate import require_columns
 from calibration.simulation import SimulationResult, trip_time_s
@@ -208,7 +209,7 @@ def evaluate_scenario(
     sim_trips = sim.trips.drop_duplicates("vehicle_id").set_index("vehicle_id")
     demand = vehicles[["vehicle_id", "depart_s", "edges"]].copy()
     demand["interval"] = (vehicles["interval"].to_numpy(int) if "interval" in vehicles.columns
-                          else _interval_of(vehicles["depart_s"].to_numpy(float), intervals_s))
+                          else interval_by_end(vehicles["depart_s"].to_numpy(float), intervals_s))
     inserted = sim_trips["depart_s"].reindex(demand["vehicle_id"]).notna().to_numpy()
     arrival = sim_trips["arrival_s"].reindex(demand["vehicle_id"]).to_numpy(float)
     demand["inserted"] = inserted
@@ -397,7 +398,7 @@ def _trip_table(
     with np.errstate(divide="ignore", invalid="ignore"):
         table = pd.DataFrame({
             "vehicle_id": ids.to_numpy(),
-            "interval": _interval_of(depart, intervals_s),
+            "interval": interval_by_end(depart, intervals_s),
             "depart_s": depart,
             "observed_s": observed_s,
             "simulated_s": simulated_s,
@@ -468,6 +469,7 @@ def _edge_entries(sim_trips: pd.DataFrame, edge_ids: set[str]) -> pd.DataFrame:
     sizes = np.fromiter((len(e) for e in edges[usable]), dtype=np.int64)
     flat_edges = np.concatenate([np.asarray(e, dtype=object) for e in edges[usable]])
     flat_exits = np.concatenate([np.asarray(x, dtype=float) for x in exits[usable]])
+    # An edge is entered when the one before it is left, a vehicle's first edge when it departs.
     starts = np.cumsum(sizes) - sizes
     entry = np.empty_like(flat_exits)
     entry[1:] = flat_exits[:-1]
@@ -493,7 +495,7 @@ def _count_table(sim_trips: pd.DataFrame, counts: pd.DataFrame,
         "edge_id": counts["edge_id"].astype(str).to_numpy(),
         "begin_s": counts["begin_s"].to_numpy(float),
         "end_s": counts["end_s"].to_numpy(float),
-        "interval": _interval_of(counts["begin_s"].to_numpy(float), intervals_s),
+        "interval": interval_by_end(counts["begin_s"].to_numpy(float), intervals_s),
         "observed": counts["count"].to_numpy(float),
     })
     if "edges" not in sim_trips.columns or "exit_times_s" not in sim_trips.columns:
@@ -515,12 +517,6 @@ def _count_table(sim_trips: pd.DataFrame, counts: pd.DataFrame,
     geh[known] = metrics.geh(table.loc[known, "simulated_vph"].to_numpy(), table.loc[known, "observed_vph"].to_numpy())
     table["geh"] = geh
     return table
-
-
-def _interval_of(t_s: np.ndarray, intervals_s: Sequence[tuple[float, float]]) -> np.ndarray:
-    """Return the index of the interval each time falls in (times past the day go to the last)."""
-    ends = np.array([e for _, e in intervals_s], dtype=float)
-    return np.minimum(np.searchsorted(ends, np.asarray(t_s, float), side="right"), len(ends) - 1)
 
 
 def _share(flags: pd.Series | np.ndarray) -> float:

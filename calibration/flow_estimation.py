@@ -516,6 +516,7 @@ def _solve_lifted(
     P = sp.csc_matrix(sp.triu(2.0 * P, format="csc"))
     q = np.zeros(n_paths + 1 + n_counted)
 
+    # v = (y, t, r): rows 0 ≤ Φy ≤ OD bound, 0 ≤ y ≤ path bound, t = Σy − total, r = W(Ωy − z̃).
     fixed_rows = sp.vstack(
         [
             sp.hstack([system.od_path_incidence, sp.csr_matrix((len(system.od_ids), 1 + n_counted))]),
@@ -535,10 +536,12 @@ def _solve_lifted(
     active: list[int] = list(np.flatnonzero(finite)) if capacity_rows == "all" else []
     tolerance = _capacity_tolerance(scaled, settings["eps_abs"], settings["eps_rel"])
 
+    # Warm start: the lifted variables t and r evaluated at y_start.
     count_residual = weight * (omega[counted] @ y_start - scaled.link_count[counted])
     x_start = np.concatenate([y_start, [y_start.sum() - scaled.total_trips], count_residual])
     dual_start = np.zeros(fixed_rows.shape[0] + len(active))
     log: list[SolveRound] = []
+    # Solve with the capacity rows found so far; add the violated (and nearly violated) ones; repeat.
     while True:
         links = np.asarray(active, dtype=np.int64)
         capacity_block = sp.hstack([omega[links], sp.csr_matrix((len(links), 1 + n_counted))])

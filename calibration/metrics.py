@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 from numpy.typing import ArrayLike
 
+from calibration._arrays import interval_of
 from calibration._errors import InputError
 from calibration._validate import require_columns
 from calibration.units import DAY_S, HOUR_S
@@ -164,22 +165,13 @@ def _entries(trips: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     lengths = np.fromiter((len(e) for e in edges[usable]), dtype=np.int64)
     flat_edges = np.concatenate([np.asarray(e, dtype=object) for e in edges[usable]]).astype(str)
     flat_exits = np.concatenate([np.asarray(x, dtype=float) for x in exits[usable]])
+    # An edge is entered when the one before it is left, a trip's first edge when it departs.
     entry = np.empty_like(flat_exits)
     entry[1:] = flat_exits[:-1]
     starts = np.cumsum(lengths) - lengths
     entry[starts] = depart[usable]
     reached = np.isfinite(entry) & (entry >= 0)
     return flat_edges[reached].astype(object), entry[reached]
-
-
-def interval_of(time_s: ArrayLike, intervals_s: Sequence[tuple[float, float]]) -> np.ndarray:
-    """Return the index of the interval ``[begin_s, end_s)`` each time falls in, −1 if none."""
-    times = np.asarray(time_s, dtype=float)
-    begins = np.array([b for b, _ in intervals_s], dtype=float)
-    ends = np.array([e for _, e in intervals_s], dtype=float)
-    k = np.searchsorted(begins, times, side="right") - 1
-    inside = (k >= 0) & (times < ends[np.clip(k, 0, None)])
-    return np.where(inside, k, -1)
 
 
 def interval_flows(flows: pd.DataFrame, *, intervals_s: Sequence[tuple[float, float]],

@@ -133,6 +133,7 @@ def round_path_flows(
         raise InputError(msg)
     flow = np.clip(flow, 0.0, None)
 
+    # Step (1) needs each OD pair's continuous total x_i = Σ_j y_j.
     od_labels, od_of_path = np.unique(labels, return_inverse=True)
     od_flow = np.bincount(od_of_path, weights=flow, minlength=len(od_labels))
 
@@ -151,6 +152,7 @@ def round_path_flows(
             total = _whole(interval_total, "interval_total")
         od_target = _largest_remainder(od_flow, total)
 
+    # Step (2): each OD pair's vehicles over its paths; ``order`` groups the paths by OD pair.
     vehicles = np.zeros(len(flow), dtype=np.int64)
     order = np.argsort(od_of_path, kind="stable")
     starts = np.searchsorted(od_of_path[order], np.arange(len(od_labels) + 1))
