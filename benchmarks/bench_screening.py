@@ -41,14 +41,14 @@ def screening_run(config: RunConfig) -> tuple[ScreeningResult, float]:
     trips = inputs.load_trips(config.trips, network)
     counts = inputs.load_counts(config.counts, network)
     demand = demand_stages(config, net_file, network, trips, counts)
-    slow_ids = demand["cleaned"].slow["trip_id"].tolist() if demand["cleaned"].slow is not None else []
-    observed = supply.write_observed_task(demand["weekday"], demand["counted"].trips, out / "supply", slow_ids)
-    supply_config, measured = supply.plan_supply(config.supply, demand["speeds"])
+    slow_ids = demand.cleaned.slow["trip_id"].tolist() if demand.cleaned.slow is not None else []
+    observed = supply.write_observed_task(demand.weekday, demand.counted.trips, out / "supply", slow_ids)
+    supply_config, measured = supply.plan_supply(config.supply, demand.speeds)
     start = time.perf_counter()
     result = screen_supply.with_options(
         result_storage=storage_from_setting(config.cache_dir, config.result_storage_block),
         task_runner=evaluation_task_runner(config.simulation.task_runner, workers=config.simulation.workers),
-    )(demand["network"], [demand["demand"]["routes"]], observed, supply_config, config.simulation, config.seed,
+    )(demand.files.network, [demand.files.demand["routes"]], observed, supply_config, config.simulation, config.seed,
       fixed=measured, intervals_s=config.intervals_s, score_slow=config.cleaning.score_slow_trips)
     wall_time_s = time.perf_counter() - start
     supply.apply_screening(supply_config, result, out / "supply")

@@ -13,11 +13,12 @@ from flows.matching import matched_trips_file
 from flows.supply import calibrate_supply, screen_supply
 from tasks import evaluation, inputs, run_folder, run_states, supply
 from tasks.caching import results_in, storage_from_setting
+from tasks.run_folder import RunManifest, RunOutputs
 from tasks.runners import evaluation_task_runner, evaluations_on
 
 
 @flow(name="trajcal-calibrate", log_prints=True)
-def calibrate(config: RunConfig, overrides: dict[str, Any] | None = None) -> dict:
+def calibrate(config: RunConfig, overrides: dict[str, Any] | None = None) -> RunManifest:
     """Calibrate a city's SUMO meso model from its probe trajectories and link counts.
 
     ``overrides`` changes a few settings of ``config`` and keeps the rest, e.g.
@@ -31,7 +32,7 @@ def calibrate(config: RunConfig, overrides: dict[str, Any] | None = None) -> dic
         return calibration_stages(config)
 
 
-def calibration_stages(config: RunConfig) -> dict:
+def calibration_stages(config: RunConfig) -> RunManifest:
     """Run the demand stages, the parameter screening, then SPSA on the supply parameters, inside the calling flow;
     return what was written."""
     out = Path(config.output_dir)
@@ -45,30 +46,31 @@ def calibration_stages(config: RunConfig) -> dict:
     trips = inputs.load_trips(trips_file, network)
     counts = inputs.load_counts(config.counts, network)
     demand = demand_stages(config, net_file, network, trips, counts)
+    sim_net, routes = demand.files.network, demand.files.demand["routes"]
     # Every tagged trip is scored, the ones below the speed rule (the queues) flagged.
-    slow_ids = demand["cleaned"].slow["trip_id"].tolist() if demand["cleaned"].slow is not None else []
-    observed = supply.write_observed_task(demand["weekday"], demand["counted"].trips, out / "supply", slow_ids)
-    supply_config, measured = supply.plan_supply(config.supply, demand["speeds"])
+    slow_ids = demand.cleaned.slow["trip_id"].tolist() if demand.cleaned.slow is not None else []
+    observed = supply.write_observed_task(demand.weekday, demand.counted.trips, out / "supply", slow_ids)
+    supply_config, measured = supply.plan_supply(config.supply, demand.speeds)
     screening, screening_files = None, {}
     if supply_config.screened:
         # Which parameters SPSA calibrates, chosen on this city's demand (supply.screening).
         with evaluations_on(_evaluation_runner(config)):
-            screening = screen_supply.fn(demand["network"], [demand["demand"]["routes"]], observed, supply_config,
-                                         config.simulation, config.seed, fixed=measured,
-                                         intervals_s=config.intervals_s, score_slow=config.cleaning.score_slow_trips)
+            screening = screen_supply.fn(sim_net, [routes], observed, supply_config, config.simulation, config.seed,
+                                         fixed=measured, intervals_s=config.intervals_s,
+                                         score_slow=config.cleaning.score_slow_trips)
         supply_config, screening_files = supply.apply_screening(supply_config, screening, out / "supply")
     # SPSA's evaluations on the runner the configuration names, as task runs of this flow.
     with evaluations_on(_evaluation_runner(config)):
-        spsa = calibrate_supply.fn(demand["network"], [demand["demand"]["routes"]], observed, supply_config,
-                                   config.simulation, config.seed, fixed=measured, intervals_s=config.intervals_s,
+        spsa = calibrate_supply.fn(sim_net, [routes], observed, supply_config, config.simulation, config.seed,
+                                   fixed=measured, intervals_s=config.intervals_s,
                                    score_slow=config.cleaning.score_slow_trips)
     supply_files = {**screening_files, **supply.write_supply(spsa, out / "supply", measured)}
     # Stage 10: the calibrated model beside the paper's two baselines (and the floor, for a twin).
-    upsampled = evaluation.build_baseline_demand(demand["counted"].trips, config.intervals_s,
-                                                 demand["rates"], demand["weekday"].reference_date,
+    upsampled = evaluation.build_baseline_demand(demand.counted.trips, config.intervals_s,
+                                                 demand.penetration_rates, demand.weekday.reference_date,
                                                  config.seed)
     baseline_files = evaluation.write_baseline_demand(upsampled, out / "baselines")
-    cases = evaluation.plan_scenarios(demand["network"], demand["demand"], baseline_files, spsa, observed,
+    cases = evaluation.plan_scenarios(sim_net, demand.files.demand, baseline_files, spsa, observed,
                                       config.seed, measured)
     floor = evaluation.plan_floor(config.trips, net_file, observed, out / "evaluation")
     fits = evaluation.evaluate_scenarios({**cases, **floor}, counts=counts, intervals_s=config.intervals_s,
@@ -76,21 +78,19 @@ def calibration_stages(config: RunConfig) -> dict:
     fits, floor_by_day = evaluation.select_typical_day_floor(fits)
     evaluation_files = evaluation.write_evaluation(fits, out / "evaluation", out / "metrics.json", floor_by_day,
                                                    network)
-    scenario_cfg = evaluation.write_scenario_task(out / "scenario", demand["network"], demand["demand"]["routes"],
-                                                  cases["Calibrated"].parameters, demand["zones"]["taz"],
-                                                  config.seed, config.simulation)
+    scenario_cfg = evaluation.write_scenario_task(out / "scenario", sim_net, routes, cases["Calibrated"].parameters,
+                                                  demand.files.zones["taz"], config.seed, config.simulation)
     report_file = evaluation.write_report_task(out / "report.html", fits, spsa, config, network,
-                                               demand["zones"]["geoparquet"], demand["path_set"],
-                                               demand["counted"].trips, demand["systems"][1], measured,
+                                               demand.files.zones["geoparquet"], demand.path_set,
+                                               demand.counted.trips, demand.first_main_system, measured,
                                                screening, penetration=penetration,
                                                match_quality_file=(Path(trips_file).with_name("match_quality.parquet")
                                                                    if trips_file != Path(config.trips) else None))
     evaluation.publish_artifacts(fits, report_file, scenario_cfg)
-    return run_folder.finish_run(config, network, trips, counts, {
-        "network": demand["network"], "zones": demand["zones"], "demand": demand["demand"],
-        "supply": supply_files, "evaluation": evaluation_files, "scenario": scenario_cfg,
-        "report": report_file,
-    })
+    return run_folder.finish_run(config, network, trips, counts, RunOutputs(
+        network=sim_net, zones=demand.files.zones, demand=demand.files.demand, supply=supply_files,
+        evaluation=evaluation_files, scenario=scenario_cfg, report=report_file,
+    ))
 
 
 def _evaluation_runner(config: RunConfig):

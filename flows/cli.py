@@ -98,8 +98,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     result = calibrate(config)
     print(f"\ncalibration finished in {time.perf_counter() - start:.0f} s; outputs in {config.output_dir}")
-    outputs = result.get("outputs", {}) if isinstance(result, dict) else {}
-    written = outputs.get("evaluation", {})
+    outputs = result.outputs
+    written = outputs.evaluation if outputs is not None else {}
     if written:
         import pandas as pd
 
@@ -114,10 +114,9 @@ def _calibrate(args: argparse.Namespace) -> int:
         if summary:
             print(f"\nwhere the calibrated model's travel-time error sits ({written['edge_errors']}):")
             print("\n".join(f"  {line}" for line in summary))
-    if outputs.get("scenario"):
-        print(f"\ncalibrated SUMO scenario: {outputs['scenario']}  (sumo-gui -c {outputs['scenario']})")
-    if outputs.get("report"):
-        print(f"report: {outputs['report']}")
+    if outputs is not None:
+        print(f"\ncalibrated SUMO scenario: {outputs.scenario}  (sumo-gui -c {outputs.scenario})")
+        print(f"report: {outputs.report}")
     return 0
 
 

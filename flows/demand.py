@@ -2,18 +2,75 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from prefect import flow
 
+from calibration.assignment import IntervalSystem
+from calibration.cleaning import CleaningResult
 from calibration.config import RunConfig
+from calibration.demand import Demand
+from calibration.flow_estimation import FlowEstimate
 from calibration.network import Network
+from calibration.network_update import SpeedUpdate
+from calibration.paths import PathSet
 from flows.matching import matched_trips_file
 from tasks import demand, inputs
 
 
-def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, counts) -> dict:
-    """Compose stages 1-8 inside the calling flow; return what they wrote."""
+@dataclass(frozen=True)
+class DemandFiles:
+    """What the demand flow wrote: the network SUMO runs on, the zones and the weekday demand.
+
+    Attributes
+    ----------
+    network : the network file the simulations run on (speed-patched when the update is on).
+    zones : ``taz`` (SUMO), ``geoparquet``, ``geojson`` (QGIS), ``edges`` (edge → zone table).
+    demand : ``routes`` (the SUMO route file), ``vehicles`` and ``path_flow`` (tables).
+    """
+
+    network: Path
+    zones: dict[str, Path]
+    demand: dict[str, Path]
+
+
+@dataclass(frozen=True)
+class DemandStages:
+    """The results of stages 1-8 that the calibration reads after them, and the files they wrote.
+
+    Attributes
+    ----------
+    files : the written network, zones and demand.
+    cleaned : the plausible trips (travel times, speeds) and the dropped ones.
+    counted : the trips that count as demand (``cleaned`` with the too-slow ones, unless the paper's rule).
+    penetration_rates : each interval's penetration rate of the counted trips.
+    path_set : the representative paths per OD pair and each trip's path.
+    systems : one assignment system per time-of-day interval.
+    estimates : the flow estimate of each interval, in the order of ``systems``.
+    weekday : the drawn full-scale weekday demand.
+    speeds : the free-flow speed limits from the probes.
+    """
+
+    files: DemandFiles
+    cleaned: CleaningResult
+    counted: CleaningResult
+    penetration_rates: np.ndarray
+    path_set: PathSet
+    systems: list[IntervalSystem]
+    estimates: list[FlowEstimate]
+    weekday: Demand
+    speeds: SpeedUpdate
+
+    @property
+    def first_main_system(self) -> IntervalSystem:
+        """Return the system of the first interval after the warm-up (the AM peak of the paper's six)."""
+        return self.systems[1]
+
+
+def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, counts) -> DemandStages:
+    """Compose stages 1-8 inside the calling flow; return their results and what they wrote."""
     out = Path(config.output_dir)
     cleaned = demand.clean_trips(trips, network, config.cleaning)
     # Travel times and speeds come from the plausible trips; demand counts the too-slow ones too.
@@ -30,18 +87,17 @@ def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, co
     weekday = demand.build_demand(systems, estimates, path_set, counted, counts, config.intervals_s,
                                   config.departures, config.seed)
     demand_files = demand.write_demand(weekday, estimates, systems, out / "demand")
-    return {"network": sim_net, "zones": zone_files, "demand": demand_files, "cleaned": cleaned,
-            "counted": counted, "rates": rates, "path_set": path_set, "systems": systems,
-            "estimates": estimates, "weekday": weekday, "speeds": speeds}
+    return DemandStages(files=DemandFiles(network=sim_net, zones=zone_files, demand=demand_files),
+                        cleaned=cleaned, counted=counted, penetration_rates=rates, path_set=path_set,
+                        systems=systems, estimates=estimates, weekday=weekday, speeds=speeds)
 
 
 @flow(name="trajcal-demand", log_prints=True)
-def estimate_demand(config: RunConfig) -> dict:
+def estimate_demand(config: RunConfig) -> DemandFiles:
     """Estimate a city's full-scale weekday demand from its probe trips and link counts."""
     net_file = inputs.write_network(inputs.build_network(config.network),
                                     Path(config.output_dir) / "network" / "network.net.xml")
     network = inputs.load_network(net_file)
     trips = inputs.load_trips(matched_trips_file(config, net_file), network)  # raw GPS matched first
     counts = inputs.load_counts(config.counts, network)
-    outputs = demand_stages(config, net_file, network, trips, counts)
-    return {k: v for k, v in outputs.items() if k in ("network", "zones", "demand")}
+    return demand_stages(config, net_file, network, trips, counts).files

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from prefect import flow
@@ -12,8 +14,26 @@ from flows.calibrate import calibrate
 from tasks import run_folder, run_states, weekly
 
 
+@dataclass(frozen=True)
+class WeeklyRun:
+    """What a weekly recalibration did.
+
+    Attributes
+    ----------
+    week : the ISO week calibrated, e.g. ``2024-W10``.
+    output_dir : the week's run folder.
+    changes : ``json`` and ``markdown``: this week against the last good week.
+    current : the city's ``current.json`` after the run (its ``week`` is the current calibration).
+    """
+
+    week: str
+    output_dir: Path
+    changes: dict[str, Path]
+    current: dict[str, Any]
+
+
 @flow(name="trajcal-weekly", flow_run_name="weekly-{config.city}", log_prints=True)
-def weekly_recalibration(config: WeeklyConfig, overrides: dict[str, Any] | None = None) -> dict:
+def weekly_recalibration(config: WeeklyConfig, overrides: dict[str, Any] | None = None) -> WeeklyRun:
     """Recalibrate a city on its latest weeks of trips; on success it becomes the current calibration.
 
     ``overrides`` changes a few settings of ``config`` and keeps the rest, e.g. ``{"weeks": 2}``.
@@ -29,4 +49,4 @@ def weekly_recalibration(config: WeeklyConfig, overrides: dict[str, Any] | None 
     calibrate.fn(run_config)
     changes = weekly.write_changes(config, week)
     current = weekly.publish_week(config, week)
-    return {"week": week, "output_dir": str(config.week_dir(week)), "changes": changes, "current": current}
+    return WeeklyRun(week=week, output_dir=config.week_dir(week), changes=changes, current=current)

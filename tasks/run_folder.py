@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -16,6 +18,48 @@ from calibration.network import Network
 from tasks.caching import code_version
 
 C = TypeVar("C", bound=MethodSettings)
+
+
+@dataclass(frozen=True)
+class RunOutputs:
+    """The files a calibration run wrote, stage by stage (each group: name → file).
+
+    Attributes
+    ----------
+    network : the network file the simulations run on.
+    zones, demand : the demand stages' files (``flows.demand.DemandFiles``).
+    supply : the screening's and SPSA's tables and the calibrated parameters.
+    evaluation : the comparison of the calibrated model with the baselines, tables and figures.
+    scenario : the calibrated SUMO scenario (``.sumocfg``), for sumo-gui.
+    report : the one-file HTML report.
+    """
+
+    network: Path
+    zones: dict[str, Path]
+    demand: dict[str, Path]
+    supply: dict[str, Path]
+    evaluation: dict[str, Path]
+    scenario: Path
+    report: Path
+
+
+@dataclass(frozen=True)
+class RunManifest:
+    """What a finished run records in ``manifest.json``: its inputs' sizes, code version and outputs."""
+
+    city: str
+    finished_at: str
+    code_version: str
+    network: dict[str, int | str]
+    trips: dict[str, int]
+    counts: dict[str, int]
+    outputs: RunOutputs | None = None
+
+    def record(self) -> dict:
+        """Return the manifest as the JSON document it is written as (no outputs: an empty object)."""
+        record = dataclasses.asdict(self)
+        record["outputs"] = record["outputs"] or {}
+        return record
 
 
 @task(cache_policy=NO_CACHE)
@@ -39,16 +83,16 @@ def start_run(config: RunConfig) -> Path:
 
 @task(cache_policy=NO_CACHE)
 def finish_run(config: RunConfig, network: Network, trips: pd.DataFrame, counts: pd.DataFrame,
-               outputs: dict | None = None) -> dict:
+               outputs: RunOutputs | None = None) -> RunManifest:
     """Write the run manifest and return it."""
-    manifest = {
-        "city": config.city,
-        "finished_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "code_version": code_version()[:12],
-        "network": {"edges": len(network.edges), "file": str(network.net_file)},
-        "trips": {"observed": len(trips), "days": int(trips["date"].nunique())},
-        "counts": {"rows": len(counts), "links": int(counts["edge_id"].nunique())},
-        "outputs": outputs or {},
-    }
-    io.write_json(Path(config.output_dir) / "manifest.json", manifest)
+    manifest = RunManifest(
+        city=config.city,
+        finished_at=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        code_version=code_version()[:12],
+        network={"edges": len(network.edges), "file": str(network.net_file)},
+        trips={"observed": len(trips), "days": int(trips["date"].nunique())},
+        counts={"rows": len(counts), "links": int(counts["edge_id"].nunique())},
+        outputs=outputs,
+    )
+    io.write_json(Path(config.output_dir) / "manifest.json", manifest.record())
     return manifest

@@ -16,13 +16,13 @@ def test_demand_flow_writes_a_route_file_sumo_runs_and_totals_near_truth(
     from flows.demand import estimate_demand
 
     out = estimate_demand(small_twin_config)
-    routes, net = out["demand"]["routes"], out["network"]
-    taz = out["zones"]["taz"]
+    routes, net = out.demand["routes"], out.network
+    taz = out.zones["taz"]
     # the route file and the TAZ file load in SUMO without errors; nearly every trip completes
     sim = run_simulation(net, [routes], additional_files=[taz], record_routes=False)
     assert sim.summary["loaded"] > 0 and sim.throughput > 0.98
 
-    vehicles = pd.read_parquet(out["demand"]["vehicles"])
+    vehicles = pd.read_parquet(out.demand["vehicles"])
     truth = pd.read_parquet(small_twin / "truth" / "od_flow.parquet")
     # truth is hourly: fold it into the run's time-of-day intervals
     ends = [e for _, e in small_twin_config.intervals_s]
@@ -34,9 +34,9 @@ def test_demand_flow_writes_a_route_file_sumo_runs_and_totals_near_truth(
     assert vehicles["is_probe"].sum() > 100
     assert vehicles.loc[vehicles["is_probe"], "vehicle_id"].str.startswith("probe_").all()
 
-    zones = gpd.read_parquet(out["zones"]["geoparquet"])
+    zones = gpd.read_parquet(out.zones["geoparquet"])
     assert zones.crs.to_epsg() == 4326 and zones.is_valid.all()
-    assert gpd.read_file(out["zones"]["geojson"]).shape[0] == len(zones)
+    assert gpd.read_file(out.zones["geojson"]).shape[0] == len(zones)
 
 
 def _hourly_profile_error(vehicles: pd.DataFrame, counts: pd.DataFrame, intervals_s) -> float:
@@ -66,7 +66,7 @@ def test_departures_follow_the_hourly_counts_on_the_counted_links(prefect_harnes
             "output_dir": small_twin_config.output_dir / f"follow_{follow}",
             "departures": small_twin_config.departures.model_copy(update={"follow_counts": follow})})
         out = estimate_demand(config)
-        vehicles = pd.read_parquet(out["demand"]["vehicles"])
+        vehicles = pd.read_parquet(out.demand["vehicles"])
         errors[follow] = _hourly_profile_error(vehicles[~vehicles["is_probe"]], counts, config.intervals_s)
         # The interval totals are the QP's either way.
         if follow:

@@ -39,4 +39,4 @@ def test_the_demand_flow_runs_from_the_twins_raw_gps(prefect_harness, small_twin
     assert set(quality["status"]) <= {"matched", "rejected"} and len(quality) == summary["trips_valid"]
     # the demand stages ran on the matched trips
     assert (config.output_dir / "demand" / "demand.rou.xml").exists()
-    assert out["demand"]
+    assert out.demand["routes"] == config.output_dir / "demand" / "demand.rou.xml"

@@ -54,7 +54,7 @@ def test_two_weeks_warm_start_and_a_bad_partition_keeps_last_week_current(prefec
 
     config, partitions, next_week = weekly_case
     week1 = weekly_recalibration(config.model_copy(update={"week": "2024-W10"}))
-    assert week1["week"] == "2024-W10" and _current(config) == "2024-W10"
+    assert week1.week == "2024-W10" and _current(config) == "2024-W10"
     w10 = config.week_dir("2024-W10")
     first = json.loads((w10 / "changes.json").read_text())
     assert first["previous_week"] is None
@@ -76,7 +76,7 @@ def test_two_weeks_warm_start_and_a_bad_partition_keeps_last_week_current(prefec
 
     io.write_trips(bad_file, good)
     week2 = weekly_recalibration(config.model_copy(update={"week": "2024-W11"}))
-    assert week2["current"]["week"] == "2024-W11" and _current(config) == "2024-W11"
+    assert week2.current["week"] == "2024-W11" and _current(config) == "2024-W11"
     w11 = config.week_dir("2024-W11")
     supply_w10 = json.loads((w10 / "supply" / "calibrated_parameters.json").read_text())
     calibrated_w10 = supply_w10["parameters"]
