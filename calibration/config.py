@@ -7,16 +7,16 @@ Relative paths in a YAML file are taken relative to that file's folder.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from calibration import parameters as param_space
-from calibration.supply import MAX_TELEPORTS
 from calibration._errors import ConfigError
+from calibration.supply import MAX_TELEPORTS
 from calibration.units import HOUR_S, PAPER_INTERVALS_H
 
 

@@ -33,8 +33,10 @@ def calibrate(config: RunConfig, overrides: dict[str, Any] | None = None) -> Run
 
 
 def calibration_stages(config: RunConfig) -> RunManifest:
-    """Run the demand stages, the parameter screening, then SPSA on the supply parameters, inside the calling flow;
-    return what was written."""
+    """Run the demand stages, the parameter screening, then SPSA on the supply parameters; return what was written.
+
+    The stages run inside the calling flow.
+    """
     out = Path(config.output_dir)
     # Every check before the first write (the command line has made them; a deployment's run has not).
     penetration = inputs.check_inputs(config)
