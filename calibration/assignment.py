@@ -20,7 +20,10 @@ import numpy as np
 import pandas as pd
 import scipy.sparse as sp
 
+from calibration._arrays import interval_of
 from calibration._errors import InputError
+from calibration._validate import require_columns
+from calibration.units import HOUR_S, PAPER_INTERVALS_S
 
 __all__ = [
     "DEFAULT_INTERVALS_S",
@@ -29,17 +32,8 @@ __all__ = [
     "format_interval",
 ]
 
-_HOUR_S = 3600.0
-
 #: The paper's six time-of-day intervals, (begin_s, end_s) since midnight.
-DEFAULT_INTERVALS_S: tuple[tuple[float, float], ...] = (
-    (0.0, 7 * _HOUR_S),
-    (7 * _HOUR_S, 10 * _HOUR_S),
-    (10 * _HOUR_S, 15 * _HOUR_S),
-    (15 * _HOUR_S, 19 * _HOUR_S),
-    (19 * _HOUR_S, 22 * _HOUR_S),
-    (22 * _HOUR_S, 24 * _HOUR_S),
-)
+DEFAULT_INTERVALS_S: tuple[tuple[float, float], ...] = PAPER_INTERVALS_S
 
 # A count window covering less than this share of an interval earns a note.
 _FULL_COVERAGE = 1.0 - 1e-9
@@ -175,7 +169,7 @@ class IntervalSystem:
     @property
     def duration_h(self) -> float:
         """Return the interval length in hours."""
-        return (self.end_s - self.begin_s) / _HOUR_S
+        return (self.end_s - self.begin_s) / HOUR_S
 
     @property
     def path_od_index(self) -> np.ndarray:
@@ -327,7 +321,7 @@ def build_interval_systems(
         msg = f"`n_days` must be a positive whole number of observed days, got {n_days!r}."
         raise InputError(msg)
 
-    trip_interval = _interval_of(trip_depart_s, bounds)
+    trip_interval = interval_of(trip_depart_s, bounds)
     outside = int((trip_interval < 0).sum())
     if outside:
         msg = (
@@ -378,7 +372,7 @@ def build_interval_systems(
         upscale = 1.0 / (n_days * rates[k])
         od_upper = _upper_bound(observed_od, od_upper_factor, upscale)
         path_upper = _upper_bound(observed_path, path_upper_factor, upscale)
-        duration_h = (end_s - begin_s) / _HOUR_S
+        duration_h = (end_s - begin_s) / HOUR_S
         capacity = lanes * saturation_flow_vph_per_lane * duration_h
 
         link_count, link_weight, count_notes = count_prior[k]
@@ -450,19 +444,12 @@ def _validate_penetration(penetration_rate: float | Sequence[float], n_intervals
     return rates
 
 
-def _require_columns(frame: pd.DataFrame, columns: Sequence[str], name: str) -> None:
-    missing = [c for c in columns if c not in frame.columns]
-    if missing:
-        msg = f"`{name}` lacks column(s) {missing}; it has {list(frame.columns)}."
-        raise InputError(msg)
-
-
 def _index_paths(
     paths: pd.DataFrame, od_pairs: pd.DataFrame
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return path ids, the OD ids that have paths, and each path's OD position."""
-    _require_columns(paths, ["path_id", "origin_zone", "destination_zone", "edges"], "paths")
-    _require_columns(od_pairs, ["od_id", "origin_zone", "destination_zone"], "od_pairs")
+    require_columns(paths, ["path_id", "origin_zone", "destination_zone", "edges"], "paths")
+    require_columns(od_pairs, ["od_id", "origin_zone", "destination_zone"], "od_pairs")
     if paths.empty:
         msg = "`paths` is empty; build the path set before the assignment mapping."
         raise InputError(msg)
@@ -514,7 +501,7 @@ def _link_path_incidence(paths: pd.DataFrame, path_ids: np.ndarray) -> tuple[np.
 
 def _lanes(edges: pd.DataFrame, edge_ids: np.ndarray) -> np.ndarray:
     """Return the passenger lanes of each link, checked to be positive."""
-    _require_columns(edges, ["lanes"], "edges")
+    require_columns(edges, ["lanes"], "edges")
     index = edges.index.astype(str)
     if index.duplicated().any():
         dup = index[index.duplicated()][:5].tolist()
@@ -541,7 +528,7 @@ def _lanes(edges: pd.DataFrame, edge_ids: np.ndarray) -> np.ndarray:
 
 def _index_trips(trips: pd.DataFrame, path_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Return each usable trip's path position, departure and weight, and the number of dates."""
-    _require_columns(trips, ["trip_id", "date", "depart_s", "path_id"], "trips_with_paths")
+    require_columns(trips, ["trip_id", "date", "depart_s", "path_id"], "trips_with_paths")
     n_dates = int(trips["date"].nunique())
     depart_s = pd.to_numeric(trips["depart_s"], errors="coerce").to_numpy(dtype=float)
     if not np.isfinite(depart_s).all():
@@ -568,15 +555,6 @@ def _index_trips(trips: pd.DataFrame, path_ids: np.ndarray) -> tuple[np.ndarray,
         msg = f"trips {bad} have a `weight` that is not a positive number (trips it stands for)."
         raise InputError(msg)
     return trip_path.to_numpy(dtype=np.int64), depart_s[has_path], weight[has_path], n_dates
-
-
-def _interval_of(depart_s: np.ndarray, bounds: list[tuple[float, float]]) -> np.ndarray:
-    """Return the interval index of each departure, -1 if it is in none."""
-    begins = np.array([b for b, _ in bounds])
-    ends = np.array([e for _, e in bounds])
-    k = np.searchsorted(begins, depart_s, side="right") - 1
-    inside = (k >= 0) & (depart_s < ends[np.clip(k, 0, None)])
-    return np.where(inside, k, -1)
 
 
 def _path_shares(
@@ -616,7 +594,7 @@ def _counts_by_interval(
     empty = [(np.zeros(n_links), np.zeros(n_links), []) for _ in bounds]
     if counts is None or counts.empty:
         return empty
-    _require_columns(counts, ["edge_id", "begin_s", "end_s", "count"], "counts")
+    require_columns(counts, ["edge_id", "begin_s", "end_s", "count"], "counts")
     frame = counts.copy()
     frame["edge_id"] = frame["edge_id"].astype(str)
     if "weight" not in frame.columns:
@@ -638,6 +616,7 @@ def _counts_by_interval(
             row = int(np.flatnonzero(condition.to_numpy())[0])
             msg = f"counts row {row} (edge {frame['edge_id'].iloc[row]!r}) has {what}."
             raise InputError(msg)
+    # Sorted by edge and start, a window overlaps the next one of its edge when that starts before it ends.
     ordered = frame.sort_values(["edge_id", "begin_s"])
     same_edge = ordered["edge_id"].to_numpy()[1:] == ordered["edge_id"].to_numpy()[:-1]
     overlaps = same_edge & (ordered["begin_s"].to_numpy()[1:] < ordered["end_s"].to_numpy()[:-1])
@@ -651,6 +630,7 @@ def _counts_by_interval(
         )
         raise InputError(msg)
 
+    # Each count row's link position (NaN: a counted edge that no path uses).
     position = pd.Series(np.arange(n_links), index=pd.Index(edge_ids.astype(str)))
     link = position.reindex(frame["edge_id"].to_numpy()).to_numpy()
     used = ~np.isnan(link)
@@ -669,6 +649,7 @@ def _counts_by_interval(
                 f"{int(unused.sum())} count(s) on edge(s) {names[:5]} that no path uses "
                 "cannot be fit; add paths through them or drop the counts."
             )
+        # A window counts pro rata to its overlap with the interval; W is the mean weight over the covered time.
         rows = touches & used
         idx = link[rows].astype(np.int64)
         share = overlap_s[rows] / (end[rows] - begin[rows])
@@ -680,8 +661,8 @@ def _counts_by_interval(
         partial = (covered_s > 0) & (covered_s < _FULL_COVERAGE * (end_s - begin_s))
         for e in np.flatnonzero(partial):
             notes.append(
-                f"counts on edge {edge_ids[e]!r} cover {covered_s[e] / _HOUR_S:.2f} h of the "
-                f"interval's {(end_s - begin_s) / _HOUR_S:.2f} h; z̃ is the count of the covered "
+                f"counts on edge {edge_ids[e]!r} cover {covered_s[e] / HOUR_S:.2f} h of the "
+                f"interval's {(end_s - begin_s) / HOUR_S:.2f} h; z̃ is the count of the covered "
                 "part only and pulls the link flow low. Give counts for the whole interval."
             )
         result.append((link_count, link_weight, notes))
