@@ -17,15 +17,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from calibration import parameters as param_space
 from calibration._errors import ConfigError
 from calibration.supply import MAX_TELEPORTS
-
-HOUR_S = 3600.0
-# The paper's six time-of-day intervals (hours): warm-up, AM peak, midday, PM peak, PM late, night.
-PAPER_INTERVALS_H: list[tuple[float, float]] = [(0, 7), (7, 10), (10, 15), (15, 19), (19, 22), (22, 24)]
-
+from calibration.units import HOUR_S, PAPER_INTERVALS_H
 
 # The Prefect form orders fields by their "position": a run's files and names first (the
 # required ones at the top), then the settings a modeller changes most, the rest after.
-FORM_ORDER = ("trips", "counts", "network", "city", "partitions_dir", "output_dir", "root_dir", "timezone",
+FORM_ORDER = ("trips", "counts", "network", "truth_dir", "city", "partitions_dir", "output_dir", "root_dir", "timezone",
               "week", "weeks", "weekdays", "max_missing_days", "result_storage", "result_storage_block",
               "penetration_rate", "intervals_h", "seed", "supply", "simulation")
 
@@ -269,12 +265,14 @@ class MatchingConfig(_Section):
     ``lon``, ``lat`` and ``trip_id`` or ``vehicle_id``, no ``edges``).
     """
 
-    matcher: Literal["fastmm", "sumolib"] = Field(
-        "fastmm", description="fastmm (HMM with a precomputed shortest-path table) or sumolib's mapTrace")
+    matcher: Literal["hmm", "fastmm", "sumolib"] = Field(
+        "hmm", description="hmm (HMM on SUMO's connections, U-turns at a cost), fastmm (HMM on a node graph "
+                           "with a precomputed shortest-path table) or sumolib's mapTrace")
     gps_error_m: float = Field(10.0, gt=0, description="std. dev. of a fix's position, m")
     search_radius_m: float | None = Field(None, gt=0, description="candidate roads around a fix, m; "
                                                                  "None: max(50, 4 x gps_error_m)")
     max_candidates: int = Field(8, ge=1, le=32)
+    u_turn_penalty_m: float = Field(30.0, ge=0, description="hmm: what a turnaround costs beyond its length, m")
     table_bound_m: float | None = Field(None, gt=0, description="shortest-path table bound, m; None: sized "
                                                                "from the sampling interval")
     max_mean_distance_m: float = Field(40.0, gt=0, description="trips matched further from the road on "
@@ -305,6 +303,7 @@ class MatchingConfig(_Section):
 
         return MatchSettings(matcher=self.matcher, gps_error_m=self.gps_error_m,
                              search_radius_m=self.search_radius_m, max_candidates=self.max_candidates,
+                             u_turn_penalty_m=self.u_turn_penalty_m,
                              table_bound_m=self.table_bound_m, max_mean_distance_m=self.max_mean_distance_m,
                              min_matched_share=self.min_matched_share)
 
@@ -384,6 +383,9 @@ class RunConfig(MethodSettings):
                                     "recognised by their columns; see README)")
     counts: Path = Field(description="link counts (Parquet, see README)")
     network: Path = Field(description="SUMO .net.xml(.gz) or OpenStreetMap .osm(.gz)")
+    truth_dir: Path | None = Field(
+        None, description="a twin city's truth/ folder (`trajcal twin` writes it): the run adds the floors, "
+                          "the true demand simulated with the true parameters; None for a real city (no floors)")
     output_dir: Path = Field(Path("runs/latest"), description="where this run's outputs go")
     result_storage: Path | None = Field(
         None, description="Prefect result/cache folder; default: .trajcal-cache beside the output folder")
@@ -416,7 +418,7 @@ def load_config(path: Path, overrides: dict[str, Any] | None = None) -> RunConfi
         msg = f"{path}: the configuration must be a mapping of keys to values."
         raise ConfigError(msg)
     raw.update(overrides or {})
-    for key in ("trips", "counts", "network", "output_dir", "result_storage"):
+    for key in ("trips", "counts", "network", "truth_dir", "output_dir", "result_storage"):
         if isinstance(raw.get(key), str) and not Path(raw[key]).is_absolute():
             raw[key] = str((path.parent / raw[key]).resolve())
     return validate_config(raw, source=str(path))

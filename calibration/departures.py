@@ -22,8 +22,9 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from calibration._arrays import flat_values, interval_of, route_codes
 from calibration._errors import InputError
-from calibration.cleaning import _flat_values, _route_codes
+from calibration._validate import require_columns
 
 __all__ = ["count_profile_factors", "counts_by_departure", "window_factors"]
 
@@ -136,16 +137,10 @@ def counts_by_departure(
     if counts.empty or trips.empty:
         return out, pd.DataFrame(columns=columns)
     entries = _entries(trips, set(counts["edge_id"].astype(str)))
-    bounds = np.asarray(intervals_s, dtype=float)
     depart_s = trips["depart_s"].to_numpy(float)[entries["trip"].to_numpy()]
-
-    def interval_of(t: np.ndarray) -> np.ndarray:
-        k = np.searchsorted(bounds[:, 0], t, side="right") - 1
-        return np.where((k >= 0) & (t < bounds[np.maximum(k, 0), 1]), k, -1)
-
     frame = pd.DataFrame({"edge_id": entries["edge_id"].to_numpy(),
-                          "by_departure": interval_of(depart_s),
-                          "by_entry": interval_of(entries["entry_s"].to_numpy(float))})
+                          "by_departure": interval_of(depart_s, intervals_s),
+                          "by_entry": interval_of(entries["entry_s"].to_numpy(float), intervals_s)})
     departing = frame[frame["by_departure"] >= 0].groupby(["edge_id", "by_departure"]).size()
     entering = frame[frame["by_entry"] >= 0].groupby(["edge_id", "by_entry"]).size()
     table = pd.concat([departing.rename_axis(["edge_id", "interval"]).rename("departing"),
@@ -156,8 +151,9 @@ def counts_by_departure(
         ratio = table["departing"] / table["entering"]
     table["factor"] = np.where(enough, np.clip(ratio, 1 / max_factor, max_factor), 1.0)
     windows = out[["edge_id", "begin_s", "end_s"]].astype({"edge_id": str})
-    k_begin = interval_of(windows["begin_s"].to_numpy(float))
-    k_end = interval_of(np.nextafter(windows["end_s"].to_numpy(float), -np.inf))
+    # A window is re-timed by its interval's factor when it begins and ends in one interval.
+    k_begin = interval_of(windows["begin_s"].to_numpy(float), intervals_s)
+    k_end = interval_of(np.nextafter(windows["end_s"].to_numpy(float), -np.inf), intervals_s)
     key = pd.MultiIndex.from_arrays([windows["edge_id"], np.where(k_begin == k_end, k_begin, -1)])
     factor = table.set_index(["edge_id", "interval"])["factor"].reindex(key).fillna(1.0).to_numpy()
     out["count"] = out["count"].to_numpy(float) * factor
@@ -166,10 +162,7 @@ def counts_by_departure(
 
 def _windows_inside_intervals(counts: pd.DataFrame, intervals_s: Sequence[tuple[float, float]]) -> pd.DataFrame:
     """Return the count windows that lie inside one interval, with that interval's index."""
-    missing = {"edge_id", "begin_s", "end_s", "count"} - set(counts.columns)
-    if missing:
-        msg = f"counts lack column(s) {sorted(missing)}; expected edge_id, begin_s, end_s, count."
-        raise InputError(msg)
+    require_columns(counts, ("edge_id", "begin_s", "end_s", "count"), "counts")
     if "weight" in counts.columns:  # a count its user gave no confidence says nothing about the profile
         counts = counts[counts["weight"] > 0]
     windows = counts[["edge_id", "begin_s", "end_s", "count"]].copy()
@@ -187,12 +180,12 @@ def _entries(trips: pd.DataFrame, edges: set) -> pd.DataFrame:
     """Return ``trip`` (row position), ``edge_id``, ``entry_s`` for each entry of a trip onto one of ``edges``."""
     counted = pd.Index(sorted(edges))
     # Codes into the counted links (−1 elsewhere): no Python string per route item.
-    codes, offsets = _route_codes(trips["edges"], counted)
+    codes, offsets = route_codes(trips["edges"], counted)
     at = np.flatnonzero(codes >= 0)  # route positions on a counted link
     trip = np.searchsorted(offsets, at, side="right") - 1
     depart_s = trips["depart_s"].to_numpy(float)[trip]
     if "exit_times_s" in trips.columns:
-        exits = np.asarray(_flat_values(trips["exit_times_s"]), dtype=float)
+        exits = np.asarray(flat_values(trips["exit_times_s"]), dtype=float)
         if len(exits) != len(codes):
             msg = "trips need one exit time per edge (`exit_times_s` as long as `edges`)."
             raise InputError(msg)

@@ -24,7 +24,10 @@ import numpy as np
 import pandas as pd
 from numpy.typing import ArrayLike
 
+from calibration._arrays import interval_of
 from calibration._errors import InputError
+from calibration._validate import require_columns
+from calibration.units import DAY_S, HOUR_S
 
 __all__ = [
     "GEH_THRESHOLD",
@@ -44,7 +47,6 @@ __all__ = [
 GEH_THRESHOLD = 5.0
 """A link-hour fits when its GEH is below this (the usual acceptance rule)."""
 
-_HOUR_S = 3600.0
 _WITHIN_SHARE = 0.15
 
 
@@ -92,8 +94,8 @@ def link_hour_flows(
     *,
     edges: Sequence[str] | None = None,
     begin_s: float = 0.0,
-    end_s: float = 86_400.0,
-    period_s: float = _HOUR_S,
+    end_s: float = DAY_S,
+    period_s: float = HOUR_S,
 ) -> pd.DataFrame:
     """Return the vehicles entering each edge in each period: ``edge_id``, ``hour``, ``flow``.
 
@@ -125,11 +127,8 @@ def link_hour_flows(
         ``edge_id`` (str), ``hour`` (int), ``flow`` (float, vehicles in the period),
         sorted by edge and period.
     """
-    for column in ("depart_s", "edges", "exit_times_s"):
-        if column not in trips.columns:
-            msg = (f"trips lack column {column!r}; they have {list(trips.columns)}. Run the "
-                   f"simulation with recorded routes (record_routes=True).")
-            raise InputError(msg)
+    require_columns(trips, ("depart_s", "edges", "exit_times_s"), "trips",
+                    fix="Run the simulation with recorded routes (record_routes=True)")
     if not (period_s > 0 and end_s > begin_s):
         msg = f"need period_s > 0 and end_s > begin_s, got {period_s}, {begin_s}, {end_s}."
         raise InputError(msg)
@@ -170,6 +169,7 @@ def _entries(trips: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     lengths = np.fromiter((len(e) for e in edges[usable]), dtype=np.int64)
     flat_edges = np.concatenate([np.asarray(e, dtype=object) for e in edges[usable]]).astype(str)
     flat_exits = np.concatenate([np.asarray(x, dtype=float) for x in exits[usable]])
+    # An edge is entered when the one before it is left, a trip's first edge when it departs.
     entry = np.empty_like(flat_exits)
     entry[1:] = flat_exits[:-1]
     starts = np.cumsum(lengths) - lengths
@@ -178,18 +178,8 @@ def _entries(trips: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     return flat_edges[reached].astype(object), entry[reached]
 
 
-def interval_of(time_s: ArrayLike, intervals_s: Sequence[tuple[float, float]]) -> np.ndarray:
-    """Return the index of the interval ``[begin_s, end_s)`` each time falls in, −1 if none."""
-    times = np.asarray(time_s, dtype=float)
-    begins = np.array([b for b, _ in intervals_s], dtype=float)
-    ends = np.array([e for _, e in intervals_s], dtype=float)
-    k = np.searchsorted(begins, times, side="right") - 1
-    inside = (k >= 0) & (times < ends[np.clip(k, 0, None)])
-    return np.where(inside, k, -1)
-
-
 def interval_flows(flows: pd.DataFrame, *, intervals_s: Sequence[tuple[float, float]],
-                   period_s: float = _HOUR_S) -> pd.DataFrame:
+                   period_s: float = HOUR_S) -> pd.DataFrame:
     """Return link flows summed into time-of-day intervals, with their mean hourly rate.
 
     Parameters
@@ -217,7 +207,7 @@ def interval_flows(flows: pd.DataFrame, *, intervals_s: Sequence[tuple[float, fl
     bounds = np.asarray(intervals_s, dtype=float)
     result["begin_s"] = bounds[result["interval"], 0]
     result["end_s"] = bounds[result["interval"], 1]
-    result["flow_vph"] = result["flow"] / ((result["end_s"] - result["begin_s"]) / _HOUR_S)
+    result["flow_vph"] = result["flow"] / ((result["end_s"] - result["begin_s"]) / HOUR_S)
     return result[["edge_id", "interval", "begin_s", "end_s", "flow", "flow_vph"]]
 
 
@@ -227,7 +217,7 @@ def geh_share_by_interval(
     *,
     intervals_s: Sequence[tuple[float, float]],
     threshold: float = GEH_THRESHOLD,
-    period_s: float = _HOUR_S,
+    period_s: float = HOUR_S,
 ) -> pd.DataFrame:
     """Return, per interval, the share of link-hours with GEH below ``threshold``.
 
@@ -305,9 +295,7 @@ def throughput(result: Any) -> float:
         arrived = float(result.trips["arrived"].sum())
         return arrived / loaded if loaded else float("nan")
     if isinstance(result, pd.DataFrame):
-        if "arrived" not in result.columns:
-            msg = f"trips lack column 'arrived'; they have {list(result.columns)}."
-            raise InputError(msg)
+        require_columns(result, ("arrived",), "trips")
         return float(result["arrived"].astype(bool).mean()) if len(result) else float("nan")
     msg = f"throughput takes a SimulationResult or a trip table, got {type(result).__name__}."
     raise InputError(msg)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import io
 import os
 import re
+import resource
 import shutil
 import signal
 import subprocess
@@ -34,9 +35,8 @@ import numpy as np
 import pandas as pd
 
 from calibration import parameters as param_space
+from calibration import profiling
 from calibration._errors import SimulationError
-
-DAY_S = 86_400.0
 
 
 def sumo_binary(name: str = "sumo") -> str:
@@ -135,8 +135,8 @@ class SimulationResult:
         ``route_length_m``, ``time_loss_s``, ``depart_delay_s``, ``arrived``,
         ``edges`` (list of edge ids driven) and ``exit_times_s`` when routes were recorded.
     summary
-        Loaded, inserted, arrived, running, waiting, teleports, mean figures and
-        ``wall_time_s``.
+        Loaded, inserted, arrived, running, waiting, teleports, mean figures,
+        ``wall_time_s``, and SUMO's own ``cpu_time_s`` (``os.wait4``) and ``peak_rss_mb`` (``VmHWM``).
     command
         The SUMO command line, for a user who wants to re-run it.
     teleports
@@ -302,7 +302,7 @@ def run_simulation(
             extra_options=extra_options, max_teleports=max_teleports, microscopic=microscopic,
             warnings=log_teleports,
         )
-        wall_time_s, output = _run(command, out_dir, timeout_s=timeout_s, progress=progress)
+        wall_time_s, output, usage = _run(command, out_dir, timeout_s=timeout_s, progress=progress)
         trips = read_tripinfo(out_dir / "tripinfo.xml")
         if record_routes:
             trips = trips.merge(read_vehroutes(out_dir / "vehroutes.xml"), on="vehicle_id", how="left")
@@ -310,6 +310,8 @@ def run_simulation(
         # SUMO's own count may include unfinished trips; the trip table is the authority.
         summary["arrived"] = float(trips["arrived"].sum())
         summary["wall_time_s"] = wall_time_s
+        summary["cpu_time_s"] = usage.cpu_s
+        summary["peak_rss_mb"] = usage.peak_rss_mb
         summary["gridlocked"] = float("Too many teleports" in output)
         summary["total_travel_time_s"] = float(trips["travel_time_s"].sum())
         teleports = read_teleports(out_dir / "sumo.log") if log_teleports else None
@@ -325,8 +327,11 @@ _STEP = re.compile(rb"Step #(\d+(?:\.\d+)?)")
 def _run(
     command: list[str], out_dir: Path, *, timeout_s: float,
     progress: Callable[[float], None] | None,
-) -> tuple[float, str]:
-    """Run SUMO, return its wall time and the end of its output; raise SimulationError on failure or timeout."""
+) -> tuple[float, str, profiling.ChildUsage]:
+    """Run SUMO, return its wall time, the end of its output and its usage; raise SimulationError on failure.
+
+    The usage (CPU time, peak RSS) also goes to ``profiling.record_child``, failed runs' too.
+    """
     start = time.perf_counter()
     # A session of its own, so that a timeout kills SUMO and nothing else; and it ends
     # with trajcal, whatever kills trajcal.
@@ -350,11 +355,13 @@ def _run(
 
     reader = threading.Thread(target=pump, daemon=True)
     reader.start()
-    try:
-        returncode = proc.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
+    program = Path(command[0]).name
+    returncode, usage, peak_rss_mb, timed_out = _wait_with_usage(proc, timeout_s, program)
+    wall_time_s = time.perf_counter() - start
+    child = profiling.ChildUsage(program=program, wall_s=wall_time_s, cpu_s=usage.ru_utime + usage.ru_stime,
+                                 peak_rss_mb=peak_rss_mb, returncode=returncode)
+    profiling.record_child(child)
+    if timed_out:
         reader.join(timeout=5)
         msg = (
             f"SUMO ran past its timeout of {timeout_s:g} s and was killed. Raise "
@@ -372,7 +379,48 @@ def _run(
             f"--- command ---\n{' '.join(command)}"
         )
         raise SimulationError(msg)
-    return time.perf_counter() - start, b"".join(tail).decode(errors="replace")
+    return wall_time_s, b"".join(tail).decode(errors="replace"), child
+
+
+def _wait_with_usage(proc: subprocess.Popen, timeout_s: float,
+                     program: str) -> tuple[int, resource.struct_rusage, float, bool]:
+    """Wait for ``proc``; return its exit code, resource usage, peak RSS (MiB) and whether the timeout killed it.
+
+    CPU time comes from ``os.wait4`` on the child's id: that child's alone, however many
+    SUMO runs go side by side (``getrusage(RUSAGE_CHILDREN)`` mixes them all). Its
+    ``ru_maxrss`` cannot serve for memory: a child forked from this process starts with a
+    copy of this process's resident pages, and the kernel keeps that copy's high-water mark
+    across exec, so it reads as trajcal's own size whenever SUMO is smaller. The peak is
+    therefore ``VmHWM`` of ``/proc/<pid>/status``, polled while the process runs as
+    ``program`` (after its exec; the high-water mark starts afresh there), every twentieth
+    of the run's time so far (5 ms to 0.5 s); growth in a run's last half-second is missed. NaN where
+    ``/proc`` is missing or the run ended before the first poll.
+    """
+    started = time.monotonic()
+    deadline = started + timeout_s
+    status_file = Path(f"/proc/{proc.pid}/status")
+    peak_kib, period_s, killed = -1, 0.005, False
+    while True:
+        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+        if pid == proc.pid:
+            break
+        try:
+            fields = dict(line.split(":", 1) for line in status_file.read_text().splitlines() if ":" in line)
+            if fields.get("Name", "").strip() == program[:15] and "VmHWM" in fields:
+                peak_kib = max(peak_kib, int(fields["VmHWM"].split()[0]))
+        except (OSError, ValueError):
+            pass
+        if not killed and time.monotonic() > deadline:
+            killed = True
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        # a poll's delay stays a twentieth of the time run so far (short runs end on time)
+        time.sleep(period_s)
+        period_s = min(0.5, max(0.005, 0.05 * (time.monotonic() - started)))
+    proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen must not wait again
+    return proc.returncode, usage, peak_kib / 1024 if peak_kib >= 0 else float("nan"), killed
 
 
 def _float(value: str | None) -> float:

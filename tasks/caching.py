@@ -16,7 +16,7 @@ import hashlib
 import io
 import os
 import pickle
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -39,8 +39,9 @@ from pydantic import BaseModel, Field
 from scipy import sparse
 
 import calibration
-from calibration.cleaning import _arrow_lists
+from calibration._arrays import arrow_lists
 
+# The product's code a cache key carries; flows/ only composes, twincity/ is test data.
 _PACKAGES = ("calibration", "tasks")
 _digests: dict[tuple[str, int, int], str] = {}
 
@@ -68,11 +69,19 @@ def file_digest(path: Path) -> str:
 
 @lru_cache(maxsize=1)
 def code_version() -> str:
-    """Return a digest of trajcal's version and the source of its numeric core and tasks."""
+    """Return a digest of trajcal's version and the source of its numeric core and tasks.
+
+    The twin city (``twincity/``) is test data, not part of the product: an edit to it
+    leaves every cached stage of a real city's run valid.
+    """
+    return source_digest(Path(calibration.__file__).resolve().parent.parent)
+
+
+def source_digest(root: Path, packages: Sequence[str] = _PACKAGES) -> str:
+    """Return the digest of trajcal's version and every ``.py`` file of ``packages`` under ``root``."""
     h = hashlib.sha256(calibration.__version__.encode())
-    root = Path(calibration.__file__).resolve().parent.parent
-    for package in _PACKAGES:
-        for source in sorted((root / package).rglob("*.py")):
+    for package in packages:
+        for source in sorted((Path(root) / package).rglob("*.py")):
             h.update(str(source.relative_to(root)).encode())
             h.update(source.read_bytes())
     return h.hexdigest()
@@ -93,7 +102,7 @@ def _cell_text(value: Any) -> str:
 
 def _digest_arrow_lists(series: pd.Series) -> str | None:
     """Digest an Arrow-backed list column by its lengths and flattened values; None if it is not one."""
-    arrow = _arrow_lists(series)
+    arrow = arrow_lists(series)
     if arrow is None:
         return None
     lengths = pc.fill_null(pc.list_value_length(arrow), -1).to_numpy().astype(np.int64)

@@ -92,7 +92,8 @@ def prefect_harness(tmp_path_factory):
 @pytest.fixture(scope="session")
 def small_twin(tmp_path_factory) -> Path:
     """The twin city at its small preset, built once per session with real SUMO."""
-    from calibration.twin import TwinSpec, build_twin
+    from twincity.spec import TwinSpec
+    from twincity.twin import build_twin
 
     out = tmp_path_factory.mktemp("twin-small")
     build_twin(TwinSpec.small(), out)
@@ -101,7 +102,10 @@ def small_twin(tmp_path_factory) -> Path:
 
 @pytest.fixture()
 def small_twin_config(small_twin, tmp_path):
-    """A RunConfig on the small twin with its own output and cache folders."""
+    """A RunConfig on the small twin with its own output and cache folders.
+
+    It names no ``truth_dir``: the run treats the twin as a real city, without floors.
+    """
     import json
 
     from calibration.config import RunConfig
