@@ -28,7 +28,7 @@ twin: $(DEMO)/twin/config.yaml
 
 ## Lint and type checks (configured in pyproject.toml); `make test` runs them first and stops on a finding.
 ## ruff reads every Python file of the repository; mypy the packages.
-TYPED := $(wildcard calibration tasks flows twincity)
+TYPED := calibration tasks flows twincity
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
