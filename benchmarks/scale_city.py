@@ -50,9 +50,9 @@ from bench_demand_scale import make_network  # noqa: E402  (the same geo-referen
 from calibration.config import RunConfig, dump_config  # noqa: E402
 from calibration.io import write_json, write_text  # noqa: E402
 from calibration.network import read_network  # noqa: E402
-from twincity import spec as twin_spec  # noqa: E402
 from twincity import twin  # noqa: E402
 from twincity.gps import GpsTraceSpec  # noqa: E402
+from twincity.spec import DEMO_SEED, TwinSpec  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "scale_end_to_end.json"
 # Signals at every junction: a uniform grid of priority junctions has no bottleneck that
@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--zones", type=int, default=30, help="hidden zones")
     parser.add_argument("--access-edges", type=int, default=5, help="origin/destination edges per zone")
     parser.add_argument("--count-links", type=int, default=12)
-    parser.add_argument("--seed", type=int, default=twin_spec.DEMO_SEED)
+    parser.add_argument("--seed", type=int, default=DEMO_SEED)
     parser.add_argument("--gps", action="store_true", help="also write the probes' raw GPS (slow at this size)")
     parser.add_argument("--workers", type=int, default=1, help="days simulated side by side")
     parser.add_argument("--timeout-s", type=float, default=7200.0, help="wall-clock limit of one day's SUMO run")
@@ -81,9 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def spec_for(args: argparse.Namespace, network: Path) -> twin_spec.TwinSpec:
+def spec_for(args: argparse.Namespace, network: Path) -> TwinSpec:
     """Return the twin specification of the benchmark city."""
-    return twin_spec.TwinSpec(
+    return TwinSpec(
         network=network, trips_per_day=args.trips_per_day, n_days=args.days,
         penetration_rate=args.penetration_rate, n_zones=args.zones, access_edges_per_zone=args.access_edges,
         n_count_links=args.count_links, seed=args.seed, timeout_s=args.timeout_s,

@@ -7,20 +7,18 @@ Relative paths in a YAML file are taken relative to that file's folder.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from calibration import parameters as param_space
-from calibration.supply import MAX_TELEPORTS
 from calibration._errors import ConfigError
+from calibration.supply import MAX_TELEPORTS
+from calibration.units import HOUR_S, PAPER_INTERVALS_H
 
-HOUR_S = 3600.0
-# The paper's six time-of-day intervals (hours): warm-up, AM peak, midday, PM peak, PM late, night.
-PAPER_INTERVALS_H: list[tuple[float, float]] = [(0, 7), (7, 10), (10, 15), (15, 19), (19, 22), (22, 24)]
 
 
 # The Prefect form orders fields by their "position": a run's files and names first (the

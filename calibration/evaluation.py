@@ -36,9 +36,12 @@ import numpy as np
 import pandas as pd
 
 from calibration import metrics
+from calibration._arrays import interval_by_end
 from calibration._errors import InputError
+from calibration._validate import require_columns
 from calibration.simulation import SimulationResult, trip_time_s
 from calibration.supply import travel_time_loss
+from calibration.units import HOUR_S
 
 __all__ = [
     "DEFAULT_DESCRIPTIONS",
@@ -53,7 +56,6 @@ __all__ = [
     "main_window",
 ]
 
-HOUR_S = 3600.0
 GEH_THRESHOLD = metrics.GEH_THRESHOLD
 GEH_TARGET_SHARE = 0.85  # the usual acceptance rule: GEH < 5 on at least 85% of counted link-hours
 
@@ -197,9 +199,9 @@ def evaluate_scenario(
         A table lacks a column, no tagged trip departs in the main intervals, or
         none of them is in the simulation's output.
     """
-    _require(observed, ("vehicle_id", "depart_s", "observed_s"), "observed")
-    _require(counts, ("edge_id", "begin_s", "end_s", "count"), "counts")
-    _require(vehicles, ("vehicle_id", "depart_s", "edges"), "vehicles")
+    require_columns(observed, ("vehicle_id", "depart_s", "observed_s"), "observed")
+    require_columns(counts, ("edge_id", "begin_s", "end_s", "count"), "counts")
+    require_columns(vehicles, ("vehicle_id", "depart_s", "edges"), "vehicles")
     window_s = main_window(intervals_s)
     horizon_s = float(intervals_s[-1][1]) + grace_s
     n_intervals = len(intervals_s)
@@ -207,7 +209,7 @@ def evaluate_scenario(
     sim_trips = sim.trips.drop_duplicates("vehicle_id").set_index("vehicle_id")
     demand = vehicles[["vehicle_id", "depart_s", "edges"]].copy()
     demand["interval"] = (vehicles["interval"].to_numpy(int) if "interval" in vehicles.columns
-                          else _interval_of(vehicles["depart_s"].to_numpy(float), intervals_s))
+                          else interval_by_end(vehicles["depart_s"].to_numpy(float), intervals_s))
     inserted = sim_trips["depart_s"].reindex(demand["vehicle_id"]).notna().to_numpy()
     arrival = sim_trips["arrival_s"].reindex(demand["vehicle_id"]).to_numpy(float)
     demand["inserted"] = inserted
@@ -396,7 +398,7 @@ def _trip_table(
     with np.errstate(divide="ignore", invalid="ignore"):
         table = pd.DataFrame({
             "vehicle_id": ids.to_numpy(),
-            "interval": _interval_of(depart, intervals_s),
+            "interval": interval_by_end(depart, intervals_s),
             "depart_s": depart,
             "observed_s": observed_s,
             "simulated_s": simulated_s,
@@ -467,6 +469,7 @@ def _edge_entries(sim_trips: pd.DataFrame, edge_ids: set[str]) -> pd.DataFrame:
     sizes = np.fromiter((len(e) for e in edges[usable]), dtype=np.int64)
     flat_edges = np.concatenate([np.asarray(e, dtype=object) for e in edges[usable]])
     flat_exits = np.concatenate([np.asarray(x, dtype=float) for x in exits[usable]])
+    # An edge is entered when the one before it is left, a vehicle's first edge when it departs.
     starts = np.cumsum(sizes) - sizes
     entry = np.empty_like(flat_exits)
     entry[1:] = flat_exits[:-1]
@@ -492,7 +495,7 @@ def _count_table(sim_trips: pd.DataFrame, counts: pd.DataFrame,
         "edge_id": counts["edge_id"].astype(str).to_numpy(),
         "begin_s": counts["begin_s"].to_numpy(float),
         "end_s": counts["end_s"].to_numpy(float),
-        "interval": _interval_of(counts["begin_s"].to_numpy(float), intervals_s),
+        "interval": interval_by_end(counts["begin_s"].to_numpy(float), intervals_s),
         "observed": counts["count"].to_numpy(float),
     })
     if "edges" not in sim_trips.columns or "exit_times_s" not in sim_trips.columns:
@@ -516,12 +519,6 @@ def _count_table(sim_trips: pd.DataFrame, counts: pd.DataFrame,
     return table
 
 
-def _interval_of(t_s: np.ndarray, intervals_s: Sequence[tuple[float, float]]) -> np.ndarray:
-    """Return the index of the interval each time falls in (times past the day go to the last)."""
-    ends = np.array([e for _, e in intervals_s], dtype=float)
-    return np.minimum(np.searchsorted(ends, np.asarray(t_s, float), side="right"), len(ends) - 1)
-
-
 def _share(flags: pd.Series | np.ndarray) -> float:
     values = np.asarray(flags, dtype=bool)
     return float(values.mean()) if values.size else float("nan")
@@ -535,11 +532,4 @@ def _geh_share(geh: pd.Series) -> float:
 
 def _ratio(numerator: float, denominator: float) -> float:
     return float(numerator) / denominator if denominator else float("nan")
-
-
-def _require(frame: pd.DataFrame, columns: Sequence[str], what: str) -> None:
-    missing = [c for c in columns if c not in frame.columns]
-    if missing:
-        msg = f"the {what} table lacks column(s) {missing}; it has {list(frame.columns)}."
-        raise InputError(msg)
 

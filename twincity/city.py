@@ -21,7 +21,8 @@ from sklearn.cluster import KMeans
 
 from calibration import io
 from calibration.network import Network
-from twincity.spec import CAR_TYPE, HOUR_S, TRUCK_TYPE, TwinSpec
+from calibration.units import HOUR_S
+from twincity.spec import CAR_TYPE, TRUCK_TYPE, TwinSpec
 
 # Hourly departure profiles of the three trip purposes (relative weights, hour 0..23)
 # and each purpose's share of the day. Commuting is home→work in the morning and back

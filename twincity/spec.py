@@ -21,8 +21,6 @@ from twincity.gps import GpsTraceSpec
 MPH_MPS = 0.44704
 SLOW_LIMIT_MPS = 5 * MPH_MPS  # below: parking search (the method's cleaning rule)
 FAST_LIMIT_MPS = 100 * MPH_MPS  # above: GPS drift
-HOUR_S = 3600.0
-DAY_S = 86_400.0
 
 # --- the truth ---------------------------------------------------------------------------
 # True supply parameters of the passenger cars: the seven trajcal calibrates by default
