@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     result = twin.build_twin(spec, out, workers=args.workers,
                              progress=lambda msg: print(f"  [twin] {msg}", flush=True))
     config = RunConfig(trips=Path("input/trips.parquet"), counts=Path("input/counts.parquet"),
-                       network=Path("input/network.net.xml"), output_dir=Path("run"),
+                       network=Path("input/network.net.xml"), truth_dir=Path("truth"), output_dir=Path("run"),
                        result_storage=Path(".trajcal-cache"), city="birmingham-size-twin",
                        penetration_rate=spec.penetration_rate, seed=spec.seed)
     write_text(out / "config.yaml", dump_config(config))

@@ -6,12 +6,11 @@ from typing import Any
 
 import pandas as pd
 
-from twincity.spec import HOUR_S, SLOW_LIMIT_MPS
+from calibration.units import HOUR_S, PAPER_INTERVALS_H
+from twincity.spec import SLOW_LIMIT_MPS
 
 # The method's default time-of-day intervals, in hours; congestion is reported on them.
-CONGESTION_INTERVALS_H: tuple[tuple[int, int], ...] = (
-    (0, 7), (7, 10), (10, 15), (15, 19), (19, 22), (22, 24),
-)
+CONGESTION_INTERVALS_H: tuple[tuple[float, float], ...] = PAPER_INTERVALS_H
 AM_PEAK, MIDDAY, PM_PEAK = 1, 2, 3  # indices into CONGESTION_INTERVALS_H
 
 

@@ -39,10 +39,11 @@ from calibration import io
 from calibration import parameters as param_space
 from calibration.network import Network, read_network
 from calibration.simulation import run_simulation, sumo_version
+from calibration.units import DAY_S, HOUR_S
 from twincity.city import City, draw_day, local_xy_m, make_city, write_route_file
 from twincity.congestion import congestion_report
 from twincity.gps import write_probe_gps
-from twincity.spec import DAY_S, FAST_LIMIT_MPS, HOUR_S, SLOW_LIMIT_MPS, TwinSpec, day_seed, outside_model_class
+from twincity.spec import FAST_LIMIT_MPS, SLOW_LIMIT_MPS, TwinSpec, day_seed, outside_model_class
 
 _COUNT_MIN_PRIORITY = 7  # secondary and primary roads
 _COUNT_SPACING_M = 300.0  # first try; halved until enough count links are found
