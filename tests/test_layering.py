@@ -3,7 +3,7 @@
 A name starting with ``_`` is its module's own. A helper several modules use lives in a
 private module (``calibration/_arrays.py``, ``_validate.py``, ``_errors.py``) under a plain
 name; importing from such a module is how it is shared. The numeric core knows nothing of
-Prefect, and nothing in it or in the tasks imports the flows.
+Prefect nor of the test city (``twincity``), and nothing in it or in the tasks imports the flows.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("calibration", "tasks", "flows")
+PACKAGES = ("calibration", "tasks", "flows", "twincity")
 
 
 def _sources() -> list[Path]:
@@ -89,11 +89,12 @@ def test_no_module_takes_another_modules_private_names():
                        "_validate.py) under a plain name.")
 
 
-def test_the_core_knows_nothing_of_prefect_and_nothing_imports_the_flows():
+def test_the_core_knows_nothing_of_prefect_or_the_twin_and_nothing_imports_the_flows():
     for source in _sources():
         package = source.relative_to(ROOT).parts[0]
         imported = imported_modules(ast.parse(source.read_text(), str(source)))
         if package == "calibration":
-            assert not imported & {"prefect", "tasks", "flows"}, f"{source.relative_to(ROOT)} imports {imported}"
+            assert not imported & {"prefect", "tasks", "flows", "twincity"}, \
+                f"{source.relative_to(ROOT)} imports {imported}"
         if package == "tasks":
             assert "flows" not in imported, f"{source.relative_to(ROOT)} imports the flows"
