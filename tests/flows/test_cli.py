@@ -32,6 +32,7 @@ def _env(tmp_path: Path) -> dict:
     env["PREFECT_HOME"] = str(tmp_path / "prefect-home")
     env["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
     env["PYTHONPATH"] = str(ROOT)
+    env["PYTHONUNBUFFERED"] = "1"  # each log line reaches the test when it is written
     # SUMO's work folders in a temporary directory of this test's own, to see what is left there
     (tmp_path / "tmp").mkdir(exist_ok=True)
     env["TMPDIR"] = str(tmp_path / "tmp")
@@ -188,7 +189,7 @@ def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_con
     # killed while SPSA's second iteration runs: iteration 1's two evaluations are finished;
     # no process is left (checked in _calibrate), SUMO's work folders are (nothing could remove them)
     killed_log = _calibrate(twin_config, tmp_path, kill_after="SPSA iteration 1/3")
-    assert "calibration finished" not in killed_log
+    assert "calibration finished" not in killed_log, "the run was never killed:\n" + killed_log[-6000:]
     assert list((tmp_path / "tmp").glob("trajcal-sumo-*")), "SPSA's SUMO runs left no work folder to sweep"
 
     resumed_log = _calibrate(twin_config, tmp_path)
