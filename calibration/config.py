@@ -137,7 +137,7 @@ class DeparturesConfig(_Section):
 
     # The probes' own profile within an interval left the demo twin's AM bottleneck 3-7 %
     # short in its peak hour (AM mean travel time 124 s against 134 s at the true
-    # parameters); weighted by the counts' windows, 130 s (docs/benchmarks.md).
+    # parameters); weighted by the counts' windows, 130 s (docs/method.md, "Route file").
     follow_counts: bool = Field(
         True, description="weight probe departures so that counted links follow their counts' time windows")
     min_probe_entries: int = Field(
@@ -196,7 +196,7 @@ class SupplyConfig(_Section):
     # the cliff in, so SPSA settles on the free-flowing side of the optimum. Measured on
     # the demo twin's estimated demand: c = 0.1 left every main interval's mean travel time
     # 6.6-12.8 % short (MSE 1,810 s²), c = 0.05 within 3.1 % (1,293 s²) — on the demo's
-    # seed; other run seeds spread by ±5-7 % (docs/benchmarks.md). On the twin's true
+    # seed; other run seeds spread by ±5-7 % (docs/method.md, "SPSA"). On the twin's true
     # demand c = 0.1 closes more of the gap (94 % against 82 %).
     c: float = Field(0.05, gt=0, le=0.5, description="perturbation size in normalised units")
     a: float | None = Field(None, gt=0, description="step gain; None sizes the first step")
@@ -214,7 +214,7 @@ class SupplyConfig(_Section):
     # ± the cap along the perturbation and only the sign of L+ − L− counts: on one seed
     # λ = 0, 10, 40 and 200 gave the same run to the last digit (the side that jammed had
     # the worse interval means too); on the others it helped one and not the other
-    # (docs/benchmarks.md, the seed table).
+    # (docs/method.md, "SPSA").
     interval_mean_weight: float = Field(
         0.0, ge=0, description="λ of the loss term λ × mean over main intervals of (their mean travel-time "
                                "error)²; 0 is the paper's loss, the MSE alone")
@@ -434,7 +434,7 @@ def validate_config(raw: dict[str, Any], *, source: str = "configuration",
         for err in exc.errors():
             key = ".".join(str(p) for p in err["loc"]) or "(top level)"
             if err["type"] == "extra_forbidden":
-                lines.append(f"{key}: unknown key (check its spelling; see README for the keys)")
+                lines.append(f"{key}: unknown key (check its spelling; docs/method.md lists every key)")
             else:
                 lines.append(f"{key}: {err['msg']}")
         # One line, so that it stands as the command's last line.

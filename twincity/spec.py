@@ -69,7 +69,7 @@ TRUCK_SHARE = 0.08  # of the trips, on every path and at every hour
 # delay 20 s, 3.6 % of the probe trips below 5 mph, every trip arriving. Jam: 7.0 % of
 # the probe trips below 5 mph, mean insertion delay 89 s, on-road time loss 2.1 and
 # 2.3 × midday, no teleport, every trip arriving. Other seeds put one peak's bottleneck
-# much closer to the other's cliff (see docs/benchmarks.md).
+# much closer to the other's cliff (see docs/benchmarks.md, "Twin congestion").
 DEMO_TRIPS_PER_DAY = 57_000.0
 DEMO_SEED = 2
 JAM_TRIPS_PER_DAY = 64_000.0
@@ -88,7 +88,7 @@ class TwinSpec(BaseModel):
     # Two weeks: a city has weeks of probe data (the weekly flow reads four). With one
     # week the calibrated AM peak came out 5.5-5.8 % short on all four probe draws
     # measured; with two, three of the four had every interval within 5 %
-    # (docs/benchmarks.md, "Two weeks of probes").
+    # (CHANGELOG.md, "History of measurements").
     n_days: int = Field(10, ge=1, le=60, description="simulated weekdays")
     penetration_rate: float = Field(0.075, gt=0, le=1, description="probe share of completed trips")
     probe_length_bias: float = Field(
