@@ -234,18 +234,14 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
 
     Parameters
     ----------
-    spec
-        TwinSpec
+    spec : TwinSpec
         What to build; the same spec gives the same twin, file for file.
-    out_dir
-        Path
+    out_dir : Path
         The twin's folder; ``input/`` and ``truth/`` are written into it.
-    progress
-        Callable, optional
+    progress : callable, optional
         Called with a short message as the build goes (one per simulated hour of each
         day); called from worker threads, one at a time.
-    workers
-        Int
+    workers : int
         Days simulated side by side (each is a SUMO process); the output does not
         depend on it.
 
@@ -309,8 +305,7 @@ def _serialised(progress: Callable[[str], None] | None) -> Callable[[str], None]
 
     Parameters
     ----------
-    progress
-        Callable or None
+    progress : callable or None
         The caller's progress callback.
 
     Returns
@@ -333,11 +328,9 @@ def _copy_network(spec: TwinSpec, input_dir: Path) -> tuple[Network, Path, Path]
 
     Parameters
     ----------
-    spec
-        TwinSpec
+    spec : TwinSpec
         Names the network (None: the bundled one).
-    input_dir
-        Path
+    input_dir : Path
         The twin's ``input/`` folder; the copy keeps the source's compression.
 
     Returns
@@ -359,14 +352,11 @@ def _write_day_plans(city: City, spec: TwinSpec, truth_dir: Path) -> tuple[list[
 
     Parameters
     ----------
-    city
-        City
+    city : City
         The hidden city (its path flows are the days' Poisson means).
-    spec
-        TwinSpec
+    spec : TwinSpec
         Days, seed and the vehicle types the route files define.
-    truth_dir
-        Path
+    truth_dir : Path
         The twin's ``truth/`` folder; files go to ``routes/day{d}.rou.xml``, and route
         files of an earlier, longer build here are removed.
 
@@ -394,20 +384,15 @@ def _simulate_days(spec: TwinSpec, network_file: Path, route_files: Sequence[Pat
 
     Parameters
     ----------
-    spec
-        TwinSpec
+    spec : TwinSpec
         The true parameters, the seed, micro or meso, the wall-clock limit.
-    network_file
-        Path
+    network_file : Path
         The network the truth is simulated on (the city's input copy).
-    route_files, plans
-        Sequence
+    route_files, plans : sequence
         Each day's true route file and vehicle table (for the progress messages).
-    say
-        Callable
+    say : callable
         Progress, once per simulated hour of each day and when a day is done.
-    workers
-        Int
+    workers : int
         Days simulated side by side, each a SUMO process of its own.
 
     Returns
@@ -459,23 +444,17 @@ def _day_truth(city: City, net: Network, plan: pd.DataFrame, sim: pd.DataFrame, 
 
     Parameters
     ----------
-    city
-        City
+    city : City
         The true paths (their ids, zones and planned edges).
-    net
-        Network
+    net : Network
         For the route lengths of the speed from the scheduled departure.
-    plan
-        DataFrame
+    plan : DataFrame
         The day's vehicles (``draw_day``).
-    sim
-        DataFrame
+    sim : DataFrame
         SUMO's trip records of the day (``_simulate_days``); a vehicle never inserted has none.
-    day
-        Int
+    day : int
         The twin day (0-based).
-    date
-        Datetime.date
+    date : datetime.date
         Its date.
 
     Returns
@@ -504,17 +483,13 @@ def _draw_day_probes(trips: pd.DataFrame, net: Network, spec: TwinSpec, day: int
 
     Parameters
     ----------
-    trips
-        DataFrame
+    trips : DataFrame
         The day's truth (``_day_truth``); gains the column ``is_probe`` in place.
-    net
-        Network
+    net : Network
         For the probes' noisy origin and destination points.
-    spec
-        TwinSpec
+    spec : TwinSpec
         Penetration rate, length bias, GPS noise and the probe draw's seed.
-    day
-        Int
+    day : int
         The twin day (0-based); each day draws from a stream of its own.
 
     Returns
@@ -551,17 +526,13 @@ def _day_summary(trips: pd.DataFrame, summary: Mapping[str, float], day: int, da
 
     Parameters
     ----------
-    trips
-        DataFrame
+    trips : DataFrame
         The day's truth with ``is_probe`` (``_draw_day_probes``).
-    summary
-        Mapping
+    summary : mapping
         SUMO's run summary of the day (teleports, wall time).
-    day
-        Int
+    day : int
         The twin day (0-based).
-    date
-        Datetime.date
+    date : datetime.date
         Its date.
 
     Returns
@@ -589,14 +560,11 @@ def _observed_truth(truth: pd.DataFrame, probes: pd.DataFrame, net: Network) -> 
 
     Parameters
     ----------
-    truth
-        DataFrame
+    truth : DataFrame
         Every day's truth (``_day_truth``), stacked.
-    probes
-        DataFrame
+    probes : DataFrame
         The probes with their data errors (``_make_abnormal``).
-    net
-        Network
+    net : Network
         For the route lengths of the speed rule.
 
     Returns
@@ -622,8 +590,7 @@ def _hourly_link_flow(entries: pd.DataFrame) -> pd.DataFrame:
 
     Parameters
     ----------
-    entries
-        DataFrame
+    entries : DataFrame
         One row per edge entered (``_entries``) with its ``day``.
 
     Returns
@@ -646,23 +613,17 @@ def _write_inputs(input_dir: Path, probes: pd.DataFrame, counts: pd.DataFrame, n
 
     Parameters
     ----------
-    input_dir
-        Path
+    input_dir : Path
         The twin's ``input/`` folder.
-    probes
-        DataFrame
+    probes : DataFrame
         The probe trips, abnormal ones among them.
-    counts
-        DataFrame
+    counts : DataFrame
         Hourly counts (``_counts``).
-    network_file
-        Path
+    network_file : Path
         The network copy the GPS is sampled on.
-    spec
-        TwinSpec
+    spec : TwinSpec
         Whether and how to write raw GPS (``spec.gps``), and the probe draw's seed.
-    say
-        Callable
+    say : callable
         Progress.
 
     Returns
@@ -695,35 +656,25 @@ def _write_truth(truth_dir: Path, city: City, plans: Sequence[pd.DataFrame], lin
 
     Parameters
     ----------
-    truth_dir
-        Path
+    truth_dir : Path
         The twin's ``truth/`` folder (the route files are there already).
-    city
-        City
+    city : City
         The hidden zones, access edges and true paths.
-    plans
-        Sequence of DataFrame
+    plans : sequence of DataFrame
         Each day's vehicles, for the realised path flows.
-    link_flow
-        DataFrame
+    link_flow : DataFrame
         The true hourly link flow (``_hourly_link_flow``).
-    truth
-        DataFrame
+    truth : DataFrame
         The truth trip table (``_observed_truth``).
-    probes
-        DataFrame
+    probes : DataFrame
         The probe trips the city has.
-    congestion
-        Mapping
+    congestion : mapping
         What ``congestion.json`` holds.
-    spec
-        TwinSpec
+    spec : TwinSpec
         The build's spec, recorded in ``parameters.json``.
-    source
-        Path
+    source : Path
         The network file the twin was built on.
-    count_links
-        Sequence of str
+    count_links : sequence of str
         The counted edges.
     """
     flows = _truth_flows(city, plans, spec.n_days)
