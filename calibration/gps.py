@@ -18,9 +18,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from calibration._errors import InputError
+from calibration.units import DAY_S
 
 EARTH_RADIUS_M = 6_371_000.0
-DAY_S = 86_400.0
 GPS_ID_COLUMNS = ("trip_id", "vehicle_id")
 GPS_REQUIRED = ("time", "lon", "lat")
 GPS_OPTIONAL = ("date", "speed_mps", "heading_deg", "accuracy_m")

@@ -367,7 +367,7 @@ def read_counts(path: Path, known_edges: set[str] | None = None) -> pd.DataFrame
         _row_error(path, df, ~np.isfinite(df[column]), f"column {column!r} must hold finite numbers",
                    "edge_id")
     _row_error(path, df, df["end_s"] <= df["begin_s"], "end_s not after begin_s", "edge_id")
-    _row_error(path, df, (df["begin_s"] < 0) | (df["end_s"] > 86_400),
+    _row_error(path, df, (df["begin_s"] < 0) | (df["end_s"] > DAY_S),
                "window outside the day [0, 86400] s", "edge_id")
     _row_error(path, df, df["count"] < 0, "negative count", "edge_id")
     if "weight" in df.columns:
