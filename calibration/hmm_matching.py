@@ -264,34 +264,33 @@ def candidates(index: SegmentIndex, x: np.ndarray, y: np.ndarray, radius_m: floa
     # the nearest segments by midpoint (enough to hold the nearest edges in a dense junction)
     dist_mid, seg = index.tree.query(np.column_stack([x, y]), k=_NEAREST_SEGMENTS,
                                      distance_upper_bound=radius_m + _SEGMENT_M / 2.0)
+    # One row per fix, one column per segment found: each row sorted on its own (rows of
+    # 24 sort far faster than one flat sort of every fix's segments).
     found = np.isfinite(dist_mid)
-    fix = np.broadcast_to(np.arange(len(x))[:, None], found.shape)[found]
-    seg = seg[found]
-    if len(seg) == 0:
-        empty = np.zeros(0, dtype=np.int64)
-        return empty, empty, np.zeros(0), np.zeros(0)
+    seg = np.where(found, seg, 0)
     a, b = index.a[seg], index.b[seg]
-    p = np.column_stack([x[fix], y[fix]])
+    p = np.stack([np.broadcast_to(x[:, None], seg.shape), np.broadcast_to(y[:, None], seg.shape)], axis=-1)
     ab = b - a
-    ab2 = np.maximum((ab * ab).sum(axis=1), 1e-12)
-    u = np.clip(((p - a) * ab).sum(axis=1) / ab2, 0.0, 1.0)
-    foot = a + u[:, None] * ab
-    dist = np.hypot(*(p - foot).T)
+    ab2 = np.maximum((ab * ab).sum(axis=-1), 1e-12)
+    u = np.clip(((p - a) * ab).sum(axis=-1) / ab2, 0.0, 1.0)
+    foot = a + u[..., None] * ab
+    dist = np.hypot(p[..., 0] - foot[..., 0], p[..., 1] - foot[..., 1])
     offset = index.offset0_m[seg] + u * np.sqrt(ab2)
     edge = index.edge[seg]
-    inside = dist <= radius_m
-    fix, edge, offset, dist = fix[inside], edge[inside], offset[inside], dist[inside]
-    # the nearest point of each edge per fix, then the nearest edges per fix
-    order = np.lexsort((dist, edge, fix))
-    fix, edge, offset, dist = fix[order], edge[order], offset[order], dist[order]
-    first = np.concatenate([[True], (fix[1:] != fix[:-1]) | (edge[1:] != edge[:-1])])
-    fix, edge, offset, dist = fix[first], edge[first], offset[first], dist[first]
-    order = np.lexsort((dist, fix))
-    fix, edge, offset, dist = fix[order], edge[order], offset[order], dist[order]
-    start = np.searchsorted(fix, fix, side="left")
-    rank = np.arange(len(fix)) - start
-    keep = rank < max_candidates
-    return fix[keep], edge[keep], offset[keep], dist[keep]
+    dist = np.where(found & (dist <= radius_m), dist, np.inf)
+    # the nearest point of each edge per fix (ties: the segment found first) ...
+    order = np.lexsort((dist, edge), axis=-1)
+    edge, dist, offset = (np.take_along_axis(v, order, axis=-1) for v in (edge, dist, offset))
+    repeat = np.zeros(edge.shape, dtype=bool)
+    repeat[:, 1:] = edge[:, 1:] == edge[:, :-1]
+    dist = np.where(repeat, np.inf, dist)
+    # ... then the nearest edges per fix (ties: the lower edge index first)
+    order = np.lexsort((edge, dist), axis=-1)
+    edge, dist, offset = (np.take_along_axis(v, order, axis=-1) for v in (edge, dist, offset))
+    keep = np.isfinite(dist)
+    keep &= np.cumsum(keep, axis=-1) <= max_candidates
+    fix = np.broadcast_to(np.arange(len(x))[:, None], keep.shape)[keep]
+    return fix, edge[keep], offset[keep], dist[keep]
 
 
 # --- one trace -------------------------------------------------------------------------------------
@@ -332,11 +331,85 @@ class HmmPath:
     fix_distance_m: np.ndarray
 
 
+@dataclass
+class Layers:
+    """The HMM's layers of one or many traces: per fix with candidates, its states and their scores.
+
+    ``fixes`` are the fixes that have candidates (indices into the traces' points), ``start``
+    and ``count`` where their candidates sit in the candidate arrays; ``emission`` per
+    candidate; ``log_t``/``log_t2`` the log transitions of every candidate pair of layers one
+    and two apart (the way round an outlier), laid out per layer from ``pair_start``/``pair_start2``.
+    Layers of different traces are not joined: their pairs are empty.
+    """
+
+    fixes: np.ndarray
+    start: np.ndarray
+    count: np.ndarray
+    emission: np.ndarray
+    log_t: np.ndarray
+    pair_start: np.ndarray
+    log_t2: np.ndarray
+    pair_start2: np.ndarray
+
+
+def layers(matcher: HmmMatcher, x: np.ndarray, y: np.ndarray,
+           found: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], trace_of: np.ndarray) -> Layers:
+    """Return the layers of the traces whose fixes are ``x``, ``y``; ``trace_of`` each fix's trace (sorted).
+
+    Every trace at once: the transitions are a few numpy calls for a whole chunk of traces
+    instead of a few per trace.
+    """
+    s = matcher.settings
+    c_fix, c_edge, c_off, c_dist = found
+    fixes = np.unique(c_fix)  # fixes with candidates, in time order
+    start = np.searchsorted(c_fix, fixes, side="left")
+    count = np.searchsorted(c_fix, fixes, side="right") - start
+    emission = -0.5 * (c_dist / s.gps_error_m) ** 2
+    length = matcher.connections.length_m
+    # A trip starts at the start of its first edge and ends at the end of its last.
+    layer_trace = trace_of[fixes]
+    first_layer = np.concatenate([[True], layer_trace[1:] != layer_trace[:-1]]) if len(fixes) else np.zeros(0, bool)
+    last_layer = np.concatenate([layer_trace[1:] != layer_trace[:-1], [True]]) if len(fixes) else np.zeros(0, bool)
+    first, last = np.repeat(first_layer, count), np.repeat(last_layer, count)
+    emission[first] -= c_off[first] / s.end_scale_m
+    emission[last] -= np.maximum(length[c_edge[last]] - c_off[last], 0.0) / s.end_scale_m
+    ends = first | last
+    emission[ends] -= np.where(length[c_edge[ends]] < s.min_end_edge_m, s.short_end_cost, 0.0)
+    log_t, pair_start = _layer_transitions(matcher, x, y, fixes, start, count, c_edge, c_off, layer_trace, 1)
+    log_t2, pair_start2 = _layer_transitions(matcher, x, y, fixes, start, count, c_edge, c_off, layer_trace, 2)
+    return Layers(fixes, start, count, emission, log_t, pair_start, log_t2, pair_start2)
+
+
+def trace_layers(all_layers: Layers, lo: int, hi: int, first_fix: int) -> Layers:
+    """Return layers ``lo:hi`` of ``all_layers`` (one trace's) as a trace of their own, fixes from ``first_fix``."""
+    m = hi - lo
+    if m == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return Layers(empty, empty, empty, np.zeros(0), np.zeros(0), np.zeros(1, dtype=np.int64), np.zeros(0),
+                      np.zeros(1, dtype=np.int64))
+    c0 = int(all_layers.start[lo])
+    start = all_layers.start[lo:hi] - c0
+    count = all_layers.count[lo:hi]
+    pair_start = all_layers.pair_start[lo:hi] - all_layers.pair_start[lo]  # m entries: layers lo..hi-2, and the end
+    p0 = int(all_layers.pair_start[lo])
+    if m > 2:
+        pair_start2 = all_layers.pair_start2[lo:hi - 1] - all_layers.pair_start2[lo]
+        p2 = int(all_layers.pair_start2[lo])
+    else:
+        pair_start2, p2 = np.zeros(1, dtype=np.int64), 0
+    n_cand = int(start[-1] + count[-1])
+    return Layers(all_layers.fixes[lo:hi] - first_fix, start, count, all_layers.emission[c0:c0 + n_cand],
+                  all_layers.log_t[p0:p0 + int(pair_start[-1])], pair_start,
+                  all_layers.log_t2[p2:p2 + int(pair_start2[-1])], pair_start2)
+
+
 def match_trace(matcher: HmmMatcher, x: np.ndarray, y: np.ndarray,
-                found: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> HmmPath:
+                found: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+                trace: Layers | None = None) -> HmmPath:
     """Return the Viterbi path of one trace (network x/y, m) on the connection graph.
 
-    ``found`` are the trace's `candidates` if already searched (for many traces at once).
+    ``found`` are the trace's `candidates` and ``trace`` its `layers` if already computed
+    (for many traces at once, `trace_layers` cuts one trace's out).
     """
     s = matcher.settings
     n = len(x)
@@ -346,21 +419,11 @@ def match_trace(matcher: HmmMatcher, x: np.ndarray, y: np.ndarray,
     c_fix, c_edge, c_off, c_dist = found
     if len(c_fix) == 0:
         return out
-    fixes = np.unique(c_fix)  # fixes with candidates, in time order
-    start = np.searchsorted(c_fix, fixes, side="left")
-    count = np.searchsorted(c_fix, fixes, side="right") - start
-    emission = -0.5 * (c_dist / s.gps_error_m) ** 2
-    length = matcher.connections.length_m
-    first, last = c_fix == c_fix[0], c_fix == c_fix[-1]
-    emission[first] -= c_off[first] / s.end_scale_m
-    emission[last] -= np.maximum(length[c_edge[last]] - c_off[last], 0.0) / s.end_scale_m
-    ends = first | last
-    emission[ends] -= np.where(length[c_edge[ends]] < s.min_end_edge_m, s.short_end_cost, 0.0)
-    # Every pair of candidates of consecutive (matched) fixes at once, and of fixes one apart
-    # (the way round a fix taken for an outlier): their log transition probabilities.
+    if trace is None:
+        trace = layers(matcher, x, y, found, np.zeros(n, dtype=np.int64))
+    fixes, start, count, emission = trace.fixes, trace.start, trace.count, trace.emission
+    log_t, pair_start, log_t2, pair_start2 = trace.log_t, trace.pair_start, trace.log_t2, trace.pair_start2
     m = len(fixes)
-    log_t, pair_start = _layer_transitions(matcher, x, y, fixes, start, count, c_edge, c_off, 1)
-    log_t2, pair_start2 = _layer_transitions(matcher, x, y, fixes, start, count, c_edge, c_off, 2)
     # Viterbi, one layer at a time; a layer no finite transition reaches starts a new piece.
     # The way round a fix (an outlier) is tried only where that fix looks like one: far from
     # every road, or badly joined to the fix before or after it.
@@ -413,11 +476,11 @@ def match_trace(matcher: HmmMatcher, x: np.ndarray, y: np.ndarray,
         else:
             j, state = (j - 2 if v is not None and v[state] else j - 1), int(b[state])
     chosen.reverse()
-    layers = np.array([c[0] for c in chosen])
-    cand = start[layers] + np.array([c[1] for c in chosen])
-    breaks = [back[j] is None for j in layers]
-    _assemble(matcher, out, fixes[layers], c_edge[cand], c_off[cand], c_dist[cand], breaks,
-              [fallback.get(int(j)) for j in layers])
+    on_path = np.array([c[0] for c in chosen])
+    cand = start[on_path] + np.array([c[1] for c in chosen])
+    breaks = [back[j] is None for j in on_path]
+    _assemble(matcher, out, fixes[on_path], c_edge[cand], c_off[cand], c_dist[cand], breaks,
+              [fallback.get(int(j)) for j in on_path])
     return out
 
 
@@ -431,14 +494,14 @@ def _layer_max(values: np.ndarray, bounds: np.ndarray) -> np.ndarray:
 
 
 def _layer_transitions(matcher: HmmMatcher, x: np.ndarray, y: np.ndarray, fixes: np.ndarray, start: np.ndarray,
-                       count: np.ndarray, c_edge: np.ndarray, c_off: np.ndarray, step: int
+                       count: np.ndarray, c_edge: np.ndarray, c_off: np.ndarray, layer_trace: np.ndarray, step: int
                        ) -> tuple[np.ndarray, np.ndarray]:
-    """Return the log transition of each candidate pair of fixes ``step`` layers apart, and where each layer starts."""
+    """Return the log transition of each candidate pair of layers ``step`` apart in one trace, and where each starts."""
     m = len(fixes)
     if m <= step:
         return np.zeros(0), np.zeros(1, dtype=np.int64)
     na, nb = count[:-step], count[step:]
-    pairs = na * nb
+    pairs = na * nb * (layer_trace[:-step] == layer_trace[step:])
     block = np.repeat(np.arange(m - step), pairs)
     k = np.arange(int(pairs.sum())) - np.repeat(np.cumsum(pairs) - pairs, pairs)
     ia = start[block] + k // nb[block]

@@ -660,16 +660,19 @@ def match_trips(points: pd.DataFrame, net_file: Path, settings: MatchSettings = 
     lon, lat = points["lon"].to_numpy(float), points["lat"].to_numpy(float)
     trips, quality = [], []
     start = time.perf_counter()
-    if settings.matcher == "hmm":  # the candidates of every fix in one search
-        from calibration.hmm_matching import candidates
+    if settings.matcher == "hmm":  # the candidates and transitions of every fix in a few numpy calls
+        from calibration.hmm_matching import candidates, layers, trace_layers
 
         found = candidates(matcher.index, x, y, matcher.settings.radius_m, matcher.settings.max_candidates)
         c_cut = np.searchsorted(found[0], cut)
+        all_layers = layers(matcher, x, y, found, np.repeat(np.arange(len(cut) - 1), np.diff(cut)))
+        l_cut = np.searchsorted(all_layers.fixes, cut)
     for k, (a, b) in enumerate(zip(cut[:-1], cut[1:], strict=True)):
         if settings.matcher == "hmm":
             lo, hi = c_cut[k], c_cut[k + 1]
             trace = match_hmm(matcher, x[a:b], y[a:b], (found[0][lo:hi] - a, found[1][lo:hi], found[2][lo:hi],
-                                                        found[3][lo:hi]))
+                                                        found[3][lo:hi]),
+                              trace_layers(all_layers, int(l_cut[k]), int(l_cut[k + 1]), int(a)))
         elif settings.matcher == "fastmm":
             trace = place_lone_fixes(graph, match_fastmm(matcher, x[a:b], y[a:b], t[a:b], settings), x[a:b], y[a:b],
                                      settings)
@@ -705,11 +708,11 @@ def _matcher(graph: MatchGraph, settings: MatchSettings, bound_m: float, cache_d
     return None
 
 
-def match_hmm(matcher, x: np.ndarray, y: np.ndarray, found: tuple | None = None) -> MatchedTrace:
-    """Return the `calibration.hmm_matching` match of one trace (network x/y in m; ``found``: its candidates)."""
+def match_hmm(matcher, x: np.ndarray, y: np.ndarray, found: tuple | None = None, layers=None) -> MatchedTrace:
+    """Return the `calibration.hmm_matching` match of one trace (network x/y in m; ``found``, ``layers``: its own)."""
     from calibration.hmm_matching import match_trace
 
-    path = match_trace(matcher, x, y, found)
+    path = match_trace(matcher, x, y, found, layers)
     return MatchedTrace(path.pieces, path.fix_piece, path.fix_edge, path.fix_offset_m, path.fix_distance_m)
 
 

@@ -272,3 +272,28 @@ def test_table_bound_grows_with_the_sampling_interval():
     assert mm.table_bound_for(1) == 300.0
     assert mm.table_bound_for(15) == 800.0
     assert mm.table_bound_for(30) == 1500.0
+
+
+def test_the_hmm_matches_a_chunk_of_traces_as_it_matches_each_alone(graph, tmp_path):
+    """The layers of many traces are built at once; no transition may join two traces."""
+    from calibration import hmm_matching as hmm
+
+    routes = [_long_route(graph, 1500.0), _u_turn_route(graph), _long_route(graph, 700.0)]
+    trips = pd.concat([_trip(graph, r, t0=30_000.0 + 600 * k).assign(trip_id=f"t{k}") for k, r in enumerate(routes)],
+                      ignore_index=True)
+    # outliers, dropouts and gaps on: the ways round an outlier and the searched gaps are in play
+    points = synthesize_gps(trips, graph, GpsTraceSpec(interval_s=5.0, noise_m=10.0, seed=3, outlier_share=0.05,
+                                                       dropout_share=0.1, gap_share=0.05))
+    settings = mm.MatchSettings(gps_error_m=10.0)
+    together = mm.match_trips(points, graph.net_file, settings, cache_dir=tmp_path, graph=graph)
+    assert len(together.trips) == len(routes)
+    for trip_id, row in together.trips.set_index("trip_id").iterrows():
+        at = (points["trip_id"] == trip_id).to_numpy()
+        alone = mm.match_trips(points[at].reset_index(drop=True), graph.net_file, settings, cache_dir=tmp_path,
+                               graph=graph)
+        assert list(alone.trips.iloc[0]["edges"]) == list(row["edges"])
+        assert alone.trips.iloc[0]["exit_times_s"] == pytest.approx(row["exit_times_s"])
+        # and the trace through hmm_matching alone, its candidates and layers its own
+        x, y = graph.lonlat_to_xy(points.loc[at, "lon"].to_numpy(), points.loc[at, "lat"].to_numpy())
+        path = hmm.match_trace(mm._matcher(graph, settings, together.table_bound_m, tmp_path), x, y)
+        assert path.pieces and np.all(path.fix_distance_m[path.fix_piece >= 0] <= 50.0)
