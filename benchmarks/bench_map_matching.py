@@ -1,12 +1,12 @@
 """Map matching of the twin's raw GPS against its true routes: accuracy by sampling interval, speed, scale.
 
     .venv/bin/python benchmarks/bench_map_matching.py [--twin DIR] [--week | --week-only] [--sumolib-trips 150]
-                                                      [--seeds 0 1 2]
+                                                      [--seeds 0 1 2] [--week-city DIR] [--speed-only]
 
 Without ``--twin`` the small twin is built in a temporary folder (real SUMO, about a
 minute). For each sampling interval (1, 5, 15, 30 s; noise σ = 10 m, outliers, dropouts
 and gaps as `twincity.gps.GpsTraceSpec`) the probes' GPS is synthesised from
-their true trip records, validated and matched with fastmm on both workers; each
+their true trip records, validated and matched with the default matcher (hmm) on both workers; each
 matched route is compared with the true one:
 
 - recall: share of the true route's length on the matched route; precision: share of the
@@ -20,14 +20,19 @@ fixes/s, and the routes that are not exact sorted into classes of miss (`miss_cl
 sumolib's mapTrace runs on the first ``--sumolib-trips`` trips beside fastmm (0: skip, the
 previous figures kept). ``--week`` tiles
 the twin's traces into ≥ 5 M fixes and times validation plus matching on two workers,
-with the peak RSS. Results go to benchmarks/results/map_matching.json (keys kept when
-this run does not measure them, e.g. ``end_to_end``).
+with the peak RSS; with ``--week-city`` (a city of ``benchmarks/scale_city.py``) it takes
+that city's own probes of its first ``--week-days`` days instead, and scores them against
+their true routes too. ``--speed-only`` measures the hmm's fixes per second of one process
+at 5 s (wall and CPU time, median of 3 runs per seed). Results go to
+benchmarks/results/map_matching.json (keys kept when this run does not measure them, e.g.
+``end_to_end``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import sys
 import tempfile
@@ -192,6 +197,36 @@ def matchers_by_seed(truth: pd.DataFrame, graph: mm.MatchGraph, net_file: Path, 
     return out
 
 
+def speed(truth: pd.DataFrame, graph: mm.MatchGraph, net_file: Path, folder: Path, seeds: list[int],
+          reps: int = 3) -> dict:
+    """Return the hmm's speed at 5 s: fixes per second of one process, per second of wall and of CPU time.
+
+    CPU time (``time.process_time``) is what a core of its own would give: on a shared
+    machine the wall time of one process also counts the time it waited for a core.
+    """
+    rows = {}
+    settings = mm.MatchSettings(gps_error_m=10.0)
+    for seed in seeds:
+        valid, _ = gps_of(truth, graph, 5.0, 10.0, folder, seed=seed)
+        n = len(valid.points)
+        mm.match_trips(valid.points.head(1000), net_file, settings, cache_dir=folder / "tables_speed", graph=graph)
+        wall, cpu = [], []
+        for _ in range(reps):
+            c0 = time.process_time()
+            result = mm.match_trips(valid.points, net_file, settings, cache_dir=folder / "tables_speed", graph=graph)
+            cpu.append(time.process_time() - c0)
+            wall.append(result.match_s)
+        rows[str(seed)] = {"points": n, "points_per_s": round(n / float(np.median(wall))),
+                           "points_per_cpu_s": round(n / float(np.median(cpu)))}
+        print(f"  speed, seed {seed}: {rows[str(seed)]}", flush=True)
+    keys = ("points_per_s", "points_per_cpu_s")
+    return {"by_seed": rows, "reps": reps, "sampling_s": 5.0, "noise_m": 10.0,
+            **{k: round(float(np.median([r[k] for r in rows.values()]))) for k in keys},
+            "load_average": list(np.round(os.getloadavg(), 1)),
+            "note": "one process, median of reps; its CPU time includes the candidates' search and the routes' "
+                    "repair and bookkeeping, not the table build. Two workers: week_scale"}
+
+
 def side_by_side(points: pd.DataFrame, net_file: Path, graph: mm.MatchGraph, truth: pd.DataFrame,
                  length_m: pd.Series, folder: Path, n_trips: int) -> dict:
     """Return fastmm and sumolib's mapTrace on the same first ``n_trips`` trips, one process each."""
@@ -244,12 +279,67 @@ def week_scale(twin: Path, folder: Path, target_points: int) -> dict:
             "cpu_s": round(sum(u.ru_utime + u.ru_stime for u in usage), 1)}
 
 
+def week_scale_city(city: Path, folder: Path, n_days: int) -> dict:
+    """Return validating and matching a week of a city's probes on two workers: time, memory, accuracy.
+
+    The probes of the city's first ``n_days`` days (its true routes and exit times) as raw
+    GPS at 5 s, σ = 10 m, with the twin's outliers, dropouts and gaps.
+    """
+    net_file = city / "input" / "network.net.xml"
+    truth = io.read_trips(city / "input" / "trips.parquet")
+    days = sorted(truth["date"].unique())[:n_days]
+    truth = truth[truth["date"].isin(days)].reset_index(drop=True)
+    graph = mm.build_graph(net_file)
+    start = time.perf_counter()
+    points = synthesize_gps(truth, graph, GpsTraceSpec(interval_s=5.0, noise_m=10.0, seed=7))
+    synth_s = time.perf_counter() - start
+    path = gps.write_gps_points(folder / "week.parquet", points)
+    n_points = len(points)
+    del points
+    print(f"week scale: {len(truth):,} probe trips over {len(days)} days, {n_points:,} fixes "
+          f"(synthesised in {synth_s:.0f} s)", flush=True)
+    c0 = sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
+                                               resource.getrusage(resource.RUSAGE_CHILDREN)))
+    load_start = os.getloadavg()
+    start = time.perf_counter()
+    raw = gps.read_gps_table(path)
+    bounds = gps.network_bounds_lonlat(read_network(net_file).edges["shape_lonlat"])
+    valid = gps.validate_points(raw, bounds)
+    del raw
+    validate_s = time.perf_counter() - start
+    result = mm.match_trips_parallel(valid.points, net_file, mm.MatchSettings(gps_error_m=10.0),
+                                     cache_dir=folder / "tables_week", workers=2, chunk_trips=5000,
+                                     progress=lambda m: print(f"  {m}", flush=True))
+    wall_s = time.perf_counter() - start
+    self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    worker_mb = result.worker_peak_rss_mb
+    cpu_s = sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
+                                                  resource.getrusage(resource.RUSAGE_CHILDREN))) - c0
+    scores = route_scores(result.trips, truth.set_index("trip_id"), read_network(net_file).edges["length_m"])
+    return {"points": int(n_points), "trips": len(truth), "days": len(days), "city": str(city),
+            "edges": len(graph.edge_ids), "wall_s": round(wall_s, 1), "validate_s": round(validate_s, 1),
+            "match_s": round(result.match_s, 1), "table_build_s": round(result.table_build_s, 1),
+            "table_bound_m": result.table_bound_m, "trips_matched": len(result.trips),
+            "points_per_s": round(n_points / wall_s),
+            "peak_rss_mb": round(self_mb + 2 * worker_mb), "peak_rss_parent_mb": round(self_mb),
+            "peak_rss_worker_mb": round(worker_mb), "cpu_s": round(cpu_s, 1),
+            "accuracy": summarise(scores, len(truth)), "matcher": "hmm",
+            "load_average_at_start": list(np.round(load_start, 1)),
+            "load_average_at_end": list(np.round(os.getloadavg(), 1)),
+            "note": "peak_rss_mb: the parent's peak plus twice the largest worker's (an upper bound); "
+                    "cpu_s: parent and workers, validation and matching"}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--twin", type=Path, help="a twin folder (input/trips.parquet with exit times)")
     parser.add_argument("--week", action="store_true", help="also the week-scale run (>= 5M fixes)")
     parser.add_argument("--week-points", type=int, default=5_000_000)
     parser.add_argument("--week-only", action="store_true", help="only the week-scale run (keeps the rest)")
+    parser.add_argument("--week-city", type=Path, help="week scale on this city's own probes "
+                        "(benchmarks/scale_city.py) instead of the twin's traces tiled")
+    parser.add_argument("--week-days", type=int, default=5, help="days of the city's probes (a week: 5)")
+    parser.add_argument("--speed-only", action="store_true", help="only the hmm's speed at 5 s (keeps the rest)")
     parser.add_argument("--sumolib-trips", type=int, default=150, help="0: skip (keeps the previous comparison)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="GPS noise seeds at 5 s")
     parser.add_argument("--out", type=Path, default=RESULTS)
@@ -257,18 +347,24 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         twin = args.twin
-        if twin is None:
+        if twin is None and not (args.week_only and args.week_city):
             from twincity.spec import TwinSpec
             from twincity.twin import build_twin
 
             twin = folder / "twin"
             build_twin(TwinSpec.small(), twin, workers=2)
         results = json.loads(args.out.read_text()) if args.out.exists() else {}
-        if not args.week_only:
+        if args.speed_only:
+            net_file = twin / "input" / "network.net.xml"
+            results["speed"] = speed(io.read_trips(twin / "input" / "trips.parquet"), mm.build_graph(net_file),
+                                     net_file, folder, args.seeds)
+            results["points_per_s"] = results["speed"]["points_per_s"]
+        elif not args.week_only:
             results |= accuracy(twin, folder, args.sumolib_trips, args.seeds)
             results["twin"]["source"] = "small twin (TwinSpec.small())"
         if args.week or args.week_only:
-            results["week_scale"] = week_scale(twin, folder, args.week_points)
+            results["week_scale"] = (week_scale_city(args.week_city, folder, args.week_days) if args.week_city
+                                     else week_scale(twin, folder, args.week_points))
             print(f"week scale: {results['week_scale']}", flush=True)
         results.setdefault("week_scale", None)
         results.setdefault("end_to_end", None)

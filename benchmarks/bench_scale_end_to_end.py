@@ -1,0 +1,168 @@
+"""`trajcal calibrate` end to end at the paper's city size: wall time, peak memory, per-stage profile.
+
+Runs ``trajcal calibrate`` on the city ``benchmarks/scale_city.py`` built, with its default
+configuration (25 SPSA iterations, the screening on, two SUMO workers), from an empty cache;
+then once more unchanged, which must take every step from the cache. While each runs, the
+resident memory of trajcal and all its children (SUMO, the temporary Prefect server) is
+summed and sampled every second: ``peak_rss_mb`` is the largest sum, what the machine had to
+hold at once. The per-stage figures come from the run's own ``profile.json``; the
+calibration's figures (method against the baselines) from its ``metrics.json``. Merged into
+``benchmarks/results/scale_end_to_end.json``::
+
+    nice -n 10 .venv/bin/python benchmarks/scale_city.py --out /tmp/trajcal-scale/city --days 10 --workers 2
+    nice -n 10 .venv/bin/python benchmarks/bench_scale_end_to_end.py --city /tmp/trajcal-scale/city
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_end_to_end import NAMES, scenario_figures  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results" / "scale_end_to_end.json"
+PAGE_MB = os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _tree_rss_mb(root: int) -> float:
+    """Return the summed resident memory of ``root`` and all its descendants, MiB."""
+    parent, rss = {}, {}
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry.name}/stat") as handle:
+                fields = handle.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # ended while read
+        pid = int(entry.name)
+        parent[pid], rss[pid] = int(fields[1]), int(fields[21]) * PAGE_MB
+    tree, todo = {root}, [root]
+    while todo:
+        p = todo.pop()
+        for child in (c for c, pp in parent.items() if pp == p):
+            if child not in tree:
+                tree.add(child)
+                todo.append(child)
+    return sum(rss.get(p, 0.0) for p in tree)
+
+
+def run_calibrate(config: Path, log: Path, env: dict[str, str]) -> dict[str, Any]:
+    """Run ``trajcal calibrate``; return its wall time, exit code and the tree's peak resident memory."""
+    peak = [0.0]
+    start = time.perf_counter()
+    with open(log, "w") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "calibrate", "--config", str(config)],
+                                cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
+
+        def sample() -> None:
+            while proc.poll() is None:
+                peak[0] = max(peak[0], _tree_rss_mb(proc.pid))
+                time.sleep(1.0)
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        code = proc.wait()
+        sampler.join()
+    wall = time.perf_counter() - start
+    if code:
+        sys.exit(f"trajcal calibrate exited {code}; its log: {log}\n{log.read_text()[-4000:]}")
+    return {"wall_s": round(wall, 1), "peak_rss_mb": round(peak[0]), "log": str(log)}
+
+
+def sumo_evaluations(profile: dict[str, Any]) -> dict[str, Any]:
+    """Return the SUMO runs of SPSA's and the screening's evaluations: how many, median wall and CPU time."""
+    runs = [r for r in profile["runs"] if r["sumo_runs"] and r["stage"].startswith("evaluate")]
+    wall = [r["sumo_wall_s"] / r["sumo_runs"] for r in runs]
+    cpu = [r["sumo_cpu_s"] / r["sumo_runs"] for r in runs]
+    return {"evaluations": sum(r["sumo_runs"] for r in runs),
+            "median": round(statistics.median(wall), 1) if wall else None,
+            "median_cpu": round(statistics.median(cpu), 1) if cpu else None,
+            "sumo_runs_all": profile["sumo_runs"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--city", type=Path, default=Path("/tmp/trajcal-scale/city"))
+    parser.add_argument("--fresh", action="store_true", help="remove the city's run and cache folders first")
+    parser.add_argument("--skip-cached", action="store_true", help="no second, cached run")
+    parser.add_argument("--results", type=Path, default=RESULTS)
+    args = parser.parse_args()
+
+    from calibration.config import load_config
+
+    config_file = args.city / "config.yaml"
+    config = load_config(config_file)
+    out_dir, cache_dir = Path(config.output_dir), Path(config.cache_dir)
+    if args.fresh:
+        for folder in (out_dir, cache_dir):
+            shutil.rmtree(folder, ignore_errors=True)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PREFECT_HOME=str(args.city / "prefect-home"),
+               PREFECT_SERVER_ANALYTICS_ENABLED="false", PYTHONUNBUFFERED="1")
+    env.pop("PREFECT_API_URL", None)
+    started = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+    load_start = os.getloadavg()
+    first = run_calibrate(config_file, args.city / "calibrate.log", env)
+    print(f"calibrate: {first['wall_s']:.0f} s, peak RSS {first['peak_rss_mb']:,} MB", flush=True)
+    profile = json.loads((out_dir / "profile.json").read_text())
+    metrics = json.loads((out_dir / "metrics.json").read_text())
+    spsa = json.loads((out_dir / "supply" / "calibrated_parameters.json").read_text())
+    cached: dict[str, Any] = {}
+    if not args.skip_cached:
+        cached = run_calibrate(config_file, args.city / "calibrate-cached.log", env)
+        again = json.loads((out_dir / "profile.json").read_text())
+        states: dict[str, int] = {}
+        for stage in again["stages"].values():
+            for state, n in stage["states"].items():
+                states[state] = states.get(state, 0) + n
+        cached["states"] = states
+        cached["stages_not_cached"] = sorted(name for name, s in again["stages"].items()
+                                             if set(s["states"]) - {"Cached"})
+        print(f"cached re-run: {cached['wall_s']:.0f} s; task states {states}", flush=True)
+    sumo = sumo_evaluations(profile)
+    scenarios = {NAMES.get(name, name): scenario_figures(row) for name, row in metrics["scenarios"].items()}
+    mse = {name: s["tt_mse_s2"] for name, s in scenarios.items()}
+    figures = {
+        "calibrate_s": first["wall_s"],
+        "cached_rerun_s": cached.get("wall_s"),
+        "peak_rss_mb": first["peak_rss_mb"],
+        "stages_s": {k: round(v, 1) for k, v in profile["stages_s"].items()},
+        "evaluations": sumo["evaluations"],
+        "calibration": {
+            **scenarios,
+            "ratios": {f"method_over_{k}": mse["method"] / mse[k] for k in mse if k != "method" and mse[k]},
+            "spsa_iterations": spsa["iterations"], "spsa_status": spsa["status"],
+            "calibrated": spsa.get("names") or spsa.get("parameters"),
+        },
+        "end_to_end": {
+            "started": started,
+            "command": f"nice -n 10 .venv/bin/python benchmarks/bench_scale_end_to_end.py --city {args.city}",
+            "load_average_at_start": load_start, "load_average_at_end": os.getloadavg(),
+            "first_run": first, "cached_run": cached, "sumo": sumo,
+            "sumo_peak_rss_mb": profile.get("sumo_peak_rss_mb"),
+            "trajcal_peak_rss_mb": profile.get("peak_rss_mb"),
+        },
+    }
+    merged = json.loads(args.results.read_text()) if args.results.exists() else {"benchmark": "scale_end_to_end"}
+    merged.update(figures)
+    merged.setdefault("sumo_eval_s", {})["median"] = sumo["median"]
+    args.results.write_text(json.dumps(merged, indent=2) + "\n")
+    print(json.dumps(figures, indent=2))
+
+
+if __name__ == "__main__":
+    main()
