@@ -113,8 +113,11 @@ def gps_schema_names(path: Path) -> list[str] | None:
 def is_gps_points(path: Path) -> bool:
     """Return whether ``path`` holds raw GPS points (by schema: ``time``, ``lon``, ``lat``, no ``edges``)."""
     names = gps_schema_names(path)
-    if names is None:
-        return False
+    return names is not None and is_gps_schema(names)
+
+
+def is_gps_schema(names: list[str]) -> bool:
+    """Return whether column ``names`` are raw GPS points': an id, ``time``, ``lon``, ``lat``, no ``edges``."""
     return (all(c in names for c in GPS_REQUIRED) and any(c in names for c in GPS_ID_COLUMNS)
             and "edges" not in names)
 
@@ -179,10 +182,10 @@ def _local_day_and_seconds(frame: pd.DataFrame, path: Path, timezone: str | None
             raise InputError(msg)
         return date.dt.date, time.astype(float).to_numpy()
     if not isinstance(time.dtype, pd.DatetimeTZDtype):
-        parsed = pd.to_datetime(time, errors="coerce", utc=True, format="ISO8601") if time.dtype == object \
-            else None
-        has_zone = time.dtype == object and time.dropna().astype(str).str.contains(
-            r"(?:Z|[+-]\d\d:?\d\d)$", regex=True).all()
+        # text: object columns, and pandas 3's own string type (a CSV's time column is read as that)
+        text = time.dtype == object or pd.api.types.is_string_dtype(time.dtype)
+        parsed = pd.to_datetime(time, errors="coerce", utc=True, format="ISO8601") if text else None
+        has_zone = text and time.dropna().astype(str).str.contains(r"(?:Z|[+-]\d\d:?\d\d)$", regex=True).all()
         if parsed is None or not has_zone:
             msg = (f"{path}: column 'time' has type {time.dtype} without a time zone. Give a timestamp with "
                    f"time zone (e.g. 2024-03-04T07:30:00+01:00), or seconds since local midnight with a "
@@ -224,6 +227,8 @@ def validate_points(raw: pd.DataFrame, bounds_lonlat: tuple[float, float, float,
     def reject(bad_group: pd.Series, reason: str, detail) -> None:
         """Reject the groups of the rows ``bad_group`` marks; ``detail`` says why (text, or a row -> text function)."""
         nonlocal frame
+        if frame.empty:  # every trip rejected already (the row checks' masks are one too long then)
+            return
         bad_group = pd.Series(np.asarray(bad_group, dtype=bool), index=frame.index)
         groups = frame.loc[bad_group, "group"]
         if groups.empty:
@@ -422,11 +427,15 @@ def _split_vehicle_traces(frame: pd.DataFrame, settings: GpsSettings) -> pd.Data
 
 
 def write_gps_points(path: Path, points: pd.DataFrame) -> Path:
-    """Write GPS fixes in the contract (``time`` as seconds since midnight beside ``date``)."""
+    """Write GPS fixes in the contract (``time`` as seconds since midnight beside ``date``).
+
+    The id column is ``trip_id``, else ``vehicle_id`` (traces split into trips when read).
+    """
     from calibration.io import write_table
 
     frame = points.rename(columns={"time_s": "time"})
-    fields = [pa.field("trip_id", pa.string()), pa.field("date", pa.date32()), pa.field("time", pa.float64()),
+    id_column = "trip_id" if "trip_id" in frame.columns else "vehicle_id"
+    fields = [pa.field(id_column, pa.string()), pa.field("date", pa.date32()), pa.field("time", pa.float64()),
               pa.field("lon", pa.float64()), pa.field("lat", pa.float64())]
     fields += [pa.field(c, pa.float64()) for c in GPS_OPTIONAL[1:] if c in frame.columns]
     return write_table(path, frame[[f.name for f in fields]], pa.schema(fields))

@@ -118,3 +118,19 @@ def test_gps_points_are_recognised_by_schema(tmp_path, trips_frame):
     trips_frame.to_parquet(trips)
     assert gps.is_gps_points(points)
     assert not gps.is_gps_points(trips)
+
+
+def test_every_trip_rejected_by_the_row_checks_leaves_no_points_and_no_error(tmp_path):
+    far = _trip("far")
+    far["lon"] += 1.0  # the whole trip ~70 km east of the bounds
+    result = _validate(far, tmp_path)
+    assert result.n_trips == 0 and result.rejected_counts() == {gps.OUTSIDE_NETWORK: 1}
+
+
+def test_csv_time_stamps_with_an_offset_give_local_days_and_seconds(tmp_path):
+    path = tmp_path / "gps.csv"
+    pd.DataFrame({"trip_id": ["a", "a"], "time": ["2024-03-04T23:59:50+01:00", "2024-03-05T00:00:05+01:00"],
+                  "lon": [13.5, 13.5001], "lat": [52.43, 52.43]}).to_csv(path, index=False)
+    raw = gps.read_gps_table(path)
+    assert list(raw["date"]) == [DAY, DAY + dt.timedelta(days=1)]
+    assert list(raw["time_s"]) == pytest.approx([86_390.0, 5.0])
