@@ -4,7 +4,8 @@ Which days a week reads, its trips from date partitions, the warm start from the
 week, what changed, and the ``current`` pointer.
 
 A city's trips arrive as one folder per day, ``<partitions_dir>/date=YYYY-MM-DD/*.parquet``,
-each file in the trip contract of ``calibration.io``. Week ``W`` (an ISO week, ``2024-W10``)
+each file in the trip contract of ``calibration.io``, or raw GPS points in the contract of
+``calibration.gps`` (recognised by their columns; one kind per week). Week ``W`` (an ISO week, ``2024-W10``)
 reads the weekdays of the ``weeks`` weeks ending with ``W`` and writes everything into
 ``<root_dir>/<city>/<W>/``. The week's calibration becomes the city's current one —
 ``<root_dir>/<city>/current.json`` — only when it succeeded; a week with missing or bad
@@ -23,11 +24,12 @@ from pathlib import Path
 from typing import Any, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
+import numpy as np
 import pandas as pd
 import yaml
 from pydantic import Field, field_validator
 
-from calibration import io
+from calibration import gps, io
 from calibration import parameters as param_space
 from calibration._errors import InputError
 from calibration.baselines import CALIBRATED
@@ -39,6 +41,9 @@ WEEKDAYS: tuple[str, ...] = ("mon", "tue", "wed", "thu", "fri", "sat", "sun")
 WEEK_PATTERN = r"^\d{4}-W(0[1-9]|[1-4]\d|5[0-3])$"
 CURRENT_FILE = "current.json"
 WEEK_DONE_FILE = "week.json"
+PartitionKind = Literal["trips", "gps"]
+# Bounds that reject no fix: a week on an OSM extract has no network to bound its GPS before matching.
+WORLD_LONLAT = (-180.0, -90.0, 180.0, 90.0)
 # Settings a week passes unchanged to its calibration run: the method's, shared with RunConfig.
 RUN_SETTINGS = tuple(MethodSettings.model_fields)
 
@@ -53,7 +58,7 @@ class WeeklyConfig(MethodSettings):
 
     city: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="name used for runs and folders")
     timezone: str = Field("Europe/Berlin", description="the city's IANA time zone; weeks and the schedule use it")
-    partitions_dir: Path = Field(description="folder of date=YYYY-MM-DD/*.parquet trip partitions")
+    partitions_dir: Path = Field(description="folder of date=YYYY-MM-DD/*.parquet partitions: trips or GPS points")
     counts: Path = Field(description="link counts (Parquet, see README)")
     network: Path = Field(description="SUMO .net.xml(.gz) or OpenStreetMap .osm(.gz)")
     root_dir: Path = Field(Path("weeks"), description="each week goes to root_dir/city/ISO week (weeks/lyon/2024-W10/)")
@@ -150,18 +155,51 @@ def land_partitions(trips: pd.DataFrame, out_dir: Path, *, replace: bool = False
     A day that already has a partition is an error naming it, unless ``replace``: a
     feed delivered twice must not double a day's trips.
     """
-    out_dir = Path(out_dir)
     days = sorted(pd.to_datetime(trips["date"]).dt.date.unique())
+    _clear_days(Path(out_dir), days, replace=replace, what="trips")
+    return write_partitions(trips, out_dir)
+
+
+def land_gps_partitions(points: pd.DataFrame, out_dir: Path, *, replace: bool = False) -> list[Path]:
+    """Write GPS fixes (``gps.read_gps_table``'s table) into their days' partitions; return the files written.
+
+    A trip goes whole to the day its first fix is of, so a trip over midnight stays one.
+    A vehicle's trace is cut at local midnight and each day's piece is named
+    ``<vehicle_id>@YYYY-MM-DD``: a fleet's vehicles recur every day, and a week's ids must
+    be unique across its partitions. A day that already has a partition is an error naming
+    it, unless ``replace``.
+    """
+    id_column = _gps_id_column(points)
+    fix_time = _fix_times(points)
+    if id_column == "trip_id":
+        day = fix_time.groupby(points["trip_id"].to_numpy()).transform("min").dt.date
+    else:
+        day = fix_time.dt.date
+    if day.isna().any():
+        row = int(np.flatnonzero(day.isna().to_numpy())[0])
+        msg = (f"GPS row {row} ({id_column}={points[id_column].iloc[row]!r}) has no date or time: it belongs "
+               f"to no day's partition.")
+        raise InputError(msg)
+    if id_column == "vehicle_id":
+        points = points.assign(vehicle_id=points["vehicle_id"] + "@" + day.astype(str))
+    days = sorted(day.unique())
+    out_dir = Path(out_dir)
+    _clear_days(out_dir, days, replace=replace, what="GPS points")
+    return [gps.write_gps_points(out_dir / partition_name(d) / "part.parquet",
+                                 points[(day == d).to_numpy()].reset_index(drop=True)) for d in days]
+
+
+def _clear_days(out_dir: Path, days: Sequence[dt.date], *, replace: bool, what: str) -> None:
+    """Remove the partitions of ``days`` when ``replace``; else raise InputError naming those that exist."""
     there = [d for d in days if any((out_dir / partition_name(d)).glob("*.parquet"))]
     if there and not replace:
         names = ", ".join(partition_name(d) for d in there)
-        msg = (f"{out_dir}: {names} already hold trips; pass --replace to overwrite them "
-               f"(a day's trips delivered twice would count twice).")
+        msg = (f"{out_dir}: {names} already hold data; pass --replace to overwrite them "
+               f"(a day's {what} delivered twice would count twice).")
         raise InputError(msg)
     for day in there:
         for old in (out_dir / partition_name(day)).glob("*.parquet"):
             old.unlink()
-    return write_partitions(trips, out_dir)
 
 
 def feed_coverage(partitions_dir: Path, weekdays: Sequence[str] = WEEKDAYS[:5]) -> dict[str, Any]:
@@ -211,18 +249,35 @@ class WeekTrips:
 
     def record(self) -> dict[str, Any]:
         """Return what was read, for ``input/partitions.json``."""
-        return {"week": self.week, "trips": len(self.trips), "partitions": self.partitions,
+        return {"week": self.week, "kind": "trips", "trips": len(self.trips), "partitions": self.partitions,
                 "missing": [partition_name(d) for d in self.missing_days]}
 
 
-def read_week_trips(partitions_dir: Path, week: str, days: Sequence[dt.date], *,
-                    known_edges: set[str] | None = None, max_missing_days: int = 0) -> WeekTrips:
-    """Return the trips of ``days`` from their partitions, each validated against the trip contract.
+@dataclass(frozen=True)
+class WeekGps:
+    """A week's raw GPS fixes concatenated from its partitions, and what was read.
 
-    Raises InputError naming the partition when more than ``max_missing_days`` days have no
-    partition, when a partition's file breaks the contract (see ``io.read_trips``), when it
-    holds trips of another day, or when two partitions share a trip id.
+    ``points`` has ``gps.read_gps_table``'s columns (the id column, ``date``, ``time_s``,
+    ``lon``, ``lat``, optional ones), in the partitions' order: the matching validates
+    and splits them again, so every rejected trip is listed with its reason.
     """
+
+    week: str
+    points: pd.DataFrame
+    id_column: str
+    partitions: list[dict[str, Any]]
+    missing_days: list[dt.date]
+
+    def record(self) -> dict[str, Any]:
+        """Return what was read, for ``input/partitions.json``."""
+        return {"week": self.week, "kind": "gps", "id_column": self.id_column, "fixes": len(self.points),
+                "trips": sum(p["trips"] for p in self.partitions), "partitions": self.partitions,
+                "missing": [partition_name(d) for d in self.missing_days]}
+
+
+def partition_files(partitions_dir: Path, week: str, days: Sequence[dt.date], *,
+                    max_missing_days: int = 0) -> dict[dt.date, list[Path]]:
+    """Return each day's partition files; raise InputError when the folder or too many days are missing."""
     partitions_dir = Path(partitions_dir)
     if not partitions_dir.is_dir():
         msg = f"week {week}: the partitions folder {partitions_dir} does not exist."
@@ -235,22 +290,96 @@ def read_week_trips(partitions_dir: Path, week: str, days: Sequence[dt.date], *,
                f"{partitions_dir}: {names} missing or empty (up to {max_missing_days} may be missing; "
                f"raise max_missing_days for a holiday). The last good week stays current.")
         raise InputError(msg)
+    return files
+
+
+def file_kind(file: Path) -> PartitionKind | None:
+    """Return what a partition file holds by its columns: ``gps`` points, ``trips``, or None if unreadable."""
+    names = gps.gps_schema_names(file)
+    if names is None:
+        return None
+    return "gps" if gps.is_gps_schema(names) else "trips"
+
+
+def week_kind(files: dict[dt.date, list[Path]], week: str) -> PartitionKind:
+    """Return what a week's partition files hold; raise InputError naming a trip and a GPS partition if both.
+
+    An unreadable file counts as neither: the reader of the week's kind names what is wrong with it.
+    """
+    first: dict[str, str] = {}  # kind → the first partition file of that kind
+    for day, day_files in files.items():
+        for file in day_files:
+            kind = file_kind(file)
+            if kind is not None:
+                first.setdefault(kind, f"{partition_name(day)} ({file.name})")
+    if len(first) > 1:
+        msg = (f"week {week}: partition {first['trips']} holds map-matched trips (an edges column) and "
+               f"partition {first['gps']} raw GPS points (time, lon, lat); the partitions of one week must "
+               f"all be one or the other. The last good week stays current.")
+        raise InputError(msg)
+    return "gps" if "gps" in first else "trips"
+
+
+def read_week(partitions_dir: Path, week: str, days: Sequence[dt.date], *,
+              known_edges: set[str] | None = None, gps_settings: gps.GpsSettings | None = None,
+              bounds_lonlat: tuple[float, float, float, float] | None = None,
+              max_missing_days: int = 0) -> WeekTrips | WeekGps:
+    """Return the week's trips, or its GPS points, from the partitions of ``days``, each partition validated.
+
+    The kind is recognised by the files' columns (see ``week_kind``). GPS is read with
+    ``gps_settings`` (default ``GpsSettings()``) and checked against ``bounds_lonlat``, the
+    network's (default: no bounds, for a network still to be built). Raises InputError
+    naming the partition for missing days, a mix of kinds, a partition that breaks its
+    contract or holds another day's trips or fixes, and an id two partitions share.
+    """
+    files = partition_files(partitions_dir, week, days, max_missing_days=max_missing_days)
+    missing = [day for day in days if not files[day]]
+    if week_kind(files, week) == "gps":
+        points, id_column, record = _read_gps_partitions(files, week, gps_settings or gps.GpsSettings(),
+                                                         bounds_lonlat or WORLD_LONLAT)
+        return WeekGps(week, points, id_column, record, missing)
+    trips, record = _read_trip_partitions(files, week, known_edges)
+    return WeekTrips(week, trips, record, missing)
+
+
+def read_week_trips(partitions_dir: Path, week: str, days: Sequence[dt.date], *,
+                    known_edges: set[str] | None = None, max_missing_days: int = 0) -> WeekTrips:
+    """Return the trips of ``days`` from their partitions, each validated against the trip contract.
+
+    Raises InputError naming the partition when more than ``max_missing_days`` days have no
+    partition, when a partition's file breaks the contract (see ``io.read_trips``), when it
+    holds trips of another day, when two partitions share a trip id, or when the week's
+    partitions hold GPS points (``read_week`` reads both).
+    """
+    found = read_week(partitions_dir, week, days, known_edges=known_edges, max_missing_days=max_missing_days)
+    if not isinstance(found, WeekTrips):
+        msg = f"week {week}: the partitions in {partitions_dir} hold raw GPS points, not map-matched trips."
+        raise InputError(msg)
+    return found
+
+
+def _repeated_id(ids: pd.Series, seen: dict[str, str], week: str, where: str, id_column: str) -> None:
+    """Raise InputError when an id of the partition file ``where`` was in an earlier one; else remember them."""
+    clash = ids[ids.isin(seen)]
+    if len(clash):
+        first = clash.iloc[0]
+        msg = (f"week {week}: partition {where} repeats {id_column} {first!r} of partition {seen[first]} "
+               f"({clash.nunique()} {id_column}(s) in all); {id_column}s must be unique across the week's partitions.")
+        raise InputError(msg)
+    seen.update(dict.fromkeys(ids.unique(), where))
+
+
+def _read_trip_partitions(files: dict[dt.date, list[Path]], week: str,
+                          known_edges: set[str] | None) -> tuple[pd.DataFrame, list[dict[str, Any]]]:
     frames, record = [], []
     seen: dict[str, str] = {}  # trip id → the partition file that had it
-    for day in days:
-        for file in files[day]:
+    for day, day_files in files.items():
+        for file in day_files:
             frame = _read_partition_file(file, week, day, known_edges)
-            clash = frame["trip_id"][frame["trip_id"].isin(seen)]
-            if len(clash):
-                first = clash.iloc[0]
-                msg = (f"week {week}: partition {partition_name(day)} ({file.name}) repeats trip_id {first!r} "
-                       f"of partition {seen[first]} ({len(clash)} trip id(s) in all); trip ids must be unique.")
-                raise InputError(msg)
-            seen.update(dict.fromkeys(frame["trip_id"], f"{partition_name(day)} ({file.name})"))
+            _repeated_id(frame["trip_id"], seen, week, f"{partition_name(day)} ({file.name})", "trip_id")
             frames.append(frame)
             record.append({"partition": partition_name(day), "file": file.name, "trips": len(frame)})
-    trips = pd.concat(frames, ignore_index=True)
-    return WeekTrips(week, trips, record, missing)
+    return pd.concat(frames, ignore_index=True), record
 
 
 def _read_partition_file(file: Path, week: str, day: dt.date, known_edges: set[str] | None) -> pd.DataFrame:
@@ -268,6 +397,85 @@ def _read_partition_file(file: Path, week: str, day: dt.date, known_edges: set[s
                f"({int(other.sum())} row(s) in all). The last good week stays current.")
         raise InputError(msg)
     return frame
+
+
+def _read_gps_partitions(files: dict[dt.date, list[Path]], week: str, settings: gps.GpsSettings,
+                         bounds_lonlat: tuple[float, float, float, float],
+                         ) -> tuple[pd.DataFrame, str, list[dict[str, Any]]]:
+    frames, record = [], []
+    seen: dict[str, str] = {}  # trip or vehicle id → the partition file that had it
+    id_first: tuple[str, str] | None = None  # the week's id column, and the partition that set it
+    for day, day_files in files.items():
+        for file in day_files:
+            where = f"{partition_name(day)} ({file.name})"
+            raw, row = _read_gps_partition_file(file, week, day, settings, bounds_lonlat)
+            id_column = raw.attrs["id_column"]
+            if id_first is None:
+                id_first = (id_column, where)
+            elif id_column != id_first[0]:
+                msg = (f"week {week}: partition {where} identifies its GPS by {id_column} and partition "
+                       f"{id_first[1]} by {id_first[0]}; one week's partitions need one of trip_id or "
+                       f"vehicle_id. The last good week stays current.")
+                raise InputError(msg)
+            _repeated_id(raw[id_column], seen, week, where, id_column)
+            frames.append(raw)
+            record.append({"partition": partition_name(day), "file": file.name, **row})
+    assert id_first is not None  # partition_files leaves at least one day with files
+    return pd.concat(frames, ignore_index=True), id_first[0], record
+
+
+def _read_gps_partition_file(file: Path, week: str, day: dt.date, settings: gps.GpsSettings,
+                             bounds_lonlat: tuple[float, float, float, float]) -> tuple[pd.DataFrame, dict[str, int]]:
+    """Return a partition file's fixes and what it holds: fixes, trips that pass validation, rejected trips."""
+    try:
+        raw = gps.read_gps_table(file, settings)
+    except InputError as exc:
+        msg = f"week {week}: partition {partition_name(day)} is bad: {exc} The last good week stays current."
+        raise InputError(msg) from exc
+    id_column = raw.attrs["id_column"]
+    _check_gps_day(raw, file, week, day, id_column)
+    # The day's trips checked as matching will check them: a partition none of whose trips
+    # could be matched (lon and lat swapped, another city's feed) is bad, not an empty day.
+    valid = gps.validate_points(raw, bounds_lonlat, settings)
+    if valid.n_trips == 0:
+        msg = (f"week {week}: partition {partition_name(day)} ({file}) is bad: none of its "
+               f"{raw[id_column].nunique()} GPS {id_column}(s) passed validation ({valid.rejected_counts()}). "
+               f"The last good week stays current.")
+        raise InputError(msg)
+    row = {"fixes": len(raw), "trips": valid.n_trips, "rejected": len(valid.rejected)}
+    if id_column == "vehicle_id":
+        row["vehicles"] = int(raw["vehicle_id"].nunique())
+    return raw, row
+
+
+def _fix_times(points: pd.DataFrame) -> pd.Series:
+    """Return each fix's local time stamp (``date`` plus ``time_s``, which may run past midnight)."""
+    return pd.to_datetime(points["date"], errors="coerce") + pd.to_timedelta(points["time_s"], unit="s")
+
+
+def _gps_id_column(points: pd.DataFrame) -> str:
+    return points.attrs.get("id_column", "trip_id" if "trip_id" in points.columns else "vehicle_id")
+
+
+def _check_gps_day(raw: pd.DataFrame, file: Path, week: str, day: dt.date, id_column: str) -> None:
+    """Raise InputError naming the row when a trip (or trace) of the file starts on another day.
+
+    A trip belongs to the day it starts, as a trip table's ``date`` is its departure's: its
+    fixes may run past midnight, into the next day but no further.
+    """
+    fix_time = _fix_times(raw)
+    start_day = fix_time.groupby(raw[id_column].to_numpy()).transform("min").dt.normalize()
+    target = pd.Timestamp(day)
+    # a fix without a time is validation's to reject, with its reason
+    bad = fix_time.notna() & ((start_day != target) | (fix_time.dt.normalize() > target + pd.Timedelta(days=1)))
+    if bad.any():
+        i = int(np.flatnonzero(bad.to_numpy())[0])
+        what = "trip" if id_column == "trip_id" else "trace"
+        msg = (f"week {week}: partition {partition_name(day)} ({file}) holds GPS of another day: row {i} "
+               f"({id_column}={raw[id_column].iloc[i]!r}) is a fix of {fix_time.iloc[i]:%Y-%m-%d %H:%M:%S}, "
+               f"its {what} starting on {start_day.iloc[i]:%Y-%m-%d} ({int(bad.sum())} fix(es) in all); a {what} "
+               f"belongs to the partition of the day it starts. The last good week stays current.")
+        raise InputError(msg)
 
 
 # --- the last good week and the warm start ------------------------------------------------

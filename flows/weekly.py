@@ -40,6 +40,8 @@ class WeeklyRun:
 def weekly_recalibration(config: WeeklyConfig, overrides: dict[str, Any] | None = None) -> WeeklyRun:
     """Recalibrate a city on its latest weeks of trips; on success it becomes the current calibration.
 
+    Partitions of raw GPS points are gathered into one GPS file, which the calibration matches first.
+
     ``overrides`` changes a few settings of ``config`` and keeps the rest, e.g. ``{"weeks": 2}``.
     """
     run_states.close_earlier_attempts()

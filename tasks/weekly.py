@@ -1,4 +1,4 @@
-"""Tasks of the weekly recalibration: pick the week, gather its trips, warm-start, compare, publish.
+"""Tasks of the weekly recalibration: pick the week, gather its trips or GPS, warm-start, compare, publish.
 
 None is cached: each is quick, and a retried run must read the partitions as they are
 now. The calibration they feed caches every step by content, so an unchanged week
@@ -13,7 +13,7 @@ from pathlib import Path
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from calibration import io, network, weekly
+from calibration import gps, io, network, weekly
 from calibration.config import RunConfig
 from calibration.weekly import WeeklyConfig
 from tasks.inputs import OSM_SUFFIXES
@@ -29,20 +29,30 @@ def resolve_week(config: WeeklyConfig, scheduled_start: dt.datetime) -> str:
 
 @task(cache_policy=NO_CACHE)
 def gather_trips(config: WeeklyConfig, week: str) -> Path:
-    """Validate the week's partitions and write their trips as the week's input; return that file."""
-    known = None
+    """Validate the week's partitions and write them as the week's input; return that file.
+
+    Trip partitions give ``input/trips.parquet``; GPS partitions ``input/gps_points.parquet``,
+    which the calibration matches first (in chunks, cached) as it would any GPS ``trips``.
+    """
+    known, bounds = None, None
     if not str(config.network).endswith(OSM_SUFFIXES):
-        known = set(network.read_network(config.network).edges.index)
+        net = network.read_network(config.network)
+        known, bounds = set(net.edges.index), gps.network_bounds_lonlat(net.edges["shape_lonlat"])
     days = weekly.window_days(week, config.weeks, config.weekdays)
-    found = weekly.read_week_trips(config.partitions_dir, week, days, known_edges=known,
-                                   max_missing_days=config.max_missing_days)
+    found = weekly.read_week(config.partitions_dir, week, days, known_edges=known,
+                             gps_settings=config.matching.gps_settings(), bounds_lonlat=bounds,
+                             max_missing_days=config.max_missing_days)
+    logger = get_run_logger()
     if found.missing_days:
-        get_run_logger().warning("week %s: no partition for %s", week,
-                                 ", ".join(weekly.partition_name(d) for d in found.missing_days))
+        logger.warning("week %s: no partition for %s", week,
+                       ", ".join(weekly.partition_name(d) for d in found.missing_days))
     input_dir = config.week_dir(week) / "input"
     io.write_json(input_dir / "partitions.json", found.record())
-    get_run_logger().info("week %s: %d trips from %d partition file(s)", week, len(found.trips),
-                          len(found.partitions))
+    if isinstance(found, weekly.WeekGps):
+        logger.info("week %s: %d GPS fixes of %d trips from %d partition file(s), to be matched", week,
+                    len(found.points), found.record()["trips"], len(found.partitions))
+        return gps.write_gps_points(input_dir / "gps_points.parquet", found.points)
+    logger.info("week %s: %d trips from %d partition file(s)", week, len(found.trips), len(found.partitions))
     return io.write_trips(input_dir / "trips.parquet", found.trips)
 
 

@@ -6,10 +6,11 @@ import datetime as dt
 import json
 from zoneinfo import ZoneInfo
 
+import numpy as np
 import pandas as pd
 import pytest
 
-from calibration import io, weekly
+from calibration import gps, io, weekly
 from calibration._errors import InputError
 from calibration.config import SupplyConfig
 from calibration.weekly import WeeklyConfig
@@ -183,3 +184,134 @@ def test_the_week_summary_quotes_the_evaluated_model_not_spsas_loss(tmp_path):
     text = weekly.changes_markdown(weekly.compare_weeks(summary, None), "c")
     assert "| travel-time MSE (s²) | 366 |" in text and "351" not in text
     assert "| meso_tauff (s) | 1.38 |" in text and "| min_gap (m) | 2.3 |" in text
+
+
+# --- partitions of raw GPS points --------------------------------------------------------
+
+GPS_DAYS = [dt.date(2026, 11, 2), dt.date(2026, 11, 3), dt.date(2026, 11, 4)]
+
+
+def _gps_trip(trip_id: str, day: dt.date, *, t0_s: float = 28_800.0, n: int = 10,
+              id_column: str = "trip_id") -> pd.DataFrame:
+    """A straight eastward trip in Adlershof: ``n`` fixes 5 s apart at 10 m/s from ``t0_s`` (s since midnight)."""
+    t = t0_s + 5.0 * np.arange(n)
+    lon = 13.52 + np.rad2deg(10.0 * (t - t0_s) / (gps.EARTH_RADIUS_M * np.cos(np.deg2rad(52.43))))
+    return pd.DataFrame({id_column: trip_id, "date": day, "time": t, "lon": lon, "lat": 52.43})
+
+
+@pytest.fixture()
+def gps_feed(tmp_path):
+    """A GPS feed of two trips a day on 2, 3 and 4 November 2026, one of 2 November running past midnight."""
+    frames = [_gps_trip(f"g{i}{k}", day, t0_s=28_800.0 + 3600 * k) for i, day in enumerate(GPS_DAYS)
+              for k in range(2)]
+    frames[1] = _gps_trip("g01", GPS_DAYS[0], t0_s=86_400.0 - 20)  # 23:59:40, on into 3 November
+    feed = tmp_path / "feed.parquet"
+    pd.concat(frames, ignore_index=True).to_parquet(feed)
+    return feed
+
+
+@pytest.fixture()
+def gps_partitioned(gps_feed, tmp_path):
+    weekly.land_gps_partitions(gps.read_gps_table(gps_feed), tmp_path / "partitions")
+    return tmp_path / "partitions"
+
+
+def test_gps_partitions_are_recognised_by_their_columns_and_read_as_one_gps_table(gps_partitioned, adlershof):
+    files = weekly.partition_files(gps_partitioned, "2026-W45", GPS_DAYS)
+    assert [weekly.file_kind(f) for day in GPS_DAYS for f in files[day]] == ["gps"] * 3
+    assert weekly.week_kind(files, "2026-W45") == "gps"
+    bounds = gps.network_bounds_lonlat(adlershof.edges["shape_lonlat"])
+    found = weekly.read_week(gps_partitioned, "2026-W45", GPS_DAYS, bounds_lonlat=bounds)
+    assert isinstance(found, weekly.WeekGps) and found.id_column == "trip_id"
+    assert sorted(found.points["trip_id"].unique()) == ["g00", "g01", "g10", "g11", "g20", "g21"]
+    record = found.record()
+    assert record["kind"] == "gps" and record["fixes"] == 60 and record["trips"] == 6
+    assert [(p["partition"], p["fixes"], p["trips"], p["rejected"]) for p in record["partitions"]] == [
+        ("date=2026-11-02", 20, 2, 0), ("date=2026-11-03", 20, 2, 0), ("date=2026-11-04", 20, 2, 0)]
+    # the gathered fixes, written, are GPS points again, each trip with its own day
+    gathered = gps.write_gps_points(gps_partitioned.parent / "week.parquet", found.points)
+    assert gps.is_gps_points(gathered)
+    again = gps.read_gps_table(gathered)
+    assert len(again) == 60 and again.groupby("trip_id")["date"].min()["g01"] == GPS_DAYS[0]
+    with pytest.raises(InputError, match="hold raw GPS points, not map-matched trips"):
+        weekly.read_week_trips(gps_partitioned, "2026-W45", GPS_DAYS)
+
+
+def test_a_week_mixing_trip_and_gps_partitions_fails_naming_both(partitioned, gps_feed):
+    folder, days = partitioned
+    tuesday = gps.read_gps_table(gps_feed)
+    tuesday = tuesday[tuesday["trip_id"].isin(["g10", "g11"])]
+    weekly.land_gps_partitions(tuesday, folder, replace=True)
+    files = weekly.partition_files(folder, "2026-W45", days)
+    assert [weekly.file_kind(f) for day in days for f in files[day]] == ["trips", "gps", "trips"]
+    mixed = (r"week 2026-W45: partition date=2026-11-02 \(part.parquet\) holds map-matched trips .* partition "
+             r"date=2026-11-03 \(part.parquet\) raw GPS points .*; the partitions of one week must all be one")
+    with pytest.raises(InputError, match=mixed):
+        weekly.read_week(folder, "2026-W45", days)
+    # an unreadable file is neither kind: the week's own reader names it
+    (folder / "date=2026-11-04" / "part.parquet").write_text("not parquet")
+    assert weekly.file_kind(folder / "date=2026-11-04" / "part.parquet") is None
+
+
+def test_a_gps_partition_with_another_days_fix_a_repeated_id_or_no_valid_trip_is_bad(gps_partitioned):
+    folder = gps_partitioned
+    extra = folder / "date=2026-11-03" / "extra.parquet"
+    # a trip of 2 November in the partition of 3 November
+    _gps_trip("late", GPS_DAYS[0]).to_parquet(extra)
+    with pytest.raises(InputError, match=r"partition date=2026-11-03 \(.*extra.parquet\) holds GPS of another day: "
+                                         r"row 0 \(trip_id='late'\) is a fix of 2026-11-02 08:00:00, its trip "
+                                         r"starting on 2026-11-02 \(10 fix\(es\) in all\)"):
+        weekly.read_week(folder, "2026-W45", GPS_DAYS)
+    # a trip that starts on its day but has a fix two days on
+    late = _gps_trip("late", GPS_DAYS[1])
+    late.loc[9, "time"] += 2 * 86_400.0
+    late.to_parquet(extra)
+    with pytest.raises(InputError, match=r"row 9 \(trip_id='late'\) is a fix of 2026-11-05 08:00:45"):
+        weekly.read_week(folder, "2026-W45", GPS_DAYS)
+    # a trip id of another partition
+    _gps_trip("g00", GPS_DAYS[1]).to_parquet(extra)
+    with pytest.raises(InputError, match=r"partition date=2026-11-03 \(extra.parquet\) repeats trip_id 'g00' of "
+                                         r"partition date=2026-11-02 \(part.parquet\)"):
+        weekly.read_week(folder, "2026-W45", GPS_DAYS)
+    # lon and lat swapped: not one trip could be matched
+    swapped = _gps_trip("swapped", GPS_DAYS[1])
+    swapped[["lon", "lat"]] = swapped[["lat", "lon"]].to_numpy()
+    swapped.to_parquet(extra)
+    bounds = (13.50, 52.42, 13.56, 52.45)
+    with pytest.raises(InputError, match=r"partition date=2026-11-03 \(.*extra.parquet\) is bad: none of its 1 GPS "
+                                         r"trip_id\(s\) passed validation \(\{.fixes far outside"):
+        weekly.read_week(folder, "2026-W45", GPS_DAYS, bounds_lonlat=bounds)
+    # a column missing: the GPS contract's message, naming the partition
+    _gps_trip("nolat", GPS_DAYS[1]).drop(columns="lat").assign(edgy=1).to_parquet(extra)
+    assert weekly.file_kind(extra) == "trips"  # no lat: not GPS, so the week mixes kinds
+    with pytest.raises(InputError, match="holds map-matched trips"):
+        weekly.read_week(folder, "2026-W45", GPS_DAYS)
+    _gps_trip("bad", GPS_DAYS[1]).assign(lon="east").to_parquet(extra)
+    with pytest.raises(InputError, match=r"partition date=2026-11-03 is bad: .*extra.parquet: column 'lon' has type"):
+        weekly.read_week(folder, "2026-W45", GPS_DAYS)
+
+
+def test_a_gps_feed_lands_by_the_day_each_trip_starts_and_vehicle_traces_by_day(gps_feed, tmp_path):
+    folder = tmp_path / "partitions"
+    points = gps.read_gps_table(gps_feed)
+    written = weekly.land_gps_partitions(points, folder)
+    assert [p.parent.name for p in written] == ["date=2026-11-02", "date=2026-11-03", "date=2026-11-04"]
+    # the trip past midnight stays whole, in the partition of the day it started
+    monday = gps.read_gps_table(written[0])
+    assert sorted(monday["trip_id"].unique()) == ["g00", "g01"] and (monday["trip_id"] == "g01").sum() == 10
+    # a day delivered twice is refused, naming it, unless replaced
+    with pytest.raises(InputError, match=r"date=2026-11-02 already hold data; pass --replace .*GPS points"):
+        weekly.land_gps_partitions(points[points["trip_id"] == "g00"], folder)
+    weekly.land_gps_partitions(points[points["trip_id"] == "g00"], folder, replace=True)
+    assert set(gps.read_gps_table(written[0])["trip_id"]) == {"g00"}
+    assert weekly.feed_coverage(folder)["days"] == GPS_DAYS
+    # a fleet's vehicle recurs every day: its trace is cut at midnight, each day's piece named by its day
+    fleet = pd.concat([_gps_trip("v1", GPS_DAYS[0], t0_s=86_400.0 - 20, id_column="vehicle_id"),
+                       _gps_trip("v1", GPS_DAYS[1], t0_s=36_000.0, id_column="vehicle_id")], ignore_index=True)
+    fleet.to_parquet(tmp_path / "fleet.parquet")
+    landed = weekly.land_gps_partitions(gps.read_gps_table(tmp_path / "fleet.parquet"), tmp_path / "fleet")
+    assert [(p.parent.name, sorted(gps.read_gps_table(p)["vehicle_id"].unique())) for p in landed] == [
+        ("date=2026-11-02", ["v1@2026-11-02"]), ("date=2026-11-03", ["v1@2026-11-03"])]
+    found = weekly.read_week(tmp_path / "fleet", "2026-W45", GPS_DAYS[:2])
+    assert isinstance(found, weekly.WeekGps) and found.id_column == "vehicle_id"
+    assert [(p["fixes"], p["vehicles"]) for p in found.partitions] == [(4, 1), (16, 1)]

@@ -4,7 +4,8 @@ Week 2024-W10 holds the twin's two days (Monday and Tuesday); week 2024-W11 the 
 a week later. The first week calibrates from the configured start and becomes current; a
 bad partition in the second week fails naming it and week 1 stays current; once the
 partition is fixed, the second week warm-starts SPSA from week 1's calibrated parameters,
-compares itself with week 1 and becomes current.
+compares itself with week 1 and becomes current. A week landed from the twin's raw GPS is
+matched inside the week's calibration and calibrates on the matched trips.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from calibration import io, weekly
+from calibration import gps, io, weekly
 from calibration import parameters as param_space
 from calibration._errors import InputError
 from calibration.weekly import WeeklyConfig
@@ -109,3 +110,37 @@ def test_a_missing_day_fails_naming_its_partition(prefect_harness, weekly_case):
     with pytest.raises(InputError, match=r"week 2024-W10: 1 of the 2 days .* date=2024-03-05 missing"):
         weekly_recalibration(config.model_copy(update={"week": "2024-W10"}))
     assert not (config.city_dir / "current.json").exists()
+
+
+def test_a_week_of_gps_partitions_is_matched_then_calibrated(prefect_harness, small_twin, weekly_case, tmp_path):
+    from flows.weekly import weekly_recalibration
+
+    config, _, _ = weekly_case
+    # the twin's probes' raw GPS, landed as `trajcal partitions` lands a city's daily GPS feed
+    partitions = tmp_path / "gps_partitions"
+    landed = weekly.land_gps_partitions(gps.read_gps_table(small_twin / "input" / "gps_points.parquet"), partitions)
+    assert [p.parent.name for p in landed] == ["date=2024-03-04", "date=2024-03-05"]
+    config = config.model_copy(update={"partitions_dir": partitions, "week": "2024-W10"})
+
+    run = weekly_recalibration(config)
+
+    w10 = run.output_dir
+    assert run.current["week"] == "2024-W10" and _current(config) == "2024-W10"
+    read = json.loads((w10 / "input" / "partitions.json").read_text())
+    assert read["kind"] == "gps" and [p["partition"] for p in read["partitions"]] == [
+        "date=2024-03-04", "date=2024-03-05"]
+    assert all(p["fixes"] > 1000 and p["trips"] > 100 for p in read["partitions"])
+    # the week's GPS went to the calibration as its trips, and the calibration matched it
+    run_config = yaml.safe_load((w10 / "config.yaml").read_text())
+    assert run_config["trips"] == str(w10 / "input" / "gps_points.parquet")
+    summary = json.loads((w10 / "matching" / "matching.json").read_text())
+    assert summary["points"] == read["fixes"] and summary["trips_valid"] == read["trips"]
+    matched = io.read_trips(w10 / "matching" / "matched_trips.parquet")
+    truth = io.read_trips(small_twin / "input" / "trips.parquet")
+    assert len(matched) == summary["trips_matched"] >= 0.97 * len(truth)
+    # the calibration and its comparison ran on the matched trips
+    manifest = json.loads((w10 / "manifest.json").read_text())
+    assert manifest["trips"] == {"observed": len(matched), "days": 2}
+    changes = json.loads((w10 / "changes.json").read_text())
+    assert changes["fit"]["observed_trips"]["this_week"] == len(matched)
+    assert (w10 / "report.html").exists()
