@@ -147,9 +147,7 @@ def _stop_runs(args: argparse.Namespace) -> int:
 
 
 def _partitions(args: argparse.Namespace) -> int:
-    import pandas as pd
-
-    from calibration import io, network, weekly
+    from calibration import gps, weekly
     from calibration.config import load_config
 
     config = load_config(Path(args.config)) if args.config else None
@@ -159,14 +157,21 @@ def _partitions(args: argparse.Namespace) -> int:
         out = Path(config.trips).parent / "partitions"
     else:
         raise TrajcalError("trajcal partitions needs --out (the partitions folder) or --config (the city's file).")
-    known = None
-    if config is not None and not str(config.network).endswith((".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")):
-        known = set(network.read_network(config.network).edges.index)
-    trips = pd.concat([io.read_trips(Path(f), known_edges=known) for f in args.trips], ignore_index=True)
-    written = weekly.land_partitions(trips, out, replace=args.replace)
-    counts = trips.groupby("date").size()
-    for file, (day, n) in zip(written, counts.items(), strict=True):
-        print(f"  {weekly.partition_name(day)}: {n:,} trips ({file})")
+    # One kind per delivery, by the files' columns, as the weekly run reads one kind per week
+    # (a CSV can only be GPS: its reader then names a missing column).
+    kinds = {Path(f): "GPS points" if gps.is_gps_points(Path(f)) or Path(f).suffix.lower() == ".csv" else "trips"
+             for f in args.trips}
+    if len(set(kinds.values())) > 1:
+        gps_file = next(f for f, k in kinds.items() if k == "GPS points")
+        trip_file = next(f for f, k in kinds.items() if k == "trips")
+        raise TrajcalError(f"{gps_file} holds raw GPS points and {trip_file} map-matched trips; land one kind "
+                           f"at a time (a week's partitions must all be one or the other).")
+    if "GPS points" in kinds.values():
+        written = _land_gps(args, config, out)
+    else:
+        written = _land_trips(args, config, out)
+    for file, line in written:
+        print(f"  {file.parent.name}: {line} ({file})")
     weekdays = [d.strip() for d in args.weekdays.split(",") if d.strip()]
     coverage = weekly.feed_coverage(out, weekdays)
     complete = coverage["complete_weeks"]
@@ -176,6 +181,49 @@ def _partitions(args: argparse.Namespace) -> int:
     if advice:
         print(f"  {advice}")
     return 0
+
+
+def _land_trips(args: argparse.Namespace, config, out: Path) -> list[tuple[Path, str]]:
+    """Return the trip partitions written from ``args.trips``, each with what it holds."""
+    import pandas as pd
+
+    from calibration import io, network, weekly
+
+    known = None
+    if config is not None and not str(config.network).endswith((".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")):
+        known = set(network.read_network(config.network).edges.index)
+    trips = pd.concat([io.read_trips(Path(f), known_edges=known) for f in args.trips], ignore_index=True)
+    written = weekly.land_partitions(trips, out, replace=args.replace)
+    counts = trips.groupby("date").size()
+    return [(file, f"{n:,} trips") for file, n in zip(written, counts, strict=True)]
+
+
+def _land_gps(args: argparse.Namespace, config, out: Path) -> list[tuple[Path, str]]:
+    """Return the GPS partitions written from ``args.trips`` (Parquet or CSV), each with what it holds."""
+    import pandas as pd
+    import pyarrow.parquet as pq
+
+    from calibration import gps, weekly
+    from calibration.config import MatchingConfig
+
+    # The configuration's time zone for time stamps (matching.timezone), so days are local as in matching.
+    settings = (config.matching if config is not None else MatchingConfig()).gps_settings()
+    tables = [gps.read_gps_table(Path(f), settings) for f in args.trips]
+    id_columns = {t.attrs["id_column"] for t in tables}
+    if len(id_columns) > 1:
+        raise TrajcalError(f"the GPS files {', '.join(args.trips)} mix trip_id and vehicle_id; land them "
+                           f"with one id column (a week's partitions need one of them).")
+    points = pd.concat(tables, ignore_index=True)
+    points.attrs["id_column"] = id_columns.pop()
+    written = weekly.land_gps_partitions(points, out, replace=args.replace)
+    id_column = points.attrs["id_column"]
+    lines = []
+    for file in written:
+        # partitioning=None: the folder's date=… name is not a column to add
+        ids = pq.read_table(file, columns=[id_column], partitioning=None).column(id_column).to_pandas()
+        lines.append(f"{len(ids):,} GPS fixes of {ids.nunique():,} "
+                     f"{'trips' if id_column == 'trip_id' else 'vehicle traces'}")
+    return list(zip(written, lines, strict=True))
 
 
 def _match(args: argparse.Namespace) -> int:
@@ -259,10 +307,12 @@ def build_parser() -> argparse.ArgumentParser:
     deploy.add_argument("--max-missing-days", type=int, default=0, help="days without a partition a week tolerates")
     deploy.set_defaults(func=_deploy)
 
-    part = sub.add_parser("partitions", help="land a daily trip feed in the weekly run's date partitions")
-    part.add_argument("trips", nargs="+", help="Parquet file(s) of map-matched trips (the trip contract), any days")
+    part = sub.add_parser("partitions", help="land a daily trip or GPS feed in the weekly run's date partitions")
+    part.add_argument("trips", nargs="+", help="Parquet file(s) of map-matched trips (the trip contract), or "
+                                               "Parquet or CSV file(s) of raw GPS points; any days")
     part.add_argument("--config", help="the city's YAML: partitions go to partitions/ beside its trips file, "
-                                       "and the trips are checked against its network")
+                                       "trips are checked against its network, GPS time stamps read in "
+                                       "its matching.timezone")
     part.add_argument("--out", help="the partitions folder (default: from --config)")
     part.add_argument("--replace", action="store_true", help="overwrite days that already have a partition")
     part.add_argument("--weeks", type=int, default=4,
