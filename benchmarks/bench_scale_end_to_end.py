@@ -100,12 +100,24 @@ def main() -> None:
     parser.add_argument("--city", type=Path, default=Path("/tmp/trajcal-scale/city"))
     parser.add_argument("--fresh", action="store_true", help="remove the city's run and cache folders first")
     parser.add_argument("--skip-cached", action="store_true", help="no second, cached run")
+    parser.add_argument("--floors", action="store_true",
+                        help="keep the twin's truth_dir: also simulate the floors (the reference day's truth and "
+                             "each other day's, with its rerouting drivers), which a real city has not")
     parser.add_argument("--results", type=Path, default=RESULTS)
     args = parser.parse_args()
 
     from calibration.config import load_config
 
     config_file = args.city / "config.yaml"
+    if not args.floors:
+        # A city's own configuration: no truth to score floors against (they are the twin's yardstick,
+        # one truth-model SUMO run per probe day, not part of a city's weekly job).
+        from calibration.config import dump_config
+        from calibration.io import write_text
+
+        city_file = args.city / "config_city.yaml"
+        write_text(city_file, dump_config(load_config(config_file).model_copy(update={"truth_dir": None})))
+        config_file = city_file
     config = load_config(config_file)
     out_dir, cache_dir = Path(config.output_dir), Path(config.cache_dir)
     if args.fresh:
@@ -150,7 +162,9 @@ def main() -> None:
         },
         "end_to_end": {
             "started": started,
-            "command": f"nice -n 10 .venv/bin/python benchmarks/bench_scale_end_to_end.py --city {args.city}",
+            "command": f"nice -n 10 .venv/bin/python benchmarks/bench_scale_end_to_end.py --city {args.city}"
+                       + (" --floors" if args.floors else ""),
+            "floors": args.floors,
             "load_average_at_start": load_start, "load_average_at_end": os.getloadavg(),
             "first_run": first, "cached_run": cached, "sumo": sumo,
             "sumo_peak_rss_mb": profile.get("sumo_peak_rss_mb"),
