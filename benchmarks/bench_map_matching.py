@@ -243,6 +243,20 @@ def side_by_side(points: pd.DataFrame, net_file: Path, graph: mm.MatchGraph, tru
     return out
 
 
+def _validate_and_match(path: Path, net_file: Path, folder: Path) -> tuple[mm.MatchResult, float, float]:
+    """Return the match of the GPS file on two workers, the validation's and the whole wall time (s)."""
+    start = time.perf_counter()
+    raw = gps.read_gps_table(path)
+    bounds = gps.network_bounds_lonlat(read_network(net_file).edges["shape_lonlat"])
+    valid = gps.validate_points(raw, bounds)
+    del raw
+    validate_s = time.perf_counter() - start
+    result = mm.match_trips_parallel(valid.points, net_file, mm.MatchSettings(gps_error_m=10.0),
+                                     cache_dir=folder / "tables_week", workers=2, chunk_trips=5000,
+                                     progress=lambda m: print(f"  {m}", flush=True))
+    return result, validate_s, time.perf_counter() - start
+
+
 def week_scale(twin: Path, folder: Path, target_points: int) -> dict:
     """Return the wall time and peak RSS of validating and matching >= target_points fixes on two workers."""
     net_file = twin / "input" / "network.net.xml"
@@ -258,16 +272,7 @@ def week_scale(twin: Path, folder: Path, target_points: int) -> dict:
     n_points = len(points)
     del points
     print(f"week scale: {n_points:,} fixes", flush=True)
-    start = time.perf_counter()
-    raw = gps.read_gps_table(path)
-    bounds = gps.network_bounds_lonlat(read_network(net_file).edges["shape_lonlat"])
-    valid = gps.validate_points(raw, bounds)
-    del raw
-    validate_s = time.perf_counter() - start
-    result = mm.match_trips_parallel(valid.points, net_file, mm.MatchSettings(gps_error_m=10.0),
-                                     cache_dir=folder / "tables_week", workers=2, chunk_trips=5000,
-                                     progress=lambda m: print(f"  {m}", flush=True))
-    wall_s = time.perf_counter() - start
+    result, validate_s, wall_s = _validate_and_match(path, net_file, folder)
     self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     worker_mb = result.worker_peak_rss_mb  # measured in the workers themselves
     usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
@@ -301,16 +306,7 @@ def week_scale_city(city: Path, folder: Path, n_days: int) -> dict:
     c0 = sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
                                                resource.getrusage(resource.RUSAGE_CHILDREN)))
     load_start = os.getloadavg()
-    start = time.perf_counter()
-    raw = gps.read_gps_table(path)
-    bounds = gps.network_bounds_lonlat(read_network(net_file).edges["shape_lonlat"])
-    valid = gps.validate_points(raw, bounds)
-    del raw
-    validate_s = time.perf_counter() - start
-    result = mm.match_trips_parallel(valid.points, net_file, mm.MatchSettings(gps_error_m=10.0),
-                                     cache_dir=folder / "tables_week", workers=2, chunk_trips=5000,
-                                     progress=lambda m: print(f"  {m}", flush=True))
-    wall_s = time.perf_counter() - start
+    result, validate_s, wall_s = _validate_and_match(path, net_file, folder)
     self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     worker_mb = result.worker_peak_rss_mb
     cpu_s = sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
