@@ -173,6 +173,7 @@ class RoadTable:
     pred: np.ndarray
     n_edges: int
     bound_m: float
+    _pred: dict[int, int] | None = field(default=None, repr=False, compare=False)
 
     def lookup(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
         """Return the road cost of each pair (inf where beyond the bound or not drivable)."""
@@ -183,14 +184,15 @@ class RoadTable:
 
     def path(self, src: int, dst: int) -> list[int] | None:
         """Return the edges after ``src`` up to and including ``dst``, or None if not in the table."""
+        if self._pred is None:  # a dict reads one entry many times faster than a searchsorted call
+            self._pred = dict(zip(self.key.tolist(), self.pred.tolist(), strict=True))
+        pred, n = self._pred, self.n_edges
         out = [dst]
         e = dst
         for _ in range(10_000):
-            k = src * self.n_edges + e
-            at = int(np.searchsorted(self.key, k))
-            if at >= len(self.key) or self.key[at] != k:
+            p = pred.get(src * n + e)
+            if p is None:
                 return None
-            p = int(self.pred[at])
             if p == src:
                 return out[::-1]
             out.append(p)
