@@ -95,6 +95,44 @@ def sumo_evaluations(profile: dict[str, Any]) -> dict[str, Any]:
             "sumo_runs_all": profile["sumo_runs"]}
 
 
+def _batch(record: dict[str, Any]) -> str | None:
+    """Return which batch of side-by-side SUMO runs a task run belongs to (None: not a SUMO evaluation)."""
+    run = record["run"]
+    if record["stage"] == "simulate_scenario":
+        return "scenarios"
+    if not run.startswith("evaluate-"):
+        return None
+    kind = run.split("-")[1]  # screen, k<N> (k0 holds the step gain's estimates), verify
+    return kind
+
+
+def cost_model(profile: dict[str, Any], workers: tuple[int, ...] = (1, 2, 4, 16)) -> dict[str, Any]:
+    """Return the calibration's wall time predicted for other numbers of SUMO workers, from its profile.
+
+    A batch of n runs side by side (the screening, each SPSA iteration, the verification, the
+    scenarios) takes ceil(n / W) rounds of its median run on W workers; the rest of the run
+    (demand, writing, Prefect) is what the measured wall time leaves when the batches' own
+    spans are taken out. SPSA's iterations follow one another: each holds 2q runs (q = 1 by
+    default), so workers beyond 2q shorten only the screening, the step gain's estimates, the
+    verification and the scenarios, unless q is raised with them.
+    """
+    import math
+
+    batches: dict[str, list[dict[str, Any]]] = {}
+    for r in profile["runs"]:
+        key = _batch(r)
+        if key is not None and r["sumo_runs"]:
+            batches.setdefault(key, []).append(r)
+    span = {k: max(r["begin_s"] + r["wall_s"] for r in rs) - min(r["begin_s"] for r in rs) for k, rs in batches.items()}
+    median = {k: statistics.median(r["wall_s"] for r in rs) for k, rs in batches.items()}
+    rest_s = profile["wall_s"] - sum(span.values())
+    predicted = {str(w): round(rest_s + sum(math.ceil(len(rs) / w) * median[k] for k, rs in batches.items()))
+                 for w in workers}
+    return {"batches": {k: len(rs) for k, rs in batches.items()}, "rest_s": round(rest_s, 1),
+            "median_run_s": round(statistics.median(r["wall_s"] for rs in batches.values() for r in rs), 1),
+            "predicted_calibrate_s": predicted, "measured_calibrate_s": round(profile["wall_s"], 1)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--city", type=Path, default=Path("/tmp/trajcal-scale/city"))
@@ -131,6 +169,7 @@ def main() -> None:
     first = run_calibrate(config_file, args.city / "calibrate.log", env)
     print(f"calibrate: {first['wall_s']:.0f} s, peak RSS {first['peak_rss_mb']:,} MB", flush=True)
     profile = json.loads((out_dir / "profile.json").read_text())
+    shutil.copy(out_dir / "profile.json", args.city / "profile-first-run.json")  # the cached run rewrites it
     metrics = json.loads((out_dir / "metrics.json").read_text())
     spsa = json.loads((out_dir / "supply" / "calibrated_parameters.json").read_text())
     cached: dict[str, Any] = {}
@@ -154,6 +193,7 @@ def main() -> None:
         "peak_rss_mb": first["peak_rss_mb"],
         "stages_s": {k: round(v, 1) for k, v in profile["stages_s"].items()},
         "evaluations": sumo["evaluations"],
+        "cost_model": cost_model(profile),
         "calibration": {
             **scenarios,
             "ratios": {f"method_over_{k}": mse["method"] / mse[k] for k in mse if k != "method" and mse[k]},
