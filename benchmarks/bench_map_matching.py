@@ -41,9 +41,11 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from calibration import gps, io  # noqa: E402
 from calibration import map_matching as mm  # noqa: E402
@@ -284,46 +286,81 @@ def week_scale(twin: Path, folder: Path, target_points: int) -> dict:
             "cpu_s": round(sum(u.ru_utime + u.ru_stime for u in usage), 1)}
 
 
+def _match_in_child(path: str, net_file: str, folder: str, out: str) -> None:
+    """Validate and match in a process of its own (as `trajcal match` would); pickle what came out."""
+    import pickle
+
+    result, validate_s, wall_s = _validate_and_match(Path(path), Path(net_file), Path(folder))
+    cpu = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    with open(out, "wb") as handle:
+        pickle.dump({"result": result, "validate_s": validate_s, "wall_s": wall_s,
+                     "cpu_s": sum(u.ru_utime + u.ru_stime for u in cpu)}, handle)
+
+
 def week_scale_city(city: Path, folder: Path, n_days: int) -> dict:
     """Return validating and matching a week of a city's probes on two workers: time, memory, accuracy.
 
     The probes of the city's first ``n_days`` days (its true routes and exit times) as raw
-    GPS at 5 s, σ = 10 m, with the twin's outliers, dropouts and gaps.
+    GPS at 5 s, σ = 10 m, with the twin's outliers, dropouts and gaps (kept beside the city's
+    inputs, so a second run skips the synthesis). Validation and matching run in a fresh
+    process; the summed resident memory of it and its workers is sampled every 0.5 s.
     """
+    import multiprocessing
+    import pickle
+    import threading
+
+    from bench_scale_end_to_end import _tree_rss_mb
+
     net_file = city / "input" / "network.net.xml"
     truth = io.read_trips(city / "input" / "trips.parquet")
     days = sorted(truth["date"].unique())[:n_days]
     truth = truth[truth["date"].isin(days)].reset_index(drop=True)
     graph = mm.build_graph(net_file)
-    start = time.perf_counter()
-    points = synthesize_gps(truth, graph, GpsTraceSpec(interval_s=5.0, noise_m=10.0, seed=7))
-    synth_s = time.perf_counter() - start
-    path = gps.write_gps_points(folder / "week.parquet", points)
-    n_points = len(points)
-    del points
+    path = city / f"week_gps_{len(days)}d_5s.parquet"
+    synth_s = None
+    if not path.exists():
+        start = time.perf_counter()
+        gps.write_gps_points(path, synthesize_gps(truth, graph, GpsTraceSpec(interval_s=5.0, noise_m=10.0, seed=7)))
+        synth_s = round(time.perf_counter() - start, 1)
+    n_points = pq.ParquetFile(path).metadata.num_rows
     print(f"week scale: {len(truth):,} probe trips over {len(days)} days, {n_points:,} fixes "
-          f"(synthesised in {synth_s:.0f} s)", flush=True)
-    c0 = sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
-                                               resource.getrusage(resource.RUSAGE_CHILDREN)))
+          f"(synthesised in {synth_s} s)", flush=True)
     load_start = os.getloadavg()
-    result, validate_s, wall_s = _validate_and_match(path, net_file, folder)
-    self_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    worker_mb = result.worker_peak_rss_mb
-    cpu_s = sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
-                                                  resource.getrusage(resource.RUSAGE_CHILDREN))) - c0
+    out = folder / "week_result.pkl"
+    child = multiprocessing.get_context("spawn").Process(
+        target=_match_in_child, args=(str(path), str(net_file), str(folder), str(out)))
+    child.start()
+    peak = [0.0]
+
+    def sample() -> None:
+        while child.is_alive():
+            peak[0] = max(peak[0], _tree_rss_mb(child.pid))
+            time.sleep(0.5)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    child.join()
+    sampler.join()
+    if child.exitcode:
+        sys.exit(f"the week's matching failed (exit {child.exitcode})")
+    with open(out, "rb") as handle:
+        done = pickle.load(handle)
+    result = done["result"]
     scores = route_scores(result.trips, truth.set_index("trip_id"), read_network(net_file).edges["length_m"])
     return {"points": int(n_points), "trips": len(truth), "days": len(days), "city": str(city),
-            "edges": len(graph.edge_ids), "wall_s": round(wall_s, 1), "validate_s": round(validate_s, 1),
-            "match_s": round(result.match_s, 1), "table_build_s": round(result.table_build_s, 1),
-            "table_bound_m": result.table_bound_m, "trips_matched": len(result.trips),
-            "points_per_s": round(n_points / wall_s),
-            "peak_rss_mb": round(self_mb + 2 * worker_mb), "peak_rss_parent_mb": round(self_mb),
-            "peak_rss_worker_mb": round(worker_mb), "cpu_s": round(cpu_s, 1),
+            "edges": len(graph.edge_ids), "wall_s": round(done["wall_s"], 1),
+            "validate_s": round(done["validate_s"], 1), "match_s": round(result.match_s, 1),
+            "table_build_s": round(result.table_build_s, 1), "table_bound_m": result.table_bound_m,
+            "trips_matched": len(result.trips), "points_per_s": round(n_points / done["wall_s"]),
+            "match_points_per_s": round(n_points / result.match_s),
+            "peak_rss_mb": round(peak[0]), "peak_rss_worker_mb": round(result.worker_peak_rss_mb),
+            "cpu_s": round(done["cpu_s"], 1), "synthesis_s": synth_s,
             "accuracy": summarise(scores, len(truth)), "matcher": "hmm",
-            "load_average_at_start": list(np.round(load_start, 1)),
-            "load_average_at_end": list(np.round(os.getloadavg(), 1)),
-            "note": "peak_rss_mb: the parent's peak plus twice the largest worker's (an upper bound); "
-                    "cpu_s: parent and workers, validation and matching"}
+            "load_average_at_start": [round(v, 1) for v in load_start],
+            "load_average_at_end": [round(v, 1) for v in os.getloadavg()],
+            "note": "wall_s: reading, validating and matching in a fresh process on two workers; peak_rss_mb: "
+                    "that process and its workers summed, sampled every 0.5 s; peak_rss_worker_mb: the largest "
+                    "worker's own VmHWM; cpu_s: the process and its workers"}
 
 
 def main() -> None:

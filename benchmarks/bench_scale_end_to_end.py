@@ -109,8 +109,9 @@ def _batch(record: dict[str, Any]) -> str | None:
 def cost_model(profile: dict[str, Any], workers: tuple[int, ...] = (1, 2, 4, 16)) -> dict[str, Any]:
     """Return the calibration's wall time predicted for other numbers of SUMO workers, from its profile.
 
-    A batch of n runs side by side (the screening, each SPSA iteration, the verification, the
-    scenarios) takes ceil(n / W) rounds of its median run on W workers; the rest of the run
+    A batch of runs side by side (the screening, each SPSA iteration, the verification, the
+    scenarios) is scheduled on W workers longest run first, each run as long as it was
+    measured (about ceil(n / W) rounds when its runs cost alike); the rest of the run
     (demand, writing, Prefect) is what the measured wall time leaves when the batches' own
     spans are taken out. SPSA's iterations follow one another: each holds 2q runs (q = 1 by
     default), so workers beyond 2q shorten only the screening, the step gain's estimates, the
@@ -126,11 +127,24 @@ def cost_model(profile: dict[str, Any], workers: tuple[int, ...] = (1, 2, 4, 16)
     span = {k: max(r["begin_s"] + r["wall_s"] for r in rs) - min(r["begin_s"] for r in rs) for k, rs in batches.items()}
     median = {k: statistics.median(r["wall_s"] for r in rs) for k, rs in batches.items()}
     rest_s = profile["wall_s"] - sum(span.values())
-    predicted = {str(w): round(rest_s + sum(math.ceil(len(rs) / w) * median[k] for k, rs in batches.items()))
+    predicted = {str(w): round(rest_s + sum(_makespan([r["wall_s"] for r in rs], w) for rs in batches.values()))
                  for w in workers}
+    rounds = {str(w): sum(math.ceil(len(rs) / w) for rs in batches.values()) for w in workers}
     return {"batches": {k: len(rs) for k, rs in batches.items()}, "rest_s": round(rest_s, 1),
             "median_run_s": round(statistics.median(r["wall_s"] for rs in batches.values() for r in rs), 1),
-            "predicted_calibrate_s": predicted, "measured_calibrate_s": round(profile["wall_s"], 1)}
+            "median_run_s_by_batch": {k: round(v, 1) for k, v in median.items()},
+            "rounds": rounds, "predicted_calibrate_s": predicted,
+            "measured_calibrate_s": round(profile["wall_s"], 1)}
+
+
+def _makespan(walls: list[float], workers: int) -> float:
+    """Return how long ``walls`` take on ``workers``, each run to the first free worker, longest first."""
+    import heapq
+
+    free = [0.0] * workers
+    for wall in sorted(walls, reverse=True):
+        heapq.heapreplace(free, free[0] + wall)
+    return max(free)
 
 
 def main() -> None:

@@ -830,12 +830,12 @@ def _drop_edges(keep: np.ndarray, edges: list[str], lengths: np.ndarray, fix_rou
 
 
 def _match_chunk(args: tuple) -> MatchResult:
-    import resource
+    from calibration.profiling import own_peak_rss_mb
 
     points, net_file, settings, cache_dir, bound = args
     result = match_trips(points, Path(net_file), settings, cache_dir=Path(cache_dir), table_bound_m=bound)
-    # measured in the worker: a parent's RUSAGE_CHILDREN counts each child's fork before its exec
-    result.worker_peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    # measured in the worker, from its exec on: both getrusage figures count the fork's copy of the parent
+    result.worker_peak_rss_mb = own_peak_rss_mb()
     return result
 
 

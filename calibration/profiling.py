@@ -92,6 +92,25 @@ def current_rss_mb() -> float:
     return resident_pages * os.sysconf("SC_PAGE_SIZE") / MB
 
 
+def own_peak_rss_mb() -> float:
+    """Return this process's own peak resident set since its program started, MiB.
+
+    ``VmHWM`` of ``/proc/self/status``: a process started by fork then exec (a spawned worker,
+    SUMO) gets a fresh high-water mark at exec, while ``getrusage``'s ``ru_maxrss`` keeps the
+    forked copy of its parent's pages. Falls back on ``ru_maxrss`` where /proc is missing.
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 class RssSampler:
     """Sample this process's resident memory in a background thread; answer the peak over a time window.
 

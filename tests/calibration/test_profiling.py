@@ -72,3 +72,18 @@ def test_sumo_runs_side_by_side_each_report_their_own_usage(adlershof_file, rout
     # each run its own figure: the bigger demand costs more CPU (RUSAGE_CHILDREN would sum or max them)
     assert results[1].summary["cpu_time_s"] > results[0].summary["cpu_time_s"]
     assert sorted(u.peak_rss_mb for u in seen[:2]) == sorted(r.summary["peak_rss_mb"] for r in results[:2])
+
+
+def test_a_spawned_process_peak_memory_is_its_own_not_its_parents(tmp_path):
+    """A child started by fork and exec reports its own high-water mark, not the parent's pages it forked from."""
+    import multiprocessing
+
+    from calibration.profiling import own_peak_rss_mb
+
+    ballast = bytearray(300 * 2**20)  # 300 MiB resident in the parent when the child forks
+    ballast[::4096] = b"x" * len(ballast[::4096])
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        child_mb = pool.apply(own_peak_rss_mb)
+    assert own_peak_rss_mb() > 300
+    assert child_mb < 250, child_mb
+    del ballast
