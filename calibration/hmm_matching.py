@@ -261,8 +261,24 @@ def segment_index(graph: MatchGraph) -> SegmentIndex:
 
 
 def candidates(index: SegmentIndex, x: np.ndarray, y: np.ndarray, radius_m: float,
-               max_candidates: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Return per candidate: fix index, edge, offset along the edge (m), distance (m); by fix, nearest first."""
+               max_candidates: int, block: int = 32_768) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Return per candidate: fix index, edge, offset along the edge (m), distance (m); by fix, nearest first.
+
+    Fixes are searched ``block`` at a time: the search holds a few arrays of 24 segments per
+    fix, about 30 MB per 10,000 fixes, so a chunk of a week's fixes stays small in memory.
+    """
+    parts = [_block_candidates(index, x[a:a + block], y[a:a + block], radius_m, max_candidates)
+             for a in range(0, len(x), block)]
+    if not parts:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, np.zeros(0), np.zeros(0)
+    offsets = range(0, len(x), block)
+    return (np.concatenate([f + a for (f, *_), a in zip(parts, offsets, strict=True)]),
+            *(np.concatenate([part[k] for part in parts]) for k in (1, 2, 3)))  # type: ignore[return-value]
+
+
+def _block_candidates(index: SegmentIndex, x: np.ndarray, y: np.ndarray, radius_m: float,
+                      max_candidates: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     # the nearest segments by midpoint (enough to hold the nearest edges in a dense junction)
     dist_mid, seg = index.tree.query(np.column_stack([x, y]), k=_NEAREST_SEGMENTS,
                                      distance_upper_bound=radius_m + _SEGMENT_M / 2.0)
