@@ -637,6 +637,10 @@ def sampling_interval_s(points: pd.DataFrame) -> float:
     return float(np.median(dt)) if dt.size else 1.0
 
 
+# hmm: the fixes whose layers (every candidate pair of consecutive fixes) are built at once
+_LAYER_GROUP_FIXES = 20_000
+
+
 def match_trips(points: pd.DataFrame, net_file: Path, settings: MatchSettings = MatchSettings(), *,
                 cache_dir: Path, table_bound_m: float | None = None, graph: MatchGraph | None = None
                 ) -> MatchResult:
@@ -665,14 +669,23 @@ def match_trips(points: pd.DataFrame, net_file: Path, settings: MatchSettings = 
 
         found = candidates(matcher.index, x, y, matcher.settings.radius_m, matcher.settings.max_candidates)
         c_cut = np.searchsorted(found[0], cut)
-        all_layers = layers(matcher, x, y, found, np.repeat(np.arange(len(cut) - 1), np.diff(cut)))
-        l_cut = np.searchsorted(all_layers.fixes, cut)
+        trace_of = np.repeat(np.arange(len(cut) - 1), np.diff(cut))
+        # The layers of a group of whole traces at a time: every candidate pair of a chunk at
+        # once would hold about 5 kB per fix.
+        group_end = np.searchsorted(cut, cut + _LAYER_GROUP_FIXES, side="right") - 1
+        group = (0, 0)  # traces [first, last) whose layers are built
     for k, (a, b) in enumerate(zip(cut[:-1], cut[1:], strict=True)):
         if settings.matcher == "hmm":
+            if k >= group[1]:
+                group = (k, max(int(group_end[k]), k + 1))
+                lo_g, hi_g = c_cut[group[0]], c_cut[group[1]]
+                g_found = (found[0][lo_g:hi_g], found[1][lo_g:hi_g], found[2][lo_g:hi_g], found[3][lo_g:hi_g])
+                g_layers = layers(matcher, x, y, g_found, trace_of)
+                l_cut = np.searchsorted(g_layers.fixes, cut)
             lo, hi = c_cut[k], c_cut[k + 1]
             trace = match_hmm(matcher, x[a:b], y[a:b], (found[0][lo:hi] - a, found[1][lo:hi], found[2][lo:hi],
                                                         found[3][lo:hi]),
-                              trace_layers(all_layers, int(l_cut[k]), int(l_cut[k + 1]), int(a)))
+                              trace_layers(g_layers, int(l_cut[k]), int(l_cut[k + 1]), int(a)))
         elif settings.matcher == "fastmm":
             trace = place_lone_fixes(graph, match_fastmm(matcher, x[a:b], y[a:b], t[a:b], settings), x[a:b], y[a:b],
                                      settings)

@@ -274,9 +274,12 @@ def test_table_bound_grows_with_the_sampling_interval():
     assert mm.table_bound_for(30) == 1500.0
 
 
-def test_the_hmm_matches_a_chunk_of_traces_as_it_matches_each_alone(graph, tmp_path):
-    """The layers of many traces are built at once; no transition may join two traces."""
+@pytest.mark.parametrize("group_fixes", [20_000, 50])
+def test_the_hmm_matches_a_chunk_of_traces_as_it_matches_each_alone(graph, tmp_path, monkeypatch, group_fixes):
+    """The layers of many traces are built at once (in groups of whole traces); no transition may join two traces."""
     from calibration import hmm_matching as hmm
+
+    monkeypatch.setattr(mm, "_LAYER_GROUP_FIXES", group_fixes)
 
     routes = [_long_route(graph, 1500.0), _u_turn_route(graph), _long_route(graph, 700.0)]
     trips = pd.concat([_trip(graph, r, t0=30_000.0 + 600 * k).assign(trip_id=f"t{k}") for k, r in enumerate(routes)],
