@@ -17,7 +17,6 @@ import datetime as dt
 import importlib
 import logging
 import pkgutil
-import resource
 import threading
 import time
 from collections.abc import Iterator
@@ -70,7 +69,7 @@ class _RunProfile:
             records, wall_s=time.time() - self.origin, peak_rss_mb=self.sampler.peak_mb,
             extra={
                 "started": dt.datetime.fromtimestamp(self.origin, dt.UTC).isoformat(timespec="seconds"),
-                "process_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "process_peak_rss_mb": profiling.own_peak_rss_mb(),
                 "sumo_runs_outside_tasks": len(outside),
                 "memory": f"peak_rss_mb: this process, sampled every {self.sampler.period_s:g} s; "
                           "sumo_peak_rss_mb: each SUMO program's own peak (VmHWM, polled); CPU from os.wait4",
