@@ -267,14 +267,14 @@ def candidates(index: SegmentIndex, x: np.ndarray, y: np.ndarray, radius_m: floa
     Fixes are searched ``block`` at a time: the search holds a few arrays of 24 segments per
     fix, about 30 MB per 10,000 fixes, so a chunk of a week's fixes stays small in memory.
     """
-    parts = [_block_candidates(index, x[a:a + block], y[a:a + block], radius_m, max_candidates)
-             for a in range(0, len(x), block)]
+    starts = range(0, len(x), block)
+    parts = [_block_candidates(index, x[a:a + block], y[a:a + block], radius_m, max_candidates) for a in starts]
     if not parts:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty, np.zeros(0), np.zeros(0)
-    offsets = range(0, len(x), block)
-    return (np.concatenate([f + a for (f, *_), a in zip(parts, offsets, strict=True)]),
-            *(np.concatenate([part[k] for part in parts]) for k in (1, 2, 3)))  # type: ignore[return-value]
+    fix = np.concatenate([part[0] + a for part, a in zip(parts, starts, strict=True)])
+    edge, offset, dist = (np.concatenate([part[k] for part in parts]) for k in (1, 2, 3))
+    return fix, edge, offset, dist
 
 
 def _block_candidates(index: SegmentIndex, x: np.ndarray, y: np.ndarray, radius_m: float,

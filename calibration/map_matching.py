@@ -673,12 +673,12 @@ def match_trips(points: pd.DataFrame, net_file: Path, settings: MatchSettings = 
         # The layers of a group of whole traces at a time: every candidate pair of a chunk at
         # once would hold about 5 kB per fix.
         group_end = np.searchsorted(cut, cut + _LAYER_GROUP_FIXES, side="right") - 1
-        group = (0, 0)  # traces [first, last) whose layers are built
+        group_stop = 0  # the layers of traces up to this one (excluded) are built
     for k, (a, b) in enumerate(zip(cut[:-1], cut[1:], strict=True)):
         if settings.matcher == "hmm":
-            if k >= group[1]:
-                group = (k, max(int(group_end[k]), k + 1))
-                lo_g, hi_g = c_cut[group[0]], c_cut[group[1]]
+            if k >= group_stop:
+                group_stop = max(int(group_end[k]), k + 1)
+                lo_g, hi_g = c_cut[k], c_cut[group_stop]
                 g_found = (found[0][lo_g:hi_g], found[1][lo_g:hi_g], found[2][lo_g:hi_g], found[3][lo_g:hi_g])
                 g_layers = layers(matcher, x, y, g_found, trace_of)
                 l_cut = np.searchsorted(g_layers.fixes, cut)

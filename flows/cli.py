@@ -188,9 +188,10 @@ def _land_trips(args: argparse.Namespace, config, out: Path) -> list[tuple[Path,
     import pandas as pd
 
     from calibration import io, network, weekly
+    from tasks.inputs import OSM_SUFFIXES
 
     known = None
-    if config is not None and not str(config.network).endswith((".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")):
+    if config is not None and not str(config.network).endswith(OSM_SUFFIXES):
         known = set(network.read_network(config.network).edges.index)
     trips = pd.concat([io.read_trips(Path(f), known_edges=known) for f in args.trips], ignore_index=True)
     written = weekly.land_partitions(trips, out, replace=args.replace)
