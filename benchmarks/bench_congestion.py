@@ -216,7 +216,9 @@ def one_draw(preset: str, probe_seed: int, work: Path, log: Path) -> dict[str, A
                PREFECT_SERVER_ANALYTICS_ENABLED="false")
     env.pop("PREFECT_API_URL", None)
     twin_dir = work / "twin"
-    twin_s = _run(["twin", "--preset", preset, "--probe-seed", str(probe_seed), "--out", str(twin_dir)], env, log)
+    # The draws of a preset are one city: its simulated days are kept once for all of them.
+    twin_s = _run(["twin", "--preset", preset, "--probe-seed", str(probe_seed), "--out", str(twin_dir),
+                   "--day-cache", str(work.parent / "days")], env, log)
     calibrate_s = _run(["calibrate", "--config", str(twin_dir / "config.yaml")], env, log)
     draw = measure_draw(twin_dir, probe_seed)
     draw["wall_s"] = {"twin": twin_s, "calibrate": calibrate_s}

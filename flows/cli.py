@@ -27,7 +27,7 @@ def _twin(args: argparse.Namespace) -> int:
     spec = twin_spec.TwinSpec.preset(args.preset, **overrides)
     out = Path(args.out)
     start = time.perf_counter()
-    result = twin.build_twin(spec, out, workers=args.workers,
+    result = twin.build_twin(spec, out, workers=args.workers, day_cache=args.day_cache,
                              progress=lambda msg: print(f"  [twin] {msg}", flush=True))
     # A ready-to-run configuration beside the inputs, with paths relative to it.
     config = RunConfig(
@@ -283,6 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="simulate the truth with SUMO's microscopic model (minutes per day)")
     twin.add_argument("--city", default="adlershof-twin")
     twin.add_argument("--workers", type=int, default=2, help="days simulated side by side")
+    twin.add_argument("--day-cache", type=Path, default=None,
+                      help="folder keeping each simulated day: another --probe-seed of the same city reuses them")
     twin.set_defaults(func=_twin)
 
     validate = sub.add_parser("validate", help="check a configuration and its input files")

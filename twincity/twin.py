@@ -23,6 +23,8 @@ A run of the calibration finds the truth by its configuration's ``truth_dir``
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
+import json
 import shutil
 import threading
 import time
@@ -225,7 +227,7 @@ def _choose_count_links(net: Network, entries: pd.DataFrame, n_links: int) -> li
 # --- the build -----------------------------------------------------------------------------
 
 def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None] | None = None,
-               workers: int = 1) -> TwinResult:
+               workers: int = 1, day_cache: Path | None = None) -> TwinResult:
     """Return the twin city built in ``out_dir``: inputs a city would have, and the truth.
 
     The recipe: copy the network, make the hidden city (zones, routes, path flows), draw
@@ -244,6 +246,11 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
     workers : int
         Days simulated side by side (each is a SUMO process); the output does not
         depend on it.
+    day_cache : Path, optional
+        A folder keeping each simulated day, keyed by everything its SUMO run depends on
+        (network, route file, true parameters, seed, micro or meso, SUMO's version): another
+        probe draw of the same city (``probe_seed``) takes its days from there instead of
+        simulating them again.
 
     Returns
     -------
@@ -266,7 +273,7 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
     say(f"demand: {spec.trips_per_day:,.0f} trips/day over {len(city.zones)} zones, "
         f"{len(city.paths)} true paths")
     plans, route_files = _write_day_plans(city, spec, truth_dir)
-    outcomes = _simulate_days(spec, network_file, route_files, plans, say, workers=workers)
+    outcomes = _simulate_days(spec, network_file, route_files, plans, say, workers=workers, day_cache=day_cache)
 
     dates = spec.dates()
     days_truth, probe_tables, link_tables, day_summaries = [], [], [], []
@@ -379,7 +386,7 @@ def _write_day_plans(city: City, spec: TwinSpec, truth_dir: Path) -> tuple[list[
 
 def _simulate_days(spec: TwinSpec, network_file: Path, route_files: Sequence[Path],
                    plans: Sequence[pd.DataFrame], say: Callable[[str], None], *,
-                   workers: int) -> list[tuple[pd.DataFrame, dict[str, float]]]:
+                   workers: int, day_cache: Path | None = None) -> list[tuple[pd.DataFrame, dict[str, float]]]:
     """Return each day's SUMO trip records (with teleports per vehicle) and run summary.
 
     Parameters
@@ -394,6 +401,8 @@ def _simulate_days(spec: TwinSpec, network_file: Path, route_files: Sequence[Pat
         Progress, once per simulated hour of each day and when a day is done.
     workers : int
         Days simulated side by side, each a SUMO process of its own.
+    day_cache : Path, optional
+        Where each day's outcome is kept and looked up (see `build_twin`).
 
     Returns
     -------
@@ -417,6 +426,10 @@ def _simulate_days(spec: TwinSpec, network_file: Path, route_files: Sequence[Pat
                 last_hour[0] = int(t // HOUR_S)
                 say(f"{label}: simulated {last_hour[0]:02d}:00")
 
+        cached = None if day_cache is None else _day_cache_files(day_cache, spec, network_file, route_files[day], day)
+        if cached is not None and all(p.exists() for p in cached):
+            say(f"{label}: from the day cache {cached[0].parent}")
+            return pd.read_pickle(cached[0]), json.loads(cached[1].read_text())
         result = run_simulation(network_file, [route_files[day]], parameters=spec.true_parameters,
                                 seed=day_seed(spec.seed, day), timeout_s=spec.timeout_s,
                                 progress=on_step, microscopic=spec.microscopic, log_teleports=True)
@@ -426,6 +439,10 @@ def _simulate_days(spec: TwinSpec, network_file: Path, route_files: Sequence[Pat
         teleports = result.teleports.groupby("vehicle_id").size().rename("teleports")
         trips = result.trips.drop(columns="vehicle_type").merge(teleports, on="vehicle_id", how="left")
         trips["teleports"] = trips["teleports"].fillna(0).astype(int)
+        if cached is not None:
+            with io.atomic_path(cached[0]) as tmp:  # a pickle: the table comes back exactly, dtypes and all
+                trips.to_pickle(tmp, compression=None)
+            io.write_json(cached[1], result.summary)
         return trips, result.summary
 
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
@@ -436,6 +453,19 @@ def _simulate_days(spec: TwinSpec, network_file: Path, route_files: Sequence[Pat
             for future in futures:  # days not started yet need not run
                 future.cancel()
             raise
+
+
+def _day_cache_files(day_cache: Path, spec: TwinSpec, network_file: Path, route_file: Path,
+                     day: int) -> tuple[Path, Path]:
+    """Return the (trips, summary) files of a day's SUMO run in ``day_cache``, named by what the run depends on."""
+    h = hashlib.sha256()
+    for path in (network_file, route_file):
+        h.update(hashlib.sha256(Path(path).read_bytes()).digest())
+    h.update(json.dumps({"parameters": spec.true_parameters, "seed": day_seed(spec.seed, day),
+                         "microscopic": spec.microscopic, "timeout_s": spec.timeout_s, "sumo": sumo_version()},
+                        sort_keys=True, default=str).encode())
+    stem = Path(day_cache) / h.hexdigest()[:24]
+    return stem.with_suffix(".trips.pkl"), stem.with_suffix(".summary.json")
 
 
 def _day_truth(city: City, net: Network, plan: pd.DataFrame, sim: pd.DataFrame, day: int,

@@ -263,7 +263,8 @@ def test_probe_probability_over_represents_long_trips_and_keeps_the_rate():
 
 def test_probe_seed_draws_other_probes_from_the_same_city(twin, spec, tmp_path):
     result, _ = twin
-    build_twin(spec.model_copy(update={"probe_seed": spec.seed + 1}), tmp_path)
+    other_spec = spec.model_copy(update={"probe_seed": spec.seed + 1})
+    build_twin(other_spec, tmp_path, day_cache=tmp_path / "days")
     # The same city: every vehicle drove the same trip on every day, and the counts agree.
     columns = ["day", "vehicle_id", "path_id", "depart_s", "arrival_s", "arrived"]
     pd.testing.assert_frame_equal(pd.read_parquet(result.out_dir / "truth/trips.parquet", columns=columns),
@@ -276,3 +277,9 @@ def test_probe_seed_draws_other_probes_from_the_same_city(twin, spec, tmp_path):
     shared = set(first["trip_id"]) & set(other["trip_id"])
     assert len(shared) < 0.5 * len(first)
     assert len(other) == pytest.approx(len(first), rel=0.15)
+    # Built again from the day cache: no SUMO run, the same twin file for file.
+    messages: list[str] = []
+    build_twin(other_spec, tmp_path / "again", day_cache=tmp_path / "days", progress=messages.append)
+    assert sum("from the day cache" in m for m in messages) == spec.n_days
+    for name in ("truth/trips.parquet", "input/trips.parquet", "input/counts.parquet"):
+        assert (tmp_path / "again" / name).read_bytes() == (tmp_path / name).read_bytes(), name
