@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from prefect import get_run_logger, task
-from prefect.cache_policies import NO_CACHE
 
 from calibration import (
     assignment,
@@ -36,6 +35,7 @@ from calibration.config import (
 )
 from calibration.network import Network, fill_trip_end_points, write_speed_patched_network
 from tasks.caching import COMPACT_PICKLE, CONTENT_INPUTS
+from tasks.writing import writer
 
 
 # Compact results: the kept trips are the whole trip table again (see COMPACT_PICKLE).
@@ -82,7 +82,7 @@ def update_speed_limits(trips: pd.DataFrame, network: Network,
     return update
 
 
-@task(cache_policy=NO_CACHE)
+@writer()
 def write_network_outputs(net_file: Path, update: network_update.SpeedUpdate, out_dir: Path,
                           enabled: bool = True) -> Path:
     """Write the speed-patched network and the table of speed changes; return the network to simulate."""
@@ -119,7 +119,7 @@ def fit_zones(trips: pd.DataFrame, network: Network, config: ZoningConfig, seed:
                  {int(k): float(v) for k, v in model.bic_.items()}, polygons)
 
 
-@task(cache_policy=NO_CACHE)
+@writer()
 def write_zones(zones: Zones, out_dir: Path) -> dict[str, Path]:
     """Write the zones for SUMO (TAZ file) and for QGIS (GeoParquet and GeoJSON polygons)."""
     return {
@@ -221,7 +221,7 @@ def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_
     return result
 
 
-@task(cache_policy=NO_CACHE)
+@writer()
 def write_demand(result: demand.Demand, estimates: list[flow_estimation.FlowEstimate],
                  systems: list[assignment.IntervalSystem], out_dir: Path) -> dict[str, Path]:
     """Write the route file, the vehicle table and the flows per interval."""

@@ -31,6 +31,7 @@ from calibration.screening import ScreeningResult
 from calibration.simulation import sumo_version
 from calibration.spsa import SPSAResult
 from tasks.caching import CONTENT_INPUTS
+from tasks.writing import writer
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,7 @@ def build_baseline_demand(trips: pd.DataFrame, intervals_s: list[tuple[float, fl
     return demand
 
 
-@task(cache_policy=NO_CACHE)
+@writer()
 def write_baseline_demand(demand: Demand, out_dir: Path) -> dict[str, Path]:
     """Write the up-sampled demand's route file and vehicle table."""
     return {
@@ -179,7 +180,7 @@ def evaluate_scenarios(cases: Mapping[str, ScenarioCase], *, counts: pd.DataFram
     return {n: fits[n] for n in names if n in fits}
 
 
-@task(cache_policy=NO_CACHE)
+@writer(outputs=("out_dir", "metrics_file"))
 def write_evaluation(fits: Mapping[str, ScenarioFit], out_dir: Path, metrics_file: Path | None = None,
                      floor_by_day: Mapping[str, float] | None = None,
                      network: Network | None = None) -> dict[str, Path]:
@@ -212,7 +213,7 @@ def write_evaluation(fits: Mapping[str, ScenarioFit], out_dir: Path, metrics_fil
     }
 
 
-@task(cache_policy=NO_CACHE)
+@writer()
 def write_scenario_task(out_dir: Path, net_file: Path, route_file: Path, parameters: dict,
                         taz_file: Path | None, seed: int, simulation: SimulationConfig) -> Path:
     """Write the calibrated model as a SUMO scenario folder; return its ``scenario.sumocfg``."""
@@ -228,7 +229,7 @@ def write_scenario_task(out_dir: Path, net_file: Path, route_file: Path, paramet
     return config
 
 
-@task(cache_policy=NO_CACHE)
+@writer(outputs=("out_file",))
 def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPSAResult | None,
                       config: RunConfig, network: Network | None = None, zones_file: Path | None = None,
                       path_set: PathSet | None = None, trips: pd.DataFrame | None = None,

@@ -12,6 +12,7 @@ from prefect.cache_policies import NO_CACHE
 from calibration import io, network, plausibility, preflight
 from calibration.config import RunConfig
 from tasks.caching import COMPACT_PICKLE, CONTENT_INPUTS
+from tasks.writing import writer
 
 OSM_SUFFIXES = (".osm", ".osm.gz", ".osm.xml", ".osm.xml.gz")
 
@@ -30,7 +31,7 @@ def build_network(network_file: Path) -> bytes:
     return data if data[:2] == b"\x1f\x8b" else gzip.compress(data)
 
 
-@task(cache_policy=NO_CACHE)
+@writer(outputs=("out_file",))
 def write_network(net_gz: bytes, out_file: Path) -> Path:
     """Write the network into the run folder (plain XML, so netedit and sumo-gui open it)."""
     with io.atomic_path(out_file) as tmp:

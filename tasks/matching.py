@@ -15,6 +15,7 @@ from calibration import gps, io, map_matching
 from calibration.config import MatchingConfig
 from calibration.network import read_network
 from tasks.caching import COMPACT_PICKLE, ContentInputs
+from tasks.writing import writer
 
 
 @dataclass(frozen=True)
@@ -76,7 +77,7 @@ def match_gps(gps_file: Path, net_file: Path, settings: MatchingConfig, workers:
     return MatchedGps(trips=result.trips, quality=quality, rejected=rejected, summary=summary)
 
 
-@task(cache_policy=NO_CACHE)
+@writer()
 def write_matched(matched: MatchedGps, out_dir: Path) -> dict[str, Path]:
     """Write the matched trip table, the quality table and the rejected trips into ``out_dir``."""
     out_dir = Path(out_dir)

@@ -23,6 +23,7 @@ from calibration.screening import ScreeningResult
 from calibration.simulation import sumo_version
 from calibration.spsa import Evaluation, SPSAIteration, SPSAResult
 from tasks.caching import CONTENT_INPUTS
+from tasks.writing import writer
 
 
 @task(
@@ -153,7 +154,7 @@ def progress_reporter(max_iter: int, names: Sequence[str], *, tol: float | None 
     return SPSAProgress(max_iter, names, tol=tol, patience=patience)
 
 
-@task(cache_policy=NO_CACHE)
+@writer()
 def write_observed_task(weekday: Demand, trips: pd.DataFrame, out_dir: Path,
                         slow_trip_ids: Sequence[str] = ()) -> Path:
     """Write O_k of the tagged probe trips that replay in the demand (vehicle id → observed time).
@@ -195,7 +196,7 @@ def plan_supply(config: SupplyConfig, speeds: SpeedUpdate) -> tuple[SupplyConfig
     return config.model_copy(update={"parameters": list(names)}), fixed
 
 
-@task(cache_policy=NO_CACHE)
+@writer()
 def write_supply(result: SPSAResult, out_dir: Path, fixed: dict | None = None) -> dict[str, Path]:
     """Write the SPSA history table and the calibrated parameters (with those fixed by measurement)."""
     history = supply.history_table(result)

@@ -120,7 +120,11 @@ def small_twin_config(small_twin, tmp_path):
 
 @pytest.fixture(scope="session")
 def uncached_tasks() -> set[str]:
-    """The names of trajcal's tasks that are uncached by design (writers, planners)."""
+    """The names of trajcal's tasks that run every time by design (checks, plans, run bookkeeping, UI artifacts).
+
+    Writers (`tasks.writing.WriterTask`) are not among them: they come from the cache while
+    their outputs are unchanged.
+    """
     import importlib
     import pkgutil
 
@@ -128,10 +132,11 @@ def uncached_tasks() -> set[str]:
     from prefect.cache_policies import NO_CACHE
 
     import tasks
+    from tasks.writing import WriterTask
 
     names = set()
     for module in pkgutil.iter_modules(tasks.__path__):
         for value in vars(importlib.import_module(f"tasks.{module.name}")).values():
-            if isinstance(value, Task) and value.cache_policy is NO_CACHE:
+            if isinstance(value, Task) and value.cache_policy is NO_CACHE and not isinstance(value, WriterTask):
                 names.add(value.name)
     return names

@@ -210,6 +210,8 @@ def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_con
     again = _states(again_log)
     _check_profile(twin_config.parent / "run", again_log, cached=True)
     uncached = uncached_tasks
-    assert {"write_demand", "publish_artifacts"} <= uncached
+    assert "publish_artifacts" in uncached and "write_demand" not in uncached
     computed = {n: s for n, s in again.items() if s != "Cached" and n not in uncached}
     assert not computed, computed
+    # the writers too, while their files are as they left them; a deleted one is written again
+    assert again["write_demand"] == again["write_report_task"] == "Cached", again
