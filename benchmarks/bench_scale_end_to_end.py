@@ -147,6 +147,42 @@ def _makespan(walls: list[float], workers: int) -> float:
     return max(free)
 
 
+def short_config(config: Any, city: Path) -> Path:
+    """Write the city's configuration with no screening and one SPSA iteration, into run-rerun/; return its file.
+
+    What a cached re-run costs depends on the city's size (route files, report, the digests of
+    its trip tables), hardly on how many SPSA evaluations the cache holds (62 took 0.6 s).
+    """
+    from calibration.config import dump_config
+    from calibration.io import write_text
+
+    supply = config.supply.model_copy(update={
+        "max_iter": 1, "screening": config.supply.screening.model_copy(update={"enabled": False})})
+    short = config.model_copy(update={"supply": supply, "output_dir": city / "run-rerun",
+                                      "result_storage": city / ".trajcal-cache-rerun"})
+    path = city / "config_rerun.yaml"
+    write_text(path, dump_config(short))
+    return path
+
+
+def measure_rerun(config_file: Path, out_dir: Path, city: Path, env: dict[str, str]) -> dict[str, Any]:
+    """Run a calibration, then the same again; return both wall times and the second run's task states."""
+    first = run_calibrate(config_file, city / "calibrate-rerun-first.log", env)
+    print(f"first run: {first['wall_s']:.0f} s", flush=True)
+    again = run_calibrate(config_file, city / "calibrate-rerun-cached.log", env)
+    profile = json.loads((out_dir / "profile.json").read_text())
+    states: dict[str, int] = {}
+    for stage in profile["stages"].values():
+        for state, n in stage["states"].items():
+            states[state] = states.get(state, 0) + n
+    slowest = sorted(profile["stages"].items(), key=lambda kv: -kv[1]["wall_s"])[:8]
+    return {"first_run_s": first["wall_s"], "cached_rerun_s": again["wall_s"],
+            "flow_s": round(profile["wall_s"], 1), "states": states,
+            "stages_not_cached": sorted(name for name, s in profile["stages"].items() if set(s["states"]) - {"Cached"}),
+            "slowest_stages_s": {name: round(s["wall_s"], 2) for name, s in slowest},
+            "config": "the default configuration without the screening and with one SPSA iteration"}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--city", type=Path, default=Path("/tmp/trajcal-scale/city"))
@@ -156,6 +192,9 @@ def main() -> None:
                         help="keep the twin's truth_dir: also simulate the floors (the reference day's truth and "
                              "each other day's, with its rerouting drivers), which a real city has not")
     parser.add_argument("--results", type=Path, default=RESULTS)
+    parser.add_argument("--rerun-only", action="store_true",
+                        help="measure the cached re-run alone: a short calibration (no screening, one SPSA "
+                             "iteration) into run-rerun/, then the same again; recorded under cached_rerun")
     args = parser.parse_args()
 
     from calibration.config import load_config
@@ -171,6 +210,9 @@ def main() -> None:
         write_text(city_file, dump_config(load_config(config_file).model_copy(update={"truth_dir": None})))
         config_file = city_file
     config = load_config(config_file)
+    if args.rerun_only:
+        config_file = short_config(config, args.city)
+        config = load_config(config_file)
     out_dir, cache_dir = Path(config.output_dir), Path(config.cache_dir)
     if args.fresh:
         for folder in (out_dir, cache_dir):
@@ -180,6 +222,18 @@ def main() -> None:
     env.pop("PREFECT_API_URL", None)
     started = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     load_start = os.getloadavg()
+    if args.rerun_only:
+        shutil.rmtree(out_dir, ignore_errors=True)
+        shutil.rmtree(cache_dir, ignore_errors=True)
+        rerun = measure_rerun(config_file, out_dir, args.city, env)
+        rerun.update(started=started, load_average_at_start=load_start, load_average_at_end=os.getloadavg(),
+                     command=f"nice -n 10 .venv/bin/python benchmarks/bench_scale_end_to_end.py --city {args.city} "
+                             "--rerun-only")
+        merged = json.loads(args.results.read_text()) if args.results.exists() else {"benchmark": "scale_end_to_end"}
+        merged["cached_rerun"] = rerun
+        args.results.write_text(json.dumps(merged, indent=2) + "\n")
+        print(json.dumps(rerun, indent=2))
+        return
     first = run_calibrate(config_file, args.city / "calibrate.log", env)
     print(f"calibrate: {first['wall_s']:.0f} s, peak RSS {first['peak_rss_mb']:,} MB", flush=True)
     profile = json.loads((out_dir / "profile.json").read_text())

@@ -229,7 +229,9 @@ def write_scenario_task(out_dir: Path, net_file: Path, route_file: Path, paramet
     return config
 
 
-@writer(outputs=("out_file",))
+# The screening's wall time is that of the run it came from: a re-run that takes the screening from
+# the cache keeps the report of the run that did the work.
+@writer(outputs=("out_file",), unkeyed=("screening.wall_time_s",))
 def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPSAResult | None,
                       config: RunConfig, network: Network | None = None, zones_file: Path | None = None,
                       path_set: PathSet | None = None, trips: pd.DataFrame | None = None,

@@ -63,8 +63,17 @@ def _folders_by_path(value: Any) -> Any:
     return value
 
 
-def output_key(task_name: str, parameters: Mapping[str, Any], outputs: Sequence[str]) -> str:
-    """Return the cache key of a writer: its inputs by content (folders by path), its output locations by path."""
+def output_key(task_name: str, parameters: Mapping[str, Any], outputs: Sequence[str],
+               unkeyed: Sequence[str] = ()) -> str:
+    """Return the cache key of a writer: its inputs by content (folders by path), its output locations by path.
+
+    ``unkeyed`` names fields of dataclass inputs (``"screening.wall_time_s"``) left out of the key.
+    """
+    parameters = dict(parameters)
+    for dotted in unkeyed:
+        name, attribute = dotted.split(".", 1)
+        if dataclasses.is_dataclass(parameters.get(name)):
+            parameters[name] = dataclasses.replace(parameters[name], **{attribute: None})
     keyed = {name: ("output", str(value)) if name in outputs else stable_value(_folders_by_path(value))
              for name, value in parameters.items()}
     key = hash_objects({"task": task_name, "inputs": keyed, "code": code_version()}, raise_on_failure=True)
@@ -123,10 +132,11 @@ class WriterTask(Task):
     other a file. The first names where the receipt goes.
     """
 
-    def __init__(self, fn: Callable, outputs: Sequence[str], **options: Any) -> None:
+    def __init__(self, fn: Callable, outputs: Sequence[str], unkeyed: Sequence[str] = (), **options: Any) -> None:
         # Called any other way (``.submit``, ``.map``) a writer always runs: only __call__ checks the receipt.
         super().__init__(fn=fn, **{"cache_policy": NO_CACHE, **options})
         self.outputs = tuple(outputs)
+        self.unkeyed = tuple(unkeyed)
 
     def receipt_path(self, parameters: Mapping[str, Any]) -> Path:
         """Return where the receipt of a call with ``parameters`` goes."""
@@ -143,7 +153,7 @@ class WriterTask(Task):
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         """Run the writer, or take its result from the cache when its outputs are as it left them."""
         parameters = get_call_parameters(self.fn, args, kwargs)
-        key = output_key(self.name, parameters, self.outputs)
+        key = output_key(self.name, parameters, self.outputs, self.unkeyed)
         receipt = self.receipt_path(parameters)
         intact = receipt_holds(receipt, key)
         before = _snapshot(self.locations(parameters))
@@ -157,9 +167,14 @@ class WriterTask(Task):
         return result
 
 
-def writer(*, outputs: Sequence[str] = ("out_dir",), **options: Any) -> Callable[[Callable], WriterTask]:
-    """Decorate a function that writes files as a `WriterTask` (``outputs``: its output location parameters)."""
+def writer(*, outputs: Sequence[str] = ("out_dir",), unkeyed: Sequence[str] = (),
+           **options: Any) -> Callable[[Callable], WriterTask]:
+    """Decorate a function that writes files as a `WriterTask`.
+
+    ``outputs``: its output location parameters; ``unkeyed``: input fields that do not
+    change what it writes in a way that matters (see `output_key`).
+    """
     def decorate(fn: Callable) -> WriterTask:
-        return WriterTask(fn, outputs, **options)
+        return WriterTask(fn, outputs, unkeyed, **options)
 
     return decorate

@@ -72,3 +72,19 @@ def test_output_locations_and_folders_count_by_path(tmp_path):
     assert output_key("w", {"config": config, "out_dir": out}, ["out_dir"]) == key
     (tmp_path / "t.parquet").write_text("an input file counts by content")
     assert output_key("w", {"config": config, "out_dir": out}, ["out_dir"]) != key
+
+
+def test_unkeyed_fields_leave_the_key_alone():
+    import dataclasses
+
+    @dataclasses.dataclass(frozen=True)
+    class Screening:
+        kept: tuple[str, ...]
+        wall_time_s: float
+
+    def key(screening: Screening) -> str:
+        return output_key("w", {"screening": screening, "out_file": Path("r.html")}, ["out_file"],
+                          unkeyed=["screening.wall_time_s"])
+
+    assert key(Screening(("tauff",), 753.0)) == key(Screening(("tauff",), 0.4))
+    assert key(Screening(("tauff",), 753.0)) != key(Screening(("tauff", "tls_penalty"), 753.0))
