@@ -145,6 +145,24 @@ def _digest_arrow_strings(series: pd.Series) -> str | None:
     return h.hexdigest() + "arrow-string"
 
 
+def _string_lists(values: np.ndarray) -> str | None:
+    """Digest cells that are lists of strings (a demand's edge ids) as Arrow lists; None if they are not.
+
+    Concatenating 280,000 vehicles' edge lists into one object array and hashing its
+    strings took 6-8 s of a cached re-run per demand table; converted to an Arrow list
+    array in C and digested by its codes, 0.7 s.
+    """
+    first = next((v for v in values if len(v)), None)
+    if first is None or not isinstance(first[0], str):
+        return None
+    try:
+        arrow = pa.array(values, type=pa.large_list(pa.string()))
+    except (pa.ArrowInvalid, pa.ArrowTypeError):  # mixed cells: the general path
+        return None
+    digest = _digest_arrow_lists(pd.Series(pd.arrays.ArrowExtensionArray(arrow)))
+    return None if digest is None else digest + "object"
+
+
 def _digest_series(series: pd.Series) -> str:
     arrow_digest = _digest_arrow_lists(series)
     if arrow_digest is None:
@@ -158,6 +176,9 @@ def _digest_series(series: pd.Series) -> str:
     if values.dtype == object and len(values) and all(isinstance(v, (list, tuple, np.ndarray)) for v in values[:100]):
         # list columns (edges, exit times): digest the flattened values and the lengths,
         # not a string per cell — 20x faster on a city's half-million trips
+        strings = _string_lists(values)
+        if strings is not None:
+            return strings
         lengths = np.fromiter((len(v) for v in values), dtype=np.int64, count=len(values))
         flat = np.concatenate([np.asarray(v) for v in values]) if lengths.sum() else np.empty(0)
         if flat.dtype == object or flat.dtype.kind in "US":

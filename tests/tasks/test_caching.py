@@ -161,3 +161,19 @@ def test_compact_results_round_trip_trip_tables_exactly(tmp_path, trips_frame):
     pd.testing.assert_frame_equal(back.dropped, result.dropped)
     assert isinstance(back.trips["edges"].dtype, pd.ArrowDtype)
     assert len(blob) < len(record(PickleSerializer()).serialize())
+
+
+def test_object_columns_of_string_lists_are_keyed_by_value():
+    import numpy as np
+
+    lists = pd.Series([["e1", "e2"], [], ["e3"]], dtype=object)
+    arrays = pd.Series([np.array(v, dtype=object) for v in lists], dtype=object)
+    assert stable_value(lists) == stable_value(arrays)  # a demand's edges, as built or as read back
+    assert stable_value(pd.Series([["ab", "c"], []], dtype=object)) != stable_value(
+        pd.Series([["a", "bc"], []], dtype=object))  # same characters, other boundaries
+    assert stable_value(pd.Series([[], ["e1"]], dtype=object)) != stable_value(pd.Series([["e1"], []], dtype=object))
+    changed = lists.copy()
+    changed.iloc[2] = ["e3", "e4"]
+    assert stable_value(changed) != stable_value(lists)
+    numbers = pd.Series([[1.0, 2.0], [3.0]], dtype=object)  # exit times: the general path
+    assert stable_value(numbers) != stable_value(pd.Series([[1.0], [2.0, 3.0]], dtype=object))
