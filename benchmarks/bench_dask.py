@@ -99,7 +99,9 @@ def main() -> None:
         "what": (f"the supply calibration of {args.run} ({len(files['names'])} parameters, {args.iterations} SPSA "
                  f"iterations at q = {args.replications}, gain estimation at once), evaluations on a "
                  "distributed.LocalCluster"),
-        "evaluation_s_median": statistics.median(r["wall_s"] / r["evaluations"] * r["workers"] for r in runs),
+        # one worker runs the evaluations one after another: its wall time per evaluation
+        "evaluation_s_one_worker": statistics.median(r["wall_s"] / r["evaluations"] for r in runs if r["workers"] == 1)
+        if any(r["workers"] == 1 for r in runs) else None,
         "started": started, "load_average_at_start": load_start, "load_average_at_end": os.getloadavg(),
         "command": "python benchmarks/bench_dask.py --run RUN --workers " + " ".join(map(str, args.workers))
                    + f" --iterations {args.iterations} --replications {args.replications}",
