@@ -27,20 +27,20 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 RESULTS = ROOT / "benchmarks" / "results" / "scale_end_to_end.json"
 
 
 def run_files(run: Path) -> dict[str, Any]:
     """Return the network, route file, observed times and SPSA's parameters of a finished run folder."""
-    net = run / "network" / "network.patched.net.xml"
-    calibrated = json.loads((run / "supply" / "calibrated_parameters.json").read_text())
-    measured = set(calibrated.get("measured", []))
-    names = [n for n in calibrated["parameters"] if n not in measured]
-    return {"net": net if net.exists() else run / "network" / "network.net.xml",
-            "routes": run / "demand" / "demand.rou.xml",
-            "observed": run / "supply" / "observed_travel_times.parquet", "names": names,
-            "fixed": {n: calibrated["parameters"][n] for n in measured}}
+    from bench_congestion import run_files as calibrated_run
+
+    files = calibrated_run(run)
+    measured = set(json.loads((run / "supply" / "calibrated_parameters.json").read_text()).get("measured", []))
+    parameters = files["parameters"]
+    return {**files, "observed": run / "supply" / "observed_travel_times.parquet",
+            "names": [n for n in parameters if n not in measured], "fixed": {n: parameters[n] for n in measured}}
 
 
 def one(workers: int, files: dict[str, Any], args: argparse.Namespace, cache: Path) -> dict[str, Any]:

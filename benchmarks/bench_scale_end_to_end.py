@@ -147,6 +147,16 @@ def _makespan(walls: list[float], workers: int) -> float:
     return max(free)
 
 
+def cache_states(profile: dict[str, Any]) -> dict[str, Any]:
+    """Return a run's task runs counted by final state, and the stages that did not all come from the cache."""
+    states: dict[str, int] = {}
+    for stage in profile["stages"].values():
+        for state, n in stage["states"].items():
+            states[state] = states.get(state, 0) + n
+    return {"states": states, "stages_not_cached": sorted(
+        name for name, s in profile["stages"].items() if set(s["states"]) - {"Cached"})}
+
+
 def short_config(config: Any, city: Path) -> Path:
     """Write the city's configuration with no screening and one SPSA iteration, into run-rerun/; return its file.
 
@@ -171,14 +181,9 @@ def measure_rerun(config_file: Path, out_dir: Path, city: Path, env: dict[str, s
     print(f"first run: {first['wall_s']:.0f} s", flush=True)
     again = run_calibrate(config_file, city / "calibrate-rerun-cached.log", env)
     profile = json.loads((out_dir / "profile.json").read_text())
-    states: dict[str, int] = {}
-    for stage in profile["stages"].values():
-        for state, n in stage["states"].items():
-            states[state] = states.get(state, 0) + n
     slowest = sorted(profile["stages"].items(), key=lambda kv: -kv[1]["wall_s"])[:8]
     return {"first_run_s": first["wall_s"], "cached_rerun_s": again["wall_s"],
-            "flow_s": round(profile["wall_s"], 1), "states": states,
-            "stages_not_cached": sorted(name for name, s in profile["stages"].items() if set(s["states"]) - {"Cached"}),
+            "flow_s": round(profile["wall_s"], 1), **cache_states(profile),
             "slowest_stages_s": {name: round(s["wall_s"], 2) for name, s in slowest},
             "config": "the default configuration without the screening and with one SPSA iteration"}
 
@@ -243,15 +248,8 @@ def main() -> None:
     cached: dict[str, Any] = {}
     if not args.skip_cached:
         cached = run_calibrate(config_file, args.city / "calibrate-cached.log", env)
-        again = json.loads((out_dir / "profile.json").read_text())
-        states: dict[str, int] = {}
-        for stage in again["stages"].values():
-            for state, n in stage["states"].items():
-                states[state] = states.get(state, 0) + n
-        cached["states"] = states
-        cached["stages_not_cached"] = sorted(name for name, s in again["stages"].items()
-                                             if set(s["states"]) - {"Cached"})
-        print(f"cached re-run: {cached['wall_s']:.0f} s; task states {states}", flush=True)
+        cached.update(cache_states(json.loads((out_dir / "profile.json").read_text())))
+        print(f"cached re-run: {cached['wall_s']:.0f} s; task states {cached['states']}", flush=True)
     sumo = sumo_evaluations(profile)
     scenarios = {NAMES.get(name, name): scenario_figures(row) for name, row in metrics["scenarios"].items()}
     mse = {name: s["tt_mse_s2"] for name, s in scenarios.items()}
