@@ -77,6 +77,13 @@ def measure(spec: TwinSpec, label: str, *, workers: int) -> dict[str, Any]:
         "meets_jam_requirement": bool(
             peaks_congested and day["slow_probe_share"] >= 0.05 and day["mean_depart_delay_s"] >= 30
             and min(d["throughput"] for d in days) == 1.0),
+        # The same with the peaks' time loss counted from the scheduled departure, as a probe
+        # trip is (the wait to get on included): the convention of the loss and the tables.
+        "meets_jam_requirement_from_schedule": bool(
+            congestion["ratio_am_peak_to_midday_from_schedule"] >= 2
+            and congestion["ratio_pm_peak_to_midday_from_schedule"] >= 2
+            and day["slow_probe_share"] >= 0.05 and day["mean_depart_delay_s"] >= 30
+            and min(d["throughput"] for d in days) == 1.0),
         **congestion,
     }
 
@@ -111,7 +118,8 @@ def markdown(run: dict[str, Any]) -> str:
         f"most teleports in a day {run['max_day_teleports']:.0f}; "
         f"SUMO wall time per day {min(walls):.1f}-{max(walls):.1f} s; "
         f"whole build {run['wall_time_s']:.0f} s; demo targets met: {run['meets_requirement']}, "
-        f"jam targets met: {run['meets_jam_requirement']}.",
+        f"jam targets met: {run['meets_jam_requirement']} (on-road time loss), "
+        f"{run['meets_jam_requirement_from_schedule']} (from the scheduled departure).",
         "",
     ]
     return "\n".join(lines)

@@ -76,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=DEMO_SEED)
     parser.add_argument("--gps", action="store_true", help="also write the probes' raw GPS (slow at this size)")
     parser.add_argument("--workers", type=int, default=1, help="days simulated side by side")
+    parser.add_argument("--day-cache", type=Path,
+                        help="keep each simulated day here and take it from there on a later build "
+                             "(trajcal twin --day-cache): more days re-simulate only the new ones")
     parser.add_argument("--timeout-s", type=float, default=7200.0, help="wall-clock limit of one day's SUMO run")
     parser.add_argument("--results", type=Path, default=RESULTS, help="JSON the figures are merged into")
     return parser
@@ -127,7 +130,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"network: {edges} drivable edges in {network_s:.1f} s ({network})", flush=True)
 
     spec = spec_for(args, network)
-    result = twin.build_twin(spec, out, workers=args.workers,
+    result = twin.build_twin(spec, out, workers=args.workers, day_cache=args.day_cache,
                              progress=lambda msg: print(f"  [twin] {msg}", flush=True))
     config = RunConfig(trips=Path("input/trips.parquet"), counts=Path("input/counts.parquet"),
                        network=Path("input/network.net.xml"), truth_dir=Path("truth"), output_dir=Path("run"),

@@ -62,17 +62,19 @@ _TRUCK_KEYS = {"vClass", "guiShape", "color", "length", "width", "minGap", "maxS
 TRUCK_SHARE = 0.08  # of the trips, on every path and at every hour
 
 # The demo city: 57,000 trips a day, seed 2 (zones and work zones); the jam city the
-# same at 64,000. Chosen with benchmarks/bench_twin_congestion.py on the truth outside
-# the model class (day 0 alone: SUMO ran 6-7 minutes a day on a machine shared six
-# ways). Demo: time loss from the scheduled departure (insertion wait included) at 2.6
-# (AM) and 3.6 (PM) × midday, SUMO's on-road time loss 1.7 and 2.2 ×, mean insertion
-# delay 20 s, 3.6 % of the probe trips below 5 mph, every trip arriving. Jam: 7.0 % of
-# the probe trips below 5 mph, mean insertion delay 89 s, on-road time loss 2.1 and
-# 2.3 × midday, no teleport, every trip arriving. Other seeds put one peak's bottleneck
-# much closer to the other's cliff (see docs/benchmarks.md, "Twin congestion").
+# same at 60,500. Chosen with benchmarks/bench_twin_congestion.py on the truth outside
+# the model class. Demo (day 0): time loss from the scheduled departure (insertion wait
+# included) at 2.6 (AM) and 3.6 (PM) × midday, SUMO's on-road time loss 1.7 and 2.2 ×,
+# mean insertion delay 20 s, 3.6 % of the probe trips below 5 mph, every trip arriving.
+# Jam (all ten days): 5.4 % of the probe trips below 5 mph, mean insertion delay 49 s,
+# time loss from the scheduled departure 3.6 and 6.4 × midday (on-road 1.9 and 2.3 ×),
+# every trip of every day arriving, at most 6 teleports a day. The cliff is close: at
+# 61,000 day 1 gridlocks, at 62,000 day 10, at 64,000 day 5 (day 0 alone had looked
+# fine there). Other seeds put one peak's bottleneck much closer to the other's cliff
+# (see docs/benchmarks.md, "Twin congestion").
 DEMO_TRIPS_PER_DAY = 57_000.0
 DEMO_SEED = 2
-JAM_TRIPS_PER_DAY = 64_000.0
+JAM_TRIPS_PER_DAY = 60_500.0
 
 
 class TwinSpec(BaseModel):
