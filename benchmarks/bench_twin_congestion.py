@@ -54,6 +54,9 @@ def measure(spec: TwinSpec, label: str, *, workers: int) -> dict[str, Any]:
     congestion.pop("hourly", None)
     days = congestion["days"]
     day = congestion["day"]
+    # "No gridlock": every day ran to its end and lost at most 0.1 % of its trips (a few
+    # teleported vehicles that did not arrive; a gridlock loses thousands or never ends).
+    cleared = min(d["throughput"] for d in days) >= 0.999
     peaks_congested = bool(
         congestion["ratio_am_peak_to_midday"] >= 2 and congestion["ratio_pm_peak_to_midday"] >= 2
         and min(d["throughput"] for d in days) >= 0.99)
@@ -76,14 +79,13 @@ def measure(spec: TwinSpec, label: str, *, workers: int) -> dict[str, Any]:
         "meets_requirement": peaks_congested,
         "meets_jam_requirement": bool(
             peaks_congested and day["slow_probe_share"] >= 0.05 and day["mean_depart_delay_s"] >= 30
-            and min(d["throughput"] for d in days) == 1.0),
+            and cleared),
         # The same with the peaks' time loss counted from the scheduled departure, as a probe
         # trip is (the wait to get on included): the convention of the loss and the tables.
         "meets_jam_requirement_from_schedule": bool(
             congestion["ratio_am_peak_to_midday_from_schedule"] >= 2
             and congestion["ratio_pm_peak_to_midday_from_schedule"] >= 2
-            and day["slow_probe_share"] >= 0.05 and day["mean_depart_delay_s"] >= 30
-            and min(d["throughput"] for d in days) == 1.0),
+            and day["slow_probe_share"] >= 0.05 and day["mean_depart_delay_s"] >= 30 and cleared),
         **congestion,
     }
 

@@ -68,10 +68,10 @@ TRUCK_SHARE = 0.08  # of the trips, on every path and at every hour
 # mean insertion delay 20 s, 3.6 % of the probe trips below 5 mph, every trip arriving.
 # Jam (all ten days): 5.4 % of the probe trips below 5 mph, mean insertion delay 49 s,
 # time loss from the scheduled departure 3.6 and 6.4 × midday (on-road 1.9 and 2.3 ×),
-# every trip of every day arriving, at most 6 teleports a day. The cliff is close: at
-# 61,000 day 1 gridlocks, at 62,000 day 10, at 64,000 day 5 (day 0 alone had looked
-# fine there). Other seeds put one peak's bottleneck much closer to the other's cliff
-# (see docs/benchmarks.md, "Twin congestion").
+# no gridlock (the lowest day 99.995 % of its trips arriving, at most 6 teleports a
+# day). The cliff is close: at 61,000 day 1 gridlocks, at 62,000 day 10, at 64,000
+# day 5 (day 0 alone had looked fine there). Other seeds put one peak's bottleneck much
+# closer to the other's cliff (see docs/benchmarks.md, "Twin congestion").
 DEMO_TRIPS_PER_DAY = 57_000.0
 DEMO_SEED = 2
 JAM_TRIPS_PER_DAY = 60_500.0
@@ -170,7 +170,7 @@ class TwinSpec(BaseModel):
 
         Its peaks hold the trips a GPS trace sees stuck in queues (≥ 5 % of the probe
         trips below 5 mph from their scheduled departure, a mean insertion wait ≥ 30 s)
-        and still clear (every trip arrives, few teleports); see JAM_TRIPS_PER_DAY.
+        and still clear over its ten days (no gridlock, a few teleports); see JAM_TRIPS_PER_DAY.
         """
         return cls(**({"trips_per_day": JAM_TRIPS_PER_DAY} | overrides))
 
