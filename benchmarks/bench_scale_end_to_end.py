@@ -175,6 +175,22 @@ def short_config(config: Any, city: Path) -> Path:
     return path
 
 
+def held_config(config: Any, city: Path) -> Path:
+    """Write the city's configuration with SPSA held to all its ``max_iter`` iterations, into run-held/.
+
+    ``tol: 0`` switches the stopping rule off; a cache of its own keeps the run end to end
+    (no stage taken from the default run's cache).
+    """
+    from calibration.config import dump_config
+    from calibration.io import write_text
+
+    held = config.model_copy(update={"supply": config.supply.model_copy(update={"tol": 0.0}),
+                                     "output_dir": city / "run-held", "result_storage": city / ".trajcal-cache-held"})
+    path = city / "config_held.yaml"
+    write_text(path, dump_config(held))
+    return path
+
+
 def measure_rerun(config_file: Path, out_dir: Path, city: Path, env: dict[str, str]) -> dict[str, Any]:
     """Run a calibration, then the same again; return both wall times and the second run's task states."""
     first = run_calibrate(config_file, city / "calibrate-rerun-first.log", env)
@@ -200,6 +216,9 @@ def main() -> None:
     parser.add_argument("--rerun-only", action="store_true",
                         help="measure the cached re-run alone: a short calibration (no screening, one SPSA "
                              "iteration) into run-rerun/, then the same again; recorded under cached_rerun")
+    parser.add_argument("--hold-iterations", action="store_true",
+                        help="SPSA runs all its max_iter iterations (the stopping rule off), into run-held/ with "
+                             "a cache of its own")
     args = parser.parse_args()
 
     from calibration.config import load_config
@@ -217,6 +236,9 @@ def main() -> None:
     config = load_config(config_file)
     if args.rerun_only:
         config_file = short_config(config, args.city)
+        config = load_config(config_file)
+    elif args.hold_iterations:
+        config_file = held_config(config, args.city)
         config = load_config(config_file)
     out_dir, cache_dir = Path(config.output_dir), Path(config.cache_dir)
     if args.fresh:
@@ -269,8 +291,9 @@ def main() -> None:
         "end_to_end": {
             "started": started,
             "command": f"nice -n 10 .venv/bin/python benchmarks/bench_scale_end_to_end.py --city {args.city}"
-                       + (" --floors" if args.floors else ""),
+                       + (" --floors" if args.floors else "") + (" --hold-iterations" if args.hold_iterations else ""),
             "floors": args.floors,
+            "spsa_held_to_max_iter": args.hold_iterations,
             "load_average_at_start": load_start, "load_average_at_end": os.getloadavg(),
             "first_run": first, "cached_run": cached, "sumo": sumo,
             "sumo_peak_rss_mb": profile.get("sumo_peak_rss_mb"),
