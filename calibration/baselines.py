@@ -148,20 +148,23 @@ def simulate_and_evaluate(
     time_to_teleport_s: float = 300.0,
     work_dir: Path | None = None,
     microscopic: bool = False,
+    max_teleports: int | None = None,
 ) -> tuple[ScenarioFit, SimulationResult]:
     """Return the fit of one full-weekday SUMO meso run of ``route_file``, and the run itself.
 
     ``vehicles`` is the demand's vehicle table; None reads it from ``route_file``.
     The run keeps routes (for GEH) and otherwise uses the options of the SPSA runs, so
     the calibrated scenario's ``loss_s2`` is L(θ) at the calibrated θ. ``microscopic``
-    runs SUMO micro instead (a floor of a twin whose truth was micro).
+    runs SUMO micro instead (a floor of a twin whose truth was micro). With
+    ``max_teleports`` a gridlocked run stops there (``sim.summary["gridlocked"]`` is 1):
+    its trips not yet arrived count as not completed, as in SPSA's runs.
     """
     if vehicles is None:
         vehicles = read_route_vehicles(route_file)
     sim = run_simulation(
         net_file, [route_file], parameters=parameters, additional_files=additional_files,
         seed=seed, timeout_s=timeout_s, time_to_teleport_s=time_to_teleport_s,
-        record_routes=True, work_dir=work_dir, microscopic=microscopic,
+        record_routes=True, work_dir=work_dir, microscopic=microscopic, max_teleports=max_teleports,
     )
     fit = evaluate_scenario(sim, observed, counts, vehicles, intervals_s, edge_length_m=edge_length_m)
     return fit, sim

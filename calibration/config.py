@@ -244,7 +244,8 @@ class SimulationConfig(_Section):
     time_to_teleport_s: float = Field(300.0, gt=0, description="SUMO --time-to-teleport, s")
     max_teleports: int | None = Field(
         MAX_TELEPORTS, ge=0,
-        description="SPSA runs stop as gridlocked past this many teleports (None: never)")
+        description="SUMO runs (SPSA's, the screening's, the scenarios') stop as gridlocked past this "
+                    "many teleports (None: never)")
     workers: int = Field(2, ge=1, description="SUMO runs side by side")
     task_runner: Literal["threads", "dask"] = Field(
         "threads", description="where SPSA's evaluations run: threads here, or an existing Dask cluster")

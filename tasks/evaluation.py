@@ -140,15 +140,22 @@ def simulate_scenario(name: str, case: ScenarioCase, counts: pd.DataFrame,
                       sumo: str) -> ScenarioFit:
     """Return the fit of one scenario's full-weekday SUMO meso run (cached under its inputs and SUMO)."""
     vehicles = pd.read_parquet(case.vehicles_file) if case.vehicles_file is not None else None
-    fit, _ = baselines.simulate_and_evaluate(
+    # A gridlocked scenario stops at max_teleports as SPSA's runs do: near capacity a floor
+    # re-simulated on another seed can jam, and would otherwise run until timeout_s, twice.
+    fit, sim = baselines.simulate_and_evaluate(
         case.net_file, case.route_file, case.parameters, observed=pd.read_parquet(case.observed_file),
         counts=counts, vehicles=vehicles, intervals_s=intervals_s,
         edge_length_m=read_network(case.net_file).edges["length_m"], seed=case.seed,
         additional_files=case.additional_files, timeout_s=simulation.timeout_s,
         time_to_teleport_s=simulation.time_to_teleport_s, microscopic=case.microscopic,
+        max_teleports=simulation.max_teleports,
     )
-    get_run_logger().info("%s: throughput %.1f%%, MSE %.0f s², MAPE %.1f%%, GEH<5 %.0f%%", name,
-                          100 * fit.throughput, fit.mse_s2, 100 * fit.mape, 100 * fit.geh_share_below_5)
+    logger = get_run_logger()
+    if sim.summary.get("gridlocked"):
+        logger.warning("%s gridlocked: SUMO stopped it after %d teleports (simulation.max_teleports); its trips "
+                       "not arrived by then count as not completed", name, simulation.max_teleports or 0)
+    logger.info("%s: throughput %.1f%%, MSE %.0f s², MAPE %.1f%%, GEH<5 %.0f%%", name,
+                100 * fit.throughput, fit.mse_s2, 100 * fit.mape, 100 * fit.geh_share_below_5)
     return fit
 
 

@@ -110,3 +110,27 @@ def test_gridlocked_run_stops_at_max_teleports_and_lost_trips_are_charged_the_pe
     assert lost.any() and loss.n_missing + loss.n_unfinished == lost.sum()
     errors = np.where(lost, UNFINISHED_PENALTY_S, arrived.to_numpy() - observed["observed_s"].to_numpy())
     assert loss.mse_s2 == pytest.approx(np.mean(errors**2))
+
+
+def test_a_gridlocked_scenario_stops_at_max_teleports_and_counts_its_lost_trips(adlershof, adlershof_file,
+                                                                                  route_file_factory):
+    import pandas as pd
+
+    from calibration.baselines import simulate_and_evaluate
+    from calibration.scenario import read_route_vehicles
+
+    routes = route_file_factory(3000, horizon_s=600.0, name="jam")
+    vehicles = read_route_vehicles(routes)
+    tagged = vehicles.iloc[::10]
+    observed = pd.DataFrame({"vehicle_id": tagged["vehicle_id"], "depart_s": tagged["depart_s"], "observed_s": 60.0})
+    counts = pd.DataFrame({"edge_id": pd.Series(dtype=str), "begin_s": pd.Series(dtype=float),
+                           "end_s": pd.Series(dtype=float), "count": pd.Series(dtype=float)})
+    fit, sim = simulate_and_evaluate(
+        adlershof_file, routes, {"meso_tls_penalty": 2.0, "min_gap": 5.0}, observed=observed, counts=counts,
+        vehicles=vehicles, intervals_s=[(0.0, 1.0), (1.0, 600.0), (600.0, 601.0)],
+        edge_length_m=adlershof.edges["length_m"], time_to_teleport_s=10.0, max_teleports=20)
+    assert sim.summary["gridlocked"] == 1.0
+    assert sim.summary["teleports"] > 20
+    # the vehicles SUMO had not yet loaded or brought home are not completed, and the fit says so
+    assert fit.throughput < 0.9
+    assert fit.n_compared < fit.n_tagged
