@@ -411,12 +411,22 @@ def diagnose(args: argparse.Namespace) -> None:
 
 
 def combine(args: argparse.Namespace) -> None:
-    """Write one results file from several (e.g. one per preset, run side by side)."""
+    """Write one results file from several (e.g. one per preset, or draws of one preset run apart).
+
+    A preset's draws are merged by probe seed, a later part's draw replacing an earlier one's,
+    and its summary is made anew over them.
+    """
     result: dict[str, Any] = {"presets": {}}
     commands = []
     for path in args.parts:
         part = json.loads(Path(path).read_text())
-        result["presets"].update(part.get("presets", {}))
+        for name, entry in part.get("presets", {}).items():
+            merged = result["presets"].setdefault(name, {**entry, "draws": []})
+            merged.update({k: v for k, v in entry.items() if k != "draws"})
+            seeds = {d["probe_seed"] for d in entry["draws"]}
+            merged["draws"] = sorted([d for d in merged["draws"] if d["probe_seed"] not in seeds] + entry["draws"],
+                                     key=lambda d: d["probe_seed"])
+            merged["summary"] = summarise(merged["draws"])
         commands.append(part.get("command", ""))
     result["command"] = " ; ".join(c for c in commands if c)
     args.output.parent.mkdir(parents=True, exist_ok=True)
