@@ -170,13 +170,14 @@ def _run(args: list[str], env: dict, log: Path) -> float:
 
 
 def run_files(run: Path) -> dict[str, Any]:
-    """Return the calibrated scenario's network, route file, vehicles, parameters and seed of a run folder."""
+    """Return the calibrated scenario's network, route file, parameters and the measured ones of a run folder."""
     calibrated = run / "supply" / "calibrated_parameters.json"
-    params = json.loads(calibrated.read_text())["parameters"] if calibrated.exists() else None
+    answer = json.loads(calibrated.read_text()) if calibrated.exists() else {}
     net = run / "network" / "network.patched.net.xml"
     if not net.exists():
         net = run / "network" / "network.net.xml"
-    return {"net": net, "routes": run / "demand" / "demand.rou.xml", "parameters": params}
+    return {"net": net, "routes": run / "demand" / "demand.rou.xml", "parameters": answer.get("parameters"),
+            "measured": answer.get("measured", [])}
 
 
 def measure_scenario(sim: SimulationResult, scheduled: pd.Series, truth: TwinTruth,

@@ -37,8 +37,7 @@ def run_files(run: Path) -> dict[str, Any]:
     from bench_congestion import run_files as calibrated_run
 
     files = calibrated_run(run)
-    measured = set(json.loads((run / "supply" / "calibrated_parameters.json").read_text()).get("measured", []))
-    parameters = files["parameters"]
+    measured, parameters = set(files["measured"]), files["parameters"]
     return {**files, "observed": run / "supply" / "observed_travel_times.parquet",
             "names": [n for n in parameters if n not in measured], "fixed": {n: parameters[n] for n in measured}}
 

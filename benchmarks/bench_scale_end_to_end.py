@@ -157,38 +157,35 @@ def cache_states(profile: dict[str, Any]) -> dict[str, Any]:
         name for name, s in profile["stages"].items() if set(s["states"]) - {"Cached"})}
 
 
+def variant_config(config: Any, city: Path, name: str, **supply: Any) -> Path:
+    """Write the city's configuration with ``supply`` settings changed, into run-<name>/ with a cache of its own.
+
+    Its own cache keeps the variant end to end: no stage comes from the default run's cache.
+    """
+    from calibration.config import dump_config
+    from calibration.io import write_text
+
+    variant = config.model_copy(update={"supply": config.supply.model_copy(update=supply),
+                                        "output_dir": city / f"run-{name}",
+                                        "result_storage": city / f".trajcal-cache-{name}"})
+    path = city / f"config_{name}.yaml"
+    write_text(path, dump_config(variant))
+    return path
+
+
 def short_config(config: Any, city: Path) -> Path:
     """Write the city's configuration with no screening and one SPSA iteration, into run-rerun/; return its file.
 
     What a cached re-run costs depends on the city's size (route files, report, the digests of
     its trip tables), hardly on how many SPSA evaluations the cache holds (62 took 0.6 s).
     """
-    from calibration.config import dump_config
-    from calibration.io import write_text
-
-    supply = config.supply.model_copy(update={
-        "max_iter": 1, "screening": config.supply.screening.model_copy(update={"enabled": False})})
-    short = config.model_copy(update={"supply": supply, "output_dir": city / "run-rerun",
-                                      "result_storage": city / ".trajcal-cache-rerun"})
-    path = city / "config_rerun.yaml"
-    write_text(path, dump_config(short))
-    return path
+    return variant_config(config, city, "rerun", max_iter=1,
+                          screening=config.supply.screening.model_copy(update={"enabled": False}))
 
 
 def held_config(config: Any, city: Path) -> Path:
-    """Write the city's configuration with SPSA held to all its ``max_iter`` iterations, into run-held/.
-
-    ``tol: 0`` switches the stopping rule off; a cache of its own keeps the run end to end
-    (no stage taken from the default run's cache).
-    """
-    from calibration.config import dump_config
-    from calibration.io import write_text
-
-    held = config.model_copy(update={"supply": config.supply.model_copy(update={"tol": 0.0}),
-                                     "output_dir": city / "run-held", "result_storage": city / ".trajcal-cache-held"})
-    path = city / "config_held.yaml"
-    write_text(path, dump_config(held))
-    return path
+    """Write the city's configuration with SPSA held to all its ``max_iter`` iterations (``tol: 0``), into run-held/."""
+    return variant_config(config, city, "held", tol=0.0)
 
 
 def measure_rerun(config_file: Path, out_dir: Path, city: Path, env: dict[str, str]) -> dict[str, Any]:

@@ -54,12 +54,14 @@ def measure(spec: TwinSpec, label: str, *, workers: int) -> dict[str, Any]:
     congestion.pop("hourly", None)
     days = congestion["days"]
     day = congestion["day"]
-    # "No gridlock": every day ran to its end and lost at most 0.1 % of its trips (a few
-    # teleported vehicles that did not arrive; a gridlock loses thousands or never ends).
-    cleared = min(d["throughput"] for d in days) >= 0.999
+    lowest_throughput = min(d["throughput"] for d in days)
     peaks_congested = bool(
         congestion["ratio_am_peak_to_midday"] >= 2 and congestion["ratio_pm_peak_to_midday"] >= 2
-        and min(d["throughput"] for d in days) >= 0.99)
+        and lowest_throughput >= 0.99)
+    # "No gridlock": every day ran to its end and lost at most 0.1 % of its trips (a few
+    # teleported vehicles that did not arrive; a gridlock loses thousands or never ends).
+    jam_queues_clear = bool(day["slow_probe_share"] >= 0.05 and day["mean_depart_delay_s"] >= 30
+                            and lowest_throughput >= 0.999)
     return {
         "label": label,
         "trips_per_day": spec.trips_per_day,
@@ -71,21 +73,18 @@ def measure(spec: TwinSpec, label: str, *, workers: int) -> dict[str, Any]:
         "outside_model_class": outside_model_class(spec),
         "wall_time_s": result.wall_time_s,
         "sumo_wall_time_s_per_day": [d["wall_time_s"] for d in days],
-        "min_day_throughput": min(d["throughput"] for d in days),
+        "min_day_throughput": lowest_throughput,
         "max_day_teleports": max(d["teleports"] for d in days),
         "slow_probe_share": day["slow_probe_share"],
         "slow_trip_share": day["slow_trip_share"],
         "mean_depart_delay_s": day["mean_depart_delay_s"],
         "meets_requirement": peaks_congested,
-        "meets_jam_requirement": bool(
-            peaks_congested and day["slow_probe_share"] >= 0.05 and day["mean_depart_delay_s"] >= 30
-            and cleared),
+        "meets_jam_requirement": peaks_congested and jam_queues_clear,
         # The same with the peaks' time loss counted from the scheduled departure, as a probe
         # trip is (the wait to get on included): the convention of the loss and the tables.
         "meets_jam_requirement_from_schedule": bool(
             congestion["ratio_am_peak_to_midday_from_schedule"] >= 2
-            and congestion["ratio_pm_peak_to_midday_from_schedule"] >= 2
-            and day["slow_probe_share"] >= 0.05 and day["mean_depart_delay_s"] >= 30 and cleared),
+            and congestion["ratio_pm_peak_to_midday_from_schedule"] >= 2 and jam_queues_clear),
         **congestion,
     }
 
