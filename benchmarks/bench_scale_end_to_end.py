@@ -258,7 +258,8 @@ def main() -> None:
         args.results.write_text(json.dumps(merged, indent=2) + "\n")
         print(json.dumps(rerun, indent=2))
         return
-    first = run_calibrate(config_file, args.city / "calibrate.log", env)
+    logs = "calibrate-held" if args.hold_iterations else "calibrate"  # the default run's logs stay
+    first = run_calibrate(config_file, args.city / f"{logs}.log", env)
     print(f"calibrate: {first['wall_s']:.0f} s, peak RSS {first['peak_rss_mb']:,} MB", flush=True)
     profile = json.loads((out_dir / "profile.json").read_text())
     shutil.copy(out_dir / "profile.json", args.city / "profile-first-run.json")  # the cached run rewrites it
@@ -266,7 +267,7 @@ def main() -> None:
     spsa = json.loads((out_dir / "supply" / "calibrated_parameters.json").read_text())
     cached: dict[str, Any] = {}
     if not args.skip_cached:
-        cached = run_calibrate(config_file, args.city / "calibrate-cached.log", env)
+        cached = run_calibrate(config_file, args.city / f"{logs}-cached.log", env)
         cached.update(cache_states(json.loads((out_dir / "profile.json").read_text())))
         print(f"cached re-run: {cached['wall_s']:.0f} s; task states {cached['states']}", flush=True)
     sumo = sumo_evaluations(profile)
