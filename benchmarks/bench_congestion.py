@@ -332,9 +332,24 @@ def benchmark(args: argparse.Namespace) -> None:
             entry.update({k: draw["truth"][k] for k in ("truth_outside_model", "slow_probe_share",
                                                         "mean_depart_delay_s", "outside_model_class")})
             entry["summary"] = summarise(entry["draws"])
+            _forget_measured_failures(entry)
             _write(output, result, args)
             print(json.dumps({k: draw[k] for k in ("probe_seed", "method", "floor_typical_day", "floor")},
                              indent=1), flush=True)
+
+
+def _forget_measured_failures(entry: dict[str, Any]) -> None:
+    """Drop a preset's records of failure that a measured draw has since replaced."""
+    measured = {d["probe_seed"] for d in entry["draws"]}
+    failed = [f for f in entry.get("failed", []) if f["probe_seed"] not in measured]
+    if failed:
+        entry["failed"] = failed
+    else:
+        entry.pop("failed", None)
+    if entry["draws"]:
+        entry.pop("missing", None)
+    if not entry.get("note"):
+        entry.pop("note", None)
 
 
 def _presets() -> set[str]:
@@ -428,6 +443,7 @@ def combine(args: argparse.Namespace) -> None:
             merged["draws"] = sorted([d for d in merged["draws"] if d["probe_seed"] not in seeds] + entry["draws"],
                                      key=lambda d: d["probe_seed"])
             merged["summary"] = summarise(merged["draws"])
+            _forget_measured_failures(merged)
         commands.append(part.get("command", ""))
     result["command"] = " ; ".join(c for c in commands if c)
     args.output.parent.mkdir(parents=True, exist_ok=True)
