@@ -61,8 +61,11 @@ def _tree_rss_mb(root: int) -> float:
     return sum(rss.get(p, 0.0) for p in tree)
 
 
-def run_calibrate(config: Path, log: Path, env: dict[str, str]) -> dict[str, Any]:
-    """Run ``trajcal calibrate``; return its wall time, exit code and the tree's peak resident memory."""
+def run_calibrate(config: Path, log: Path, env: dict[str, str], *, rss_root: int | None = None) -> dict[str, Any]:
+    """Run ``trajcal calibrate``; return its wall time, exit code and the tree's peak resident memory.
+
+    The tree is trajcal's process and its children, or the one under ``rss_root`` when given.
+    """
     peak = [0.0]
     start = time.perf_counter()
     with open(log, "w") as out:
@@ -71,7 +74,7 @@ def run_calibrate(config: Path, log: Path, env: dict[str, str]) -> dict[str, Any
 
         def sample() -> None:
             while proc.poll() is None:
-                peak[0] = max(peak[0], _tree_rss_mb(proc.pid))
+                peak[0] = max(peak[0], _tree_rss_mb(proc.pid if rss_root is None else rss_root))
                 time.sleep(1.0)
 
         sampler = threading.Thread(target=sample, daemon=True)
@@ -157,15 +160,18 @@ def cache_states(profile: dict[str, Any]) -> dict[str, Any]:
         name for name, s in profile["stages"].items() if set(s["states"]) - {"Cached"})}
 
 
-def variant_config(config: Any, city: Path, name: str, **supply: Any) -> Path:
-    """Write the city's configuration with ``supply`` settings changed, into run-<name>/ with a cache of its own.
+def variant_config(config: Any, city: Path, name: str, *, simulation: dict[str, Any] | None = None,
+                   **supply: Any) -> Path:
+    """Write the city's configuration with ``supply`` and ``simulation`` settings changed, into run-<name>/.
 
-    Its own cache keeps the variant end to end: no stage comes from the default run's cache.
+    It has a cache of its own, which keeps the variant end to end: no stage comes from the
+    default run's cache.
     """
     from calibration.config import dump_config
     from calibration.io import write_text
 
     variant = config.model_copy(update={"supply": config.supply.model_copy(update=supply),
+                                        "simulation": config.simulation.model_copy(update=simulation or {}),
                                         "output_dir": city / f"run-{name}",
                                         "result_storage": city / f".trajcal-cache-{name}"})
     path = city / f"config_{name}.yaml"
@@ -183,9 +189,22 @@ def short_config(config: Any, city: Path) -> Path:
                           screening=config.supply.screening.model_copy(update={"enabled": False}))
 
 
-def held_config(config: Any, city: Path) -> Path:
+def held_config(config: Any, city: Path, *, name: str = "held", simulation: dict[str, Any] | None = None) -> Path:
     """Write the city's configuration with SPSA held to all its ``max_iter`` iterations (``tol: 0``), into run-held/."""
-    return variant_config(config, city, "held", tol=0.0)
+    return variant_config(config, city, name, simulation=simulation, tol=0.0)
+
+
+def dask_cluster(workers: int) -> Any:
+    """Start a ``distributed.LocalCluster`` of ``workers`` processes, one thread each, that can import trajcal.
+
+    A real cluster's scheduler address goes into ``simulation.dask_address`` the same way
+    (docs/operations.md); its workers need trajcal and SUMO installed.
+    """
+    import distributed
+
+    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
+    return distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                    dashboard_address=None)
 
 
 def measure_rerun(config_file: Path, out_dir: Path, city: Path, env: dict[str, str]) -> dict[str, Any]:
@@ -213,6 +232,10 @@ def main() -> None:
     parser.add_argument("--rerun-only", action="store_true",
                         help="measure the cached re-run alone: a short calibration (no screening, one SPSA "
                              "iteration) into run-rerun/, then the same again; recorded under cached_rerun")
+    parser.add_argument("--dask-workers", type=int, default=0,
+                        help="SPSA's and the other SUMO evaluations on a distributed.LocalCluster of this many "
+                             "workers (simulation.task_runner: dask), into run-dask<N>/ with a cache of its own; "
+                             "recorded under dask.end_to_end")
     parser.add_argument("--hold-iterations", action="store_true",
                         help="SPSA runs all its max_iter iterations (the stopping rule off), into run-held/ with "
                              "a cache of its own")
@@ -231,11 +254,20 @@ def main() -> None:
         write_text(city_file, dump_config(load_config(config_file).model_copy(update={"truth_dir": None})))
         config_file = city_file
     config = load_config(config_file)
+    cluster, simulation, variant = None, None, "held" if args.hold_iterations else ""
+    if args.dask_workers:
+        cluster = dask_cluster(args.dask_workers)
+        simulation = {"task_runner": "dask", "dask_address": cluster.scheduler_address,
+                      "workers": args.dask_workers}
+        variant = "-".join(filter(None, [variant, f"dask{args.dask_workers}"]))
     if args.rerun_only:
         config_file = short_config(config, args.city)
         config = load_config(config_file)
     elif args.hold_iterations:
-        config_file = held_config(config, args.city)
+        config_file = held_config(config, args.city, name=variant, simulation=simulation)
+        config = load_config(config_file)
+    elif cluster is not None:
+        config_file = variant_config(config, args.city, variant, simulation=simulation)
         config = load_config(config_file)
     out_dir, cache_dir = Path(config.output_dir), Path(config.cache_dir)
     if args.fresh:
@@ -258,8 +290,10 @@ def main() -> None:
         args.results.write_text(json.dumps(merged, indent=2) + "\n")
         print(json.dumps(rerun, indent=2))
         return
-    logs = "calibrate-held" if args.hold_iterations else "calibrate"  # the default run's logs stay
-    first = run_calibrate(config_file, args.city / f"{logs}.log", env)
+    logs = "-".join(filter(None, ["calibrate", variant]))  # the default run's logs stay
+    # On Dask the SUMO runs are the cluster's, children of this process, not of trajcal's.
+    rss_root = os.getpid() if cluster is not None else None
+    first = run_calibrate(config_file, args.city / f"{logs}.log", env, rss_root=rss_root)
     print(f"calibrate: {first['wall_s']:.0f} s, peak RSS {first['peak_rss_mb']:,} MB", flush=True)
     profile = json.loads((out_dir / "profile.json").read_text())
     shutil.copy(out_dir / "profile.json", args.city / "profile-first-run.json")  # the cached run rewrites it
@@ -267,7 +301,7 @@ def main() -> None:
     spsa = json.loads((out_dir / "supply" / "calibrated_parameters.json").read_text())
     cached: dict[str, Any] = {}
     if not args.skip_cached:
-        cached = run_calibrate(config_file, args.city / f"{logs}-cached.log", env)
+        cached = run_calibrate(config_file, args.city / f"{logs}-cached.log", env, rss_root=rss_root)
         cached.update(cache_states(json.loads((out_dir / "profile.json").read_text())))
         print(f"cached re-run: {cached['wall_s']:.0f} s; task states {cached['states']}", flush=True)
     sumo = sumo_evaluations(profile)
@@ -289,7 +323,8 @@ def main() -> None:
         "end_to_end": {
             "started": started,
             "command": f"nice -n 10 .venv/bin/python benchmarks/bench_scale_end_to_end.py --city {args.city}"
-                       + (" --floors" if args.floors else "") + (" --hold-iterations" if args.hold_iterations else ""),
+                       + (" --floors" if args.floors else "") + (" --hold-iterations" if args.hold_iterations else "")
+                       + (f" --dask-workers {args.dask_workers}" if cluster is not None else ""),
             "floors": args.floors,
             "spsa_held_to_max_iter": args.hold_iterations,
             "load_average_at_start": load_start, "load_average_at_end": os.getloadavg(),
@@ -299,8 +334,15 @@ def main() -> None:
         },
     }
     merged = json.loads(args.results.read_text()) if args.results.exists() else {"benchmark": "scale_end_to_end"}
-    merged.update(figures)
-    merged.setdefault("sumo_eval_s", {})["median"] = sumo["median"]
+    if cluster is not None:  # beside the default run's figures, not in their place
+        cluster.close()
+        figures["end_to_end"].update(dask_workers=args.dask_workers, cpus=os.cpu_count(),
+                                     peak_rss_tree="this benchmark's process and all its children: trajcal, "
+                                                   "the Dask scheduler and workers, SUMO")
+        merged.setdefault("dask", {})["end_to_end"] = figures
+    else:
+        merged.update(figures)
+        merged.setdefault("sumo_eval_s", {})["median"] = sumo["median"]
     args.results.write_text(json.dumps(merged, indent=2) + "\n")
     print(json.dumps(figures, indent=2))
 

@@ -22,7 +22,8 @@ import bisect
 import os
 import threading
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -72,6 +73,27 @@ def add_child_listener(listener: Callable[[ChildUsage], None]) -> Callable[[], N
                 _listeners.remove(listener)
 
     return remove
+
+
+@contextmanager
+def children_of_this_thread() -> Iterator[list[ChildUsage]]:
+    """Collect the usage of every child this thread waits for inside the block.
+
+    A task run on another process (a Dask worker) hands these back with its result, so the
+    run's profile can charge them to it.
+    """
+    thread = threading.get_ident()
+    found: list[ChildUsage] = []
+
+    def listener(usage: ChildUsage) -> None:
+        if threading.get_ident() == thread:  # the other workers' runs are theirs
+            found.append(usage)
+
+    remove = add_child_listener(listener)
+    try:
+        yield found
+    finally:
+        remove()
 
 
 def record_child(usage: ChildUsage) -> None:
@@ -207,12 +229,15 @@ class StageRecord:
 
 
 def stage_record(stage: str, run: str, state: str, *, begin: float, end: float, origin: float,
-                 sampler: RssSampler, children: Iterable[ChildUsage] = ()) -> StageRecord:
-    """Return the record of one stage run from its start and end (``time.time()``) and its SUMO runs."""
+                 sampler: RssSampler | None, children: Iterable[ChildUsage] = ()) -> StageRecord:
+    """Return the record of one stage run from its start and end (``time.time()``) and its SUMO runs.
+
+    ``sampler`` None: the stage ran in another process, whose memory this one did not sample (0).
+    """
     sumo = list(children)
     return StageRecord(
         stage=stage, run=run, state=state, begin_s=begin - origin, wall_s=max(end - begin, 0.0),
-        peak_rss_mb=sampler.peak_between(begin, end), sumo_runs=len(sumo),
+        peak_rss_mb=sampler.peak_between(begin, end) if sampler is not None else 0.0, sumo_runs=len(sumo),
         sumo_wall_s=sum(c.wall_s for c in sumo), sumo_cpu_s=sum(c.cpu_s for c in sumo),
         sumo_peak_rss_mb=max((c.peak_rss_mb for c in sumo), default=0.0),
     )

@@ -7,8 +7,10 @@ resident memory, and each SUMO process's own peak RSS (``VmHWM``) and CPU time (
 see ``calibration.profiling``) is charged to the task run that started it. At the end of the
 block ``profile.json`` (and ``profile.md``, the same as a table) lands in ``out_dir``.
 
-Evaluations that run on a Dask cluster run the hooks there, where no profile is active:
-they appear without their SUMO figures (the cluster's own dashboard has them).
+Evaluations that run on a Dask cluster run the hooks there, where no profile is active.
+``record_remote`` records them from the flow's side once their results are in, from the
+start, end and SUMO runs each evaluation hands back with its result. The
+memory of such a record is its SUMO run's; the worker process's own is the cluster's to show.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import logging
 import pkgutil
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,7 @@ from prefect import Task, get_run_logger
 from prefect.artifacts import create_markdown_artifact
 from prefect.client.schemas.objects import State, TaskRun
 from prefect.context import FlowRunContext, TaskRunContext
+from prefect.futures import PrefectConcurrentFuture, PrefectFuture
 
 from calibration import io, profiling
 
@@ -61,6 +64,12 @@ class _RunProfile:
                 task.name, task_run.name, state.name or state.type.value, begin=begin, end=end,
                 origin=self.origin, sampler=self.sampler, children=children))
 
+    def add_remote_run(self, stage: str, run: str, state: str, *, begin: float, end: float,
+                       children: list[profiling.ChildUsage]) -> None:
+        with self.lock:
+            self.records.append(profiling.stage_record(stage, run, state, begin=begin, end=end, origin=self.origin,
+                                                       sampler=None, children=children))
+
     def summary(self) -> dict[str, Any]:
         with self.lock:
             records = list(self.records)
@@ -85,6 +94,31 @@ def _record_final(task: Task, task_run: TaskRun, state: State) -> None:
     profile = _active
     if profile is not None:
         profile.add_task_run(task, task_run, state)
+
+
+def record_remote(futures: Sequence[PrefectFuture], *, stage: str, submitted_at: float) -> list[Any]:
+    """Return the futures' results, and record in the active profile those that ran on another process.
+
+    A thread pool's task runs ran here and their hooks recorded them; a Dask worker's did not.
+    Each result's ``info["ran"]`` says when its body ran (``time.time()``), under which run name,
+    and its SUMO runs. One that began before ``submitted_at`` came from the cache: recorded as
+    ``Cached``, without SUMO runs. (Prefect's API would know too, but a worker's final states
+    reach it as events, often after the results.)
+    """
+    results = [f.result() for f in futures]
+    profile = _active
+    if profile is None:
+        return results
+    for future, result in zip(futures, results, strict=True):
+        ran = getattr(result, "info", {}).get("ran")
+        if isinstance(future, PrefectConcurrentFuture) or ran is None:
+            continue
+        if ran["began"] < submitted_at:
+            profile.add_remote_run(stage, ran["run"], "Cached", begin=submitted_at, end=submitted_at, children=[])
+        else:
+            profile.add_remote_run(stage, ran["run"], "Completed", begin=ran["began"], end=ran["ended"],
+                                   children=[profiling.ChildUsage(**u) for u in ran["sumo"]])
+    return results
 
 
 class _HookLogFilter(logging.Filter):

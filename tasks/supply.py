@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import cast
@@ -14,7 +16,7 @@ from prefect.artifacts import create_progress_artifact, create_table_artifact, u
 from prefect.cache_policies import NO_CACHE
 from prefect.futures import PrefectFuture
 
-from calibration import io, report, supply
+from calibration import io, profiling, report, supply
 from calibration import parameters as param_space
 from calibration.config import SimulationConfig, SupplyConfig
 from calibration.demand import Demand
@@ -23,6 +25,7 @@ from calibration.screening import ScreeningResult
 from calibration.simulation import sumo_version
 from calibration.spsa import Evaluation, SPSAIteration, SPSAResult
 from tasks.caching import CONTENT_INPUTS
+from tasks.profiling import record_remote
 from tasks.writing import writer
 
 
@@ -36,14 +39,24 @@ def evaluate_theta(
     intervals_s: list[tuple[float, float]] | None = None, interval_mean_weight: float = 0.0,
     score_slow: bool = True,
 ) -> Evaluation:
-    """Return L(θ) from one full-weekday SUMO meso run (cached under θ, inputs, seed, SUMO version)."""
+    """Return L(θ) from one full-weekday SUMO meso run (cached under θ, inputs, seed, SUMO version).
+
+    When and how long it ran, and its SUMO run's usage, ride along in ``info["ran"]``: on a
+    Dask worker no profile listens, and the run's profile reads them from there
+    (``tasks.profiling.record_remote``).
+    """
     observed = pd.read_parquet(observed_file)
-    return supply.evaluate_parameters(
-        values, net_file=net_file, route_files=route_files, observed=observed, seed=seed,
-        timeout_s=simulation.timeout_s, time_to_teleport_s=simulation.time_to_teleport_s,
-        max_teleports=simulation.max_teleports, intervals_s=intervals_s or (),
-        interval_mean_weight=interval_mean_weight, score_slow=score_slow,
-    )
+    began = time.time()
+    with profiling.children_of_this_thread() as children:
+        evaluation = supply.evaluate_parameters(
+            values, net_file=net_file, route_files=route_files, observed=observed, seed=seed,
+            timeout_s=simulation.timeout_s, time_to_teleport_s=simulation.time_to_teleport_s,
+            max_teleports=simulation.max_teleports, intervals_s=intervals_s or (),
+            interval_mean_weight=interval_mean_weight, score_slow=score_slow,
+        )
+    ran = {"run": f"evaluate-{label}", "began": began, "ended": time.time(),
+           "sumo": [dataclasses.asdict(c) for c in children]}
+    return dataclasses.replace(evaluation, info={**evaluation.info, "ran": ran})
 
 
 def write_observed(probe_trips: pd.DataFrame, out_file: Path) -> Path:
@@ -88,9 +101,10 @@ def batch_evaluator(
     def evaluate_batch(points: list[np.ndarray]) -> list[Evaluation]:
         k = calls["k"]
         calls["k"] += 1
+        submitted_at = time.time()
         futures = [submit(u, supply.iteration_seed(seed, k), f"k{k}-{'plus' if i % 2 == 0 else 'minus'}{i // 2}")
                    for i, u in enumerate(points)]
-        return [f.result() for f in futures]
+        return record_remote(futures, stage=evaluate_theta.name, submitted_at=submitted_at)
 
     return evaluate_batch
 
@@ -104,10 +118,13 @@ def verify_candidates(
     """Return each candidate's losses over ``replications`` fresh SUMO seeds, all runs submitted at once."""
     submit = _submitter(problem, net_file, route_files, observed_file, simulation, intervals_s,
                         interval_mean_weight, score_slow)
+    submitted_at = time.time()
     futures = {name: [submit(u, supply.verification_seed(seed, r), f"verify-{name.replace(' ', '-')}-{r}")
                       for r in range(replications)]
                for name, u in candidates.items()}
-    losses = {name: [f.result().loss for f in runs] for name, runs in futures.items()}
+    results = iter(record_remote([f for runs in futures.values() for f in runs], stage=evaluate_theta.name,
+                                 submitted_at=submitted_at))
+    losses = {name: [next(results).loss for _ in runs] for name, runs in futures.items()}
     get_run_logger().info("final candidates, mean L over %d fresh seeds: %s", replications, ", ".join(
         f"{name} {np.mean(values):,.0f} s²" for name, values in losses.items()))
     return losses
@@ -232,9 +249,10 @@ def screening_evaluator(
     def evaluate_batch(points: list[np.ndarray], replicates: list[int]) -> list[Evaluation]:
         logger.info("parameter screening: %d SUMO runs over %d parameters (%d at a time)", len(points),
                     len(problem.names), simulation.workers)
+        submitted_at = time.time()
         futures = [submit(u, supply.screening_seed(seed, r), f"screen-{i}-r{r}")
                    for i, (u, r) in enumerate(zip(points, replicates, strict=True))]
-        return [f.result() for f in futures]
+        return record_remote(futures, stage=evaluate_theta.name, submitted_at=submitted_at)
 
     return evaluate_batch
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import pytest
@@ -50,6 +51,36 @@ def test_summary_adds_runs_up_by_stage_in_order_of_first_start():
 
 
 @pytest.mark.sumo
+def test_a_thread_collects_the_children_it_waited_for_and_not_the_other_threads():
+    def usage(n: int) -> profiling.ChildUsage:
+        return profiling.ChildUsage("sumo", wall_s=float(n), cpu_s=1.0, peak_rss_mb=50.0, returncode=0)
+
+    collected: dict[str, list] = {}
+    barrier = threading.Barrier(2)
+
+    def worker(name: str, n: int) -> None:
+        with profiling.children_of_this_thread() as children:
+            barrier.wait()  # both listen before either child ends
+            profiling.record_child(usage(n))
+            barrier.wait()
+        collected[name] = children
+
+    threads = [threading.Thread(target=worker, args=(name, n)) for name, n in (("a", 1), ("b", 2))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert [c.wall_s for c in collected["a"]] == [1.0] and [c.wall_s for c in collected["b"]] == [2.0]
+    profiling.record_child(usage(3))  # after the block nothing listens any more
+    assert len(collected["a"]) == 1
+
+
+def test_a_stage_run_elsewhere_has_no_memory_of_this_process():
+    record = profiling.stage_record("evaluate_theta", "evaluate-k0-plus0", "Completed", begin=10.0, end=40.0,
+                                    origin=0.0, sampler=None)
+    assert record.peak_rss_mb == 0.0 and record.wall_s == 30.0 and record.begin_s == 10.0
+
+
 def test_sumo_runs_side_by_side_each_report_their_own_usage(adlershof_file, route_file_factory):
     from concurrent.futures import ThreadPoolExecutor
 

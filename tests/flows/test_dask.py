@@ -7,6 +7,7 @@ thread pool.
 
 from __future__ import annotations
 
+import json
 import time
 
 import pandas as pd
@@ -16,6 +17,7 @@ from calibration import io
 from calibration.config import SimulationConfig, SupplyConfig
 from calibration.simulation import run_simulation
 from calibration.supply import observed_travel_times
+from tasks.profiling import profiled
 
 pytestmark = pytest.mark.sumo
 distributed = pytest.importorskip("distributed")
@@ -72,9 +74,11 @@ def test_one_spsa_iteration_on_two_dask_workers_then_from_cache(prefect_harness,
     # one iteration's fan-out; the final candidates' re-runs are the supply flow test's
     config = SupplyConfig(parameters=["speed_factor"], max_iter=1, tol=0.0, c=0.15, gain_replications=1,
                           verify_replications=0)
+    for folder in ("first", "again"):  # a profile is written only into a folder that exists
+        (tmp_path / folder).mkdir()
     client = distributed.Client(cluster.scheduler_address)
     try:
-        with distributed.get_task_stream(client) as stream:
+        with distributed.get_task_stream(client) as stream, profiled(tmp_path / "first"):
             state = supply(adlershof_file, [routes], observed, config, SimulationConfig(), seed=11,
                            return_state=True)
         first = state.result()
@@ -86,12 +90,25 @@ def test_one_spsa_iteration_on_two_dask_workers_then_from_cache(prefect_harness,
     assert len(ran_on) == 2, f"both evaluations ran on one Dask worker: {stream.data}"
     states = _evaluation_states(state.state_details.flow_run_id)
     assert states == {"evaluate-k0-plus0": "Completed", "evaluate-k0-minus0": "Completed"}
+    # The workers ran the evaluations' hooks where no profile listens; the flow's side records them.
+    runs = {r["run"]: r for r in _profile_runs(tmp_path / "first") if r["stage"] == "evaluate_theta"}
+    assert set(runs) == {"evaluate-k0-plus0", "evaluate-k0-minus0"}
+    for run in runs.values():
+        assert run["state"] == "Completed" and run["sumo_runs"] == 1 and run["sumo_cpu_s"] > 0
+        assert 0 < run["sumo_wall_s"] <= run["wall_s"] and run["sumo_peak_rss_mb"] > 10
 
-    again = supply(adlershof_file, [routes], observed, config, SimulationConfig(), seed=11, return_state=True)
+    with profiled(tmp_path / "again"):
+        again = supply(adlershof_file, [routes], observed, config, SimulationConfig(), seed=11, return_state=True)
+    cached = {r["run"]: r for r in _profile_runs(tmp_path / "again") if r["stage"] == "evaluate_theta"}
+    assert {(r["state"], r["sumo_runs"]) for r in cached.values()} == {("Cached", 0)} and len(cached) == 2
     assert _evaluation_states(again.state_details.flow_run_id) == {
         "evaluate-k0-plus0": "Cached", "evaluate-k0-minus0": "Cached"}
     second = again.result()
     assert second.x.tolist() == first.x.tolist() and second.fun == first.fun
+
+
+def _profile_runs(folder) -> list[dict]:
+    return json.loads((folder / "profile.json").read_text())["runs"]
 
 
 def test_threads_are_the_default_and_dask_needs_an_address():
