@@ -380,6 +380,9 @@ def diagnose(args: argparse.Namespace) -> None:
     window_s = (intervals_s[1][0], intervals_s[-2][1])
     truth = TwinTruth(twin_dir)
     files = run_files(run)
+    if args.truck_share:
+        files["routes"] = with_trucks(files["routes"], truth.meta, args.truck_share,
+                                      Path(tempfile.mkdtemp(prefix="trucks-")) / "demand.rou.xml")
     observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
     floor = floor_case(truth.truth_dir, observed)
     vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
@@ -424,6 +427,28 @@ def diagnose(args: argparse.Namespace) -> None:
               f"GEH all {measured['geh_all_links_share']:.1%}", flush=True)
     if args.output:
         Path(args.output).write_text(json.dumps(out, indent=2) + "\n")
+
+
+def with_trucks(routes: Path, truth_meta: dict[str, Any], share: float, out: Path, seed: int = 0) -> Path:
+    """Write ``routes`` with ``share`` of its vehicles that are no probes made the truth's trucks; return ``out``.
+
+    The truth's truck type is written into the file, so θ (the default type's) leaves them alone.
+    """
+    import re
+
+    truck = truth_meta["truth"]["vehicle_types"]["truck"]
+    attributes = " ".join(f'{k}="{v}"' for k, v in truck.items())
+    rng = np.random.default_rng(seed)
+
+    def retype(match: re.Match) -> str:
+        tag = match.group(0)
+        if 'id="probe_' in tag or rng.random() >= share:  # connected cars stay cars
+            return tag
+        return tag.replace("<vehicle ", '<vehicle type="truck" ', 1)
+
+    text = re.sub(r"<vehicle [^>]*>", retype, routes.read_text())
+    out.write_text(text.replace("<routes>", f'<routes>\n    <vType id="truck" {attributes}/>', 1))
+    return out
 
 
 def combine(args: argparse.Namespace) -> None:
@@ -472,6 +497,8 @@ def main() -> None:
     d.add_argument("--only", nargs="*", help="cases whose name contains one of these words")
     d.add_argument("--set", nargs="*", help="parameter overrides name=value for every case")
     d.add_argument("--sumo-option", nargs="*", help="extra SUMO options for every case")
+    d.add_argument("--truck-share", type=float, default=0.0,
+                   help="make this share of the method demand's non-probe vehicles the truth's trucks")
     d.add_argument("--output", type=Path, default=None)
     m = sub.add_parser("measure", help="one draw from an already calibrated twin")
     m.add_argument("--twin", type=Path, required=True)
