@@ -129,6 +129,11 @@ class _HookLogFilter(logging.Filter):
         return "_record_final" not in message
 
 
+# Installed on import, not per profile: a task pickled to a Dask worker carries the hook there,
+# and the worker imports this module to run it.
+logging.getLogger("prefect.task_runs").addFilter(_HookLogFilter())
+
+
 def trajcal_tasks() -> list[Task]:
     """Return every task defined in the ``tasks`` package."""
     import tasks
@@ -178,8 +183,6 @@ def profiled(out_dir: Path | None = None) -> Iterator[ProfileHandle]:
     for t in hooked:
         t.on_completion_hooks.append(_record_final)
         t.on_failure_hooks.append(_record_final)
-    log_filter = _HookLogFilter()
-    logging.getLogger("prefect.task_runs").addFilter(log_filter)
     stop_listening = profiling.add_child_listener(profile.add_child)
     profile.sampler.start()
     try:
@@ -187,7 +190,6 @@ def profiled(out_dir: Path | None = None) -> Iterator[ProfileHandle]:
     finally:
         profile.sampler.stop()
         stop_listening()
-        logging.getLogger("prefect.task_runs").removeFilter(log_filter)
         for t in hooked:
             t.on_completion_hooks.remove(_record_final)
             t.on_failure_hooks.remove(_record_final)
