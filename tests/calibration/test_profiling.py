@@ -50,7 +50,6 @@ def test_summary_adds_runs_up_by_stage_in_order_of_first_start():
     assert "| evaluate_theta | 2 | 7.0 | 4.0 |" in profiling.profile_table(summary)
 
 
-@pytest.mark.sumo
 def test_a_thread_collects_the_children_it_waited_for_and_not_the_other_threads():
     def usage(n: int) -> profiling.ChildUsage:
         return profiling.ChildUsage("sumo", wall_s=float(n), cpu_s=1.0, peak_rss_mb=50.0, returncode=0)
@@ -81,6 +80,7 @@ def test_a_stage_run_elsewhere_has_no_memory_of_this_process():
     assert record.peak_rss_mb == 0.0 and record.wall_s == 30.0 and record.begin_s == 10.0
 
 
+@pytest.mark.sumo
 def test_sumo_runs_side_by_side_each_report_their_own_usage(adlershof_file, route_file_factory):
     from concurrent.futures import ThreadPoolExecutor
 
