@@ -14,7 +14,10 @@ here rather than committed:
   Up to 3 true routes join every pair of access edges of different zones: 60 zones of 10
   gave a million true paths (minutes of route search, a truth path table of 24 million
   rows), 30 of 5 give about 60,000;
-* four weeks of weekdays (20 days) of probes at 7.5 %, 12 counted links.
+* four weeks of weekdays (20 days) of probes at 7.5 %, 12 counted links. The tenth
+  weekday gridlocks in the PM peak (meso's grid locks up where drivers would not); SUMO
+  stops such a day past ``--max-teleports`` and the twin simulates the next weekday in
+  its place, recorded under ``build.congestion.dropped_days``.
 
 Every day of the truth is a SUMO meso run of the whole day with 30 % rerouting drivers
 (minutes each at this size), so ``--days`` builds fewer days for a first look; the city,
@@ -80,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="keep each simulated day here and take it from there on a later build "
                              "(trajcal twin --day-cache): more days re-simulate only the new ones")
     parser.add_argument("--timeout-s", type=float, default=7200.0, help="wall-clock limit of one day's SUMO run")
+    parser.add_argument("--max-teleports", type=int, default=2000,
+                        help="a day past this many teleports is gridlocked, dropped and replaced by the next "
+                             "weekday (a day that clears has about 50 at 280,000 trips; 0: no limit)")
     parser.add_argument("--results", type=Path, default=RESULTS, help="JSON the figures are merged into")
     return parser
 
@@ -90,6 +96,7 @@ def spec_for(args: argparse.Namespace, network: Path) -> TwinSpec:
         network=network, trips_per_day=args.trips_per_day, n_days=args.days,
         penetration_rate=args.penetration_rate, n_zones=args.zones, access_edges_per_zone=args.access_edges,
         n_count_links=args.count_links, seed=args.seed, timeout_s=args.timeout_s,
+        max_teleports=args.max_teleports or None,
         gps=GpsTraceSpec(enabled=args.gps),
     )
 
@@ -105,6 +112,7 @@ def congestion_figures(congestion: dict[str, Any]) -> dict[str, Any]:
         "ratio_am_peak_to_midday": congestion["ratio_am_peak_to_midday"],
         "ratio_pm_peak_to_midday": congestion["ratio_pm_peak_to_midday"],
         "sumo_day_s": [d["wall_time_s"] for d in congestion["days"]],
+        "dropped_days": congestion["dropped_days"],
     }
 
 

@@ -124,6 +124,13 @@ class TwinSpec(BaseModel):
     start_date: dt.date = Field(dt.date(2024, 3, 4), description="first weekday (a Monday)")
     network: Path | None = Field(None, description="SUMO network; None: bundled Berlin-Adlershof")
     timeout_s: float = Field(600.0, gt=0, description="wall-clock limit of each day's SUMO run")
+    # A city's network does not lock up for good; a meso grid near capacity can, and then a
+    # day runs until timeout_s (one day of 10 of the benchmark city at 280,000 trips). With
+    # a limit, SUMO stops such a day there and the twin replaces it by the next weekday.
+    max_teleports: int | None = Field(
+        None, ge=1,
+        description="a day's SUMO run past this many teleports is gridlocked: it is dropped and the next "
+                    "weekday simulated in its place (at most a quarter of the days); None: no limit")
 
     @field_validator("true_parameters")
     @classmethod
@@ -195,11 +202,16 @@ class TwinSpec(BaseModel):
         """Return the network file (the bundled one when none is given)."""
         return Path(self.network) if self.network is not None else bundled_network()
 
-    def dates(self) -> list[dt.date]:
-        """Return ``n_days`` consecutive weekdays from ``start_date`` on (weekends skipped)."""
+    def max_dropped_days(self) -> int:
+        """Return how many gridlocked days may be replaced before the build fails (0 without a limit)."""
+        return 0 if self.max_teleports is None else max(1, self.n_days // 4)
+
+    def dates(self, n: int | None = None) -> list[dt.date]:
+        """Return ``n`` (default ``n_days``) consecutive weekdays from ``start_date`` on (weekends skipped)."""
+        n = self.n_days if n is None else n
         dates: list[dt.date] = []
         day = self.start_date
-        while len(dates) < self.n_days:
+        while len(dates) < n:
             if day.weekday() < 5:
                 dates.append(day)
             day += dt.timedelta(days=1)

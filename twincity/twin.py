@@ -39,6 +39,7 @@ import pandas as pd
 
 from calibration import io
 from calibration import parameters as param_space
+from calibration._errors import SimulationError
 from calibration.network import Network, read_network
 from calibration.simulation import run_simulation, sumo_version
 from calibration.units import DAY_S, HOUR_S
@@ -260,7 +261,8 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
     Raises
     ------
     SimulationError
-        A day's SUMO run failed or ran past ``spec.timeout_s``.
+        A day's SUMO run failed or ran past ``spec.timeout_s``, or more days gridlocked
+        than ``spec.max_dropped_days()`` allows.
     """
     start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -273,9 +275,9 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
     say(f"demand: {spec.trips_per_day:,.0f} trips/day over {len(city.zones)} zones, "
         f"{len(city.paths)} true paths")
     plans, route_files = _write_day_plans(city, spec, truth_dir)
-    outcomes = _simulate_days(spec, network_file, route_files, plans, say, workers=workers, day_cache=day_cache)
+    outcomes, dates, dropped = _simulate_days(spec, network_file, city, route_files, plans, say,
+                                              workers=workers, day_cache=day_cache)
 
-    dates = spec.dates()
     days_truth, probe_tables, link_tables, day_summaries = [], [], [], []
     for day, ((sim, summary), plan) in enumerate(zip(outcomes, plans, strict=True)):
         trips = _day_truth(city, net, plan, sim, day, dates[day])
@@ -294,9 +296,9 @@ def build_twin(spec: TwinSpec, out_dir: Path, *, progress: Callable[[str], None]
         f"counts on {len(count_links)} links")
 
     trips_file, counts_file = _write_inputs(input_dir, probes, counts, network_file, spec, say)
-    congestion = congestion_report(truth) | {"days": day_summaries}
+    congestion = congestion_report(truth) | {"days": day_summaries, "dropped_days": dropped}
     _write_truth(truth_dir, city, plans, link_flow, truth, probes, congestion, spec,
-                 source=source, count_links=count_links)
+                 source=source, count_links=count_links, dates=dates)
     wall_time_s = time.perf_counter() - start
     say(f"twin built in {wall_time_s:.0f} s")
     return TwinResult(
@@ -384,19 +386,28 @@ def _write_day_plans(city: City, spec: TwinSpec, truth_dir: Path) -> tuple[list[
     return plans, route_files
 
 
-def _simulate_days(spec: TwinSpec, network_file: Path, route_files: Sequence[Path],
-                   plans: Sequence[pd.DataFrame], say: Callable[[str], None], *,
-                   workers: int, day_cache: Path | None = None) -> list[tuple[pd.DataFrame, dict[str, float]]]:
-    """Return each day's SUMO trip records (with teleports per vehicle) and run summary.
+def _simulate_days(spec: TwinSpec, network_file: Path, city: City, route_files: list[Path],
+                   plans: list[pd.DataFrame], say: Callable[[str], None], *, workers: int,
+                   day_cache: Path | None = None,
+                   ) -> tuple[list[tuple[pd.DataFrame, dict[str, float]]], list[dt.date], list[dict[str, Any]]]:
+    """Return each kept day's SUMO trip records and run summary, its date, and the days dropped.
+
+    With ``spec.max_teleports`` a day SUMO stops as gridlocked is dropped and the next
+    weekday (its own demand draw, seed and date) is simulated in its place, as a city
+    leaves a day of a network-wide incident out of its typical weekday; the kept days
+    keep their weekday order and are numbered 0, 1, … in it.
 
     Parameters
     ----------
     spec : TwinSpec
-        The true parameters, the seed, micro or meso, the wall-clock limit.
+        The true parameters, the seed, micro or meso, the wall-clock and teleport limits.
     network_file : Path
         The network the truth is simulated on (the city's input copy).
-    route_files, plans : sequence
-        Each day's true route file and vehicle table (for the progress messages).
+    city : City
+        The hidden city, for a replacement day's demand.
+    route_files, plans : list
+        Each day's true route file and vehicle table (``_write_day_plans``); updated in
+        place to the kept days.
     say : callable
         Progress, once per simulated hour of each day and when a day is done.
     workers : int
@@ -406,19 +417,26 @@ def _simulate_days(spec: TwinSpec, network_file: Path, route_files: Sequence[Pat
 
     Returns
     -------
-    list of (DataFrame, dict)
-        Per day, in day order: SUMO's trip table without its vehicle type, with a
+    outcomes : list of (DataFrame, dict)
+        Per kept day, in day order: SUMO's trip table without its vehicle type, with a
         ``teleports`` count per vehicle; and the run's summary.
+    dates : list of datetime.date
+        The kept days' dates.
+    dropped : list of dict
+        The gridlocked days left out: weekday number, date, teleports, trips not arrived.
 
     Raises
     ------
     SimulationError
-        A day's SUMO run failed or ran past ``spec.timeout_s``; days not started are cancelled.
+        A day's SUMO run failed or ran past ``spec.timeout_s``, or more than
+        ``spec.max_dropped_days()`` days gridlocked; days not started are cancelled.
     """
-    dates = spec.dates()
+    calendar = spec.dates(spec.n_days + spec.max_dropped_days())
+    path_edges = [" ".join(e) for e in city.paths["edges"]]
+    index = list(range(spec.n_days))  # the weekday each kept day is
 
-    def simulate(day: int) -> tuple[pd.DataFrame, dict[str, float]]:
-        label = f"day {day + 1}/{spec.n_days} ({dates[day]}, {len(plans[day]):,} trips)"
+    def simulate(day: int, plan: pd.DataFrame, route_file: Path) -> tuple[pd.DataFrame, dict[str, float]]:
+        label = f"day {day + 1}/{spec.n_days} ({calendar[day]}, {len(plan):,} trips)"
         last_hour = [-1]
 
         def on_step(t: float) -> None:
@@ -426,33 +444,89 @@ def _simulate_days(spec: TwinSpec, network_file: Path, route_files: Sequence[Pat
                 last_hour[0] = int(t // HOUR_S)
                 say(f"{label}: simulated {last_hour[0]:02d}:00")
 
-        cached = None if day_cache is None else _day_cache_files(day_cache, spec, network_file, route_files[day], day)
+        cached = None if day_cache is None else _day_cache_files(day_cache, spec, network_file, route_file, day)
         if cached is not None and all(p.exists() for p in cached):
-            say(f"{label}: from the day cache {cached[0].parent}")
-            return pd.read_pickle(cached[0]), json.loads(cached[1].read_text())
-        result = run_simulation(network_file, [route_files[day]], parameters=spec.true_parameters,
+            trips, summary = pd.read_pickle(cached[0]), json.loads(cached[1].read_text())
+            if _cached_day_holds(trips, summary, spec.max_teleports):
+                say(f"{label}: from the day cache {cached[0].parent}")
+                return trips, summary
+        result = run_simulation(network_file, [route_file], parameters=spec.true_parameters,
                                 seed=day_seed(spec.seed, day), timeout_s=spec.timeout_s,
-                                progress=on_step, microscopic=spec.microscopic, log_teleports=True)
+                                max_teleports=spec.max_teleports, progress=on_step,
+                                microscopic=spec.microscopic, log_teleports=True)
         say(f"{label}: done in {result.summary['wall_time_s']:.1f} s, "
             f"throughput {result.throughput:.2%}")
         assert result.teleports is not None  # run with log_teleports=True
         teleports = result.teleports.groupby("vehicle_id").size().rename("teleports")
         trips = result.trips.drop(columns="vehicle_type").merge(teleports, on="vehicle_id", how="left")
         trips["teleports"] = trips["teleports"].fillna(0).astype(int)
+        summary = result.summary | {"max_teleports": spec.max_teleports}
         if cached is not None:
             with io.atomic_path(cached[0]) as tmp:  # a pickle: the table comes back exactly, dtypes and all
                 trips.to_pickle(tmp, compression=None)
-            io.write_json(cached[1], result.summary)
-        return trips, result.summary
+            io.write_json(cached[1], summary)
+        return trips, summary
 
+    outcomes: list[tuple[pd.DataFrame, dict[str, float]]] = []
+    dropped: list[dict[str, Any]] = []
+    pending = list(range(spec.n_days))  # positions still to simulate
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        futures = [pool.submit(simulate, day) for day in range(spec.n_days)]
-        try:
-            return [future.result() for future in futures]
-        except BaseException:
-            for future in futures:  # days not started yet need not run
-                future.cancel()
-            raise
+        done: dict[int, tuple[pd.DataFrame, dict[str, float]]] = {}
+        while pending:
+            futures = {k: pool.submit(simulate, index[k], plans[k], route_files[k]) for k in pending}
+            try:
+                finished = {k: future.result() for k, future in futures.items()}
+            except BaseException:
+                for future in futures.values():  # days not started yet need not run
+                    future.cancel()
+                raise
+            pending = []
+            for k, (trips, summary) in finished.items():
+                if not summary.get("gridlocked"):
+                    done[k] = (trips, summary)
+                    continue
+                day = index[k]
+                dropped.append({"weekday": day, "date": calendar[day].isoformat(), "trips": len(plans[k]),
+                                "teleports": int(trips["teleports"].sum()),
+                                "not_arrived": int(len(plans[k]) - trips["arrived"].sum()),
+                                "wall_time_s": summary["wall_time_s"]})
+                if len(dropped) > spec.max_dropped_days():
+                    msg = (f"{len(dropped)} twin days gridlocked (SUMO stopped them past "
+                           f"{spec.max_teleports} teleports; weekdays {[d['weekday'] + 1 for d in dropped]}), "
+                           f"more than the {spec.max_dropped_days()} a build of {spec.n_days} days may drop: "
+                           f"the demand is too heavy for this network; lower trips_per_day "
+                           f"({spec.trips_per_day:,.0f}) or add lanes.")
+                    raise SimulationError(msg)
+                index[k] = spec.n_days + len(dropped) - 1
+                plans[k] = draw_day(city, spec, index[k])
+                route_files[k] = write_route_file(
+                    route_files[k].with_name(f"day{k}.rou.xml"), plans[k], path_edges, spec.vehicle_types())
+                say(f"day {day + 1} ({calendar[day]}) gridlocked: SUMO stopped it past {spec.max_teleports} "
+                    f"teleports; dropped, weekday {index[k] + 1} ({calendar[index[k]]}) simulated in its place")
+                pending.append(k)
+        outcomes = [done[k] for k in range(spec.n_days)]
+    # Kept days in weekday order (a replacement comes last), their route files renamed to match.
+    order = sorted(range(spec.n_days), key=index.__getitem__)
+    if order != list(range(spec.n_days)):
+        staged = [route_files[k].rename(route_files[k].with_suffix(".moving")) for k in order]
+        for position, (k, path) in enumerate(zip(order, staged, strict=True)):
+            route_files[k] = path.rename(path.with_name(f"day{position}.rou.xml"))
+        outcomes = [outcomes[k] for k in order]
+        plans[:] = [plans[k] for k in order]
+        route_files[:] = [route_files[k] for k in order]
+        index = [index[k] for k in order]
+    return outcomes, [calendar[d] for d in index], dropped
+
+
+def _cached_day_holds(trips: pd.DataFrame, summary: Mapping[str, Any], max_teleports: int | None) -> bool:
+    """Return whether a day cached with one teleport limit is the day a run with ``max_teleports`` gives.
+
+    The limit only stops a run: a day that finished below it is the same day with any
+    limit above it or none; a gridlocked one only with the limit it stopped at.
+    """
+    if summary.get("gridlocked"):
+        return summary.get("max_teleports") == max_teleports
+    return max_teleports is None or int(trips["teleports"].sum()) <= max_teleports
 
 
 def _day_cache_files(day_cache: Path, spec: TwinSpec, network_file: Path, route_file: Path,
@@ -461,8 +535,10 @@ def _day_cache_files(day_cache: Path, spec: TwinSpec, network_file: Path, route_
     h = hashlib.sha256()
     for path in (network_file, route_file):
         h.update(hashlib.sha256(Path(path).read_bytes()).digest())
+    # Not the wall-clock or teleport limits: a day that ran to its end is the same day
+    # whatever they are (`_cached_day_holds` checks a cached day against the limit).
     h.update(json.dumps({"parameters": spec.true_parameters, "seed": day_seed(spec.seed, day),
-                         "microscopic": spec.microscopic, "timeout_s": spec.timeout_s, "sumo": sumo_version()},
+                         "microscopic": spec.microscopic, "sumo": sumo_version()},
                         sort_keys=True, default=str).encode())
     stem = Path(day_cache) / h.hexdigest()[:24]
     return stem.with_suffix(".trips.pkl"), stem.with_suffix(".summary.json")
@@ -681,7 +757,7 @@ _TRUTH_TRIP_COLUMNS = [
 
 def _write_truth(truth_dir: Path, city: City, plans: Sequence[pd.DataFrame], link_flow: pd.DataFrame,
                  truth: pd.DataFrame, probes: pd.DataFrame, congestion: Mapping[str, Any], spec: TwinSpec, *,
-                 source: Path, count_links: Sequence[str]) -> None:
+                 source: Path, count_links: Sequence[str], dates: Sequence[dt.date]) -> None:
     """Write the truth beside the inputs: flows, zones, trips, congestion and ``parameters.json``.
 
     Parameters
@@ -706,6 +782,8 @@ def _write_truth(truth_dir: Path, city: City, plans: Sequence[pd.DataFrame], lin
         The network file the twin was built on.
     count_links : sequence of str
         The counted edges.
+    dates : sequence of datetime.date
+        The kept days' dates (a gridlocked day's is missing).
     """
     flows = _truth_flows(city, plans, spec.n_days)
     io.write_table(truth_dir / "path_flow.parquet", flows)
@@ -733,7 +811,7 @@ def _write_truth(truth_dir: Path, city: City, plans: Sequence[pd.DataFrame], lin
         "spec": spec.model_dump(mode="json"),
         "network": str(source),
         "sumo_version": sumo_version(),
-        "dates": [d.isoformat() for d in spec.dates()],
+        "dates": [d.isoformat() for d in dates],
         "zones": [
             row | {"access_edges": city.access.loc[city.access["zone"] == row["zone"],
                                                    "edge_id"].tolist()}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import xml.etree.ElementTree as ET
 from collections import Counter
@@ -11,11 +12,12 @@ import pandas as pd
 import pytest
 
 from calibration import io
+from calibration._errors import SimulationError
 from calibration.cleaning import IMPLAUSIBLE_REASONS, clean_trips
 from calibration.network import read_network
 from calibration.simulation import sumo_binary
 from twincity.spec import FAST_LIMIT_MPS, SLOW_LIMIT_MPS, TwinSpec
-from twincity.twin import build_twin
+from twincity.twin import _cached_day_holds, build_twin
 
 pytestmark = pytest.mark.sumo
 
@@ -283,3 +285,58 @@ def test_probe_seed_draws_other_probes_from_the_same_city(twin, spec, tmp_path):
     assert sum("from the day cache" in m for m in messages) == spec.n_days
     for name in ("truth/trips.parquet", "input/trips.parquet", "input/counts.parquet"):
         assert (tmp_path / "again" / name).read_bytes() == (tmp_path / name).read_bytes(), name
+
+
+# A small city near its cliff: the heaviest headways, signal and minor-road penalties. At
+# 14,000 trips its weekdays 1-6 have 32, 21, 38, 36, 28 and 29 teleports.
+_CLIFF = {"meso_tauff": 2.5, "meso_taufj": 2.5, "meso_taujf": 3.5, "meso_taujj": 3.0, "meso_tls_penalty": 2.0,
+          "meso_minor_penalty": 10.0, "meso_junction_control": 1.0}
+
+
+def _cliff_spec(max_teleports: int) -> TwinSpec:
+    base = TwinSpec.small()
+    return TwinSpec.small(trips_per_day=14_000.0, n_days=3, timeout_s=400.0, max_teleports=max_teleports,
+                          true_parameters=dict(base.true_parameters) | _CLIFF)
+
+
+def test_a_gridlocked_day_is_replaced_by_the_next_weekday(tmp_path):
+    spec = _cliff_spec(37)  # the third weekday (38 teleports) is stopped as gridlocked
+    messages: list[str] = []
+    result = build_twin(spec, tmp_path, progress=messages.append, workers=2, day_cache=tmp_path / "days")
+    calendar = spec.dates(4)
+    dropped = result.congestion["dropped_days"]
+    assert [(d["weekday"], d["date"]) for d in dropped] == [(2, calendar[2].isoformat())]
+    assert dropped[0]["teleports"] > 37 and dropped[0]["not_arrived"] > 0
+    assert any("gridlocked" in m and "weekday 4" in m for m in messages)
+    # Three days kept, in weekday order, the fourth weekday in the third's place.
+    truth = pd.read_parquet(tmp_path / "truth/trips.parquet", columns=["day", "date", "teleports"])
+    kept = [calendar[0], calendar[1], calendar[3]]
+    assert sorted(truth["date"].unique()) == kept
+    assert truth.groupby("day")["date"].first().tolist() == kept
+    assert json.loads((tmp_path / "truth/parameters.json").read_text())["dates"] == [d.isoformat() for d in kept]
+    assert (truth.groupby("day")["teleports"].sum() <= 37).all()
+    assert sorted(p.name for p in (tmp_path / "truth/routes").iterdir()) == [f"day{d}.rou.xml" for d in range(3)]
+    # The third route file is the fourth weekday's demand (what the floors replay).
+    vehicles = sum(1 for _ in ET.parse(tmp_path / "truth/routes/day2.rou.xml").getroot().iter("vehicle"))
+    assert vehicles == (truth["day"] == 2).sum()
+    # Again from the day cache, the gridlocked day included: no SUMO run, the same twin.
+    again: list[str] = []
+    build_twin(spec, tmp_path / "again", progress=again.append, day_cache=tmp_path / "days")
+    assert sum("from the day cache" in m for m in again) == 4
+    assert ((tmp_path / "again/truth/trips.parquet").read_bytes() == (tmp_path / "truth/trips.parquet").read_bytes())
+
+
+def test_too_many_gridlocked_days_fail_with_what_to_change(tmp_path):
+    spec = _cliff_spec(30)  # weekdays 1 and 3 (32 and 38 teleports): two of three, one may drop
+    with pytest.raises(SimulationError, match=r"2 twin days gridlocked.*lower trips_per_day \(14,000\)"):
+        build_twin(spec, tmp_path, workers=2)
+
+
+def test_a_cached_day_holds_only_under_the_limit_it_ran_with():
+    trips = pd.DataFrame({"teleports": [3, 2]})
+    assert _cached_day_holds(trips, {"gridlocked": 0.0}, None)
+    assert _cached_day_holds(trips, {"gridlocked": 0.0}, 5)
+    assert not _cached_day_holds(trips, {"gridlocked": 0.0}, 4)  # a run with this limit would have stopped
+    assert _cached_day_holds(trips, {"gridlocked": 1.0, "max_teleports": 4}, 4)
+    assert not _cached_day_holds(trips, {"gridlocked": 1.0, "max_teleports": 4}, 10)
+    assert not _cached_day_holds(trips, {"gridlocked": 1.0, "max_teleports": 4}, None)
