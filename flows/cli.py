@@ -22,7 +22,8 @@ def _twin(args: argparse.Namespace) -> int:
                                    "seed": args.seed, "probe_seed": args.probe_seed,
                                    "probe_length_bias": args.probe_length_bias,
                                    "truck_share": args.truck_share,
-                                   "microscopic": args.microscopic or None}.items()
+                                   "microscopic": args.microscopic or None,
+                                   "max_teleports": args.max_teleports}.items()
                  if v is not None}
     spec = twin_spec.TwinSpec.preset(args.preset, **overrides)
     out = Path(args.out)
@@ -44,6 +45,9 @@ def _twin(args: argparse.Namespace) -> int:
     print(f"  inputs: {out / 'input'}   truth: {out / 'truth'}   config: {out / 'config.yaml'}")
     print(f"  {result.n_vehicles} vehicles simulated, {result.n_probes} probe trips "
           f"({result.n_abnormal} abnormal)")
+    for day in result.congestion.get("dropped_days", []):
+        print(f"  weekday {day['weekday'] + 1} ({day['date']}) gridlocked ({day['teleports']} teleports, "
+              f"{day['not_arrived']:,} trips not arrived): dropped, the next weekday simulated in its place")
     reasons = twin_spec.outside_model_class(spec)
     print("  truth outside the model class: " + ("; ".join(reasons) if reasons else "no (one vehicle type, meso)"))
     for row in result.congestion.get("intervals", []):
@@ -281,6 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     twin.add_argument("--truck-share", type=float, help="share of the trips driven by trucks (demo: 0.08)")
     twin.add_argument("--microscopic", action="store_true",
                       help="simulate the truth with SUMO's microscopic model (minutes per day)")
+    twin.add_argument("--max-teleports", type=int,
+                      help="a day past this many teleports is gridlocked: dropped, the next weekday simulated "
+                           "in its place (at most a quarter of the days; default: no limit)")
     twin.add_argument("--city", default="adlershof-twin")
     twin.add_argument("--workers", type=int, default=2, help="days simulated side by side")
     twin.add_argument("--day-cache", type=Path, default=None,
