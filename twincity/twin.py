@@ -29,7 +29,7 @@ import shutil
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -467,44 +467,38 @@ def _simulate_days(spec: TwinSpec, network_file: Path, city: City, route_files: 
             io.write_json(cached[1], summary)
         return trips, summary
 
-    outcomes: list[tuple[pd.DataFrame, dict[str, float]]] = []
+    done: dict[int, tuple[pd.DataFrame, dict[str, float]]] = {}
     dropped: list[dict[str, Any]] = []
-    pending = list(range(spec.n_days))  # positions still to simulate
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        done: dict[int, tuple[pd.DataFrame, dict[str, float]]] = {}
-        while pending:
-            futures = {k: pool.submit(simulate, index[k], plans[k], route_files[k]) for k in pending}
-            try:
-                finished = {k: future.result() for k, future in futures.items()}
-            except BaseException:
-                for future in futures.values():  # days not started yet need not run
-                    future.cancel()
-                raise
-            pending = []
-            for k, (trips, summary) in finished.items():
-                if not summary.get("gridlocked"):
-                    done[k] = (trips, summary)
-                    continue
-                day = index[k]
-                dropped.append({"weekday": day, "date": calendar[day].isoformat(), "trips": len(plans[k]),
-                                "teleports": int(trips["teleports"].sum()),
-                                "not_arrived": int(len(plans[k]) - trips["arrived"].sum()),
-                                "wall_time_s": summary["wall_time_s"]})
-                if len(dropped) > spec.max_dropped_days():
-                    msg = (f"{len(dropped)} twin days gridlocked (SUMO stopped them past "
-                           f"{spec.max_teleports} teleports; weekdays {[d['weekday'] + 1 for d in dropped]}), "
-                           f"more than the {spec.max_dropped_days()} a build of {spec.n_days} days may drop: "
-                           f"the demand is too heavy for this network; lower trips_per_day "
-                           f"({spec.trips_per_day:,.0f}) or add lanes.")
-                    raise SimulationError(msg)
-                index[k] = spec.n_days + len(dropped) - 1
-                plans[k] = draw_day(city, spec, index[k])
-                route_files[k] = write_route_file(
-                    route_files[k].with_name(f"day{k}.rou.xml"), plans[k], path_edges, spec.vehicle_types())
-                say(f"day {day + 1} ({calendar[day]}) gridlocked: SUMO stopped it past {spec.max_teleports} "
-                    f"teleports; dropped, weekday {index[k] + 1} ({calendar[index[k]]}) simulated in its place")
-                pending.append(k)
-        outcomes = [done[k] for k in range(spec.n_days)]
+        # A replacement starts as soon as its gridlocked day ends. Which position it takes
+        # depends on the order the days end in, the days kept do not: the first n_days
+        # weekdays that clear, sorted below.
+        running = {pool.submit(simulate, k, plans[k], route_files[k]): k for k in range(spec.n_days)}
+        try:
+            while running:
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for future in sorted(finished, key=lambda f: index[running[f]]):
+                    k = running.pop(future)
+                    trips, summary = future.result()
+                    if not summary.get("gridlocked"):
+                        done[k] = (trips, summary)
+                        continue
+                    dropped.append(_dropped_day(index[k], calendar, plans[k], trips, summary))
+                    if len(dropped) > spec.max_dropped_days():
+                        raise SimulationError(_too_many_gridlocked(spec, dropped))
+                    day, index[k] = index[k], spec.n_days + len(dropped) - 1
+                    plans[k] = draw_day(city, spec, index[k])
+                    route_files[k] = write_route_file(
+                        route_files[k].with_name(f"day{k}.rou.xml"), plans[k], path_edges, spec.vehicle_types())
+                    say(f"day {day + 1} ({calendar[day]}) gridlocked: SUMO stopped it past {spec.max_teleports} "
+                        f"teleports; dropped, weekday {index[k] + 1} ({calendar[index[k]]}) simulated in its place")
+                    running[pool.submit(simulate, index[k], plans[k], route_files[k])] = k
+        except BaseException:
+            for future in running:  # days not started yet need not run
+                future.cancel()
+            raise
+    dropped.sort(key=lambda d: d["weekday"])
+    outcomes = [done[k] for k in range(spec.n_days)]
     # Kept days in weekday order (a replacement comes last), their route files renamed to match.
     order = sorted(range(spec.n_days), key=index.__getitem__)
     if order != list(range(spec.n_days)):
@@ -516,6 +510,23 @@ def _simulate_days(spec: TwinSpec, network_file: Path, city: City, route_files: 
         route_files[:] = [route_files[k] for k in order]
         index = [index[k] for k in order]
     return outcomes, [calendar[d] for d in index], dropped
+
+
+def _dropped_day(day: int, calendar: Sequence[dt.date], plan: pd.DataFrame, trips: pd.DataFrame,
+                 summary: Mapping[str, float]) -> dict[str, Any]:
+    """Return the record of a gridlocked day left out of the twin (``congestion.json``, ``dropped_days``)."""
+    return {"weekday": day, "date": calendar[day].isoformat(), "trips": len(plan),
+            "teleports": int(trips["teleports"].sum()), "not_arrived": int(len(plan) - trips["arrived"].sum()),
+            "wall_time_s": summary["wall_time_s"]}
+
+
+def _too_many_gridlocked(spec: TwinSpec, dropped: Sequence[Mapping[str, Any]]) -> str:
+    """Return the error of a build with more gridlocked days than it may drop, and what to change."""
+    weekdays = sorted(d["weekday"] + 1 for d in dropped)
+    return (f"{len(dropped)} twin days gridlocked (SUMO stopped them past {spec.max_teleports} teleports; "
+            f"weekdays {weekdays}), more than the {spec.max_dropped_days()} a build of {spec.n_days} days may "
+            f"drop: the demand is too heavy for this network; lower trips_per_day ({spec.trips_per_day:,.0f}) "
+            "or add lanes.")
 
 
 def _cached_day_holds(trips: pd.DataFrame, summary: Mapping[str, Any], max_teleports: int | None) -> bool:
