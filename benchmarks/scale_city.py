@@ -14,10 +14,11 @@ here rather than committed:
   Up to 3 true routes join every pair of access edges of different zones: 60 zones of 10
   gave a million true paths (minutes of route search, a truth path table of 24 million
   rows), 30 of 5 give about 60,000;
-* four weeks of weekdays (20 days) of probes at 7.5 %, 12 counted links. The tenth
-  weekday gridlocks in the PM peak (meso's grid locks up where drivers would not); SUMO
-  stops such a day past ``--max-teleports`` and the twin simulates the next weekday in
-  its place, recorded under ``build.congestion.dropped_days``.
+* four weeks of weekdays (20 days) of probes at 7.5 %, 12 counted links. At 280,000
+  trips the city is at its cliff: weekdays 10, 11 and 13 of the first 13 lock up in the
+  AM peak (``scale_gridlock.py`` finds the weekdays that do at a demand level; at 265,000
+  they clear). SUMO stops such a day past ``--max-teleports`` and the twin simulates the
+  next weekday in its place, recorded under ``build.congestion.dropped_days``.
 
 Every day of the truth is a SUMO meso run of the whole day with 30 % rerouting drivers
 (minutes each at this size), so ``--days`` builds fewer days for a first look; the city,
