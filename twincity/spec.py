@@ -125,7 +125,7 @@ class TwinSpec(BaseModel):
     network: Path | None = Field(None, description="SUMO network; None: bundled Berlin-Adlershof")
     timeout_s: float = Field(600.0, gt=0, description="wall-clock limit of each day's SUMO run")
     # A city's network does not lock up for good; a meso grid near capacity can, and then a
-    # day runs until timeout_s (one day of 10 of the benchmark city at 280,000 trips). With
+    # day runs until timeout_s (three weekdays of 13 of the benchmark city at 280,000 trips). With
     # a limit, SUMO stops such a day there and the twin replaces it by the next weekday.
     max_teleports: int | None = Field(
         None, ge=1,

@@ -374,16 +374,18 @@ def _write_day_plans(city: City, spec: TwinSpec, truth_dir: Path) -> tuple[list[
     tuple of (list of DataFrame, list of Path)
         Per day, its vehicles (``draw_day``) and its route file.
     """
-    path_edges = [" ".join(e) for e in city.paths["edges"]]
     for stale in (truth_dir / "routes").glob("day*.rou.xml"):  # of an earlier build here
         stale.unlink()
-    plans, route_files = [], []
-    for day in range(spec.n_days):
-        vehicles = draw_day(city, spec, day)
-        plans.append(vehicles)
-        route_files.append(write_route_file(truth_dir / "routes" / f"day{day}.rou.xml",
-                                            vehicles, path_edges, spec.vehicle_types()))
-    return plans, route_files
+    plans = [_write_day_plan(city, spec, day, truth_dir / "routes" / f"day{day}.rou.xml")
+             for day in range(spec.n_days)]
+    return plans, [truth_dir / "routes" / f"day{day}.rou.xml" for day in range(spec.n_days)]
+
+
+def _write_day_plan(city: City, spec: TwinSpec, day: int, route_file: Path) -> pd.DataFrame:
+    """Return weekday ``day``'s drawn vehicles (``draw_day``), written as a true route file to ``route_file``."""
+    vehicles = draw_day(city, spec, day)
+    write_route_file(route_file, vehicles, [" ".join(e) for e in city.paths["edges"]], spec.vehicle_types())
+    return vehicles
 
 
 def _simulate_days(spec: TwinSpec, network_file: Path, city: City, route_files: list[Path],
@@ -432,7 +434,6 @@ def _simulate_days(spec: TwinSpec, network_file: Path, city: City, route_files: 
         ``spec.max_dropped_days()`` days gridlocked; days not started are cancelled.
     """
     calendar = spec.dates(spec.n_days + spec.max_dropped_days())
-    path_edges = [" ".join(e) for e in city.paths["edges"]]
     index = list(range(spec.n_days))  # the weekday each kept day is
 
     def simulate(day: int, plan: pd.DataFrame, route_file: Path) -> tuple[pd.DataFrame, dict[str, float]]:
@@ -487,9 +488,7 @@ def _simulate_days(spec: TwinSpec, network_file: Path, city: City, route_files: 
                     if len(dropped) > spec.max_dropped_days():
                         raise SimulationError(_too_many_gridlocked(spec, dropped))
                     day, index[k] = index[k], spec.n_days + len(dropped) - 1
-                    plans[k] = draw_day(city, spec, index[k])
-                    route_files[k] = write_route_file(
-                        route_files[k].with_name(f"day{k}.rou.xml"), plans[k], path_edges, spec.vehicle_types())
+                    plans[k] = _write_day_plan(city, spec, index[k], route_files[k])  # over the dropped day's
                     say(f"day {day + 1} ({calendar[day]}) gridlocked: SUMO stopped it past {spec.max_teleports} "
                         f"teleports; dropped, weekday {index[k] + 1} ({calendar[index[k]]}) simulated in its place")
                     running[pool.submit(simulate, index[k], plans[k], route_files[k])] = k
