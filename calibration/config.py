@@ -218,6 +218,11 @@ class SupplyConfig(_Section):
     interval_mean_weight: float = Field(
         0.0, ge=0, description="λ of the loss term λ × mean over main intervals of (their mean travel-time "
                                "error)²; 0 is the paper's loss, the MSE alone")
+    # Off by default until measured on the presets' probe draws (docs/method.md, "SPSA").
+    distribution_weight: float = Field(
+        0.0, ge=0, description="ν of the loss term ν × mean over main intervals of W2² between the interval's "
+                               "simulated and observed trip times (how far the model's queues are from the "
+                               "probes' in size, whichever trips met them); 0: off")
 
     _known = field_validator("parameters")(_known_parameter_names)
 

@@ -5,7 +5,10 @@ intervals (7:00-22:00 by default: the first interval warms the network up, the l
 cools it down). S_k is the simulated travel time of the vehicle that replays trip k
 inside the full-scale demand, O_k its observed travel time. With an interval-mean weight
 λ > 0 the loss adds λ × the mean over the main intervals of (S̄_i − Ō_i)², the squared
-error of each interval's mean travel time (see `travel_time_loss`).
+error of each interval's mean travel time, and with a distribution weight ν > 0 it adds ν ×
+the mean over the main intervals of W₂²(S_i, O_i), the squared 2-Wasserstein distance between
+the interval's simulated and observed travel times: how far the model's spread of trip times
+(its queues) is from the probes', whichever trips met them (see `travel_time_loss`).
 
 SPSA (``calibration.spsa``) sees only a function of the normalised vector u ∈ [0, 1]^p;
 ``SupplyProblem`` maps u to SUMO parameters and back.
@@ -44,7 +47,8 @@ MAX_TELEPORTS = 1000
 #: throughput and teleport count, how many runs SUMO stopped as gridlocked, the most
 #: tagged trips a run lost — so that a run that loses trips is visible in the history.
 HISTORY_INFO = {"throughput": "min", "teleports": "max", "gridlocked": "sum", "n_unfinished": "max",
-                "n_missing": "max", "mse_s2": "min", "interval_bias_s2": "min", "eval_s": "max"}
+                "n_missing": "max", "mse_s2": "min", "interval_bias_s2": "min", "distribution_s2": "min",
+                "eval_s": "max"}
 
 
 def history_table(result) -> pd.DataFrame:
@@ -154,7 +158,7 @@ def observed_travel_times(probe_trips: pd.DataFrame, *, vehicle_id_column: str =
     ``depart_s`` is when the trip started (the car ready to leave, a wait to get onto the
     road included) and ``observed_s`` runs from there to the arrival. ``slow`` flags the
     trips below cleaning's speed rule (from the input's ``slow`` column, else False): they
-    are scored unless the paper's rule is chosen (``travel_time_loss(score_slow=False)``).
+    are scored unless the paper's rule is chosen (``LossTerms(score_slow=False)``).
     """
     missing = {vehicle_id_column, "depart_s", "arrival_s"} - set(probe_trips.columns)
     if missing:
@@ -171,6 +175,33 @@ def observed_travel_times(probe_trips: pd.DataFrame, *, vehicle_id_column: str =
 
 
 @dataclass(frozen=True)
+class LossTerms:
+    """What L(θ) adds to the trip MSE, and which trips it scores (see `travel_time_loss`).
+
+    Attributes
+    ----------
+    intervals_s
+        The time-of-day intervals over which the two terms below are taken.
+    interval_mean_weight
+        λ of the squared error of each interval's mean travel time.
+    distribution_weight
+        ν of the squared 2-Wasserstein distance between each interval's simulated and
+        observed trip times.
+    score_slow
+        Whether the tagged trips below cleaning's speed rule are scored (False: the paper's rule).
+    """
+
+    intervals_s: tuple[tuple[float, float], ...] = ()
+    interval_mean_weight: float = 0.0
+    distribution_weight: float = 0.0
+    score_slow: bool = True
+
+
+#: The MSE alone, every tagged trip scored: the loss without extra terms.
+MSE_ALONE = LossTerms()
+
+
+@dataclass(frozen=True)
 class LossBreakdown:
     """L(θ) and what stands behind it."""
 
@@ -184,6 +215,7 @@ class LossBreakdown:
     mean_simulated_s: float
     mean_observed_s: float
     interval_bias_s2: float = 0.0
+    distribution_s2: float = 0.0
     loss_s2: float = float("nan")
 
     def as_dict(self) -> dict[str, float]:
@@ -197,34 +229,42 @@ def travel_time_loss(
     *,
     window_s: tuple[float, float] = MAIN_WINDOW_S,
     unfinished_penalty_s: float = UNFINISHED_PENALTY_S,
-    intervals_s: Sequence[tuple[float, float]] = (),
-    interval_mean_weight: float = 0.0,
-    score_slow: bool = True,
+    terms: LossTerms = MSE_ALONE,
 ) -> LossBreakdown:
     """Return the travel-time MSE of the tagged trips departing in ``window_s``, and L(θ).
 
     A simulated trip's time runs from its scheduled departure to its arrival (SUMO's
     duration plus its depart delay, :func:`calibration.simulation.trip_time_s`), as a
     probe's does. Every tagged trip counts, the ones below cleaning's speed rule too (the
-    queues the model must form); ``score_slow=False`` is the paper's rule, which leaves
-    the trips flagged ``slow`` in ``observed`` out.
+    queues the model must form); ``terms.score_slow=False`` is the paper's rule, which
+    leaves the trips flagged ``slow`` in ``observed`` out.
 
     A tagged vehicle that does not arrive (or was never loaded, in a run SUMO stopped
     as gridlocked) is charged ``unfinished_penalty_s`` of error, so that parameters
     which jam the network can never look good by losing trips.
 
-    ``interval_bias_s2`` is the mean of (S̄_i − Ō_i)² over the ``intervals_s`` inside the
-    window that have tagged trips, each interval counting alike however many trips it
-    has, and ``loss_s2`` = ``mse_s2`` + ``interval_mean_weight`` × ``interval_bias_s2``.
-    The MSE already holds each interval's mean error once, weighted by its share of the
+    ``interval_bias_s2`` is the mean of (S̄_i − Ō_i)² over the ``terms.intervals_s`` inside
+    the window that have tagged trips, each interval counting alike however many trips it
+    has. The MSE already holds each interval's mean error once, weighted by its share of the
     trips, but next to the per-trip scatter of a congested day — which queue a trip met —
     it is a few per cent: on the demo twin a 7 % error in both peaks' mean travel times
     was 3.5 % of the MSE, within seed noise, and SPSA ended with all four main intervals
     6-13 % off on one seed in three. Weighted up, the level of congestion of every
     interval, the short evening one too, is fitted first.
+
+    ``distribution_s2`` is the mean over the same intervals of W₂²(S_i, O_i) = mean of
+    (sorted S_i − sorted O_i)², the squared 2-Wasserstein distance between the interval's
+    simulated and observed trip times. It is at most the interval's MSE and is blind to
+    which trip met a queue: a queue that forms a few minutes off, or at the next junction,
+    costs the MSE twice (the trips it delays in error, the ones it misses) but the
+    distance only its difference in size. The MSE alone rewards a model for removing a
+    queue it cannot place exactly.
+
+    ``loss_s2`` = ``mse_s2`` + ``terms.interval_mean_weight`` × ``interval_bias_s2`` +
+    ``terms.distribution_weight`` × ``distribution_s2``.
     """
     obs = observed[(observed["depart_s"] >= window_s[0]) & (observed["depart_s"] < window_s[1])]
-    if not score_slow and "slow" in obs.columns:
+    if not terms.score_slow and "slow" in obs.columns:
         obs = obs[~obs["slow"].astype(bool)]
     if obs.empty:
         msg = (f"no tagged probe trip departs in the main window {window_s[0]:.0f}-{window_s[1]:.0f} s; "
@@ -243,12 +283,10 @@ def travel_time_loss(
     errors = sim_tt - observed_s
     mse_s2 = float(np.mean(errors**2))
     depart_s = obs["depart_s"].to_numpy(float)
-    squared_mean_errors = [
-        float(errors[inside].mean()) ** 2
-        for begin_s, end_s in intervals_s if begin_s >= window_s[0] and end_s <= window_s[1]
-        if (inside := (depart_s >= begin_s) & (depart_s < end_s)).any()
-    ]
-    bias_s2 = float(np.mean(squared_mean_errors)) if squared_mean_errors else 0.0
+    groups = [inside for begin_s, end_s in terms.intervals_s if begin_s >= window_s[0] and end_s <= window_s[1]
+              if (inside := (depart_s >= begin_s) & (depart_s < end_s)).any()]
+    bias_s2 = float(np.mean([errors[g].mean() ** 2 for g in groups])) if groups else 0.0
+    distribution_s2 = float(np.mean([wasserstein2_s2(sim_tt[g], observed_s[g]) for g in groups])) if groups else 0.0
     return LossBreakdown(
         mse_s2=mse_s2,
         n_trips=len(obs),
@@ -260,8 +298,18 @@ def travel_time_loss(
         mean_simulated_s=float(sim_tt.mean()),
         mean_observed_s=float(obs["observed_s"].mean()),
         interval_bias_s2=bias_s2,
-        loss_s2=mse_s2 + interval_mean_weight * bias_s2,
+        distribution_s2=distribution_s2,
+        loss_s2=mse_s2 + terms.interval_mean_weight * bias_s2 + terms.distribution_weight * distribution_s2,
     )
+
+
+def wasserstein2_s2(simulated_s: np.ndarray, observed_s: np.ndarray) -> float:
+    """Return W₂² between two equally long samples: the mean squared difference of their sorted values."""
+    simulated_s, observed_s = np.sort(np.asarray(simulated_s, float)), np.sort(np.asarray(observed_s, float))
+    if simulated_s.shape != observed_s.shape:
+        msg = f"W2 needs samples of one size, got {simulated_s.size} and {observed_s.size}."
+        raise ValueError(msg)
+    return float(np.mean((simulated_s - observed_s) ** 2))
 
 
 def evaluate_parameters(
@@ -275,9 +323,7 @@ def evaluate_parameters(
     time_to_teleport_s: float = 300.0,
     max_teleports: int | None = MAX_TELEPORTS,
     window_s: tuple[float, float] = MAIN_WINDOW_S,
-    intervals_s: Sequence[tuple[float, float]] = (),
-    interval_mean_weight: float = 0.0,
-    score_slow: bool = True,
+    terms: LossTerms = MSE_ALONE,
 ) -> Evaluation:
     """Return L(θ) of one full-weekday SUMO meso run with parameters ``values`` (see `travel_time_loss`)."""
     start = time.perf_counter()
@@ -285,8 +331,7 @@ def evaluate_parameters(
         net_file, route_files, parameters=values, seed=seed, timeout_s=timeout_s,
         time_to_teleport_s=time_to_teleport_s, max_teleports=max_teleports, record_routes=False,
     )
-    loss = travel_time_loss(sim, observed, window_s=window_s, intervals_s=intervals_s,
-                            interval_mean_weight=interval_mean_weight, score_slow=score_slow)
+    loss = travel_time_loss(sim, observed, window_s=window_s, terms=terms)
     info = {**loss.as_dict(), "gridlocked": sim.summary["gridlocked"], "wall_time_s": sim.summary["wall_time_s"],
             "eval_s": time.perf_counter() - start}
     return Evaluation(loss=loss.loss_s2, total_travel_time_s=loss.total_travel_time_s, info=info)

@@ -11,8 +11,18 @@ from calibration.config import SimulationConfig, SupplyConfig
 from calibration.parameters import DEFAULT_PARAMETERS, PARAMETER_SPACE, screening_contexts
 from calibration.screening import ScreeningResult, screen_parameters
 from calibration.spsa import SPSAResult, final_candidates, spsa_minimize, with_verification
-from calibration.supply import SupplyProblem
+from calibration.supply import LossTerms, SupplyProblem
 from tasks import supply
+
+
+def loss_terms(config: SupplyConfig, intervals_s: list[tuple[float, float]] | None, score_slow: bool) -> LossTerms:
+    """Return the loss's terms beside the MSE from the configuration (none without intervals)."""
+    return LossTerms(
+        intervals_s=tuple((float(b), float(e)) for b, e in intervals_s or ()),
+        interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0,
+        distribution_weight=config.distribution_weight if intervals_s else 0.0,
+        score_slow=score_slow,
+    )
 
 
 # Threads, each starting a SUMO process: a crashed SUMO fails its own task only
@@ -34,11 +44,11 @@ def calibrate_supply(
     # The screening is a step of the calibration flow; called alone with none listed, the paper's seven.
     names = config.parameters if config.parameters is not None else DEFAULT_PARAMETERS
     problem = SupplyProblem(tuple(names), initial=config.initial, fixed=fixed or {})
-    interval_mean_weight = config.interval_mean_weight if intervals_s else 0.0
+    terms = loss_terms(config, intervals_s, score_slow)
     evaluate_batch = supply.batch_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, first_k=len(resume_from.history) if resume_from is not None else 0,
-        intervals_s=intervals_s or (), interval_mean_weight=interval_mean_weight, score_slow=score_slow)
+        terms=terms)
     progress = supply.progress_reporter(config.max_iter, problem.names, tol=config.tol, patience=config.patience)
     result = spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
@@ -53,8 +63,7 @@ def calibrate_supply(
     candidates = final_candidates(result)
     losses = supply.verify_candidates(
         problem, candidates, net_file=net_file, route_files=route_files, observed_file=observed_file,
-        seed=seed, simulation=simulation, replications=config.verify_replications,
-        intervals_s=intervals_s or (), interval_mean_weight=interval_mean_weight, score_slow=score_slow)
+        seed=seed, simulation=simulation, replications=config.verify_replications, terms=terms)
     return with_verification(result, candidates, losses)
 
 
@@ -76,8 +85,7 @@ def screen_supply(
     problem = SupplyProblem(names, initial=config.initial, fixed=fixed or {})
     evaluate_batch = supply.screening_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file, seed=seed,
-        simulation=simulation, intervals_s=intervals_s or (),
-        interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0, score_slow=score_slow)
+        simulation=simulation, terms=loss_terms(config, intervals_s, score_slow))
     return screen_parameters(
         evaluate_batch, problem.x0, names=names, method=screening.method, step=screening.step,
         trajectories=screening.trajectories, levels=screening.levels,

@@ -36,8 +36,7 @@ from tasks.writing import writer
 def evaluate_theta(
     values: dict, net_file: Path, route_files: list[Path], observed_file: Path, seed: int,
     simulation: SimulationConfig, sumo: str, label: str = "theta",
-    intervals_s: list[tuple[float, float]] | None = None, interval_mean_weight: float = 0.0,
-    score_slow: bool = True,
+    terms: supply.LossTerms = supply.MSE_ALONE,
 ) -> Evaluation:
     """Return L(θ) from one full-weekday SUMO meso run (cached under θ, inputs, seed, SUMO version).
 
@@ -51,8 +50,7 @@ def evaluate_theta(
         evaluation = supply.evaluate_parameters(
             values, net_file=net_file, route_files=route_files, observed=observed, seed=seed,
             timeout_s=simulation.timeout_s, time_to_teleport_s=simulation.time_to_teleport_s,
-            max_teleports=simulation.max_teleports, intervals_s=intervals_s or (),
-            interval_mean_weight=interval_mean_weight, score_slow=score_slow,
+            max_teleports=simulation.max_teleports, terms=terms,
         )
     ran = {"run": f"evaluate-{label}", "began": began, "ended": time.time(),
            "sumo": [dataclasses.asdict(c) for c in children]}
@@ -66,18 +64,14 @@ def write_observed(probe_trips: pd.DataFrame, out_file: Path) -> Path:
 
 def _submitter(
     problem: supply.SupplyProblem, net_file: Path, route_files: Sequence[Path], observed_file: Path,
-    simulation: SimulationConfig, intervals_s: Sequence[tuple[float, float]], interval_mean_weight: float,
-    score_slow: bool = True,
+    simulation: SimulationConfig, terms: supply.LossTerms,
 ) -> Callable[[np.ndarray, int, str], PrefectFuture]:
     """Return ``submit(u, seed, label)``: one `evaluate_theta` run of point u, the rest of its inputs fixed."""
     version = sumo_version()
     inputs = (Path(net_file), [Path(p) for p in route_files], Path(observed_file))
-    intervals = [(begin_s, end_s) for begin_s, end_s in intervals_s]
-
     def submit(u: np.ndarray, seed: int, label: str) -> PrefectFuture:
         return evaluate_theta.submit(problem.values(u), *inputs, seed, simulation, version, label=label,
-                                     intervals_s=intervals, interval_mean_weight=interval_mean_weight,
-                                     score_slow=score_slow)
+                                     terms=terms)
 
     return submit
 
@@ -85,8 +79,7 @@ def _submitter(
 def batch_evaluator(
     problem: supply.SupplyProblem, *, net_file: Path, route_files: Sequence[Path],
     observed_file: Path, seed: int, simulation: SimulationConfig,
-    intervals_s: Sequence[tuple[float, float]] = (), interval_mean_weight: float = 0.0,
-    first_k: int = 0, score_slow: bool = True,
+    terms: supply.LossTerms = supply.MSE_ALONE, first_k: int = 0,
 ) -> Callable[[list[np.ndarray]], list[Evaluation]]:
     """Return SPSA's batch function: submit all 2q points at once, wait for all of them.
 
@@ -94,8 +87,7 @@ def batch_evaluator(
     random numbers within the iteration, a new seed for the next). ``first_k`` is the
     first iteration this evaluator serves (a resumed run's count).
     """
-    submit = _submitter(problem, net_file, route_files, observed_file, simulation, intervals_s,
-                        interval_mean_weight, score_slow)
+    submit = _submitter(problem, net_file, route_files, observed_file, simulation, terms)
     calls = {"k": first_k}
 
     def evaluate_batch(points: list[np.ndarray]) -> list[Evaluation]:
@@ -112,12 +104,10 @@ def batch_evaluator(
 def verify_candidates(
     problem: supply.SupplyProblem, candidates: dict[str, np.ndarray], *, net_file: Path,
     route_files: Sequence[Path], observed_file: Path, seed: int, simulation: SimulationConfig,
-    replications: int, intervals_s: Sequence[tuple[float, float]] = (), interval_mean_weight: float = 0.0,
-    score_slow: bool = True,
+    replications: int, terms: supply.LossTerms = supply.MSE_ALONE,
 ) -> dict[str, list[float]]:
     """Return each candidate's losses over ``replications`` fresh SUMO seeds, all runs submitted at once."""
-    submit = _submitter(problem, net_file, route_files, observed_file, simulation, intervals_s,
-                        interval_mean_weight, score_slow)
+    submit = _submitter(problem, net_file, route_files, observed_file, simulation, terms)
     submitted_at = time.time()
     futures = {name: [submit(u, supply.verification_seed(seed, r), f"verify-{name.replace(' ', '-')}-{r}")
                       for r in range(replications)]
@@ -234,16 +224,14 @@ def write_supply(result: SPSAResult, out_dir: Path, fixed: dict | None = None) -
 
 def screening_evaluator(
     problem: supply.SupplyProblem, *, net_file: Path, route_files: Sequence[Path], observed_file: Path,
-    seed: int, simulation: SimulationConfig, intervals_s: Sequence[tuple[float, float]] = (),
-    interval_mean_weight: float = 0.0, score_slow: bool = True,
+    seed: int, simulation: SimulationConfig, terms: supply.LossTerms = supply.MSE_ALONE,
 ) -> Callable[[list[np.ndarray], list[int]], list[Evaluation]]:
     """Return the screening's batch function: every run submitted at once, SPSA's evaluation task and loss.
 
     Replicate r runs with ``supply.screening_seed(seed, r)``. Each run is an `evaluate_theta`
     (cached under θ, inputs, seed and SUMO version), so a re-run takes the screening from the cache.
     """
-    submit = _submitter(problem, net_file, route_files, observed_file, simulation, intervals_s,
-                        interval_mean_weight, score_slow)
+    submit = _submitter(problem, net_file, route_files, observed_file, simulation, terms)
     logger = get_run_logger()
 
     def evaluate_batch(points: list[np.ndarray], replicates: list[int]) -> list[Evaluation]:

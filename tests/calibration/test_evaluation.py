@@ -13,7 +13,7 @@ from calibration._errors import InputError
 from calibration.evaluation import comparison_table, edge_errors, evaluate_scenario, interval_label, main_window
 from calibration.simulation import SimulationResult
 from calibration.spsa import Evaluation
-from calibration.supply import UNFINISHED_PENALTY_S, travel_time_loss
+from calibration.supply import UNFINISHED_PENALTY_S, LossTerms, travel_time_loss, wasserstein2_s2
 
 # Three one-hour intervals: warm-up, one main interval, cool-down; the day ends at 3 h,
 # so a trip completes if it arrives by 3 h + 1 h grace = 14,400 s.
@@ -220,7 +220,7 @@ def test_a_slow_trip_is_scored_and_the_papers_rule_has_its_own_row():
     assert fit.mse_s2_paper_rule == pytest.approx(20.0**2)
     window = (3600.0, 7200.0)
     assert travel_time_loss(_sim(), observed, window_s=window).n_trips == 3
-    paper = travel_time_loss(_sim(), observed, window_s=window, score_slow=False)
+    paper = travel_time_loss(_sim(), observed, window_s=window, terms=LossTerms(score_slow=False))
     assert paper.n_trips == 2 and paper.mse_s2 == pytest.approx((20.0**2 + UNFINISHED_PENALTY_S**2) / 2)
     table = comparison_table({"Calibrated": fit, "Baseline 1": fit})
     assert table["Scenario"].tolist() == ["Calibrated", "Baseline 1", "Calibrated (paper's rule)",
@@ -268,9 +268,9 @@ def test_interval_mean_term_adds_each_main_intervals_squared_mean_error():
     # p1 +20 s and p2 −20 s (1-2 h); p3 unfinished, charged 600 s (also 1-2 h); p4 departs in the warm-up.
     plain = travel_time_loss(_sim(), _observed(), window_s=(3600.0, 7200.0), unfinished_penalty_s=600.0)
     assert plain.interval_bias_s2 == 0.0 and plain.loss_s2 == pytest.approx(plain.mse_s2)
+    halves = ((0.0, 3600.0), (3600.0, 5400.0), (5400.0, 7200.0))
     weighted = travel_time_loss(_sim(), _observed(), window_s=(3600.0, 7200.0), unfinished_penalty_s=600.0,
-                                intervals_s=[(0.0, 3600.0), (3600.0, 5400.0), (5400.0, 7200.0)],
-                                interval_mean_weight=10.0)
+                                terms=LossTerms(intervals_s=halves, interval_mean_weight=10.0))
     # Only intervals inside the window count, each alike. 1:00-1:30: p1 and p2, mean
     # error 0; 1:30-2:00: p3 alone, 600 s.
     assert weighted.interval_bias_s2 == pytest.approx((0.0 + 600.0**2) / 2)
@@ -305,3 +305,32 @@ def test_each_spsa_iteration_has_its_own_seed_never_the_scoring_one():
     seeds = [supply.iteration_seed(seed, k) for seed in (0, 1, 2) for k in range(25)]
     assert len(set(seeds)) == len(seeds)
     assert all(supply.iteration_seed(seed, k) != seed for seed in (0, 1, 2) for k in range(25))
+
+
+def test_distribution_term_sees_the_size_of_a_queue_not_which_trip_met_it():
+    window, halves = (3600.0, 7200.0), ((3600.0, 5400.0), (5400.0, 7200.0))
+    # The run gives p1 120 s and p2 180 s. Observed the other way round, the run's spread
+    # of trip times is the probes' exactly: the MSE charges both trips, the distance nothing.
+    swapped = _observed().assign(observed_s=[180.0, 120.0, 50.0, 80.0])
+    loss = travel_time_loss(_sim(), swapped, window_s=window, unfinished_penalty_s=600.0,
+                            terms=LossTerms(intervals_s=halves, distribution_weight=2.0))
+    # 1:00-1:30 alike; 1:30-2:00: p3 unfinished, 650 s against 50 s.
+    assert loss.distribution_s2 == pytest.approx((0.0 + 600.0**2) / 2)
+    assert loss.mse_s2 == pytest.approx((60.0**2 + 60.0**2 + 600.0**2) / 3)
+    assert loss.loss_s2 == pytest.approx(loss.mse_s2 + 2.0 * loss.distribution_s2)
+    # A queue the model misses: the probes' slow trip (400 s) has no counterpart.
+    queued = _observed().assign(observed_s=[120.0, 400.0, 50.0, 80.0])
+    missed = travel_time_loss(_sim(), queued, window_s=window, unfinished_penalty_s=600.0,
+                              terms=LossTerms(intervals_s=halves))
+    assert missed.distribution_s2 == pytest.approx((220.0**2 / 2 + 600.0**2) / 2)
+    assert missed.loss_s2 == pytest.approx(missed.mse_s2)  # weight 0: the paper's loss
+
+
+def test_wasserstein2_is_the_mean_squared_gap_of_sorted_samples():
+    assert wasserstein2_s2(np.array([3.0, 1.0, 2.0]), np.array([2.0, 3.0, 1.0])) == 0.0
+    assert wasserstein2_s2(np.array([0.0, 10.0]), np.array([0.0, 0.0])) == pytest.approx(50.0)
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(100, 30, 200), rng.normal(120, 30, 200)
+    assert wasserstein2_s2(a, b) <= np.mean((a - b) ** 2)  # sorting pairs them best
+    with pytest.raises(ValueError, match="one size"):
+        wasserstein2_s2(np.zeros(2), np.zeros(3))

@@ -127,3 +127,22 @@ def test_killed_sumo_fails_only_its_evaluation_and_the_retry_succeeds(
     clean = evaluate_parameters({"speed_factor": 0.9, **REROUTE}, net_file=adlershof_file, route_files=[routes],
                                 observed=pd.read_parquet(obs_file), seed=1, max_teleports=None)
     assert results[0].loss == clean.loss
+
+
+def test_distribution_term_from_sumo_runs_is_smaller_at_the_truth(adlershof_file, supply_case):
+    from calibration.supply import evaluate_parameters
+    from flows.supply import loss_terms
+
+    routes, obs_file = supply_case
+    observed = pd.read_parquet(obs_file)
+    hours = [(h * 3600.0, (h + 1) * 3600.0) for h in range(7, 9)]
+    terms = loss_terms(SupplyConfig(distribution_weight=2.0), hours, score_slow=True)
+    assert terms.distribution_weight == 2.0 and terms.intervals_s == tuple(hours)
+    assert loss_terms(SupplyConfig(distribution_weight=2.0), None, score_slow=True).distribution_weight == 0.0
+    runs = {factor: evaluate_parameters({"speed_factor": factor}, net_file=adlershof_file, route_files=[routes],
+                                        observed=observed, seed=3, window_s=(7 * 3600.0, 9 * 3600.0), terms=terms)
+            for factor in (0.8, 1.3)}
+    truth, fast = runs[0.8].info, runs[1.3].info
+    assert 0 < truth["distribution_s2"] < fast["distribution_s2"]
+    for info in (truth, fast):
+        assert info["loss_s2"] == pytest.approx(info["mse_s2"] + 2.0 * info["distribution_s2"])
