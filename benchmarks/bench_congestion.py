@@ -211,8 +211,13 @@ def measure_scenario(sim: SimulationResult, scheduled: pd.Series, truth: TwinTru
     }
 
 
-def one_draw(preset: str, probe_seed: int, work: Path, log: Path) -> dict[str, Any]:
-    """Build the twin of ``preset`` with probe draw ``probe_seed``, calibrate it, measure it."""
+def one_draw(preset: str, probe_seed: int, work: Path, log: Path, supply: dict[str, Any] | None = None,
+             ) -> dict[str, Any]:
+    """Build the twin of ``preset`` with probe draw ``probe_seed``, calibrate it, measure it.
+
+    ``supply`` are settings of the run's ``supply`` section that differ from the defaults
+    (a variant measured side by side against the recorded draws).
+    """
     env = dict(os.environ, PYTHONPATH=str(ROOT), PREFECT_HOME=str(work / "prefect-home"),
                PREFECT_SERVER_ANALYTICS_ENABLED="false")
     env.pop("PREFECT_API_URL", None)
@@ -220,9 +225,17 @@ def one_draw(preset: str, probe_seed: int, work: Path, log: Path) -> dict[str, A
     # The draws of a preset are one city: its simulated days are kept once for all of them.
     twin_s = _run(["twin", "--preset", preset, "--probe-seed", str(probe_seed), "--out", str(twin_dir),
                    "--day-cache", str(work.parent / "days")], env, log)
+    if supply:
+        import yaml
+
+        config = _config(twin_dir)
+        config.setdefault("supply", {}).update(supply)
+        (twin_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
     calibrate_s = _run(["calibrate", "--config", str(twin_dir / "config.yaml")], env, log)
     draw = measure_draw(twin_dir, probe_seed)
     draw["wall_s"] = {"twin": twin_s, "calibrate": calibrate_s}
+    if supply:
+        draw["supply"] = dict(supply)
     return draw
 
 
@@ -323,7 +336,7 @@ def benchmark(args: argparse.Namespace) -> None:
             folder.mkdir(parents=True, exist_ok=True)
             print(f"[bench] {preset} probe seed {seed}: {folder}", flush=True)
             try:
-                draw = one_draw(preset, seed, folder, folder / "log.txt")
+                draw = one_draw(preset, seed, folder, folder / "log.txt", _supply_settings(args))
             except Exception as error:  # a failed draw is recorded, the others still run
                 entry.setdefault("failed", []).append({"probe_seed": seed, "error": str(error)})
                 _write(output, result, args)
@@ -336,6 +349,19 @@ def benchmark(args: argparse.Namespace) -> None:
             _write(output, result, args)
             print(json.dumps({k: draw[k] for k in ("probe_seed", "method", "floor_typical_day", "floor")},
                              indent=1), flush=True)
+
+
+def _supply_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """Return ``--supply key=value`` as settings, each value read as YAML (``1.0``, ``true``)."""
+    import yaml
+
+    settings = {}
+    for item in args.supply or ():
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--supply takes key=value, got {item!r}")
+        settings[key] = yaml.safe_load(value)
+    return settings
 
 
 def _forget_measured_failures(entry: dict[str, Any]) -> None:
@@ -491,6 +517,9 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=None, help="folder for the twins (default: a temp dir)")
     parser.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
     parser.add_argument("--resume", action="store_true", help="keep the draws already in --output")
+    parser.add_argument("--supply", nargs="*", default=[],
+                        help="supply settings key=value for every draw's calibration, e.g. distribution_weight=1 "
+                             "(a variant: write it to its own --output)")
     d = sub.add_parser("diagnose", help="the cross cases of one finished run on the twin's truth")
     d.add_argument("--twin", type=Path, required=True)
     d.add_argument("--run", type=Path, default=None, help="the run folder (default: <twin>/run)")
