@@ -9,16 +9,17 @@ here rather than committed:
   09:00 and 16 % of the 8-9 h trips below 5 mph), geo-referenced at Birmingham, Alabama (UTM 16N, the same
   ``<location>`` as ``bench_demand_scale.py``) so that it opens in QGIS and zoning works on
   longitude and latitude;
-* 280,000 trips a day over 30 hidden zones with 5 access edges each, the twin's AM and PM
+* 265,000 trips a day over 30 hidden zones with 5 access edges each, the twin's AM and PM
   peaks, its truth outside the model class (rerouting drivers, trucks, minor-link penalty).
   Up to 3 true routes join every pair of access edges of different zones: 60 zones of 10
   gave a million true paths (minutes of route search, a truth path table of 24 million
   rows), 30 of 5 give about 60,000;
-* four weeks of weekdays (20 days) of probes at 7.5 %, 12 counted links. At 280,000
-  trips the city is at its cliff: weekdays 10, 11 and 13 of the first 13 lock up in the
-  AM peak (``scale_gridlock.py`` finds the weekdays that do at a demand level; at 265,000
-  they clear). SUMO stops such a day past ``--max-teleports`` and the twin simulates the
-  next weekday in its place, recorded under ``build.congestion.dropped_days``.
+* four weeks of weekdays (20 days) of probes at 7.5 %, 12 counted links. At 265,000
+  trips every one of the 20 days clears (9 teleports a day, AM 1.15 × midday's time loss);
+  at 280,000 the city is at its cliff: weekdays 10, 11 and 13 of the first 13 lock up in
+  the AM peak (``scale_gridlock.py`` finds the weekdays that do at a demand level). SUMO
+  stops such a day past ``--max-teleports`` and the twin simulates the next weekday in its
+  place, recorded under ``build.congestion.dropped_days``.
 
 Every day of the truth is a SUMO meso run of the whole day with 30 % rerouting drivers
 (minutes each at this size), so ``--days`` builds fewer days for a first look; the city,
@@ -71,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--grid-number", type=int, default=28, help="junctions per side")
     parser.add_argument("--block-m", type=float, default=150.0, help="block length, m")
     parser.add_argument("--lanes", type=int, default=2, help="lanes each way")
-    parser.add_argument("--trips-per-day", type=float, default=280_000.0)
+    parser.add_argument("--trips-per-day", type=float, default=265_000.0)
     parser.add_argument("--days", type=int, default=20, help="weekdays of probes (four weeks: 20)")
     parser.add_argument("--penetration-rate", type=float, default=0.075)
     parser.add_argument("--zones", type=int, default=30, help="hidden zones")
@@ -86,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--timeout-s", type=float, default=7200.0, help="wall-clock limit of one day's SUMO run")
     parser.add_argument("--max-teleports", type=int, default=2000,
                         help="a day past this many teleports is gridlocked, dropped and replaced by the next "
-                             "weekday (a day that clears has about 50 at 280,000 trips; 0: no limit)")
+                             "weekday (a day that clears has about 9 at 265,000 trips, 50 at 280,000; 0: no limit)")
     parser.add_argument("--results", type=Path, default=RESULTS, help="JSON the figures are merged into")
     return parser
 
