@@ -208,6 +208,9 @@ def _wait(api, flow_run_ids, timeout_s: float = 600) -> tuple[list, dict[str, se
         for fr in flow_runs:
             seen[str(fr.id)].add(fr.state.name)
         if all(fr.state.is_final() for fr in flow_runs):
+            # A state held for less than a poll (a slot freed at once) is in the run's history only.
+            for fr in flow_runs:
+                seen[str(fr.id)].update(state.name for state in api.read_flow_run_states(fr.id))
             return flow_runs, seen
         time.sleep(0.5)
     pytest.fail(f"flow runs did not finish in {timeout_s:.0f} s: {seen}")
