@@ -273,7 +273,12 @@ def test_two_runs_with_a_one_key_override_complete_on_workers_one_at_a_time(clie
         assert first.end_time <= second.start_time, (first.end_time, second.start_time)
         assert "AwaitingConcurrencySlot" in seen[str(second.id)], seen
         assert all(fr.work_pool_name == "trajcal-pool" for fr in flow_runs)
-        again = _task_states(api, second.id)
+        # Task runs reach the server as events, a moment after the run ends: the one that just finished may lag.
+        deadline = time.monotonic() + 60
+        while not {"evaluate-k0-plus0", "evaluate-k0-minus0"} <= set(again := _task_states(api, second.id)):
+            if time.monotonic() > deadline:
+                break
+            time.sleep(1)
         # the run page a user lands on is the run: its stages, SPSA's evaluations, its artifacts
         assert not api.read_flow_runs(flow_run_filter=FlowRunFilter(
             parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[first.id])))
