@@ -61,7 +61,9 @@ class SPSAIteration:
     Lists over replications are tuples of length ``q``; ``info`` holds the evaluations'
     ``info`` in batch order. ``relative_change`` is the relative change of the stopping
     quantity (mean total travel time, else mean loss) from the previous iteration (NaN for
-    the first). ``theta_next = clip(theta + step)``, so ``step`` is the step actually taken.
+    the first). ``theta_next = clip(theta + step)``, so ``step`` is the step actually taken;
+    ``blocked`` says the iteration's loss was so far above the best that ``theta_next`` is
+    the best iterate instead (see ``block_ratio`` of :func:`spsa_minimize`).
     """
 
     k: int
@@ -79,6 +81,7 @@ class SPSAIteration:
     total_travel_time_s: float | None
     relative_change: float
     info: tuple[Mapping[str, Any], ...]
+    blocked: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,6 +101,7 @@ class SPSAOptions:
     initial_step: float
     log_loss: bool = False
     gain_replications: int = 1
+    block_ratio: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,6 +157,7 @@ class SPSAResult:
                 "a_k": rec.a_k,
                 "c_k": rec.c_k,
                 "step_max": float(np.max(np.abs(rec.step))),
+                "blocked": rec.blocked,
             }
             row.update(zip((f"gradient_{n}" for n in self.names), rec.gradient.tolist(), strict=True))
             for key, agg in (info or {}).items():
@@ -219,6 +224,7 @@ def spsa_minimize(
     callback: Callable[[SPSAIteration], bool | None] | None = None,
     resume_from: SPSAResult | None = None,
     log_loss: bool = False,
+    block_ratio: float | None = None,
 ) -> SPSAResult:
     """Return the SPSA minimiser of a noisy loss over a box, evaluating 2q points per call.
 
@@ -275,6 +281,14 @@ def spsa_minimize(
         minimiser is the same; a simulation loss that jumps by orders of magnitude where
         the network gridlocks then no longer dominates every gradient estimate. Records
         keep the raw losses.
+    block_ratio
+        Step blocking (after Spall 1998, section 5): when every point of an iteration lost
+        more than ``block_ratio`` times the lowest iteration mean so far, the next iterate is
+        that best iterate instead of ``theta + step``, and such iterations never count
+        towards the ``tol`` rule. Near capacity the loss has plateaus where a queue has formed on both
+        sides of the perturbation: L+ ≈ L−, so the gradient and the steps vanish and the
+        ``tol`` rule reads the standstill as convergence (measured on the demo twin: stuck at
+        2.6 times the best loss from iteration 9, stopped at 13 of 25). None disables it.
     resume_from
         A previous result to continue: its history is kept, its ``x`` is the next ``theta``,
         and its resolved ``a`` and ``A`` are reused when ``a``/``A`` are None. The other gain,
@@ -296,7 +310,7 @@ def spsa_minimize(
         raise InputError(msg)
     _check_options(a=a, c=c, A=A, q=q, max_iter=max_iter, tol=tol, max_step=max_step,
                    initial_step=initial_step, seed=seed, patience=patience,
-                   gain_replications=gain_replications)
+                   gain_replications=gain_replications, block_ratio=block_ratio)
 
     history: list[SPSAIteration] = []
     theta = x0
@@ -311,14 +325,16 @@ def spsa_minimize(
         lower=_frozen(lower), upper=_frozen(upper), a=a, A=0.1 * max_iter if A is None else A,
         c=c, alpha=alpha, gamma=gamma, q=q, seed=seed, max_step=max_step, initial_step=initial_step,
         gain_replications=gain_replications,
-        log_loss=log_loss,
+        log_loss=log_loss, block_ratio=block_ratio,
     )
     if resume_from is not None:
         _check_resume(resume_from, options, x0, names)
 
     def converged() -> bool:
         recent = history[-patience:]
-        return len(recent) == patience and all(rec.relative_change < tol for rec in recent)
+        # A standstill far above the best loss is a plateau, not convergence.
+        return len(recent) == patience and all(
+            rec.relative_change < tol and not _on_plateau(rec, history, block_ratio) for rec in recent)
 
     status = 0 if converged() else None
     while status is None:
@@ -331,6 +347,7 @@ def spsa_minimize(
             options = dataclasses.replace(options, a=record.a_k * (k + 1 + options.A) ** alpha)
         if history:
             record = _with_relative_change(record, history[-1])
+            record = _blocked(record, history, block_ratio)
         history.append(record)
         stop_requested = callback(record) if callback is not None else None
         if converged():
@@ -407,6 +424,26 @@ def _with_relative_change(record: SPSAIteration, previous: SPSAIteration) -> SPS
     return dataclasses.replace(record, relative_change=change)
 
 
+def _on_plateau(record: SPSAIteration, history: list[SPSAIteration], block_ratio: float | None) -> bool:
+    """Return whether every point of ``record`` lost over ``block_ratio`` × the best iteration mean of ``history``.
+
+    One low side is not a plateau: its difference quotient points off the high ground, and that step is kept.
+    """
+    if block_ratio is None or not history:
+        return False
+    best = min(rec.loss for rec in history)
+    return min(record.loss_plus + record.loss_minus) > block_ratio * best
+
+
+def _blocked(record: SPSAIteration, history: list[SPSAIteration], block_ratio: float | None) -> SPSAIteration:
+    """Return ``record`` sent back to the best iterate of ``history`` when it stands on a plateau."""
+    if not _on_plateau(record, history, block_ratio):
+        return record
+    best = min(history, key=lambda rec: rec.loss)
+    return dataclasses.replace(record, theta_next=best.theta, step=_frozen(best.theta - record.theta),
+                               blocked=True)
+
+
 def _vector(values: np.ndarray, name: str) -> np.ndarray:
     """Return ``values`` as a finite 1-d float array."""
     array = np.array(values, dtype=float)
@@ -448,11 +485,12 @@ def _check_options(**options: Any) -> None:
         "max_step": lambda v: v is None or v > 0, "initial_step": lambda v: v > 0,
         "seed": lambda v: count(v, 0), "patience": lambda v: count(v, 1),
         "gain_replications": lambda v: count(v, 1),
+        "block_ratio": lambda v: v is None or v > 1,
     }
     bad = [f"{name}={value!r}" for name, value in options.items() if not rules[name](value)]
     if bad:
         msg = ("Invalid SPSA options: " + ", ".join(bad) + " (a, c, max_step, initial_step > 0; "
-               "A, tol >= 0; q, max_iter, patience integers >= 1; seed an integer >= 0).")
+               "A, tol >= 0; q, max_iter, patience integers >= 1; seed an integer >= 0; block_ratio > 1).")
         raise InputError(msg)
 
 

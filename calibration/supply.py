@@ -20,6 +20,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -29,6 +30,9 @@ from calibration._errors import InputError
 from calibration.simulation import SimulationResult, run_simulation, trip_time_s
 from calibration.spsa import Evaluation
 from calibration.units import MAIN_WINDOW_S
+
+if TYPE_CHECKING:  # calibration.config imports this module
+    from calibration.config import SupplyConfig
 
 #: The error charged to a tagged trip that does not arrive, in seconds (30 min late).
 #: Charging the lower bound of its travel time instead (departure to the end of the
@@ -195,6 +199,17 @@ class LossTerms:
     interval_mean_weight: float = 0.0
     distribution_weight: float = 0.0
     score_slow: bool = True
+
+    @classmethod
+    def from_config(cls, config: SupplyConfig, intervals_s: Sequence[tuple[float, float]] | None,
+                    score_slow: bool) -> LossTerms:
+        """Return the terms a `SupplyConfig` asks for; without intervals the MSE alone."""
+        return cls(
+            intervals_s=tuple((float(b), float(e)) for b, e in intervals_s or ()),
+            interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0,
+            distribution_weight=config.distribution_weight if intervals_s else 0.0,
+            score_slow=score_slow,
+        )
 
 
 #: The MSE alone, every tagged trip scored: the loss without extra terms.

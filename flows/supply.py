@@ -15,16 +15,6 @@ from calibration.supply import LossTerms, SupplyProblem
 from tasks import supply
 
 
-def loss_terms(config: SupplyConfig, intervals_s: list[tuple[float, float]] | None, score_slow: bool) -> LossTerms:
-    """Return the loss's terms beside the MSE from the configuration (none without intervals)."""
-    return LossTerms(
-        intervals_s=tuple((float(b), float(e)) for b, e in intervals_s or ()),
-        interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0,
-        distribution_weight=config.distribution_weight if intervals_s else 0.0,
-        score_slow=score_slow,
-    )
-
-
 # Threads, each starting a SUMO process: a crashed SUMO fails its own task only
 # (a process pool turns one crash into a broken pool for every later task).
 @flow(name="trajcal-supply", log_prints=True, task_runner=ThreadPoolTaskRunner(max_workers=2))
@@ -44,7 +34,7 @@ def calibrate_supply(
     # The screening is a step of the calibration flow; called alone with none listed, the paper's seven.
     names = config.parameters if config.parameters is not None else DEFAULT_PARAMETERS
     problem = SupplyProblem(tuple(names), initial=config.initial, fixed=fixed or {})
-    terms = loss_terms(config, intervals_s, score_slow)
+    terms = LossTerms.from_config(config, intervals_s, score_slow)
     evaluate_batch = supply.batch_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, first_k=len(resume_from.history) if resume_from is not None else 0,
@@ -53,7 +43,7 @@ def calibrate_supply(
     result = spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
         max_iter=config.max_iter, tol=config.tol, patience=config.patience, seed=seed, resume_from=resume_from,
-        log_loss=config.log_loss, max_step=config.max_step,
+        log_loss=config.log_loss, max_step=config.max_step, block_ratio=config.block_ratio,
         gain_replications=config.gain_replications, callback=progress,
     )
     progress.finish(result)
@@ -85,7 +75,7 @@ def screen_supply(
     problem = SupplyProblem(names, initial=config.initial, fixed=fixed or {})
     evaluate_batch = supply.screening_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file, seed=seed,
-        simulation=simulation, terms=loss_terms(config, intervals_s, score_slow))
+        simulation=simulation, terms=LossTerms.from_config(config, intervals_s, score_slow))
     return screen_parameters(
         evaluate_batch, problem.x0, names=names, method=screening.method, step=screening.step,
         trajectories=screening.trajectories, levels=screening.levels,

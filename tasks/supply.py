@@ -145,6 +145,9 @@ class SPSAProgress:
             record.k + 1, self.max_iter, record.loss_plus[0], record.loss_minus[0],
             float(np.max(np.abs(record.step))), theta,
         )
+        if record.blocked:
+            self.logger.warning("SPSA iteration %d: loss %.0f s² is over supply.block_ratio × the best so far; "
+                                "back to the best iterate", record.k + 1, record.loss)
 
     def finish(self, result: SPSAResult) -> str:
         """Move the bar to 100 %, log why SPSA stopped and return that sentence."""

@@ -268,6 +268,48 @@ def test_patience_needs_the_rule_to_hold_several_iterations_in_a_row() -> None:
     assert [rec.relative_change < 0.01 for rec in three.history[1:]] == [True, False, True, True, True]
 
 
+def band_plateau(points: list[np.ndarray]) -> list[Evaluation]:
+    """A quadratic with its minimum at u0 = 0.9 behind a flat band 0.45 ≤ u0 ≤ 0.8 (a queue on both sides)."""
+    return [Evaluation(loss=1.0 if 0.45 <= u[0] <= 0.8 else float((u[0] - 0.9) ** 2 + (u[1] - 0.5) ** 2) + 0.01)
+            for u in points]
+
+
+def test_blocking_leaves_a_plateau_that_the_tol_rule_would_take_for_convergence() -> None:
+    settings = {"max_iter": 25, "tol": 0.002, "patience": 2, "c": 0.05, "max_step": 0.3,
+                "initial_step": 0.3, "seed": 2}
+    x0 = np.array([0.3, 0.5])
+    stuck = spsa_minimize(band_plateau, x0, **settings)
+    # The first step lands inside the band: L+ = L− = 1, no step, the rule fires.
+    assert stuck.success and stuck.nit == 4
+    assert all(rec.loss_plus + rec.loss_minus == (1.0, 1.0) for rec in stuck.history[1:])
+    assert band_plateau([stuck.x])[0].loss == 1.0
+
+    blocked = spsa_minimize(band_plateau, x0, block_ratio=1.5, **settings)
+    assert not blocked.success and blocked.nit == 25  # the standstill on the band is never convergence
+    sent_back = [rec for rec in blocked.history if rec.blocked]
+    assert sent_back
+    for rec in sent_back:
+        earlier = blocked.history[:rec.k]
+        best = min(earlier, key=lambda r: r.loss)
+        assert min(rec.loss_plus + rec.loss_minus) > 1.5 * best.loss
+        np.testing.assert_array_equal(rec.theta_next, best.theta)
+        np.testing.assert_array_equal(blocked.history[rec.k + 1].theta, best.theta)
+    # A record with one side on the band is not blocked: its difference quotient steps off it.
+    half = [rec for rec in blocked.history if 1.0 in rec.loss_plus + rec.loss_minus and min(rec.loss_plus
+            + rec.loss_minus) < 1.0]
+    assert half and not any(rec.blocked for rec in half)
+    assert all(rec.step[0] < 0 for rec in half if rec.theta[0] < 0.45)
+    assert blocked.fun < stuck.fun and band_plateau([blocked.x])[0].loss < 1.0
+    assert blocked.history_frame()["blocked"].sum() == len(sent_back)
+
+
+def test_blocking_changes_nothing_on_a_run_without_plateaus() -> None:
+    plain = spsa_minimize(noisy_quadratic(), X0, max_iter=30, tol=0.0, seed=4)
+    with_blocking = spsa_minimize(noisy_quadratic(), X0, max_iter=30, tol=0.0, seed=4, block_ratio=1.5)
+    assert not any(rec.blocked for rec in with_blocking.history)
+    np.testing.assert_array_equal(plain.x, with_blocking.x)
+
+
 def test_stopping_falls_back_to_loss_without_travel_time() -> None:
     result = spsa_minimize(lambda pts: [Evaluation(loss=3.0) for _ in pts], X0, max_iter=50, tol=1e-6)
 
@@ -353,6 +395,7 @@ def test_records_are_read_only() -> None:
         {"c": 0.0},
         {"tol": -1.0},
         {"patience": 0},
+        {"block_ratio": 1.0},
         {"lower": np.ones(4)},
         {"upper": np.ones(3)},
         {"names": ["a", "a", "b", "c"]},

@@ -130,15 +130,15 @@ def test_killed_sumo_fails_only_its_evaluation_and_the_retry_succeeds(
 
 
 def test_distribution_term_from_sumo_runs_is_smaller_at_the_truth(adlershof_file, supply_case):
-    from calibration.supply import evaluate_parameters
-    from flows.supply import loss_terms
+    from calibration.supply import LossTerms, evaluate_parameters
 
     routes, obs_file = supply_case
     observed = pd.read_parquet(obs_file)
     hours = [(h * 3600.0, (h + 1) * 3600.0) for h in range(7, 9)]
-    terms = loss_terms(SupplyConfig(distribution_weight=2.0), hours, score_slow=True)
+    terms = LossTerms.from_config(SupplyConfig(distribution_weight=2.0), hours, score_slow=True)
     assert terms.distribution_weight == 2.0 and terms.intervals_s == tuple(hours)
-    assert loss_terms(SupplyConfig(distribution_weight=2.0), None, score_slow=True).distribution_weight == 0.0
+    config = SupplyConfig(distribution_weight=2.0)
+    assert LossTerms.from_config(config, None, score_slow=True).distribution_weight == 0.0
     runs = {factor: evaluate_parameters({"speed_factor": factor}, net_file=adlershof_file, route_files=[routes],
                                         observed=observed, seed=3, window_s=(7 * 3600.0, 9 * 3600.0), terms=terms)
             for factor in (0.8, 1.3)}
