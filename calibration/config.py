@@ -155,7 +155,8 @@ class ScreeningConfig(_Section):
         "oat", description="oat: each parameter moved alone from SPSA's start (p + 1 runs); morris: "
                            "elementary effects on random trajectories (trajectories × (p + 1) runs)")
     parameters: list[str] | None = Field(
-        None, description="the parameters screened; None: the whole parameter space")
+        None, description="the parameters screened; None: the whole parameter space but rerouting "
+                          "(calibration.parameters.SCREENED_BY_DEFAULT: the routes are observed ones)")
     step: float = Field(0.25, gt=0, le=1, description="OAT: each move, a share of the parameter's range")
     trajectories: int = Field(4, ge=1, description="Morris: random trajectories")
     levels: int = Field(4, ge=2, description="Morris: grid levels (even)")
@@ -244,7 +245,7 @@ class SupplyConfig(_Section):
         if self.parameters is not None:
             return list(self.parameters)
         if self.screening.enabled:
-            return list(self.screening.parameters or param_space.PARAMETER_SPACE)
+            return list(self.screening.parameters or param_space.SCREENED_BY_DEFAULT)
         return list(param_space.DEFAULT_PARAMETERS)
 
 

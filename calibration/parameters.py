@@ -175,6 +175,20 @@ DEFAULT_PARAMETERS: tuple[str, ...] = (
 )
 
 
+#: The rerouting device's parameters: drivers who re-plan their route en route.
+REROUTING: tuple[str, ...] = tuple(name for name in PARAMETER_SPACE if name.startswith("rerouting_"))
+
+#: What the screening chooses from when none are listed: the whole space but rerouting.
+#: The route file's routes are the probes' observed routes, and those already carry the
+#: drivers' adaptation to the queues they met; a rerouting device on top of them adapts a
+#: second time and drains the very queues the probes waited in. Measured on the twins'
+#: draw 4 (truth: drivers rerouting at 0.3): with rerouting screened, SPSA took it to 0.14-0.28
+#: and the PM time loss came out 36-49 % short; without, jam's MSE fell from 43,642 to 9,883 s²
+#: and its PM error to -17 %, the demo's MSE from 6,069 to 4,645 s² (docs/benchmarks.md).
+#: Listed in ``supply.screening.parameters`` or ``supply.parameters``, they are calibrated as any other.
+SCREENED_BY_DEFAULT: tuple[str, ...] = tuple(name for name in PARAMETER_SPACE if name not in REROUTING)
+
+
 def check_names(names: Sequence[str]) -> None:
     """Raise ConfigError if a name is not in the parameter space."""
     unknown = [name for name in names if name not in PARAMETER_SPACE]

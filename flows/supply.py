@@ -8,7 +8,7 @@ from prefect import flow
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from calibration.config import SimulationConfig, SupplyConfig
-from calibration.parameters import DEFAULT_PARAMETERS, PARAMETER_SPACE, screening_contexts
+from calibration.parameters import DEFAULT_PARAMETERS, SCREENED_BY_DEFAULT, screening_contexts
 from calibration.screening import ScreeningResult, screen_parameters
 from calibration.spsa import SPSAResult, final_candidates, spsa_minimize, with_verification
 from calibration.supply import LossTerms, SupplyProblem
@@ -71,7 +71,7 @@ def screen_supply(
     parameters fixed by measurement, held at their values.
     """
     screening = config.screening
-    names = tuple(screening.parameters or PARAMETER_SPACE)
+    names = tuple(screening.parameters or SCREENED_BY_DEFAULT)
     problem = SupplyProblem(names, initial=config.initial, fixed=fixed or {})
     evaluate_batch = supply.screening_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file, seed=seed,

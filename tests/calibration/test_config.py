@@ -13,10 +13,14 @@ def _run(supply: dict) -> dict:
     return {"trips": "t.parquet", "counts": "c.parquet", "network": "n.net.xml", "supply": supply}
 
 
-def test_by_default_the_screening_chooses_from_the_whole_space():
+def test_by_default_the_screening_chooses_from_the_whole_space_but_rerouting():
     supply = validate_config(_run({})).supply
     assert supply.parameters is None and supply.screened
-    assert supply.calibrated_names() == list(PARAMETER_SPACE)
+    rerouting = [n for n in PARAMETER_SPACE if n.startswith("rerouting_")]
+    assert supply.calibrated_names() == [n for n in PARAMETER_SPACE if n not in rerouting]
+    assert len(rerouting) == 3 and "speed_factor" in supply.calibrated_names()
+    listed = validate_config(_run({"screening": {"parameters": ["meso_tauff", "rerouting_probability"]}})).supply
+    assert listed.calibrated_names() == ["meso_tauff", "rerouting_probability"]
     assert supply.screening.method == "oat" and supply.screening.noise_replicates == 2
 
 
