@@ -210,14 +210,14 @@ class SupplyConfig(_Section):
                              "best point, best iterate, second-half average — before the best is taken; "
                              "0 takes the final iterate, as the paper")
     log_loss: bool = Field(True, description="step on the gradient of log L: robust to gridlocked runs")
-    # Near capacity SPSA can step onto a plateau where a queue forms on both sides of the
-    # perturbation: L+ ≈ L−, the steps vanish and the tol rule fires (the demo twin's draw 4:
-    # 2.6 × the best loss from iteration 9, stopped at 13 of 25). 1.5 lies well above the
-    # seed-to-seed spread of an iteration's loss (5-20 %).
+    # Near capacity SPSA can step onto high ground where neither side of the perturbation
+    # forms the queues: L+ ≈ L−, the steps vanish and the tol rule fires (the demo twin's
+    # draw 4: 2.6 × the best loss from iteration 9, stopped at 13 of 25). 1.5 lies well above
+    # the seed-to-seed spread of an iteration's loss (5-20 %).
     block_ratio: float | None = Field(
-        1.5, gt=1, description="when an iteration's loss exceeds this many times the best so far, SPSA goes "
-                               "back to the best iterate (step blocking) and the tol rule ignores it; "
-                               "null: never")
+        1.5, gt=1, description="when every run of an iteration loses over this many times the best iteration "
+                               "mean so far, SPSA goes back to the best iterate (step blocking) and the tol "
+                               "rule ignores that iteration; null: never")
     max_step: float = Field(0.1, gt=0, le=1, description="largest step of one coordinate (normalised)")
     # Off by default. While most steps hit max_step (88-96 % on the demo twin) a step is
     # ± the cap along the perturbation and only the sign of L+ − L− counts: on one seed

@@ -285,9 +285,9 @@ def spsa_minimize(
         Step blocking (after Spall 1998, section 5): when every point of an iteration lost
         more than ``block_ratio`` times the lowest iteration mean so far, the next iterate is
         that best iterate instead of ``theta + step``, and such iterations never count
-        towards the ``tol`` rule. Near capacity the loss has plateaus where a queue has formed on both
-        sides of the perturbation: L+ ≈ L−, so the gradient and the steps vanish and the
-        ``tol`` rule reads the standstill as convergence (measured on the demo twin: stuck at
+        towards the ``tol`` rule. Near capacity the loss has high ground where neither side of
+        the perturbation forms the queues: L+ ≈ L−, so the gradient and the steps vanish and
+        the ``tol`` rule reads the standstill as convergence (measured on the demo twin: stuck at
         2.6 times the best loss from iteration 9, stopped at 13 of 25). None disables it.
     resume_from
         A previous result to continue: its history is kept, its ``x`` is the next ``theta``,
@@ -333,8 +333,9 @@ def spsa_minimize(
     def converged() -> bool:
         recent = history[-patience:]
         # A standstill far above the best loss is a plateau, not convergence.
+        best = min((rec.loss for rec in history), default=np.inf)
         return len(recent) == patience and all(
-            rec.relative_change < tol and not _on_plateau(rec, history, block_ratio) for rec in recent)
+            rec.relative_change < tol and not _on_plateau(rec, best, block_ratio) for rec in recent)
 
     status = 0 if converged() else None
     while status is None:
@@ -347,7 +348,10 @@ def spsa_minimize(
             options = dataclasses.replace(options, a=record.a_k * (k + 1 + options.A) ** alpha)
         if history:
             record = _with_relative_change(record, history[-1])
-            record = _blocked(record, history, block_ratio)
+            best = min(history, key=lambda rec: rec.loss)
+            if _on_plateau(record, best.loss, block_ratio):  # step blocking: back to the best iterate
+                record = dataclasses.replace(record, theta_next=best.theta, blocked=True,
+                                             step=_frozen(best.theta - record.theta))
         history.append(record)
         stop_requested = callback(record) if callback is not None else None
         if converged():
@@ -424,24 +428,12 @@ def _with_relative_change(record: SPSAIteration, previous: SPSAIteration) -> SPS
     return dataclasses.replace(record, relative_change=change)
 
 
-def _on_plateau(record: SPSAIteration, history: list[SPSAIteration], block_ratio: float | None) -> bool:
-    """Return whether every point of ``record`` lost over ``block_ratio`` × the best iteration mean of ``history``.
+def _on_plateau(record: SPSAIteration, best_loss: float, block_ratio: float | None) -> bool:
+    """Return whether every point of ``record`` lost over ``block_ratio`` × ``best_loss`` (the best iteration mean).
 
     One low side is not a plateau: its difference quotient points off the high ground, and that step is kept.
     """
-    if block_ratio is None or not history:
-        return False
-    best = min(rec.loss for rec in history)
-    return min(record.loss_plus + record.loss_minus) > block_ratio * best
-
-
-def _blocked(record: SPSAIteration, history: list[SPSAIteration], block_ratio: float | None) -> SPSAIteration:
-    """Return ``record`` sent back to the best iterate of ``history`` when it stands on a plateau."""
-    if not _on_plateau(record, history, block_ratio):
-        return record
-    best = min(history, key=lambda rec: rec.loss)
-    return dataclasses.replace(record, theta_next=best.theta, step=_frozen(best.theta - record.theta),
-                               blocked=True)
+    return block_ratio is not None and min(record.loss_plus + record.loss_minus) > block_ratio * best_loss
 
 
 def _vector(values: np.ndarray, name: str) -> np.ndarray:

@@ -146,8 +146,8 @@ class SPSAProgress:
             float(np.max(np.abs(record.step))), theta,
         )
         if record.blocked:
-            self.logger.warning("SPSA iteration %d: loss %.0f s² is over supply.block_ratio × the best so far; "
-                                "back to the best iterate", record.k + 1, record.loss)
+            self.logger.warning("SPSA iteration %d: every run lost over supply.block_ratio × the best iteration "
+                                "mean so far (mean %.0f s²); back to the best iterate", record.k + 1, record.loss)
 
     def finish(self, result: SPSAResult) -> str:
         """Move the bar to 100 %, log why SPSA stopped and return that sentence."""
