@@ -8,12 +8,13 @@ with an empty cache), then measures against the twin's truth:
   reference day that departs 7-22 h (the trips below 5 mph too, each scored from its
   scheduled departure) of the method, the typical-day floor, the same-day floor and the
   paper's baselines 1 and 2, and their throughput;
-* from one more SUMO run of the calibrated scenario (the method's demand with the calibrated
-  parameters, the run's seed, routes recorded): the mean time loss of each main interval
-  against the truth's, a trip's time loss counted from its scheduled departure (SUMO's
-  ``timeLoss`` plus its ``departDelay``, the wait to get onto the network) and the trip in
-  the interval of its scheduled departure, the truth's mean over the twin's days; and GEH < 5
-  on every link-hour of 7-22 h that carries traffic in the truth (mean over days) or the run.
+* from three more SUMO runs of the calibrated scenario (the method's demand with the calibrated
+  parameters, the run's seed and the next two, routes recorded; ``--runs``): the mean time
+  loss of each main interval over the runs against the truth's over its days (a trip's time
+  loss counted from its scheduled departure: SUMO's ``timeLoss`` plus its ``departDelay``,
+  the wait to get onto the network; the trip in the interval of its scheduled departure);
+  and GEH < 5 on every link-hour of 7-22 h that carries traffic in the truth (mean over
+  days) or the run, the worst of the runs.
 
 Writes ``benchmarks/results/congestion.json``::
 
@@ -180,39 +181,50 @@ def run_files(run: Path) -> dict[str, Any]:
             "measured": answer.get("measured", [])}
 
 
-def measure_scenario(sim: SimulationResult, scheduled: pd.Series, truth: TwinTruth,
+def measure_scenario(sims: list[SimulationResult], scheduled: pd.Series, truth: TwinTruth,
                      intervals_s: list[tuple[float, float]], reference_day: int | None = None) -> dict[str, Any]:
     """Return time loss per main interval against the truth's, and GEH on all link-hours 7-22 h.
 
-    The truth is its mean over the twin's days (the typical weekday the model stands for);
-    with ``reference_day`` the errors against that one day (the tagged trips' day) follow.
+    ``sims`` are runs of one scenario on different seeds. The model's figure is their mean,
+    as the truth's is its mean over the twin's days (the typical weekday both stand for):
+    one run alone adds its seed's noise (which queue broke down when) to the error. Each
+    run's own errors are kept beside it (``..._by_seed``), GEH is the worst run's and the
+    throughput the lowest. With ``reference_day`` the errors against that one day (the
+    tagged trips' day) follow.
     """
     main = list(range(1, len(intervals_s) - 1))
     labels = interval_labels(intervals_s)
-    ours = sim_time_loss(sim, scheduled, intervals_s)
+    tables = [sim_time_loss(sim, scheduled, intervals_s) for sim in sims]
+    ours = sum(t[["time_loss_s", "depart_delay_s"]] for t in tables) / len(tables)
     true = truth_time_loss(truth.trips, intervals_s)
     main_s = [intervals_s[k] for k in main]
+
+    def errors(table: pd.DataFrame, against: pd.DataFrame) -> dict[str, float]:
+        return {labels[k]: float(table.loc[k, "time_loss_s"] / against.loc[k, "time_loss_s"] - 1) for k in main}
+
     extra = {}
     if reference_day is not None:
         day = truth_time_loss(truth.trips, intervals_s, day=reference_day)
         extra = {"reference_day": reference_day,
-                 "time_loss_error_by_interval_reference_day": {
-                     labels[k]: float(ours.loc[k, "time_loss_s"] / day.loc[k, "time_loss_s"] - 1) for k in main},
+                 "time_loss_error_by_interval_reference_day": errors(ours, day),
                  "reference_day_time_loss_s_by_interval": {labels[k]: float(day.loc[k, "time_loss_s"]) for k in main}}
+    geh = [geh_all_links(sim, truth.flows, main_s) for sim in sims]
     return {**extra,
-        "throughput_run": float(sim.throughput),
-        "time_loss_error_by_interval": {
-            labels[k]: float(ours.loc[k, "time_loss_s"] / true.loc[k, "time_loss_s"] - 1) for k in main},
+        "runs": len(sims),
+        "throughput_run": float(min(sim.throughput for sim in sims)),
+        "time_loss_error_by_interval": errors(ours, true),
+        "time_loss_error_by_interval_by_seed": [errors(t, true) for t in tables],
         "time_loss_s_by_interval": {labels[k]: float(ours.loc[k, "time_loss_s"]) for k in main},
         "truth_time_loss_s_by_interval": {labels[k]: float(true.loc[k, "time_loss_s"]) for k in main},
         "depart_delay_s_by_interval": {labels[k]: float(ours.loc[k, "depart_delay_s"]) for k in main},
         "truth_depart_delay_s_by_interval": {labels[k]: float(true.loc[k, "depart_delay_s"]) for k in main},
-        "geh_all_links_share": geh_all_links(sim, truth.flows, main_s),
+        "geh_all_links_share": float(min(geh)),
+        "geh_all_links_share_by_seed": geh,
     }
 
 
 def one_draw(preset: str, probe_seed: int, work: Path, log: Path, supply: dict[str, Any] | None = None,
-             ) -> dict[str, Any]:
+             runs: int = 3) -> dict[str, Any]:
     """Build the twin of ``preset`` with probe draw ``probe_seed``, calibrate it, measure it.
 
     ``supply`` are settings of the run's ``supply`` section that differ from the defaults
@@ -232,15 +244,18 @@ def one_draw(preset: str, probe_seed: int, work: Path, log: Path, supply: dict[s
         config.setdefault("supply", {}).update(supply)
         (twin_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
     calibrate_s = _run(["calibrate", "--config", str(twin_dir / "config.yaml")], env, log)
-    draw = measure_draw(twin_dir, probe_seed)
+    draw = measure_draw(twin_dir, probe_seed, runs=runs)
     draw["wall_s"] = {"twin": twin_s, "calibrate": calibrate_s}
     if supply:
         draw["supply"] = dict(supply)
     return draw
 
 
-def measure_draw(twin_dir: Path, probe_seed: int | None) -> dict[str, Any]:
-    """Return one draw's figures from a calibrated twin (``<twin_dir>/run``): one more SUMO run."""
+def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3) -> dict[str, Any]:
+    """Return one draw's figures from a calibrated twin (``<twin_dir>/run``): ``runs`` more SUMO runs.
+
+    The first run has the run's seed, the others the next ones (see `measure_scenario`).
+    """
     run = twin_dir / "run"
     scenarios = json.loads((run / "metrics.json").read_text())["scenarios"]
     config = _config(twin_dir)
@@ -248,12 +263,12 @@ def measure_draw(twin_dir: Path, probe_seed: int | None) -> dict[str, Any]:
     truth = TwinTruth(twin_dir)
     files = run_files(run)
     vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
-    sim = run_simulation(files["net"], [files["routes"]], parameters=files["parameters"], seed=int(config["seed"]),
-                         record_routes=True, timeout_s=3600.0)
+    sims = [run_simulation(files["net"], [files["routes"]], parameters=files["parameters"],
+                           seed=int(config["seed"]) + r, record_routes=True, timeout_s=3600.0) for r in range(runs)]
     scheduled = vehicles.set_index("vehicle_id")["depart_s"]
     observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
     day = floor_case(truth.truth_dir, observed).day
-    measured = measure_scenario(sim, scheduled, truth, intervals_s, reference_day=day)
+    measured = measure_scenario(sims, scheduled, truth, intervals_s, reference_day=day)
 
     def figures(name: str) -> dict[str, Any]:
         row = scenarios.get(name)
@@ -272,7 +287,7 @@ def measure_draw(twin_dir: Path, probe_seed: int | None) -> dict[str, Any]:
 
 def measure(args: argparse.Namespace) -> None:
     """Write one draw measured on an already calibrated twin, under ``--label`` in the results."""
-    draw = measure_draw(Path(args.twin), args.probe_seed)
+    draw = measure_draw(Path(args.twin), args.probe_seed, runs=args.runs)
     result = json.loads(args.output.read_text()) if args.output.exists() else {"presets": {}}
     entry = result.setdefault("presets", {}).setdefault(args.label, {"draws": []})
     entry["draws"] = [d for d in entry["draws"] if d.get("probe_seed") != args.probe_seed] + [draw]
@@ -336,7 +351,7 @@ def benchmark(args: argparse.Namespace) -> None:
             folder.mkdir(parents=True, exist_ok=True)
             print(f"[bench] {preset} probe seed {seed}: {folder}", flush=True)
             try:
-                draw = one_draw(preset, seed, folder, folder / "log.txt", _supply_settings(args))
+                draw = one_draw(preset, seed, folder, folder / "log.txt", _supply_settings(args), runs=args.runs)
             except Exception as error:  # a failed draw is recorded, the others still run
                 entry.setdefault("failed", []).append({"probe_seed": seed, "error": str(error)})
                 _write(output, result, args)
@@ -433,7 +448,7 @@ def diagnose(args: argparse.Namespace) -> None:
         sim = run_simulation(net, [routes], parameters={**params, **_overrides(args)}, seed=floor.seed,
                              record_routes=True, timeout_s=3600.0, extra_options=extra)
         loss = travel_time_loss(sim, obs, window_s=window_s)
-        measured = measure_scenario(sim, sched, truth, intervals_s, reference_day=floor.day)
+        measured = measure_scenario([sim], sched, truth, intervals_s, reference_day=floor.day)
         tagged = sim.trips[sim.trips["vehicle_id"].isin(set(obs["vehicle_id"]))]
         start_s = tagged["vehicle_id"].map(sched)
         errors = (trip_time_s(tagged.set_index("vehicle_id")).reindex(obs["vehicle_id"]).to_numpy(float)
@@ -520,6 +535,8 @@ def main() -> None:
     parser.add_argument("--supply", nargs="*", default=[],
                         help="supply settings key=value for every draw's calibration, e.g. distribution_weight=1 "
                              "(a variant: write it to its own --output)")
+    parser.add_argument("--runs", type=int, default=3,
+                        help="SUMO runs (seeds) of the calibrated scenario for the time loss and GEH")
     d = sub.add_parser("diagnose", help="the cross cases of one finished run on the twin's truth")
     d.add_argument("--twin", type=Path, required=True)
     d.add_argument("--run", type=Path, default=None, help="the run folder (default: <twin>/run)")
@@ -533,6 +550,7 @@ def main() -> None:
     m.add_argument("--twin", type=Path, required=True)
     m.add_argument("--probe-seed", type=int, default=None)
     m.add_argument("--label", default="demo")
+    m.add_argument("--runs", type=int, default=3)
     m.add_argument("--note", default="")
     m.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
     c = sub.add_parser("combine", help="one results file from several")
