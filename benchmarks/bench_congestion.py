@@ -59,7 +59,7 @@ from calibration.cleaning import MPS_PER_MPH  # noqa: E402
 from calibration.network import read_network  # noqa: E402
 from calibration.scenario import read_route_vehicles  # noqa: E402
 from calibration.simulation import SimulationResult, run_simulation, trip_time_s  # noqa: E402
-from calibration.supply import travel_time_loss  # noqa: E402
+from calibration.supply import LossTerms, travel_time_loss  # noqa: E402
 from twincity.floor import floor_case  # noqa: E402
 
 TRAJCAL = [sys.executable, "-m", "flows.cli"]
@@ -80,31 +80,54 @@ def interval_labels(intervals_s: list[tuple[float, float]]) -> list[str]:
 
 
 def time_loss_by_interval(scheduled_s: np.ndarray, time_loss_s: np.ndarray, depart_delay_s: np.ndarray,
-                          arrived: np.ndarray, intervals_s: list[tuple[float, float]]) -> pd.DataFrame:
-    """Return per interval (by scheduled departure) the arrived trips' mean time loss, wait included."""
+                          arrived: np.ndarray, intervals_s: list[tuple[float, float]],
+                          limit_loss_s: np.ndarray | None = None) -> pd.DataFrame:
+    """Return per interval (by scheduled departure) the arrived trips' mean time loss, wait included.
+
+    ``time_loss_s`` is SUMO's (against each vehicle's own desired speed), ``limit_loss_s``
+    the trip's time from its scheduled departure less its route's time at the speed limits.
+    """
     k = metrics.interval_of(scheduled_s, intervals_s)
     frame = pd.DataFrame({"k": k, "loss": time_loss_s + np.nan_to_num(depart_delay_s),
+                          "limit_loss": np.nan if limit_loss_s is None else limit_loss_s,
                           "wait": np.nan_to_num(depart_delay_s), "arrived": arrived})
     frame = frame[frame["arrived"] & (frame["k"] >= 0)]
-    table = frame.groupby("k").agg(time_loss_s=("loss", "mean"), depart_delay_s=("wait", "mean"),
-                                   trips=("loss", "size"))
+    table = frame.groupby("k").agg(time_loss_s=("loss", "mean"), limit_loss_s=("limit_loss", "mean"),
+                                   depart_delay_s=("wait", "mean"), trips=("loss", "size"))
     return table.reindex(range(len(intervals_s)))
 
 
-def truth_time_loss(truth: pd.DataFrame, intervals_s: list[tuple[float, float]],
+def route_time_at_limits_s(edges: pd.Series, net_file: Path) -> np.ndarray:
+    """Return each route's time at the speed limits: Σ length ÷ limit over its edges (``edges``: lists of ids).
+
+    One reference for the truth and every model: a city reads delay off GPS traces against
+    the posted limits, not against each driver's hidden desired speed, which SUMO's own
+    time loss takes (a model with another spread of speed factors than the truth's would
+    differ in SUMO's time loss at the very same travel times).
+    """
+    network = read_network(net_file).edges
+    per_edge = network["length_m"] / network["speed_limit_mps"]
+    return edges.map(lambda e: float(per_edge.reindex(list(e)).sum())).to_numpy(float)
+
+
+def truth_time_loss(truth: TwinTruth, intervals_s: list[tuple[float, float]],
                     day: int | None = None) -> pd.DataFrame:
     """Return the truth's time loss per interval: over all its days (``day`` None) or one day."""
-    t = truth if day is None else truth[truth["day"] == day]
+    t = truth.trips if day is None else truth.trips[truth.trips["day"] == day]
+    limit_loss = (t["arrival_s"] - t["scheduled_depart_s"] - t["route_time_at_limits_s"]).to_numpy(float)
     return time_loss_by_interval(t["scheduled_depart_s"].to_numpy(float), t["time_loss_s"].to_numpy(float),
-                                 t["depart_delay_s"].to_numpy(float), t["arrived"].to_numpy(bool), intervals_s)
+                                 t["depart_delay_s"].to_numpy(float), t["arrived"].to_numpy(bool), intervals_s,
+                                 limit_loss_s=limit_loss)
 
 
-def sim_time_loss(sim: SimulationResult, scheduled: pd.Series, intervals_s: list[tuple[float, float]]) -> pd.DataFrame:
-    """Return a run's time loss per interval; ``scheduled`` is vehicle id → scheduled departure."""
+def sim_time_loss(sim: SimulationResult, scheduled: pd.Series, at_limits_s: pd.Series,
+                  intervals_s: list[tuple[float, float]]) -> pd.DataFrame:
+    """Return a run's time loss per interval; ``scheduled`` and ``at_limits_s`` are by vehicle id."""
     trips = sim.trips
-    return time_loss_by_interval(scheduled.reindex(trips["vehicle_id"]).to_numpy(float),
-                                 trips["time_loss_s"].to_numpy(float), trips["depart_delay_s"].to_numpy(float),
-                                 trips["arrived"].eq(True).to_numpy(), intervals_s)
+    sched = scheduled.reindex(trips["vehicle_id"]).to_numpy(float)
+    limit_loss = trips["arrival_s"].to_numpy(float) - sched - at_limits_s.reindex(trips["vehicle_id"]).to_numpy(float)
+    return time_loss_by_interval(sched, trips["time_loss_s"].to_numpy(float), trips["depart_delay_s"].to_numpy(float),
+                                 trips["arrived"].eq(True).to_numpy(), intervals_s, limit_loss_s=limit_loss)
 
 
 def truth_link_hours(truth_dir: Path, n_days: int) -> pd.DataFrame:
@@ -136,8 +159,15 @@ class TwinTruth:
         self.dir = Path(twin_dir)
         self.truth_dir = self.dir / "truth"
         self.meta = json.loads((self.truth_dir / "parameters.json").read_text())
-        self.trips = pd.read_parquet(self.truth_dir / "trips.parquet")
         self.n_days = len(self.meta["dates"])
+        self.network_file = self.dir / "input" / "network.net.xml"
+        # at the limits along its planned route: a rerouted driver's detour is part of its delay
+        planned = pd.concat([read_route_vehicles(self.truth_dir / "routes" / f"day{d}.rou.xml").assign(day=d)
+                             for d in range(self.n_days)], ignore_index=True)
+        planned["route_time_at_limits_s"] = route_time_at_limits_s(planned["edges"], self.network_file)
+        self.trips = pd.read_parquet(self.truth_dir / "trips.parquet").merge(
+            planned[["day", "vehicle_id", "route_time_at_limits_s"]], on=["day", "vehicle_id"], how="left",
+            validate="one_to_one")
         self.parameters = dict(self.meta["true_parameters"])
         self.flows = truth_link_hours(self.truth_dir, self.n_days)
 
@@ -181,7 +211,7 @@ def run_files(run: Path) -> dict[str, Any]:
             "measured": answer.get("measured", [])}
 
 
-def measure_scenario(sims: list[SimulationResult], scheduled: pd.Series, truth: TwinTruth,
+def measure_scenario(sims: list[SimulationResult], scheduled: pd.Series, at_limits_s: pd.Series, truth: TwinTruth,
                      intervals_s: list[tuple[float, float]], reference_day: int | None = None) -> dict[str, Any]:
     """Return time loss per main interval against the truth's, and GEH on all link-hours 7-22 h.
 
@@ -194,30 +224,38 @@ def measure_scenario(sims: list[SimulationResult], scheduled: pd.Series, truth: 
     """
     main = list(range(1, len(intervals_s) - 1))
     labels = interval_labels(intervals_s)
-    tables = [sim_time_loss(sim, scheduled, intervals_s) for sim in sims]
-    ours = sum(t[["time_loss_s", "depart_delay_s"]] for t in tables) / len(tables)
-    true = truth_time_loss(truth.trips, intervals_s)
+    tables = [sim_time_loss(sim, scheduled, at_limits_s, intervals_s) for sim in sims]
+    ours = sum(t[["time_loss_s", "limit_loss_s", "depart_delay_s"]] for t in tables) / len(tables)
+    true = truth_time_loss(truth, intervals_s)
     main_s = [intervals_s[k] for k in main]
 
-    def errors(table: pd.DataFrame, against: pd.DataFrame) -> dict[str, float]:
-        return {labels[k]: float(table.loc[k, "time_loss_s"] / against.loc[k, "time_loss_s"] - 1) for k in main}
+    def errors(table: pd.DataFrame, against: pd.DataFrame, column: str = "limit_loss_s") -> dict[str, float]:
+        return {labels[k]: float(table.loc[k, column] / against.loc[k, column] - 1) for k in main}
+
+    def seconds(table: pd.DataFrame, column: str) -> dict[str, float]:
+        return {labels[k]: float(table.loc[k, column]) for k in main}
 
     extra = {}
     if reference_day is not None:
-        day = truth_time_loss(truth.trips, intervals_s, day=reference_day)
+        day = truth_time_loss(truth, intervals_s, day=reference_day)
         extra = {"reference_day": reference_day,
                  "time_loss_error_by_interval_reference_day": errors(ours, day),
-                 "reference_day_time_loss_s_by_interval": {labels[k]: float(day.loc[k, "time_loss_s"]) for k in main}}
+                 "reference_day_time_loss_s_by_interval": seconds(day, "limit_loss_s")}
     geh = [geh_all_links(sim, truth.flows, main_s) for sim in sims]
     return {**extra,
         "runs": len(sims),
         "throughput_run": float(min(sim.throughput for sim in sims)),
         "time_loss_error_by_interval": errors(ours, true),
         "time_loss_error_by_interval_by_seed": [errors(t, true) for t in tables],
-        "time_loss_s_by_interval": {labels[k]: float(ours.loc[k, "time_loss_s"]) for k in main},
-        "truth_time_loss_s_by_interval": {labels[k]: float(true.loc[k, "time_loss_s"]) for k in main},
-        "depart_delay_s_by_interval": {labels[k]: float(ours.loc[k, "depart_delay_s"]) for k in main},
-        "truth_depart_delay_s_by_interval": {labels[k]: float(true.loc[k, "depart_delay_s"]) for k in main},
+        "time_loss_s_by_interval": seconds(ours, "limit_loss_s"),
+        "truth_time_loss_s_by_interval": seconds(true, "limit_loss_s"),
+        # SUMO's timeLoss, each against its vehicle's own desired speed (the figure before)
+        "time_loss_error_by_interval_sumo": errors(ours, true, "time_loss_s"),
+        "time_loss_error_by_interval_sumo_by_seed": [errors(t, true, "time_loss_s") for t in tables],
+        "time_loss_s_by_interval_sumo": seconds(ours, "time_loss_s"),
+        "truth_time_loss_s_by_interval_sumo": seconds(true, "time_loss_s"),
+        "depart_delay_s_by_interval": seconds(ours, "depart_delay_s"),
+        "truth_depart_delay_s_by_interval": seconds(true, "depart_delay_s"),
         "geh_all_links_share": float(min(geh)),
         "geh_all_links_share_by_seed": geh,
     }
@@ -266,9 +304,10 @@ def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3) -> dict[
     sims = [run_simulation(files["net"], [files["routes"]], parameters=files["parameters"],
                            seed=int(config["seed"]) + r, record_routes=True, timeout_s=3600.0) for r in range(runs)]
     scheduled = vehicles.set_index("vehicle_id")["depart_s"]
+    at_limits = pd.Series(route_time_at_limits_s(vehicles["edges"], truth.network_file), index=scheduled.index)
     observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
     day = floor_case(truth.truth_dir, observed).day
-    measured = measure_scenario(sims, scheduled, truth, intervals_s, reference_day=day)
+    measured = measure_scenario(sims, scheduled, at_limits, truth, intervals_s, reference_day=day)
 
     def figures(name: str) -> dict[str, Any]:
         row = scenarios.get(name)
@@ -279,7 +318,8 @@ def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3) -> dict[
                 "slow_trips_compared": row.get("n_slow"), "geh_counted_share": row["geh_share_below_5"]}
 
     draw = {"probe_seed": probe_seed, **{NAMES[n]: figures(n) for n in NAMES}}
-    draw["method"].update({k: measured[k] for k in ("time_loss_error_by_interval", "geh_all_links_share")})
+    draw["method"].update({k: measured[k] for k in ("time_loss_error_by_interval", "time_loss_error_by_interval_sumo",
+                                                    "geh_all_links_share")})
     draw["method_detail"] = measured
     draw["truth"] = truth.probe_figures((intervals_s[1][0], intervals_s[-2][1]))
     return draw
@@ -315,15 +355,20 @@ def summarise(draws: list[dict]) -> dict[str, Any]:
     ratio = med([d["method"]["tt_mse_s2"] / d["floor_typical_day"]["tt_mse_s2"] for d in draws
                  if d["floor_typical_day"]])
     worst = [max(abs(v) for v in d["method"]["time_loss_error_by_interval"].values()) for d in draws]
+    worst_sumo = [max(abs(v) for v in d["method_detail"]["time_loss_error_by_interval_sumo"].values())
+                  for d in draws if "time_loss_error_by_interval_sumo" in d.get("method_detail", {})]
     return {
         "median_method_over_floor_typical_day": ratio,
         "median_method_over_baseline1": med([d["method"]["tt_mse_s2"] / d["baseline1"]["tt_mse_s2"] for d in draws]),
         "median_method_over_baseline2": med([d["method"]["tt_mse_s2"] / d["baseline2"]["tt_mse_s2"] for d in draws]),
         "worst_time_loss_rel_error_by_draw": worst,
+        "worst_time_loss_rel_error_by_draw_sumo": worst_sumo,
         "targets": TARGETS,
         "met": {
             "tt_mse_vs_floor_typical_day": bool(ratio <= TARGETS["method_over_floor_typical_day"]),
             "time_loss_every_main_interval": bool(all(w <= TARGETS["time_loss_rel_error"] for w in worst)),
+            "time_loss_every_main_interval_sumo": bool(worst_sumo and all(w <= TARGETS["time_loss_rel_error"]
+                                                                          for w in worst_sumo)),
             "throughput": bool(all(d["method"]["throughput"] >= TARGETS["throughput"] for d in draws)),
             "geh_all_links": bool(all(d["method"]["geh_all_links_share"] >= TARGETS["geh_all_links_share"]
                                       for d in draws)),
@@ -431,24 +476,31 @@ def diagnose(args: argparse.Namespace) -> None:
     true_day = read_route_vehicles(floor.route_file)
     true_sched = true_day.set_index("vehicle_id")["depart_s"]
     own_net = twin_dir / "input" / "network.net.xml"
+    method_limits = pd.Series(route_time_at_limits_s(vehicles["edges"], own_net), index=method_sched.index)
+    true_limits = pd.Series(route_time_at_limits_s(true_day["edges"], own_net), index=true_sched.index)
     lengths = read_network(own_net).edges["length_m"]
     extra = list(args.sumo_option or [])
     cases = {
-        "method demand, calibrated θ": (files["net"], files["routes"], files["parameters"], observed, method_sched),
-        "method demand, true θ": (own_net, files["routes"], truth.parameters, observed, method_sched),
-        "true demand, calibrated θ": (files["net"], floor.route_file, files["parameters"], floor.observed, true_sched),
-        "true demand, true θ (floor)": (own_net, floor.route_file, truth.parameters, floor.observed, true_sched),
+        "method demand, calibrated θ": (files["net"], files["routes"], files["parameters"], observed,
+                                        method_sched, method_limits),
+        "method demand, true θ": (own_net, files["routes"], truth.parameters, observed, method_sched, method_limits),
+        "true demand, calibrated θ": (files["net"], floor.route_file, files["parameters"], floor.observed,
+                                      true_sched, true_limits),
+        "true demand, true θ (floor)": (own_net, floor.route_file, truth.parameters, floor.observed, true_sched,
+                                        true_limits),
     }
     if args.only:
         cases = {k: v for k, v in cases.items() if any(o in k for o in args.only)}
     cases = {k: v for k, v in cases.items() if v[2] is not None}  # no calibrated θ yet: those cases wait
     out: dict[str, Any] = {}
-    for name, (net, routes, params, obs, sched) in cases.items():
+    for name, (net, routes, params, obs, sched, at_limits) in cases.items():
         start = time.perf_counter()
         sim = run_simulation(net, [routes], parameters={**params, **_overrides(args)}, seed=floor.seed,
                              record_routes=True, timeout_s=3600.0, extra_options=extra)
-        loss = travel_time_loss(sim, obs, window_s=window_s)
-        measured = measure_scenario([sim], sched, truth, intervals_s, reference_day=floor.day)
+        # unit weights: the two extra terms as they are, to read what λ or ν would favour
+        loss = travel_time_loss(sim, obs, window_s=window_s, terms=LossTerms(
+            intervals_s=tuple(intervals_s), interval_mean_weight=1.0, distribution_weight=1.0))
+        measured = measure_scenario([sim], sched, at_limits, truth, intervals_s, reference_day=floor.day)
         tagged = sim.trips[sim.trips["vehicle_id"].isin(set(obs["vehicle_id"]))]
         start_s = tagged["vehicle_id"].map(sched)
         errors = (trip_time_s(tagged.set_index("vehicle_id")).reindex(obs["vehicle_id"]).to_numpy(float)
@@ -456,13 +508,17 @@ def diagnose(args: argparse.Namespace) -> None:
         inside = (obs["depart_s"] >= window_s[0]) & (obs["depart_s"] < window_s[1])
         out[name] = {
             "tt_mse_s2": loss.mse_s2, "mean_error_s": float(np.nanmean(errors[inside.to_numpy()])),
+            "interval_bias_s2": loss.interval_bias_s2, "distribution_s2": loss.distribution_s2,
             "n_unfinished": loss.n_unfinished, "throughput": float(sim.throughput),
             "slow_share_tagged": slow_share(tagged, lengths, start_s, window_s),
             **measured, "wall_s": time.perf_counter() - start,
         }
         print(f"{name}: MSE {loss.mse_s2:,.0f} s², mean error {out[name]['mean_error_s']:+.1f} s, "
+              f"interval bias {loss.interval_bias_s2:,.0f} s², W2² {loss.distribution_s2:,.0f} s², "
               f"slow {out[name]['slow_share_tagged']:.1%}, time loss "
               + ", ".join(f"{k} {v:+.1%}" for k, v in measured["time_loss_error_by_interval"].items())
+              + " (SUMO's: " + ", ".join(f"{v:+.1%}" for v in measured["time_loss_error_by_interval_sumo"].values())
+              + ")"
               + f"; wait {', '.join(f'{v:.0f}' for v in measured['depart_delay_s_by_interval'].values())} s "
               f"(truth {', '.join(f'{v:.0f}' for v in measured['truth_depart_delay_s_by_interval'].values())}); "
               f"GEH all {measured['geh_all_links_share']:.1%}", flush=True)
