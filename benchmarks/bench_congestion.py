@@ -11,10 +11,11 @@ with an empty cache), then measures against the twin's truth:
 * from three more SUMO runs of the calibrated scenario (the method's demand with the calibrated
   parameters, the run's seed and the next two, routes recorded; ``--runs``): the mean time
   loss of each main interval over the runs against the truth's over its days (a trip's time
-  loss counted from its scheduled departure: SUMO's ``timeLoss`` plus its ``departDelay``,
-  the wait to get onto the network; the trip in the interval of its scheduled departure);
-  and GEH < 5 on every link-hour of 7-22 h that carries traffic in the truth (mean over
-  days) or the run, the worst of the runs.
+  loss: its time from the scheduled departure, the wait to get onto the network included,
+  less its route's time at the speed limits, `route_time_at_limits_s`; SUMO's ``timeLoss``
+  plus ``departDelay`` beside it as ``..._sumo``; the trip in the interval of its scheduled
+  departure); and GEH < 5 on every link-hour of 7-22 h that carries traffic in the truth
+  (mean over days) or the run, the worst of the runs.
 
 Writes ``benchmarks/results/congestion.json``::
 
@@ -81,7 +82,7 @@ def interval_labels(intervals_s: list[tuple[float, float]]) -> list[str]:
 
 def time_loss_by_interval(scheduled_s: np.ndarray, time_loss_s: np.ndarray, depart_delay_s: np.ndarray,
                           arrived: np.ndarray, intervals_s: list[tuple[float, float]],
-                          limit_loss_s: np.ndarray | None = None) -> pd.DataFrame:
+                          limit_loss_s: np.ndarray) -> pd.DataFrame:
     """Return per interval (by scheduled departure) the arrived trips' mean time loss, wait included.
 
     ``time_loss_s`` is SUMO's (against each vehicle's own desired speed), ``limit_loss_s``
@@ -89,7 +90,7 @@ def time_loss_by_interval(scheduled_s: np.ndarray, time_loss_s: np.ndarray, depa
     """
     k = metrics.interval_of(scheduled_s, intervals_s)
     frame = pd.DataFrame({"k": k, "loss": time_loss_s + np.nan_to_num(depart_delay_s),
-                          "limit_loss": np.nan if limit_loss_s is None else limit_loss_s,
+                          "limit_loss": limit_loss_s,
                           "wait": np.nan_to_num(depart_delay_s), "arrived": arrived})
     frame = frame[frame["arrived"] & (frame["k"] >= 0)]
     table = frame.groupby("k").agg(time_loss_s=("loss", "mean"), limit_loss_s=("limit_loss", "mean"),
@@ -97,16 +98,17 @@ def time_loss_by_interval(scheduled_s: np.ndarray, time_loss_s: np.ndarray, depa
     return table.reindex(range(len(intervals_s)))
 
 
-def route_time_at_limits_s(edges: pd.Series, net_file: Path) -> np.ndarray:
+def route_time_at_limits_s(edges: pd.Series, network_edges: pd.DataFrame) -> np.ndarray:
     """Return each route's time at the speed limits: Σ length ÷ limit over its edges (``edges``: lists of ids).
+
+    ``network_edges`` is the edge table of ``calibration.network.read_network``.
 
     One reference for the truth and every model: a city reads delay off GPS traces against
     the posted limits, not against each driver's hidden desired speed, which SUMO's own
     time loss takes (a model with another spread of speed factors than the truth's would
     differ in SUMO's time loss at the very same travel times).
     """
-    network = read_network(net_file).edges
-    per_edge = network["length_m"] / network["speed_limit_mps"]
+    per_edge = network_edges["length_m"] / network_edges["speed_limit_mps"]
     return edges.map(lambda e: float(per_edge.reindex(list(e)).sum())).to_numpy(float)
 
 
@@ -161,10 +163,11 @@ class TwinTruth:
         self.meta = json.loads((self.truth_dir / "parameters.json").read_text())
         self.n_days = len(self.meta["dates"])
         self.network_file = self.dir / "input" / "network.net.xml"
+        self.edges = read_network(self.network_file).edges
         # at the limits along its planned route: a rerouted driver's detour is part of its delay
         planned = pd.concat([read_route_vehicles(self.truth_dir / "routes" / f"day{d}.rou.xml").assign(day=d)
                              for d in range(self.n_days)], ignore_index=True)
-        planned["route_time_at_limits_s"] = route_time_at_limits_s(planned["edges"], self.network_file)
+        planned["route_time_at_limits_s"] = route_time_at_limits_s(planned["edges"], self.edges)
         self.trips = pd.read_parquet(self.truth_dir / "trips.parquet").merge(
             planned[["day", "vehicle_id", "route_time_at_limits_s"]], on=["day", "vehicle_id"], how="left",
             validate="one_to_one")
@@ -176,7 +179,7 @@ class TwinTruth:
         trips = pd.read_parquet(self.dir / "input" / "trips.parquet")
         normal = set(self.trips.loc[self.trips["is_probe"] & (self.trips["abnormal"] == ""), "trip_id"])
         trips = trips[trips["trip_id"].isin(normal)]
-        lengths = read_network(self.dir / "input" / "network.net.xml").edges["length_m"]
+        lengths = self.edges["length_m"]
         inside = (trips["depart_s"] >= window_s[0]) & (trips["depart_s"] < window_s[1])
         t = trips[inside]
         metres = t["edges"].map(lambda e: float(lengths.reindex(list(e)).sum()))
@@ -304,7 +307,7 @@ def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3) -> dict[
     sims = [run_simulation(files["net"], [files["routes"]], parameters=files["parameters"],
                            seed=int(config["seed"]) + r, record_routes=True, timeout_s=3600.0) for r in range(runs)]
     scheduled = vehicles.set_index("vehicle_id")["depart_s"]
-    at_limits = pd.Series(route_time_at_limits_s(vehicles["edges"], truth.network_file), index=scheduled.index)
+    at_limits = pd.Series(route_time_at_limits_s(vehicles["edges"], truth.edges), index=scheduled.index)
     observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
     day = floor_case(truth.truth_dir, observed).day
     measured = measure_scenario(sims, scheduled, at_limits, truth, intervals_s, reference_day=day)
@@ -355,8 +358,9 @@ def summarise(draws: list[dict]) -> dict[str, Any]:
     ratio = med([d["method"]["tt_mse_s2"] / d["floor_typical_day"]["tt_mse_s2"] for d in draws
                  if d["floor_typical_day"]])
     worst = [max(abs(v) for v in d["method"]["time_loss_error_by_interval"].values()) for d in draws]
-    worst_sumo = [max(abs(v) for v in d["method_detail"]["time_loss_error_by_interval_sumo"].values())
-                  for d in draws if "time_loss_error_by_interval_sumo" in d.get("method_detail", {})]
+    # draws measured before the limits' reference have SUMO's figure only (as time_loss_error_by_interval)
+    worst_sumo = [max(abs(v) for v in d["method"]["time_loss_error_by_interval_sumo"].values())
+                  for d in draws if "time_loss_error_by_interval_sumo" in d["method"]]
     return {
         "median_method_over_floor_typical_day": ratio,
         "median_method_over_baseline1": med([d["method"]["tt_mse_s2"] / d["baseline1"]["tt_mse_s2"] for d in draws]),
@@ -476,9 +480,9 @@ def diagnose(args: argparse.Namespace) -> None:
     true_day = read_route_vehicles(floor.route_file)
     true_sched = true_day.set_index("vehicle_id")["depart_s"]
     own_net = twin_dir / "input" / "network.net.xml"
-    method_limits = pd.Series(route_time_at_limits_s(vehicles["edges"], own_net), index=method_sched.index)
-    true_limits = pd.Series(route_time_at_limits_s(true_day["edges"], own_net), index=true_sched.index)
-    lengths = read_network(own_net).edges["length_m"]
+    method_limits = pd.Series(route_time_at_limits_s(vehicles["edges"], truth.edges), index=method_sched.index)
+    true_limits = pd.Series(route_time_at_limits_s(true_day["edges"], truth.edges), index=true_sched.index)
+    lengths = truth.edges["length_m"]
     extra = list(args.sumo_option or [])
     cases = {
         "method demand, calibrated θ": (files["net"], files["routes"], files["parameters"], observed,
