@@ -164,8 +164,18 @@ class ScreeningConfig(_Section):
         2, ge=1, description="runs at the start point with other SUMO seeds that measure the seed noise")
     keep_ratio: float = Field(
         2.0, ge=0, description="keep a parameter whose effect exceeds keep_ratio × √2 × the seed noise")
+    # At SUMO's defaults the model forms too little queue for a jam headway to act: the
+    # screening dropped all three on eight draws of the demo and jam twins (docs/method.md).
+    queue_parameters: list[str] = Field(
+        default_factory=lambda: list(param_space.JAM_HEADWAYS),
+        description="parameters that act only where segments jam, kept whatever their screened effect when "
+                    "the probes show queues (queue_share)")
+    queue_share: float | None = Field(
+        0.02, ge=0, le=1, description="the probes show queues when at least this share of their trips is "
+                                      "below cleaning.min_speed_mph; null: the screening alone decides")
 
     _known = field_validator("parameters")(_known_parameter_names)
+    _known_queue = field_validator("queue_parameters")(_known_parameter_names)
 
     @field_validator("levels")
     @classmethod

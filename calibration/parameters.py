@@ -175,6 +175,14 @@ DEFAULT_PARAMETERS: tuple[str, ...] = (
 )
 
 
+#: The meso headways of a jammed segment: entering one (free→jam), leaving one (jam→free),
+#: between two (jam→jam). They act only where segments jam, so a screening at SUMO's
+#: defaults, where the model forms too little queue, cannot see them: on eight draws of the
+#: demo and jam twins it dropped all three, although the probes showed queues and the
+#: truth's values differ from SUMO's (1.4/2.1/1.8 s against 1.13/1.73/1.4 s).
+JAM_HEADWAYS: tuple[str, ...] = ("meso_taufj", "meso_taujf", "meso_taujj")
+
+
 #: The rerouting device's parameters: drivers who re-plan their route en route.
 REROUTING: tuple[str, ...] = tuple(name for name in PARAMETER_SPACE if name.startswith("rerouting_"))
 

@@ -379,7 +379,8 @@ def screening_table(result: ScreeningResult) -> pd.DataFrame:
             f"±{design.step:.2f} of range",
             "effect (s²)": row.effect_s2, "|effect| (s²)": row.abs_effect_s2,
             **({"σ (s²)": row.sigma_s2} if design.method == "morris" else {}),
-            "effect ÷ threshold": row.effect_to_threshold, "kept": "yes" if row.kept else "no",
+            "effect ÷ threshold": row.effect_to_threshold,
+            "kept": f"yes ({row.kept_because})" if row.kept else "no",
         })
     return pd.DataFrame(rows)
 
@@ -395,10 +396,17 @@ def plot_screening(result: ScreeningResult) -> Figure:
     floor = 0.3 * min(positive.min() if len(positive) else 1.0, result.threshold_s2 or 1.0)
     values = np.maximum(np.nan_to_num(frame["abs_effect_s2"].to_numpy(), nan=0.0), floor)
     colors = [_COLORS[0] if kept else "#bbbbbb" for kept in frame["kept"]]
-    ax.barh(frame["parameter"], values, color=colors, left=0)
+    bars = ax.barh(frame["parameter"], values, color=colors, left=0)
+    regardless = [bar for bar, why in zip(bars, frame["kept_because"], strict=True)
+                  if why not in ("", "effect", "largest effect")]
+    for bar in regardless:
+        bar.set_hatch("//")
+    if regardless:
+        regardless[0].set_label(f"kept whatever its effect: {result.kept_reason}")
     if result.threshold_s2 > 0:
         ax.axvline(result.threshold_s2, color=_COLORS[3], linestyle="--",
                    label=f"threshold {result.threshold_s2:,.0f} s² ({result.keep_ratio:g} × √2 × seed noise)")
+    if result.threshold_s2 > 0 or regardless:
         ax.legend(loc="lower right")
     ax.set_xscale("log")
     ax.set_xlim(left=floor)

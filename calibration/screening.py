@@ -25,8 +25,13 @@ the seed noise of one run bounds an effect's noise from above.
 
 The keep rule: a parameter is kept when its effect (OAT: |ΔL|; Morris: μ* = mean |ΔL|)
 exceeds ``keep_ratio`` × √2 × the seed noise (the standard deviation of the replicate
-losses; √2 for a difference of two runs). When none does, the one with the largest effect
-is kept, and the result says so.
+losses; √2 for a difference of two runs). When none does (and none is kept regardless,
+below), the one with the largest effect is kept, and the result says so.
+
+A parameter may also be kept *whatever its effect* (``keep``), for a reason the caller
+gives: the jam headways when the probes show queues (`kept_for_queues`). One-at-a-time
+moves from a start point where the model forms too little queue cannot see a parameter
+that acts only in a jam.
 
 No SUMO here: the caller's batch function evaluates the design's points (all at once,
 so they can run side by side) — a city's loss in SUMO, or an analytic function in tests.
@@ -46,8 +51,8 @@ import pandas as pd
 from calibration._errors import InputError
 from calibration.spsa import Evaluation
 
-__all__ = ["Move", "ScreeningDesign", "ScreeningResult", "morris_design", "oat_design", "screen",
-           "screen_parameters"]
+__all__ = ["Move", "ScreeningDesign", "ScreeningResult", "kept_for_queues", "morris_design", "oat_design",
+           "screen", "screen_parameters"]
 
 Method = Literal["oat", "morris"]
 
@@ -213,7 +218,8 @@ class ScreeningResult:
     names
         The screened parameters.
     kept
-        Those whose effect exceeds the threshold (by the order of ``names``).
+        Those whose effect exceeds the threshold, and those kept regardless (by the
+        order of ``names``).
     effect_s2
         Mean change of the loss as the parameter rises by one step (s² for a
         travel-time MSE); a move down counts with its sign turned.
@@ -239,6 +245,8 @@ class ScreeningResult:
         ``Evaluation.info`` when the batch function gave Evaluations.
     wall_time_s
         How long the batch of runs took.
+    kept_regardless
+        The parameters kept whatever their effect; ``kept_reason`` says why.
     """
 
     names: tuple[str, ...]
@@ -257,6 +265,8 @@ class ScreeningResult:
     design: ScreeningDesign
     info: tuple[Mapping, ...] = field(default_factory=tuple)
     wall_time_s: float = float("nan")
+    kept_regardless: tuple[str, ...] = ()
+    kept_reason: str = ""
 
     @property
     def method(self) -> str:
@@ -268,8 +278,15 @@ class ScreeningResult:
         """Return the screened-out parameter names."""
         return tuple(n for n in self.names if n not in self.kept)
 
+    def _why(self, name: str, ratio: float) -> str:
+        if name not in self.kept:
+            return ""
+        if name in self.kept_regardless and not ratio > 1:
+            return self.kept_reason or "kept regardless"
+        return "largest effect" if self.fallback else "effect"
+
     def report(self) -> pd.DataFrame:
-        """Return one row per parameter, largest effect first: effect, noise, their ratio, kept."""
+        """Return one row per parameter, largest effect first: effect, noise, their ratio, kept and why."""
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = self.abs_effect_s2 / self.threshold_s2 if self.threshold_s2 > 0 else \
                 np.where(self.abs_effect_s2 > 0, np.inf, 0.0)
@@ -282,19 +299,27 @@ class ScreeningResult:
             "threshold_s2": self.threshold_s2,
             "effect_to_threshold": ratio,
             "kept": [n in self.kept for n in self.names],
+            "kept_because": [self._why(n, r) for n, r in zip(self.names, ratio, strict=True)],
         })
         return frame.sort_values("abs_effect_s2", ascending=False, kind="stable").reset_index(drop=True)
 
 
 def screen(design: ScreeningDesign, losses: Sequence[float], *, keep_ratio: float = 2.0,
-           info: Sequence[Mapping] = ()) -> ScreeningResult:
-    """Return the screening result of ``design`` given each run's loss (in design order)."""
+           info: Sequence[Mapping] = (), keep: Sequence[str] = (), keep_reason: str = "") -> ScreeningResult:
+    """Return the screening result of ``design`` given each run's loss (in design order).
+
+    The parameters in ``keep`` are kept whatever their effect, for ``keep_reason``.
+    """
     run_loss = np.asarray(losses, dtype=float)
     if run_loss.shape != (design.n_runs,):
         msg = f"the design has {design.n_runs} runs but {run_loss.shape} losses were given."
         raise InputError(msg)
     if keep_ratio < 0:
         msg = f"keep_ratio must be ≥ 0; got {keep_ratio}."
+        raise InputError(msg)
+    unknown = sorted(set(keep) - set(design.names))
+    if unknown:
+        msg = f"keep names {unknown}, which are not screened; keep only from {list(design.names)}."
         raise InputError(msg)
     p = len(design.names)
     changes: list[list[float]] = [[] for _ in range(p)]
@@ -311,22 +336,30 @@ def screen(design: ScreeningDesign, losses: Sequence[float], *, keep_ratio: floa
     noise = float(np.std(noise_losses, ddof=1)) if len(noise_losses) > 1 else 0.0
     threshold = keep_ratio * np.sqrt(2.0) * noise
     over = np.nan_to_num(abs_effect, nan=-np.inf) > threshold
-    fallback = not over.any()
+    # SPSA needs a parameter: with none over the threshold and none kept regardless, the largest
+    fallback = not over.any() and not keep
     if fallback:
         over = np.zeros(p, dtype=bool)
         over[int(np.nanargmax(np.nan_to_num(abs_effect, nan=-np.inf)))] = True
-    kept = tuple(n for n, k in zip(design.names, over, strict=True) if k)
     if fallback:
+        largest = next(n for n, k in zip(design.names, over, strict=True) if k)
         message = (f"No parameter moved the loss more than {threshold:,.4g} ({keep_ratio:g} × √2 × seed noise "
-                   f"{noise:,.4g}); the largest, {kept[0]}, is kept.")
-    else:
-        message = (f"{len(kept)} of {p} parameters moved the loss more than {threshold:,.4g} "
+                   f"{noise:,.4g}); the largest, {largest}, is kept.")
+    elif over.any():
+        message = (f"{int(over.sum())} of {p} parameters moved the loss more than {threshold:,.4g} "
                    f"({keep_ratio:g} × √2 × seed noise {noise:,.4g}).")
+    else:
+        message = (f"No parameter moved the loss more than {threshold:,.4g} ({keep_ratio:g} × √2 × seed noise "
+                   f"{noise:,.4g}).")
+    regardless = tuple(n for n, k in zip(design.names, over, strict=True) if n in keep and not k)
+    if regardless:
+        message += f" Kept whatever their effect ({keep_reason or 'as asked'}): {', '.join(regardless)}."
+    kept = tuple(n for n, k in zip(design.names, over, strict=True) if k or n in keep)
     return ScreeningResult(
         names=design.names, kept=kept, effect_s2=effect, abs_effect_s2=abs_effect, sigma_s2=sigma,
         noise_s2=noise, threshold_s2=float(threshold), base_loss_s2=float(np.mean(noise_losses)),
         keep_ratio=float(keep_ratio), nfev=design.n_runs, fallback=fallback, message=message,
-        losses=run_loss, design=design, info=tuple(info),
+        losses=run_loss, design=design, info=tuple(info), kept_regardless=tuple(keep), kept_reason=keep_reason,
     )
 
 
@@ -339,13 +372,14 @@ def screen_parameters(
     evaluate_batch: BatchFunction, x0: np.ndarray, *, names: Sequence[str], method: Method = "oat",
     step: float = 0.25, trajectories: int = 4, levels: int = 4, noise_replicates: int = 2,
     keep_ratio: float = 2.0, contexts: Mapping[str, Mapping[str, float]] | None = None,
-    random_state: int | np.random.Generator | None = None,
+    random_state: int | np.random.Generator | None = None, keep: Sequence[str] = (), keep_reason: str = "",
 ) -> ScreeningResult:
     """Return the screening of the parameters ``names`` around ``x0``, every run in one batch.
 
     ``evaluate_batch(points, replicates)`` returns each point's loss (a number, or an
     ``Evaluation`` whose ``info`` is kept in the result); a replicate number names the seed
-    (0 for every design run, r for the r-th noise replicate at x0).
+    (0 for every design run, r for the r-th noise replicate at x0). ``keep`` are kept
+    whatever their effect, for ``keep_reason`` (see `screen`).
     """
     if method == "oat":
         design = oat_design(x0, names=names, step=step, contexts=contexts, noise_replicates=noise_replicates)
@@ -361,4 +395,20 @@ def screen_parameters(
     # an Evaluation (calibration.spsa) carries its run's info beside the loss; a number is a loss
     losses = [float(o.loss) if isinstance(o, Evaluation) else float(o) for o in outcomes]
     info = [dict(o.info or {}) if isinstance(o, Evaluation) else {} for o in outcomes]
-    return dataclasses.replace(screen(design, losses, keep_ratio=keep_ratio, info=info), wall_time_s=wall_time_s)
+    result = screen(design, losses, keep_ratio=keep_ratio, info=info, keep=keep, keep_reason=keep_reason)
+    return dataclasses.replace(result, wall_time_s=wall_time_s)
+
+
+def kept_for_queues(names: Sequence[str], slow_share: float, *, queue_parameters: Sequence[str],
+                    queue_share: float | None) -> tuple[tuple[str, ...], str]:
+    """Return the screened ``queue_parameters`` to keep whatever their effect, and why (empty: none).
+
+    They are kept when at least ``queue_share`` of the probe trips are slow (below
+    cleaning's speed rule): the probes saw queues, and one-at-a-time moves from a start
+    point that forms too little queue cannot see a headway that acts only in a jam.
+    """
+    if queue_share is None or not np.isfinite(slow_share) or slow_share < queue_share:
+        return (), ""
+    keep = tuple(n for n in names if n in set(queue_parameters))
+    reason = f"the probes show queues: {slow_share:.1%} of trips slow, ≥ {queue_share:.1%}"
+    return keep, reason if keep else ""

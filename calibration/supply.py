@@ -178,6 +178,17 @@ def observed_travel_times(probe_trips: pd.DataFrame, *, vehicle_id_column: str =
     return out
 
 
+def slow_share(observed: pd.DataFrame) -> float:
+    """Return the share of the scored probe trips flagged ``slow`` (NaN without trips).
+
+    The trips below cleaning's speed rule are the ones stuck in queues: a share of a few
+    per cent says the city's probes saw congestion.
+    """
+    if not len(observed):
+        return float("nan")
+    return float(observed["slow"].astype(bool).mean()) if "slow" in observed.columns else 0.0
+
+
 @dataclass(frozen=True)
 class LossTerms:
     """What L(θ) adds to the trip MSE, and which trips it scores (see `travel_time_loss`).

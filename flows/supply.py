@@ -68,7 +68,8 @@ def screen_supply(
 
     Every run is SPSA's evaluation with SPSA's loss (the same ``intervals_s`` and
     ``score_slow`` as :func:`calibrate_supply`), all submitted at once; ``fixed`` are the
-    parameters fixed by measurement, held at their values.
+    parameters fixed by measurement, held at their values. When the probes show queues the
+    jam headways are kept whatever their effect (``config.screening.queue_share``).
     """
     screening = config.screening
     names = tuple(screening.parameters or SCREENED_BY_DEFAULT)
@@ -76,8 +77,10 @@ def screen_supply(
     evaluate_batch = supply.screening_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file, seed=seed,
         simulation=simulation, terms=LossTerms.from_config(config, intervals_s, score_slow))
+    keep, keep_reason = supply.screening_keeps(config, names, observed_file)
     return screen_parameters(
         evaluate_batch, problem.x0, names=names, method=screening.method, step=screening.step,
         trajectories=screening.trajectories, levels=screening.levels,
         noise_replicates=screening.noise_replicates, keep_ratio=screening.keep_ratio,
-        contexts=screening_contexts(names, problem.values(problem.x0)), random_state=seed)
+        contexts=screening_contexts(names, problem.values(problem.x0)), random_state=seed,
+        keep=keep, keep_reason=keep_reason)

@@ -21,7 +21,7 @@ from calibration import parameters as param_space
 from calibration.config import SimulationConfig, SupplyConfig
 from calibration.demand import Demand
 from calibration.network_update import SpeedUpdate
-from calibration.screening import ScreeningResult
+from calibration.screening import ScreeningResult, kept_for_queues
 from calibration.simulation import sumo_version
 from calibration.spsa import Evaluation, SPSAIteration, SPSAResult
 from tasks.caching import CONTENT_INPUTS
@@ -246,6 +246,16 @@ def screening_evaluator(
         return record_remote(futures, stage=evaluate_theta.name, submitted_at=submitted_at)
 
     return evaluate_batch
+
+
+def screening_keeps(config: SupplyConfig, names: Sequence[str], observed_file: Path) -> tuple[tuple[str, ...], str]:
+    """Return the screened parameters kept whatever their effect, and why: the jam headways when the probes queue."""
+    share = supply.slow_share(pd.read_parquet(observed_file))
+    keep, reason = kept_for_queues(names, share, queue_parameters=config.screening.queue_parameters,
+                                             queue_share=config.screening.queue_share)
+    if keep:
+        get_run_logger().info("parameter screening: %s; %s are kept whatever their effect", reason, ", ".join(keep))
+    return keep, reason
 
 
 @task(cache_policy=NO_CACHE)

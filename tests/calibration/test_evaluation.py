@@ -334,3 +334,11 @@ def test_wasserstein2_is_the_mean_squared_gap_of_sorted_samples():
     assert wasserstein2_s2(a, b) <= np.mean((a - b) ** 2)  # sorting pairs them best
     with pytest.raises(ValueError, match="one size"):
         wasserstein2_s2(np.zeros(2), np.zeros(3))
+
+
+def test_the_slow_share_is_the_share_of_scored_trips_flagged_slow():
+    observed = pd.DataFrame({"vehicle_id": list("abcd"), "depart_s": 0.0, "observed_s": 60.0,
+                             "slow": [True, False, False, False]})
+    assert supply.slow_share(observed) == 0.25
+    assert supply.slow_share(observed.drop(columns="slow")) == 0.0
+    assert np.isnan(supply.slow_share(observed.iloc[:0]))

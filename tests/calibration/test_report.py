@@ -246,7 +246,7 @@ def test_typical_day_floor_is_the_median_day_and_metrics_are_plain_json(fits):
 def test_report_shows_the_screening_table_and_bar_chart(tmp_path, fits):
     from calibration.parameters import PARAMETER_SPACE
     from calibration.report import plot_screening, screening_table
-    from calibration.screening import screen_parameters
+    from calibration.screening import screen, screen_parameters
 
     names = ["meso_tls_penalty", "min_gap", "depart_speed"]
     x0 = np.array([PARAMETER_SPACE[n].to_unit(PARAMETER_SPACE[n].default) for n in names])
@@ -255,11 +255,19 @@ def test_report_shows_the_screening_table_and_bar_chart(tmp_path, fits):
         lambda pts, reps: [1000 + 800 * u[0] + 2 * u[1] + shift[r] for u, r in zip(pts, reps, strict=True)],
         x0, names=names)
     table = screening_table(result).set_index("parameter")
-    assert list(table.index) == names and list(table["kept"]) == ["yes", "no", "no"]
+    assert list(table.index) == names and list(table["kept"]) == ["yes (effect)", "no", "no"]
     assert table.loc["meso_tls_penalty", "SUMO"] == "--meso-tls-penalty"
     assert table.loc["meso_tls_penalty", "start"] == 0.0 and table.loc["meso_tls_penalty", "moved to"] == 0.5
     assert table.loc["meso_tls_penalty", "effect (s²)"] == pytest.approx(200.0)
     assert plot_screening(result).axes[0].get_xscale() == "log"
+    # a parameter kept whatever its effect says why, in the table and as a hatched bar
+    queued = screen(result.design, result.losses, keep_ratio=result.keep_ratio, keep=("min_gap",),
+                    keep_reason="the probes show queues")
+    assert screening_table(queued).set_index("parameter").loc["min_gap", "kept"] == "yes (the probes show queues)"
+    ax = plot_screening(queued).axes[0]
+    hatched = [bar for bar in ax.patches if bar.get_hatch()]
+    assert len(hatched) == 1 and hatched[0].get_label() == "kept whatever its effect: the probes show queues"
+    assert "kept whatever its effect: the probes show queues" in [t.get_text() for t in ax.get_legend().get_texts()]
     text = write_report(tmp_path / "r.html", fits, screening=result).read_text()
     assert "<h2>Parameter screening</h2>" in text and 'id="screening"' in text
     assert "SPSA calibrates: <b>meso_tls_penalty</b>" in text and "6 SUMO runs" in text

@@ -78,6 +78,10 @@ def test_when_nothing_exceeds_the_noise_the_largest_effect_is_kept_and_said():
     result = screen(design, losses)
     assert result.fallback and result.kept == ("quadratic",)
     assert "No parameter moved the loss more than" in result.message
+    # with one kept regardless SPSA has a parameter: that one alone, no fallback
+    queued = screen(design, losses, keep=("inert",), keep_reason="queues")
+    assert not queued.fallback and queued.kept == ("inert",)
+    assert queued.message.endswith("Kept whatever their effect (queues): inert.")
 
 
 def test_bad_inputs_are_named():
@@ -92,3 +96,33 @@ def test_bad_inputs_are_named():
         screen(design, [1.0, 2.0])
     with pytest.raises(InputError, match="unknown screening method"):
         screen_parameters(batch, np.array([0.5, 0.5, 0.5]), names=NAMES, method="sobol")
+
+
+def test_a_parameter_kept_regardless_is_kept_whatever_its_effect_and_the_reason_said():
+    result = screen_parameters(batch, np.array([0.2, 0.5, 0.0]), names=NAMES, method="oat", step=0.25,
+                               noise_replicates=2, keep=("inert",), keep_reason="the probes show queues")
+    # the inert one moved the loss by exactly nothing, and is kept all the same
+    assert result.abs_effect_s2[2] == 0.0
+    assert result.kept == ("linear", "inert") and result.dropped == ("quadratic",)
+    assert "Kept whatever their effect (the probes show queues): inert." in result.message
+    why = result.report().set_index("parameter")["kept_because"]
+    assert why.to_dict() == {"linear": "effect", "quadratic": "", "inert": "the probes show queues"}
+    # a parameter to keep that moved the loss anyway is kept for its effect
+    again = screen(result.design, result.losses, keep=("linear",), keep_reason="queues")
+    assert again.kept == ("linear",) and "Kept whatever" not in again.message
+    with pytest.raises(InputError, match="not screened"):
+        screen(result.design, result.losses, keep=("tauff",))
+
+
+def test_the_jam_headways_are_kept_when_the_probes_show_queues():
+    from calibration.parameters import JAM_HEADWAYS
+    from calibration.screening import kept_for_queues
+
+    names = ("meso_tauff", "meso_taujf", "meso_taujj", "min_gap")
+    keep, why = kept_for_queues(names, 0.032, queue_parameters=JAM_HEADWAYS, queue_share=0.02)
+    # meso_taufj is not screened here, so it is not kept either
+    assert keep == ("meso_taujf", "meso_taujj") and why == "the probes show queues: 3.2% of trips slow, ≥ 2.0%"
+    assert kept_for_queues(names, 0.019, queue_parameters=JAM_HEADWAYS, queue_share=0.02) == ((), "")
+    assert kept_for_queues(names, 0.5, queue_parameters=JAM_HEADWAYS, queue_share=None) == ((), "")
+    assert kept_for_queues(names, float("nan"), queue_parameters=JAM_HEADWAYS, queue_share=0.02) == ((), "")
+    assert kept_for_queues(("min_gap",), 0.5, queue_parameters=JAM_HEADWAYS, queue_share=0.02) == ((), "")

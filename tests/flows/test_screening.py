@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -44,3 +45,26 @@ def test_screening_keeps_the_signal_penalty_and_drops_what_cannot_act(prefect_ha
     start = evaluate_parameters({}, net_file=net_file, route_files=[routes], observed=pd.read_parquet(observed),
                                 seed=screening_seed(3, 0))
     assert result.losses[0] == start.loss
+
+
+def test_screening_keeps_a_jam_headway_when_the_probes_show_queues(prefect_harness, twin_day, tmp_path):
+    from flows.supply import screen_supply
+
+    net_file, routes, observed = twin_day
+    probes = pd.read_parquet(observed)
+    # the slowest 5 % of the probe trips flagged slow, as cleaning's speed rule flags queued trips
+    probes["slow"] = probes["observed_s"] >= probes["observed_s"].quantile(0.95)
+    queued = io.write_table(tmp_path / "queued.parquet", probes)
+    screening = ScreeningConfig(parameters=["rerouting_period", "meso_taujj"], noise_replicates=1)
+    result = screen_supply.with_options(result_storage=tmp_path / "cache")(
+        net_file, [routes], queued, SupplyConfig(screening=screening), SimulationConfig(), seed=3)
+    assert result.nfev == 1 + 2 + 1
+    assert result.kept_regardless == ("meso_taujj",) and "meso_taujj" in result.kept
+    assert result.kept_reason.startswith("the probes show queues: 5.")
+    # rerouting_period cannot act without rerouting devices, and is not a queue parameter
+    assert "rerouting_period" in result.dropped
+    # without the rule the same runs (from the cache) are screened on their effects alone
+    alone = screen_supply.with_options(result_storage=tmp_path / "cache")(
+        net_file, [routes], queued, SupplyConfig(screening=screening.model_copy(update={"queue_share": None})),
+        SimulationConfig(), seed=3)
+    assert alone.kept_regardless == () and np.array_equal(alone.losses, result.losses)
