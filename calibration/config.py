@@ -200,6 +200,12 @@ class SupplyConfig(_Section):
     speed_factor_from_probes: bool = Field(
         True, description="fix speed_factor at the probes' typical free-flow speed ÷ limit on unsignalised "
                           "edges instead of calibrating it (false: SPSA calibrates it with the rest)")
+    # SPSA left it at 0.05-0.21 on the twins (truth 0.2); at 0.09 the demo's draw 4 had every
+    # main interval 13-25 % short of the truth's time loss, at 0.2 within 4 % (docs/method.md).
+    speed_dev_from_probes: bool = Field(
+        True, description="fix speed_dev at the spread of the probes' off-peak speeds on unsignalised edges "
+                          "(interquartile range ÷ 1.349 ÷ median, times the speed factor) instead of "
+                          "calibrating it (false: SPSA or the screening has it)")
     max_iter: int = Field(25, ge=1)
     replications: int = Field(1, ge=1, description="q gradient replications per iteration")
     # Small on purpose: near capacity the loss has a cliff on the congested side (one ±

@@ -63,12 +63,18 @@ class SpeedUpdate:
         NaN for a kind with too few covered edges to tell (under the relative rule its
         edges keep their limits). The unsignalised ratio is the drivers' speed factor as
         the probes show it (:attr:`speed_factor`).
+    typical_spread
+        The median over the unsignalised edges read of their ``relative_spread`` (the
+        interquartile range of the off-peak traversal speeds ÷ 1.349 ÷ their median): the
+        spread of the drivers' speed factors relative to their mean (:attr:`speed_dev`);
+        NaN where the unsignalised ratio is.
     """
 
     speeds: pd.DataFrame
     percentile: float
     min_observations: int
     typical_ratios: dict[str, float]
+    typical_spread: float = float("nan")
 
     @property
     def speed_factor(self) -> float:
@@ -82,6 +88,22 @@ class SpeedUpdate:
         only the speed factor can stand for.
         """
         return float(self.typical_ratios.get("unsignalised", float("nan")))
+
+    @property
+    def speed_dev(self) -> float:
+        """Return the spread of the drivers' speed factors as the probes show it (NaN if unknown).
+
+        Each unsignalised edge's off-peak speeds spread as its drivers' speed factors do:
+        their interquartile range ÷ 1.349 is a normal's standard deviation, read relative
+        to the edge's median (a junction delay slows every driver of an edge alike), and
+        times :attr:`speed_factor` it is SUMO's ``speedDev``. The quartiles leave out the
+        tails, where trucks and a queue at the junction sit. On the demo and jam twins
+        (true speedDev 0.2, 8 % trucks) it reads 0.188 and 0.198; on SUMO meso runs of the
+        demo's calibrated scenario with speedDev 0.1, 0.2 and 0.3 it reads about 0.097,
+        0.195 and 0.31. SPSA had left it at 0.05-0.21, and at 0.09 every main interval of
+        the demo's draw 4 was 13-25 % short of the truth's time loss (within 4 % at 0.2).
+        """
+        return float(self.speed_factor * self.typical_spread)
 
     @property
     def new_speed_mps(self) -> dict[str, float]:
@@ -197,13 +219,16 @@ def free_flow_speed_limits(
                   else np.zeros(len(edge_ids), dtype=bool))
 
     edge_code, speed_mps = _off_peak_traversals(trips, edge_ids, lengths_m, free_flow_intervals_s)
-    observations, free_flow_mps = _edge_percentiles(edge_code, speed_mps, len(edge_ids), percentile)
+    observations, free_flow_mps, spread = _edge_percentiles(edge_code, speed_mps, len(edge_ids), percentile)
     # An edge is read when it has enough traversals and takes long enough to time at its limit.
     timeable = lengths_m / np.maximum(old_mps, 1e-9) >= min_edge_time_s
     eligible = (observations >= min_observations) & timeable
     ratio = free_flow_mps / np.maximum(old_mps, 1e-9)
     typical_ratios, typical, eligible = _typical_ratios(ratio, eligible, signalised, min_kind_edges=min_kind_edges,
                                                         relative=relative)
+    read_unsignalised = eligible & ~signalised
+    typical_spread = (float(np.median(spread[read_unsignalised]))
+                      if np.isfinite(typical_ratios.get("unsignalised", np.nan)) else float("nan"))
     new_mps, updated = _new_limits(old_mps, ratio, typical, eligible, max_speed_ratio=max_speed_ratio,
                                    min_speed_ratio=min_speed_ratio, tolerance=tolerance)
     speeds = pd.DataFrame({
@@ -213,12 +238,13 @@ def free_flow_speed_limits(
         "signalised": signalised,
         "typical_ratio": typical,
         "relative_speed": ratio / typical,
+        "relative_spread": spread,
         "old_speed_mps": old_mps,
         "new_speed_mps": new_mps,
         "updated": updated,
     })
     return SpeedUpdate(speeds=speeds, percentile=float(percentile), min_observations=min_observations,
-                       typical_ratios=typical_ratios)
+                       typical_ratios=typical_ratios, typical_spread=typical_spread)
 
 
 def _off_peak_traversals(
@@ -257,12 +283,19 @@ def _off_peak_traversals(
 
 
 def _edge_percentiles(edge_code: np.ndarray, speed_mps: pd.Series, n_edges: int,
-                      percentile: float) -> tuple[np.ndarray, np.ndarray]:
-    """Return per edge the number of traversals and the ``percentile`` of their speeds (NaN without any)."""
+                      percentile: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return per edge the number of traversals, the ``percentile`` of their speeds and their relative spread.
+
+    The spread is the interquartile range ÷ 1.349 (a normal's standard deviation) ÷ the
+    median; NaN without traversals.
+    """
     by_edge = speed_mps.groupby(edge_code)
     observations = by_edge.size().reindex(range(n_edges), fill_value=0).to_numpy()
     free_flow_mps = by_edge.quantile(percentile / 100).reindex(range(n_edges)).to_numpy()
-    return observations, free_flow_mps
+    q25, q50, q75 = (by_edge.quantile(q).reindex(range(n_edges)).to_numpy() for q in (0.25, 0.5, 0.75))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        spread = (q75 - q25) / 1.349 / q50
+    return observations, free_flow_mps, spread
 
 
 def _typical_ratios(

@@ -134,26 +134,28 @@ def verification_seed(seed: int, r: int) -> int:
     return 10**6 + seed * 1000 + r
 
 
-def measured_speed_factor(
-    names: Sequence[str], probe_speed_factor: float,
+def measured_parameters(
+    names: Sequence[str], measured: Mapping[str, float],
 ) -> tuple[tuple[str, ...], dict[str, float]]:
-    """Return the parameters left to SPSA and the speed factor fixed at the probes' measure.
+    """Return the parameters left to SPSA and those fixed at the probes' measure.
 
-    The drivers' mean speed factor shows directly in the probes' free-flow speeds (the
-    typical ratio of an unsignalised edge's off-peak speed to its limit,
-    :attr:`calibration.network_update.SpeedUpdate.speed_factor`), whereas the trip
-    travel-time MSE hardly sees it: the MSE is made of the queued trips, and across run
-    seeds SPSA left it anywhere in 0.77-1.0 on the demo twin (truth 0.9), each interval's
-    mean travel time following it by ±10 %. Measured, it is fixed (clipped to its bounds)
-    and SPSA calibrates the rest. Without ``speed_factor`` in ``names`` or without a
-    measure (NaN: too few covered edges), everything stays with SPSA.
+    The drivers' speed factor and its spread show directly in the probes' free-flow
+    speeds (:attr:`calibration.network_update.SpeedUpdate.speed_factor` and ``speed_dev``),
+    whereas the trip travel-time MSE hardly sees them: the MSE is made of the queued
+    trips, and across run seeds SPSA left the speed factor anywhere in 0.77-1.0 on the
+    demo twin (truth 0.9), each interval's mean travel time following it by ±10 %; it
+    left the spread at 0.05-0.21 (truth 0.2), and a narrow spread empties meso's queues
+    behind slow drivers. A measured parameter in ``names`` is fixed (clipped to its
+    bounds) and SPSA calibrates the rest; one without a measure (NaN: too few covered
+    edges) stays with SPSA.
     """
     names = tuple(names)
-    if "speed_factor" not in names or not np.isfinite(probe_speed_factor):
-        return names, {}
-    spec = param_space.PARAMETER_SPACE["speed_factor"]
-    value = float(np.clip(probe_speed_factor, spec.lower, spec.upper))
-    return tuple(n for n in names if n != "speed_factor"), {"speed_factor": value}
+    fixed: dict[str, float] = {}
+    for name, value in measured.items():
+        if name in names and np.isfinite(value):
+            spec = param_space.PARAMETER_SPACE[name]
+            fixed[name] = float(np.clip(value, spec.lower, spec.upper))
+    return tuple(n for n in names if n not in fixed), fixed
 
 
 def observed_travel_times(probe_trips: pd.DataFrame, *, vehicle_id_column: str = "vehicle_id") -> pd.DataFrame:

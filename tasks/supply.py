@@ -189,17 +189,21 @@ def plan_supply(config: SupplyConfig, speeds: SpeedUpdate) -> tuple[SupplyConfig
     screened) and ``parameters`` stays None until the screening has chosen.
     """
     names: Sequence[str] = config.calibrated_names()
-    fixed: dict = {}
     logger = get_run_logger()
+    measured: dict[str, float] = {}
     if config.speed_factor_from_probes:
-        names, fixed = supply.measured_speed_factor(names, speeds.speed_factor)
-        if fixed:
-            logger.info("speed_factor %.3f, measured from the probes' off-peak speeds away from signals; "
-                        "%s %s", fixed["speed_factor"], "screened:" if config.screened else "SPSA calibrates",
-                        ", ".join(names))
-        elif "speed_factor" in names:
-            logger.warning("too few unsignalised edges have enough off-peak probe traversals to measure "
-                           "speed_factor; SPSA calibrates it (network_update.min_observations sets how many)")
+        measured["speed_factor"] = speeds.speed_factor
+    if config.speed_dev_from_probes:
+        measured["speed_dev"] = speeds.speed_dev
+    names, fixed = supply.measured_parameters(names, measured)
+    if fixed:
+        logger.info("%s measured from the probes' off-peak speeds away from signals; %s %s",
+                    ", ".join(f"{name} {value:.3f}" for name, value in fixed.items()),
+                    "screened:" if config.screened else "SPSA calibrates", ", ".join(names))
+    unmeasured = [name for name in measured if name in config.calibrated_names() and name not in fixed]
+    if unmeasured:
+        logger.warning("too few unsignalised edges have enough off-peak probe traversals to measure %s; SPSA "
+                       "calibrates it (network_update.min_observations sets how many)", " and ".join(unmeasured))
     if config.screened:
         screening = config.screening.model_copy(update={"parameters": list(names)})
         return config.model_copy(update={"screening": screening}), fixed

@@ -278,13 +278,17 @@ def test_interval_mean_term_adds_each_main_intervals_squared_mean_error():
     assert weighted.mse_s2 == pytest.approx(plain.mse_s2)
 
 
-def test_measured_speed_factor_leaves_spsa_the_rest():
-    names = ["meso_tauff", "speed_factor", "min_gap"]
-    assert supply.measured_speed_factor(names, 0.9025) == (("meso_tauff", "min_gap"), {"speed_factor": 0.9025})
-    # clipped to speed_factor's bounds [0.7, 1.3]; no measure or not calibrated: SPSA keeps everything
-    assert supply.measured_speed_factor(names, 0.4)[1] == {"speed_factor": 0.7}
-    assert supply.measured_speed_factor(names, float("nan")) == (tuple(names), {})
-    assert supply.measured_speed_factor(["min_gap"], 0.9) == (("min_gap",), {})
+def test_measured_parameters_leave_spsa_the_rest():
+    names = ["meso_tauff", "speed_factor", "speed_dev", "min_gap"]
+    assert supply.measured_parameters(names, {"speed_factor": 0.9025, "speed_dev": 0.19}) == (
+        ("meso_tauff", "min_gap"), {"speed_factor": 0.9025, "speed_dev": 0.19})
+    # clipped to the bounds (speed_factor [0.7, 1.3], speed_dev [0, 0.3]); no measure or not
+    # calibrated: SPSA keeps it
+    assert supply.measured_parameters(names, {"speed_factor": 0.4, "speed_dev": 0.5})[1] == {
+        "speed_factor": 0.7, "speed_dev": 0.3}
+    assert supply.measured_parameters(names, {"speed_factor": float("nan"), "speed_dev": 0.2}) == (
+        ("meso_tauff", "speed_factor", "min_gap"), {"speed_dev": 0.2})
+    assert supply.measured_parameters(["min_gap"], {"speed_factor": 0.9}) == (("min_gap",), {})
 
 
 def test_calibrated_values_are_the_answer_with_the_measured_parameters():

@@ -180,3 +180,29 @@ def test_a_kind_too_thinly_covered_keeps_its_limits():
     assert result.new_speed_mps == {"u0": pytest.approx(5.0, rel=1e-6)}  # the approaches keep theirs
     with pytest.raises(InputError, match="min_kind_edges"):
         free_flow_speed_limits(trips, edges, min_kind_edges=0)
+
+
+def test_the_spread_of_the_drivers_speed_factors_is_read_from_the_quartiles(edges):
+    """Drivers whose factors are normal (0.9, 0.2): the quartiles give back the 0.2, whatever the tails."""
+    from scipy.stats import norm
+
+    # 400 drivers at the factor quantiles of N(0.9, 0.2) on each of e1, e2 and e3
+    factors = 0.9 + 0.2 * norm.ppf((np.arange(400) + 0.5) / 400)
+    rows = [trip(f"d{e}-{i}", 23 * H, ["e0", e, "e4"], [10.0 * f]) for e in ("e1", "e2", "e3")
+            for i, f in enumerate(factors)]
+    result = free_flow_speed_limits(pd.DataFrame(rows), edges, min_kind_edges=3)
+    table = result.speeds.set_index("edge_id")
+    # each edge: IQR ÷ 1.349 ÷ median = 0.2 / 0.9 (relative to the median driver)
+    assert table.loc["e1", "relative_spread"] == pytest.approx(0.2 / 0.9, rel=0.01)
+    assert np.isnan(table.loc["e0", "relative_spread"])
+    # times the speed factor (the 80th percentile's ratio, 0.9 + 0.2 × 0.84) it is SUMO's speedDev
+    assert result.speed_factor == pytest.approx(0.9 + 0.2 * norm.ppf(0.8), rel=0.01)
+    assert result.speed_dev == pytest.approx(result.speed_factor * 0.2 / 0.9, rel=0.01)
+    # one in twenty slowed far down (a queue at the junction) moves it by 8 %, not by their 0.2
+    slowed = [dict(r, exit_times_s=[r["exit_times_s"][0], r["exit_times_s"][0] + 100.0 / 2.0,
+                                    r["exit_times_s"][0] + 100.0 / 2.0 + 10.0]) if i % 20 == 0 else r
+              for i, r in enumerate(rows)]
+    assert free_flow_speed_limits(pd.DataFrame(slowed), edges, min_kind_edges=3).typical_spread == \
+        pytest.approx(0.2 / 0.9, rel=0.1)
+    # too few covered edges: no measure
+    assert np.isnan(free_flow_speed_limits(pd.DataFrame(rows), edges, min_kind_edges=4).speed_dev)

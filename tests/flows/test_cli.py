@@ -124,12 +124,14 @@ def _check_outputs(run: Path, log: str) -> None:
     assert lines.crs.to_epsg() == 4326 and (lines.geom_type == "LineString").all()
     assert list(lines["edge_id"]) == list(calibrated_edges["edge_id"])
     assert (run / "scenario" / "scenario.sumocfg").exists()
-    # speed_factor is measured from the probes, not calibrated, and the scenario drives with it
+    # speed_factor and its spread are measured from the probes, not calibrated, and the scenario drives with them
     supply_result = json.loads((run / "supply" / "calibrated_parameters.json").read_text())
-    assert supply_result["measured"] == ["speed_factor"]
-    speed_factor = supply_result["parameters"]["speed_factor"]
+    assert supply_result["measured"] == ["speed_dev", "speed_factor"]
+    speed_factor, speed_dev = supply_result["parameters"]["speed_factor"], supply_result["parameters"]["speed_dev"]
     assert 0.7 <= speed_factor <= 1.3 and speed_factor != 1.0
-    assert f'speedFactor="{speed_factor:g}"' in (run / "scenario" / "vtype.add.xml").read_text()
+    assert 0.0 < speed_dev <= 0.3 and speed_dev != 0.1
+    vtype = (run / "scenario" / "vtype.add.xml").read_text()
+    assert f'speedFactor="{speed_factor:g}"' in vtype and f'speedDev="{speed_dev:g}"' in vtype
     assert "Floor (typical day)" in log and str(run / "report.html") in log
     assert "where the calibrated model's travel-time error sits" in log and "of the squared error on" in log
 
@@ -166,10 +168,11 @@ def twin_config(tmp_path_factory) -> Path:
     assert raw["truth_dir"] == "truth"  # the floors find the truth by this entry alone
     raw["supply"]["max_iter"] = 3
     raw["supply"]["tol"] = 0.0
-    # the screening as the default runs it, over four parameters (speed_factor is measured): 5 runs
+    # the screening as the default runs it, over five parameters (speed_factor and speed_dev are
+    # measured): 5 runs
     assert raw["supply"]["parameters"] is None and raw["supply"]["screening"]["enabled"]
-    raw["supply"]["screening"] |= {"parameters": ["meso_tls_penalty", "speed_factor", "min_gap", "rerouting_period"],
-                                   "noise_replicates": 1}
+    raw["supply"]["screening"] |= {"parameters": ["meso_tls_penalty", "speed_factor", "speed_dev", "min_gap",
+                                                  "rerouting_period"], "noise_replicates": 1}
     config.write_text(yaml.safe_dump(raw))
     return config
 
