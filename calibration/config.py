@@ -165,14 +165,17 @@ class ScreeningConfig(_Section):
     keep_ratio: float = Field(
         2.0, ge=0, description="keep a parameter whose effect exceeds keep_ratio × √2 × the seed noise")
     # At SUMO's defaults the model forms too little queue for a jam headway to act: the
-    # screening dropped all three on eight draws of the demo and jam twins (docs/method.md).
+    # screening dropped all three on eight draws of the demo and jam twins. Off by default:
+    # kept with ν = 5 on three demo draws, it met the time-loss target on two of them against
+    # one, but at a median MSE of 5,695 against 4,645 s² (docs/method.md, "Supply screening").
     queue_parameters: list[str] = Field(
         default_factory=lambda: list(param_space.JAM_HEADWAYS),
         description="parameters that act only where segments jam, kept whatever their screened effect when "
                     "the probes show queues (queue_share)")
     queue_share: float | None = Field(
-        0.02, ge=0, le=1, description="the probes show queues when at least this share of their trips is "
-                                      "below cleaning.min_speed_mph; null: the screening alone decides")
+        None, ge=0, le=1, description="the probes show queues when at least this share of their trips is "
+                                      "below cleaning.min_speed_mph (0.02 is a few per cent); null: the "
+                                      "screening alone decides")
 
     _known = field_validator("parameters")(_known_parameter_names)
     _known_queue = field_validator("queue_parameters")(_known_parameter_names)
@@ -201,9 +204,11 @@ class SupplyConfig(_Section):
         True, description="fix speed_factor at the probes' typical free-flow speed ÷ limit on unsignalised "
                           "edges instead of calibrating it (false: SPSA calibrates it with the rest)")
     # SPSA left it at 0.05-0.21 on the twins (truth 0.2); at 0.09 the demo's draw 4 had every
-    # main interval 13-25 % short of the truth's time loss, at 0.2 within 4 % (docs/method.md).
+    # main interval 13-25 % short of the truth's time loss, the same θ at 0.2 within 4 %. Off by
+    # default: measured (0.188) and SPSA run on the rest, the demo's peaks came out 15-35 % short
+    # and the MSE 1.3-2.6 × higher on two draws of three (docs/method.md, "SPSA").
     speed_dev_from_probes: bool = Field(
-        True, description="fix speed_dev at the spread of the probes' off-peak speeds on unsignalised edges "
+        False, description="fix speed_dev at the spread of the probes' off-peak speeds on unsignalised edges "
                           "(interquartile range ÷ 1.349 ÷ median, times the speed factor) instead of "
                           "calibrating it (false: SPSA or the screening has it)")
     max_iter: int = Field(25, ge=1)

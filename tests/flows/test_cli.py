@@ -168,11 +168,12 @@ def twin_config(tmp_path_factory) -> Path:
     assert raw["truth_dir"] == "truth"  # the floors find the truth by this entry alone
     raw["supply"]["max_iter"] = 3
     raw["supply"]["tol"] = 0.0
-    # the screening as the default runs it, over five parameters (speed_factor and speed_dev are
+    # the screening as the default runs it, over five parameters (speed_factor and speed_dev
     # measured): 5 runs
     assert raw["supply"]["parameters"] is None and raw["supply"]["screening"]["enabled"]
     raw["supply"]["screening"] |= {"parameters": ["meso_tls_penalty", "speed_factor", "speed_dev", "min_gap",
                                                   "rerouting_period"], "noise_replicates": 1}
+    raw["supply"]["speed_dev_from_probes"] = True  # off by default; the measure is tested here in SUMO
     config.write_text(yaml.safe_dump(raw))
     return config
 

@@ -55,7 +55,7 @@ def test_screening_keeps_a_jam_headway_when_the_probes_show_queues(prefect_harne
     # the slowest 5 % of the probe trips flagged slow, as cleaning's speed rule flags queued trips
     probes["slow"] = probes["observed_s"] >= probes["observed_s"].quantile(0.95)
     queued = io.write_table(tmp_path / "queued.parquet", probes)
-    screening = ScreeningConfig(parameters=["rerouting_period", "meso_taujj"], noise_replicates=1)
+    screening = ScreeningConfig(parameters=["rerouting_period", "meso_taujj"], noise_replicates=1, queue_share=0.02)
     result = screen_supply.with_options(result_storage=tmp_path / "cache")(
         net_file, [routes], queued, SupplyConfig(screening=screening), SimulationConfig(), seed=3)
     assert result.nfev == 1 + 2 + 1
