@@ -206,7 +206,7 @@ class SupplyConfig(_Section):
     # SPSA left it at 0.05-0.21 on the twins (truth 0.2); at 0.09 the demo's draw 4 had every
     # main interval 13-25 % short of the truth's time loss, the same θ at 0.2 within 4 %. Off by
     # default: measured (0.188) and SPSA run on the rest, the demo's peaks came out 15-35 % short
-    # and the MSE 1.3-2.6 × higher on two draws of three (docs/method.md, "SPSA").
+    # and the MSE 1.4-2.7 × higher on two draws of three, jam's draw 4 6.6 × (docs/method.md, "SPSA").
     speed_dev_from_probes: bool = Field(
         False, description="fix speed_dev at the spread of the probes' off-peak speeds on unsignalised edges "
                           "(interquartile range ÷ 1.349 ÷ median, times the speed factor) instead of "
