@@ -291,8 +291,10 @@ def _edge_percentiles(edge_code: np.ndarray, speed_mps: pd.Series, n_edges: int,
     """
     by_edge = speed_mps.groupby(edge_code)
     observations = by_edge.size().reindex(range(n_edges), fill_value=0).to_numpy()
-    free_flow_mps = by_edge.quantile(percentile / 100).reindex(range(n_edges)).to_numpy()
-    q25, q50, q75 = (by_edge.quantile(q).reindex(range(n_edges)).to_numpy() for q in (0.25, 0.5, 0.75))
+    # one pass over the traversals for all the quantiles (the percentile may be one of the quartiles)
+    levels = sorted({percentile / 100, 0.25, 0.5, 0.75})
+    quantiles = by_edge.quantile(levels).unstack().reindex(range(n_edges))
+    free_flow_mps, q25, q50, q75 = (quantiles[q].to_numpy() for q in (percentile / 100, 0.25, 0.5, 0.75))
     with np.errstate(divide="ignore", invalid="ignore"):
         spread = (q75 - q25) / 1.349 / q50
     return observations, free_flow_mps, spread

@@ -398,7 +398,7 @@ def plot_screening(result: ScreeningResult) -> Figure:
     colors = [_COLORS[0] if kept else "#bbbbbb" for kept in frame["kept"]]
     bars = ax.barh(frame["parameter"], values, color=colors, left=0)
     regardless = [bar for bar, why in zip(bars, frame["kept_because"], strict=True)
-                  if why not in ("", "effect", "largest effect")]
+                  if why == result.regardless_label]
     for bar in regardless:
         bar.set_hatch("//")
     if regardless:

@@ -278,11 +278,16 @@ class ScreeningResult:
         """Return the screened-out parameter names."""
         return tuple(n for n in self.names if n not in self.kept)
 
+    @property
+    def regardless_label(self) -> str:
+        """Return what the report's ``kept_because`` says of a parameter kept only because it was asked."""
+        return self.kept_reason or "kept regardless"
+
     def _why(self, name: str, ratio: float) -> str:
         if name not in self.kept:
             return ""
         if name in self.kept_regardless and not ratio > 1:
-            return self.kept_reason or "kept regardless"
+            return self.regardless_label
         return "largest effect" if self.fallback else "effect"
 
     def report(self) -> pd.DataFrame:
@@ -339,10 +344,10 @@ def screen(design: ScreeningDesign, losses: Sequence[float], *, keep_ratio: floa
     # SPSA needs a parameter: with none over the threshold and none kept regardless, the largest
     fallback = not over.any() and not keep
     if fallback:
+        largest_index = int(np.nanargmax(np.nan_to_num(abs_effect, nan=-np.inf)))
         over = np.zeros(p, dtype=bool)
-        over[int(np.nanargmax(np.nan_to_num(abs_effect, nan=-np.inf)))] = True
-    if fallback:
-        largest = next(n for n, k in zip(design.names, over, strict=True) if k)
+        over[largest_index] = True
+        largest = design.names[largest_index]
         message = (f"No parameter moved the loss more than {threshold:,.4g} ({keep_ratio:g} × √2 × seed noise "
                    f"{noise:,.4g}); the largest, {largest}, is kept.")
     elif over.any():
@@ -409,6 +414,7 @@ def kept_for_queues(names: Sequence[str], slow_share: float, *, queue_parameters
     """
     if queue_share is None or not np.isfinite(slow_share) or slow_share < queue_share:
         return (), ""
-    keep = tuple(n for n in names if n in set(queue_parameters))
+    queued = set(queue_parameters)
+    keep = tuple(n for n in names if n in queued)
     reason = f"the probes show queues: {slow_share:.1%} of trips slow, ≥ {queue_share:.1%}"
     return keep, reason if keep else ""

@@ -188,7 +188,8 @@ def plan_supply(config: SupplyConfig, speeds: SpeedUpdate) -> tuple[SupplyConfig
     With ``config.screened`` the names go to ``config.screening.parameters`` (what is
     screened) and ``parameters`` stays None until the screening has chosen.
     """
-    names: Sequence[str] = config.calibrated_names()
+    candidates = config.calibrated_names()
+    names: Sequence[str] = candidates
     logger = get_run_logger()
     measured: dict[str, float] = {}
     if config.speed_factor_from_probes:
@@ -200,7 +201,7 @@ def plan_supply(config: SupplyConfig, speeds: SpeedUpdate) -> tuple[SupplyConfig
         logger.info("%s measured from the probes' off-peak speeds away from signals; %s %s",
                     ", ".join(f"{name} {value:.3f}" for name, value in fixed.items()),
                     "screened:" if config.screened else "SPSA calibrates", ", ".join(names))
-    unmeasured = [name for name in measured if name in config.calibrated_names() and name not in fixed]
+    unmeasured = [name for name in measured if name in candidates and name not in fixed]
     if unmeasured:
         logger.warning("too few unsignalised edges have enough off-peak probe traversals to measure %s; SPSA "
                        "calibrates it (network_update.min_observations sets how many)", " and ".join(unmeasured))
@@ -256,7 +257,7 @@ def screening_keeps(config: SupplyConfig, names: Sequence[str], observed_file: P
     """Return the screened parameters kept whatever their effect, and why: the jam headways when the probes queue."""
     share = supply.slow_share(pd.read_parquet(observed_file))
     keep, reason = kept_for_queues(names, share, queue_parameters=config.screening.queue_parameters,
-                                             queue_share=config.screening.queue_share)
+                                   queue_share=config.screening.queue_share)
     if keep:
         get_run_logger().info("parameter screening: %s; %s are kept whatever their effect", reason, ", ".join(keep))
     return keep, reason
