@@ -24,6 +24,8 @@ from typing import Any
 from prefect import Task
 from prefect.cache_policies import NO_CACHE, CachePolicy
 from prefect.context import TaskRunContext
+from prefect.exceptions import MissingContextError
+from prefect.logging import get_run_logger
 from prefect.utilities.callables import get_call_parameters
 from prefect.utilities.hashing import hash_objects
 from pydantic import BaseModel
@@ -107,14 +109,27 @@ def _snapshot(locations: Sequence[Path]) -> dict[Path, tuple[int, int]]:
     return found
 
 
-def receipt_holds(receipt: Path, key: str) -> bool:
-    """Return whether ``receipt`` was left by a run with ``key`` and every file it lists is unchanged."""
+def receipt_problem(receipt: Path, key: str) -> str | None:
+    """Return why ``receipt`` does not vouch for the outputs of a run with ``key``, or None when it does."""
     try:
         record = json.loads(receipt.read_text())
-        return record["key"] == key and all(
-            Path(name).is_file() and file_digest(Path(name)) == digest for name, digest in record["files"].items())
-    except (OSError, ValueError, KeyError, TypeError):
-        return False
+        if record["key"] != key:
+            return "its inputs or trajcal's code changed since the last run"
+        for name, digest in record["files"].items():
+            if not Path(name).is_file():
+                return f"{name} is gone"
+            if file_digest(Path(name)) != digest:
+                return f"{name} changed since it was written"
+    except FileNotFoundError:
+        return "it has not run on these outputs before"
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        return f"its receipt {receipt} is unreadable ({exc})"
+    return None
+
+
+def receipt_holds(receipt: Path, key: str) -> bool:
+    """Return whether ``receipt`` was left by a run with ``key`` and every file it lists is unchanged."""
+    return receipt_problem(receipt, key) is None
 
 
 def write_receipt(receipt: Path, key: str, files: Sequence[Path]) -> None:
@@ -155,16 +170,27 @@ class WriterTask(Task):
         parameters = get_call_parameters(self.fn, args, kwargs)
         key = output_key(self.name, parameters, self.outputs, self.unkeyed)
         receipt = self.receipt_path(parameters)
-        intact = receipt_holds(receipt, key)
+        problem = receipt_problem(receipt, key)
         before = _snapshot(self.locations(parameters))
-        run = self.with_options(cache_policy=_GivenKey(key=key), persist_result=True, refresh_cache=not intact)
+        run = self.with_options(cache_policy=_GivenKey(key=key), persist_result=True,
+                                refresh_cache=problem is not None)
         state = run(*args, return_state=True, **kwargs)
         result = state.result()
         if state.name != "Cached":
+            # Why a resumed run wrote again, in the run's log: a changed input, an edited output, a lost record.
+            _log_rerun(self.name, problem or f"its cache record {key} is not in the result storage")
             after = _snapshot(self.locations(parameters))
             written = [p for p, stat in after.items() if before.get(p) != stat]
             write_receipt(receipt, key, written + [p.resolve() for p in _paths_in(result)])
         return result
+
+
+def _log_rerun(name: str, why: str) -> None:
+    try:
+        logger = get_run_logger()
+    except MissingContextError:  # called outside a flow (a notebook): nothing to say it to
+        return
+    logger.info("%s writes its outputs: %s", name, why)
 
 
 def writer(*, outputs: Sequence[str] = ("out_dir",), unkeyed: Sequence[str] = (),

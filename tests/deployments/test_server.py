@@ -216,29 +216,55 @@ def _wait(api, flow_run_ids, timeout_s: float = 600) -> tuple[list, dict[str, se
     pytest.fail(f"flow runs did not finish in {timeout_s:.0f} s: {seen}")
 
 
-def _task_runs(api, flow_run_id, *, created_after=None) -> list:
-    """Return the task runs of a flow run and of any subflows under it."""
+def _task_runs(api, flow_run_id, *, attempt=None) -> list:
+    """Return the task runs of a flow run and of any subflows under it (of its ``attempt``-th run only, if given)."""
     from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId, FlowRunFilterParentFlowRunId
 
     ids, frontier = [flow_run_id], [flow_run_id]
     while frontier:
         children = api.read_flow_runs(flow_run_filter=FlowRunFilter(
             parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=frontier)))
-        frontier = [c.id for c in children if created_after is None or c.created > created_after]
+        frontier = [c.id for c in children]
         ids += frontier
     found, page = [], None
     while page is None or len(page) == 200:  # the API's largest page
         page = api.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=ids)), limit=200,
                                   offset=len(found))
         found += page
-    return [t for t in found if t.state and (created_after is None or t.created > created_after)]
+    # Which attempt a task run belongs to is recorded with it: the server's clock, which
+    # stamps a task run when its first event arrives (late under load), cannot tell.
+    return [t for t in found if t.state and (attempt is None or t.flow_run_run_count == attempt)]
 
 
-def _task_states(api, flow_run_id, *, created_after=None) -> dict[str, str]:
+def _task_states(api, flow_run_id, *, attempt=None) -> dict[str, str]:
     """Return task run name → state over a flow run and its subflows."""
     # task names without Prefect's random suffix, so that two runs' states can be compared
     return {re.sub(r"-[0-9a-f]{3}$", "", t.name): t.state.name
-            for t in _task_runs(api, flow_run_id, created_after=created_after)}
+            for t in _task_runs(api, flow_run_id, attempt=attempt)}
+
+
+def _settled_task_states(api, flow_run_id, *, attempt=None, timeout_s: float = 60) -> dict[str, str]:
+    """Return `_task_states` once every task run is final and two reads a second apart agree.
+
+    Task runs reach the server as events, a moment after the flow run's own state.
+    """
+    deadline, last = time.monotonic() + timeout_s, None
+    while time.monotonic() < deadline:
+        states = {t.id: t.state for t in _task_runs(api, flow_run_id, attempt=attempt)}
+        names = {i: s.name for i, s in states.items()}
+        if names == last and all(s.is_final() for s in states.values()):
+            break
+        last = names
+        time.sleep(1)
+    return _task_states(api, flow_run_id, attempt=attempt)
+
+
+def _writer_reasons(api, flow_run_id) -> list[str]:
+    """Return the run log's lines that say why a writer wrote again (`tasks.writing`)."""
+    from prefect.client.schemas.filters import LogFilter, LogFilterFlowRunId
+
+    logs = api.read_logs(log_filter=LogFilter(flow_run_id=LogFilterFlowRunId(any_=[flow_run_id])), limit=200)
+    return [log.message for log in logs if "writes its outputs:" in log.message]
 
 
 def _run(ops: dict, parameters: dict) -> str:
@@ -322,17 +348,17 @@ def test_a_failed_run_retried_as_the_ui_does_takes_its_finished_steps_from_the_c
         (failed,), _ = _wait(api, [run.id])
         assert failed.state.name == "Failed", failed.state
         blocker.rmdir()
-        retried_at = api.read_flow_run(run.id).updated
-        finished_before = {n for n, s in _task_states(api, run.id).items() if s in ("Completed", "Cached")}
+        finished_before = {n for n, s in _settled_task_states(api, run.id, attempt=1).items()
+                           if s in ("Completed", "Cached")}
         _retry(api, run.id)
         (done,), _ = _wait(api, [run.id])
         assert done.state.name == "Completed", done.state
         assert done.run_count == 2
-        retry = _task_states(api, run.id, created_after=retried_at)
-    # every cacheable step that had finished before the failure comes from the cache
-    computed = {n: s for n, s in retry.items() if n in finished_before and s != "Cached"
-                and n not in uncached_tasks}
-    assert not computed, computed
+        retry = _settled_task_states(api, run.id, attempt=2)
+        # every cacheable step that had finished before the failure comes from the cache
+        computed = {n: s for n, s in retry.items() if n in finished_before and s != "Cached"
+                    and n not in uncached_tasks}
+        assert not computed, (computed, _writer_reasons(api, run.id))
     assert retry["evaluate-k0-plus0"] == "Cached" and retry["evaluate-k0-minus0"] == "Cached", retry
     assert (tmp_path / "run" / "supply" / "spsa_history.parquet").is_file()
 

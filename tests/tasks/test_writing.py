@@ -88,3 +88,26 @@ def test_unkeyed_fields_leave_the_key_alone():
 
     assert key(Screening(("tauff",), 753.0)) == key(Screening(("tauff",), 0.4))
     assert key(Screening(("tauff",), 753.0)) != key(Screening(("tauff", "tls_penalty"), 753.0))
+
+
+def test_a_writer_says_why_it_writes_again(run, tmp_path, caplog):
+    import logging
+
+    from tasks.writing import receipt_problem
+
+    out = tmp_path / "run"
+    receipt = out / RECEIPTS / "write_pair.json"
+    key = output_key("write_pair", {"value": "a", "out_dir": out}, ["out_dir"])
+    assert receipt_problem(receipt, key) == "it has not run on these outputs before"
+    caplog.set_level(logging.INFO, logger="prefect.flow_runs")
+    assert run("a", out) == 1
+    assert "write_pair writes its outputs: it has not run on these outputs before" in caplog.text
+    assert receipt_problem(receipt, key) is None
+    assert receipt_problem(receipt, "another key") == "its inputs or trajcal's code changed since the last run"
+    (out / "main.txt").write_text("edited by hand")
+    assert receipt_problem(receipt, key) == f"{(out / 'main.txt').resolve()} changed since it was written"
+    (out / "main.txt").write_text("a")
+    (out / "sub" / "extra.txt").unlink()
+    assert receipt_problem(receipt, key) == f"{(out / 'sub' / 'extra.txt').resolve()} is gone"
+    receipt.write_text("{not json")
+    assert "unreadable" in receipt_problem(receipt, key)
