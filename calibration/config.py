@@ -213,6 +213,9 @@ class SupplyConfig(_Section):
                           "calibrating it (false: SPSA or the screening has it)")
     max_iter: int = Field(25, ge=1)
     replications: int = Field(1, ge=1, description="q gradient replications per iteration")
+    replication_seeds: Literal["shared", "own"] = Field(
+        "shared", description="SUMO seeds of an iteration's replications (the gain estimate's too): shared, one "
+                              "seed for every ± pair; own, a seed per pair, so that they average over seeds")
     # Small on purpose: near capacity the loss has a cliff on the congested side (one ±
     # pair in four near the truth gridlocked at c = 0.1), and a wide perturbation averages
     # the cliff in, so SPSA settles on the free-flowing side of the optimum. Measured on

@@ -111,8 +111,8 @@ def stop_reason(result, *, max_iter: int, tol: float | None = None, patience: in
     return f"stopped after {result.nit} of {max_iter} iterations, {why}; lowest loss L = {result.fun:,.0f} s²"
 
 
-def iteration_seed(seed: int, k: int) -> int:
-    """Return the SUMO seed of both runs of SPSA iteration ``k`` of a run with ``seed``.
+def iteration_seed(seed: int, k: int, r: int = 0) -> int:
+    """Return the SUMO seed of the ± runs of SPSA iteration ``k``'s replication ``r``, of a run with ``seed``.
 
     The + and − runs share it (common random numbers: their difference is θ's, not two
     random streams'); iterations do not. With one seed for the whole run, SPSA followed
@@ -120,9 +120,14 @@ def iteration_seed(seed: int, k: int) -> int:
     as θ moves — and ended on its edge: on the length-biased demo twin every interval's
     mean travel time came out 8-15 % short, at the very seed the run was scored with.
     A new seed each iteration makes SPSA descend the loss averaged over seeds. Never
-    equal to ``seed``, which scores the calibrated scenario.
+    equal to ``seed``, which scores the calibrated scenario. Replication 0 has the
+    iteration's seed; with ``supply.replication_seeds: own`` each further replication
+    r ≥ 1 has its own, apart from every other seed of the run.
     """
-    return seed * 1000 + k + 1
+    if r < 0:
+        msg = f"a replication number is >= 0; got r={r}"
+        raise ValueError(msg)
+    return seed * 1000 + k + 1 if r == 0 else (2 + r) * 10**6 + seed * 1000 + k + 1
 
 
 def verification_seed(seed: int, r: int) -> int:

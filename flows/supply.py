@@ -38,7 +38,7 @@ def calibrate_supply(
     evaluate_batch = supply.batch_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, first_k=len(resume_from.history) if resume_from is not None else 0,
-        terms=terms)
+        terms=terms, own_replication_seeds=config.replication_seeds == "own")
     progress = supply.progress_reporter(config.max_iter, problem.names, tol=config.tol, patience=config.patience)
     result = spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,

@@ -79,13 +79,15 @@ def _submitter(
 def batch_evaluator(
     problem: supply.SupplyProblem, *, net_file: Path, route_files: Sequence[Path],
     observed_file: Path, seed: int, simulation: SimulationConfig,
-    terms: supply.LossTerms = supply.MSE_ALONE, first_k: int = 0,
+    terms: supply.LossTerms = supply.MSE_ALONE, first_k: int = 0, own_replication_seeds: bool = False,
 ) -> Callable[[list[np.ndarray]], list[Evaluation]]:
     """Return SPSA's batch function: submit all 2q points at once, wait for all of them.
 
     Iteration k's runs share the SUMO seed ``supply.iteration_seed(seed, k)`` (common
-    random numbers within the iteration, a new seed for the next). ``first_k`` is the
-    first iteration this evaluator serves (a resumed run's count).
+    random numbers within the iteration, a new seed for the next); with
+    ``own_replication_seeds`` each ± pair r has its own, ``iteration_seed(seed, k, r)``,
+    so that q replications average the gradient over q seeds. ``first_k`` is the first
+    iteration this evaluator serves (a resumed run's count).
     """
     submit = _submitter(problem, net_file, route_files, observed_file, simulation, terms)
     calls = {"k": first_k}
@@ -94,7 +96,9 @@ def batch_evaluator(
         k = calls["k"]
         calls["k"] += 1
         submitted_at = time.time()
-        futures = [submit(u, supply.iteration_seed(seed, k), f"k{k}-{'plus' if i % 2 == 0 else 'minus'}{i // 2}")
+        # points come as (+, −) pairs, one per replication
+        futures = [submit(u, supply.iteration_seed(seed, k, i // 2 if own_replication_seeds else 0),
+                          f"k{k}-{'plus' if i % 2 == 0 else 'minus'}{i // 2}")
                    for i, u in enumerate(points)]
         return record_remote(futures, stage=evaluate_theta.name, submitted_at=submitted_at)
 

@@ -311,6 +311,18 @@ def test_each_spsa_iteration_has_its_own_seed_never_the_scoring_one():
     assert all(supply.iteration_seed(seed, k) != seed for seed in (0, 1, 2) for k in range(25))
 
 
+def test_own_replication_seeds_are_apart_from_every_other_seed_of_the_run():
+    own = [supply.iteration_seed(seed, k, r) for seed in (0, 1, 2) for k in range(25) for r in range(4)]
+    assert len(set(own)) == len(own)
+    assert [supply.iteration_seed(3, k, 0) for k in range(5)] == [supply.iteration_seed(3, k) for k in range(5)]
+    for seed in (0, 1, 2):  # none is a seed the same run uses elsewhere: scoring, verification, screening
+        run = {seed} | {supply.verification_seed(seed, r) for r in range(5)}
+        run |= {supply.screening_seed(seed, r) for r in range(5)}
+        assert not run & {supply.iteration_seed(seed, k, r) for k in range(25) for r in range(4)}
+    with pytest.raises(ValueError, match="replication"):
+        supply.iteration_seed(0, 0, -1)
+
+
 def test_distribution_term_sees_the_size_of_a_queue_not_which_trip_met_it():
     window, halves = (3600.0, 7200.0), ((3600.0, 5400.0), (5400.0, 7200.0))
     # The run gives p1 120 s and p2 180 s. Observed the other way round, the run's spread

@@ -146,3 +146,20 @@ def test_distribution_term_from_sumo_runs_is_smaller_at_the_truth(adlershof_file
     assert 0 < truth["distribution_s2"] < fast["distribution_s2"]
     for info in (truth, fast):
         assert info["loss_s2"] == pytest.approx(info["mse_s2"] + 2.0 * info["distribution_s2"])
+
+
+@pytest.mark.parametrize("seeds", ["shared", "own"])
+def test_replications_share_the_iterations_seed_or_have_their_own(prefect_harness, adlershof_file, supply_case,
+                                                                  tmp_path, seeds):
+    # One parameter: both replications' ± pairs are the same two points, in one order or the other.
+    routes, obs_file = supply_case
+    config = SupplyConfig(parameters=["speed_factor"], max_iter=1, tol=0.0, c=0.15, replications=2,
+                          gain_replications=1, verify_replications=0, replication_seeds=seeds)
+    result = _supply_flow(tmp_path)(adlershof_file, [routes], obs_file, config, SimulationConfig(), seed=11)
+    (iteration,) = result.history
+    first = sorted([iteration.loss_plus[0], iteration.loss_minus[0]])
+    second = sorted([iteration.loss_plus[1], iteration.loss_minus[1]])
+    if seeds == "shared":  # the same points at the same seed: SUMO gives the same runs
+        assert first == second
+    else:  # at another seed the same points run differently
+        assert first != second
