@@ -127,11 +127,6 @@ def receipt_problem(receipt: Path, key: str) -> str | None:
     return None
 
 
-def receipt_holds(receipt: Path, key: str) -> bool:
-    """Return whether ``receipt`` was left by a run with ``key`` and every file it lists is unchanged."""
-    return receipt_problem(receipt, key) is None
-
-
 def write_receipt(receipt: Path, key: str, files: Sequence[Path]) -> None:
     """Record ``key`` and the digest of each of ``files`` in ``receipt`` (written whole or not at all)."""
     record = {"key": key, "files": {str(p): file_digest(p) for p in sorted(set(files)) if p.is_file()}}

@@ -236,11 +236,14 @@ def _task_runs(api, flow_run_id, *, attempt=None) -> list:
     return [t for t in found if t.state and (attempt is None or t.flow_run_run_count == attempt)]
 
 
+def _states_by_name(task_runs) -> dict[str, str]:
+    # task names without Prefect's random suffix, so that two runs' states can be compared
+    return {re.sub(r"-[0-9a-f]{3}$", "", t.name): t.state.name for t in task_runs}
+
+
 def _task_states(api, flow_run_id, *, attempt=None) -> dict[str, str]:
     """Return task run name → state over a flow run and its subflows."""
-    # task names without Prefect's random suffix, so that two runs' states can be compared
-    return {re.sub(r"-[0-9a-f]{3}$", "", t.name): t.state.name
-            for t in _task_runs(api, flow_run_id, attempt=attempt)}
+    return _states_by_name(_task_runs(api, flow_run_id, attempt=attempt))
 
 
 def _settled_task_states(api, flow_run_id, *, attempt=None, timeout_s: float = 60) -> dict[str, str]:
@@ -249,14 +252,14 @@ def _settled_task_states(api, flow_run_id, *, attempt=None, timeout_s: float = 6
     Task runs reach the server as events, a moment after the flow run's own state.
     """
     deadline, last = time.monotonic() + timeout_s, None
-    while time.monotonic() < deadline:
-        states = {t.id: t.state for t in _task_runs(api, flow_run_id, attempt=attempt)}
-        names = {i: s.name for i, s in states.items()}
-        if names == last and all(s.is_final() for s in states.values()):
-            break
-        last = names
+    while True:
+        task_runs = _task_runs(api, flow_run_id, attempt=attempt)
+        states = {t.id: t.state.name for t in task_runs}
+        settled = states == last and all(t.state.is_final() for t in task_runs)
+        if settled or time.monotonic() > deadline:
+            return _states_by_name(task_runs)
+        last = states
         time.sleep(1)
-    return _task_states(api, flow_run_id, attempt=attempt)
 
 
 def _writer_reasons(api, flow_run_id) -> list[str]:
