@@ -211,6 +211,13 @@ class SupplyConfig(_Section):
         False, description="fix speed_dev at the spread of the probes' off-peak speeds on unsignalised edges "
                           "(interquartile range ÷ 1.349 ÷ median, times the speed factor) instead of "
                           "calibrating it (false: SPSA or the screening has it)")
+    # With the interval-mean term (λ = 20) SPSA raised the minor penalty to 2.0-2.4 s on the
+    # demo twin (truth 0.5): a fixed delay at every turn without priority lifts the interval
+    # means without a queue. The probes show it directly (0.45-0.54 s on the demo's days).
+    minor_penalty_from_probes: bool = Field(
+        False, description="fix meso_minor_penalty at the extra time the probes' off-peak traversals take on "
+                           "edges left by a turn without priority (calibration.junction_delay) instead of "
+                           "calibrating it (false: SPSA or the screening has it)")
     max_iter: int = Field(25, ge=1)
     replications: int = Field(1, ge=1, description="q gradient replications per iteration")
     replication_seeds: Literal["shared", "own"] = Field(

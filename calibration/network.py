@@ -40,12 +40,17 @@ class Network:
         Edge id → set of edge ids a passenger car can turn into.
     has_geo
         Whether the network is geo-referenced (lon/lat are real).
+    minor_turns
+        The turns (from edge, to edge) off traffic lights where no passenger connection
+        has priority (a lowercase link state: yield, stop, right before left): those on
+        which SUMO meso charges ``--meso-minor-penalty``.
     """
 
     net_file: Path
     edges: pd.DataFrame
     successors: dict[str, set[str]]
     has_geo: bool
+    minor_turns: frozenset[tuple[str, str]] = frozenset()
 
     @property
     def edge_length_m(self) -> dict[str, float]:
@@ -178,6 +183,7 @@ def _read_network(net_file: Path) -> Network:
     has_geo = bool(net.hasGeoProj())
     rows = []
     successors: dict[str, set[str]] = {}
+    minor_turns: set[tuple[str, str]] = set()
     for edge in net.getEdges():
         if edge.getFunction() == "internal" or not edge.allows(VCLASS):
             continue
@@ -210,13 +216,19 @@ def _read_network(net_file: Path) -> Network:
             to.getID() for to, conns in edge.getOutgoing().items()
             if to.allows(VCLASS) and any(c.getFromLane().allows(VCLASS) for c in conns)
         }
+        for to, conns in edge.getOutgoing().items():
+            states = [c.getState() for c in conns if c.getFromLane().allows(VCLASS) and not c.getTLSID()]
+            # SUMO's MSLink::havePriority: an uppercase state (M major, O off) has priority
+            if states and not any(state.isupper() for state in states):
+                minor_turns.add((edge.getID(), to.getID()))
     if not rows:
         msg = f"{net_file} has no edge that a passenger car may use."
         raise InputError(msg)
     edges = pd.DataFrame(rows).set_index("edge_id")
     known = set(edges.index)
     successors = {e: {s for s in succ if s in known} for e, succ in successors.items()}
-    return Network(net_file=net_file, edges=edges, successors=successors, has_geo=has_geo)
+    minor = frozenset((a, b) for a, b in minor_turns if a in known and b in known)
+    return Network(net_file=net_file, edges=edges, successors=successors, has_geo=has_geo, minor_turns=minor)
 
 
 def _midpoint(shape: list[tuple[float, float]]) -> tuple[float, float]:

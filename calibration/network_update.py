@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -30,6 +31,9 @@ from calibration._arrays import flat_values, list_offsets, route_codes
 from calibration._errors import InputError
 from calibration._validate import reject_trips, require_columns
 from calibration.units import DAY_S, HOUR_S
+
+if TYPE_CHECKING:
+    from calibration.junction_delay import MinorLinkDelay
 
 FREE_FLOW_INTERVALS_S: tuple[tuple[float, float], ...] = (
     (22 * HOUR_S, 6 * HOUR_S),
@@ -68,6 +72,9 @@ class SpeedUpdate:
         interquartile range of the off-peak traversal speeds ÷ 1.349 ÷ their median): the
         spread of the drivers' speed factors relative to their mean (:attr:`speed_dev`);
         NaN where the unsignalised ratio is.
+    minor_delay
+        The time a minor turn costs as the same traversals show it
+        (:func:`calibration.junction_delay.minor_link_delay`), or None when not read.
     """
 
     speeds: pd.DataFrame
@@ -75,6 +82,7 @@ class SpeedUpdate:
     min_observations: int
     typical_ratios: dict[str, float]
     typical_spread: float = float("nan")
+    minor_delay: MinorLinkDelay | None = None
 
     @property
     def speed_factor(self) -> float:
@@ -104,6 +112,14 @@ class SpeedUpdate:
         the demo's draw 4 was 13-25 % short of the truth's time loss (within 4 % at 0.2).
         """
         return float(self.speed_factor * self.typical_spread)
+
+    @property
+    def minor_penalty_s(self) -> float:
+        """Return the time a minor turn costs as the probes show it, SUMO's ``--meso-minor-penalty`` (NaN if unknown).
+
+        On the demo twin's days (truth 0.5 s), samples of the size of its probes read 0.45-0.54 s.
+        """
+        return float("nan") if self.minor_delay is None else float(self.minor_delay.penalty_s)
 
     @property
     def new_speed_mps(self) -> dict[str, float]:
@@ -218,7 +234,8 @@ def free_flow_speed_limits(
     signalised = (edges["signalised"].to_numpy(dtype=bool) if "signalised" in edges
                   else np.zeros(len(edge_ids), dtype=bool))
 
-    edge_code, speed_mps = _off_peak_traversals(trips, edge_ids, lengths_m, free_flow_intervals_s)
+    edge_code, _, duration_s = off_peak_traversals(trips, edge_ids, free_flow_intervals_s)
+    speed_mps = pd.Series(lengths_m[edge_code] / duration_s)
     observations, free_flow_mps, spread = _edge_percentiles(edge_code, speed_mps, len(edge_ids), percentile)
     # An edge is read when it has enough traversals and takes long enough to time at its limit.
     timeable = lengths_m / np.maximum(old_mps, 1e-9) >= min_edge_time_s
@@ -247,13 +264,15 @@ def free_flow_speed_limits(
                        typical_ratios=typical_ratios, typical_spread=typical_spread)
 
 
-def _off_peak_traversals(
-    trips: pd.DataFrame, edge_ids: pd.Index, lengths_m: np.ndarray,
-    free_flow_intervals_s: Sequence[tuple[float, float]],
-) -> tuple[np.ndarray, pd.Series]:
-    """Return the edge (position in ``edge_ids``) and speed in m/s of every off-peak interior traversal.
+def off_peak_traversals(
+    trips: pd.DataFrame, edge_ids: pd.Index, free_flow_intervals_s: Sequence[tuple[float, float]],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the edge, the next edge (positions in ``edge_ids``) and the duration in s of every off-peak traversal.
 
-    Raises an InputError when a trip's exit times are not one per edge or it uses an unknown edge.
+    Interior edges only (not a trip's first or last, which it drives only part of); a
+    traversal runs from the previous edge's exit to its own and counts when it enters
+    inside ``free_flow_intervals_s``. Raises an InputError when a trip's exit times are
+    not one per edge or it uses an unknown edge.
     """
     codes, offsets = route_codes(trips["edges"], edge_ids)
     n_edges = np.diff(offsets)
@@ -278,8 +297,8 @@ def _off_peak_traversals(
     duration_s = exit_s[interior] - entry_s
     timed = np.isfinite(duration_s) & (duration_s > 0)
     off_peak = timed & _in_intervals(np.mod(entry_s, DAY_S), free_flow_intervals_s)
-    edge_code = codes[interior[off_peak]]
-    return edge_code, pd.Series(lengths_m[edge_code] / duration_s[off_peak])
+    chosen = interior[off_peak]
+    return codes[chosen], codes[chosen + 1], duration_s[off_peak]
 
 
 def _edge_percentiles(edge_code: np.ndarray, speed_mps: pd.Series, n_edges: int,

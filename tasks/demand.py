@@ -6,6 +6,7 @@ output folder) must find its files even when every computation came from the cac
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from calibration import (
     departures,
     flow_estimation,
     io,
+    junction_delay,
     network_update,
     paths,
     rounding,
@@ -77,9 +79,20 @@ def update_speed_limits(trips: pd.DataFrame, network: Network,
         relative=config.relative, tolerance=config.tolerance)
     typical = ", ".join(f"{kind} {r:.2f}" if np.isfinite(r) else f"{kind} too few covered to read (kept)"
                         for kind, r in update.typical_ratios.items())
-    get_run_logger().info("speed limits: %d of %d edges updated (typical free-flow speed ÷ limit: %s)",
-                          int(update.speeds["updated"].sum()), len(update.speeds), typical)
-    return update
+    logger = get_run_logger()
+    logger.info("speed limits: %d of %d edges updated (typical free-flow speed ÷ limit: %s)",
+                int(update.speeds["updated"].sum()), len(update.speeds), typical)
+    delay = junction_delay.minor_link_delay(trips, network.edges, network.minor_turns,
+                                            min_observations=config.min_observations)
+    if np.isfinite(delay.penalty_s):
+        logger.info("minor links: the probes' off-peak traversals show %.2f s per turn without priority "
+                    "(%d edges read that are left by such a turn, %d by a major one)",
+                    delay.penalty_s, delay.n_minor, delay.n_major)
+    else:
+        logger.info("minor links: too few edges with %d off-peak probe traversals to read their delay "
+                    "(%d left by a turn without priority, %d by a major one)", config.min_observations,
+                    delay.n_minor, delay.n_major)
+    return dataclasses.replace(update, minor_delay=delay)
 
 
 @writer()
@@ -87,6 +100,8 @@ def write_network_outputs(net_file: Path, update: network_update.SpeedUpdate, ou
                           enabled: bool = True) -> Path:
     """Write the speed-patched network and the table of speed changes; return the network to simulate."""
     io.write_table(out_dir / "speed_limits.parquet", update.speeds)
+    if update.minor_delay is not None:
+        io.write_table(out_dir / "minor_link_delay.parquet", update.minor_delay.groups)
     if not enabled:
         return Path(net_file)
     return write_speed_patched_network(net_file, update.new_speed_mps, out_dir / "network.patched.net.xml")

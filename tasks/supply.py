@@ -200,9 +200,11 @@ def plan_supply(config: SupplyConfig, speeds: SpeedUpdate) -> tuple[SupplyConfig
         measured["speed_factor"] = speeds.speed_factor
     if config.speed_dev_from_probes:
         measured["speed_dev"] = speeds.speed_dev
+    if config.minor_penalty_from_probes:
+        measured["meso_minor_penalty"] = speeds.minor_penalty_s
     names, fixed = supply.measured_parameters(names, measured)
     if fixed:
-        logger.info("%s measured from the probes' off-peak speeds away from signals; %s %s",
+        logger.info("%s measured from the probes' off-peak traversals away from signals; %s %s",
                     ", ".join(f"{name} {value:.3f}" for name, value in fixed.items()),
                     "screened:" if config.screened else "SPSA calibrates", ", ".join(names))
     unmeasured = [name for name in measured if name in candidates and name not in fixed]
