@@ -126,7 +126,12 @@ def _check_outputs(run: Path, log: str) -> None:
     assert (run / "scenario" / "scenario.sumocfg").exists()
     # speed_factor and its spread are measured from the probes, not calibrated, and the scenario drives with them
     supply_result = json.loads((run / "supply" / "calibrated_parameters.json").read_text())
-    assert supply_result["measured"] == ["speed_dev", "speed_factor"]
+    assert supply_result["measured"] == ["meso_minor_penalty", "speed_dev", "speed_factor"]
+    # the minor-link penalty too, and SUMO runs the scenario with it
+    minor = supply_result["parameters"]["meso_minor_penalty"]
+    assert 0.0 <= minor <= 10.0 and "minor links: the probes' off-peak traversals show" in log
+    written = re.search(r'<meso-minor-penalty value="([^"]+)"', (run / "scenario" / "scenario.sumocfg").read_text())
+    assert (minor == 0.0 and written is None) or float(written.group(1)) == pytest.approx(minor, abs=1e-3)
     speed_factor, speed_dev = supply_result["parameters"]["speed_factor"], supply_result["parameters"]["speed_dev"]
     assert 0.7 <= speed_factor <= 1.3 and speed_factor != 1.0
     assert 0.0 < speed_dev <= 0.3 and speed_dev != 0.1
@@ -168,12 +173,14 @@ def twin_config(tmp_path_factory) -> Path:
     assert raw["truth_dir"] == "truth"  # the floors find the truth by this entry alone
     raw["supply"]["max_iter"] = 3
     raw["supply"]["tol"] = 0.0
-    # the screening as the default runs it, over five parameters (speed_factor and speed_dev
-    # measured): 5 runs
+    # the screening as the default runs it, over six parameters (speed_factor, speed_dev and
+    # the minor penalty measured): 5 runs
     assert raw["supply"]["parameters"] is None and raw["supply"]["screening"]["enabled"]
     raw["supply"]["screening"] |= {"parameters": ["meso_tls_penalty", "speed_factor", "speed_dev", "min_gap",
-                                                  "rerouting_period"], "noise_replicates": 1}
+                                                  "meso_minor_penalty", "rerouting_period"],
+                                   "noise_replicates": 1}
     raw["supply"]["speed_dev_from_probes"] = True  # off by default; the measure is tested here in SUMO
+    raw["supply"]["minor_penalty_from_probes"] = True  # the same
     config.write_text(yaml.safe_dump(raw))
     return config
 
