@@ -218,6 +218,12 @@ class SupplyConfig(_Section):
         False, description="fix meso_minor_penalty at the extra time the probes' off-peak traversals take on "
                            "edges left by a turn without priority (calibration.junction_delay) instead of "
                            "calibrating it (false: SPSA or the screening has it)")
+    # SPSA left the signal penalty at 0.19-0.4 on the demo twin's draws (truth 0.5), where the
+    # probes' off-peak crossings show 0.52 × the mean wait for the red.
+    tls_penalty_from_probes: bool = Field(
+        False, description="fix meso_tls_penalty at the probes' off-peak extra time at signals ÷ the mean wait for "
+                           "the red (calibration.junction_delay) instead of calibrating it (false: SPSA or the "
+                           "screening has it)")
     max_iter: int = Field(25, ge=1)
     replications: int = Field(1, ge=1, description="q gradient replications per iteration")
     replication_seeds: Literal["shared", "own"] = Field(

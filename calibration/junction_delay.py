@@ -19,7 +19,7 @@ lights count, since a signal's delay is the signal penalty's.
 
 from __future__ import annotations
 
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -140,6 +140,76 @@ def minor_link_delay(
     pace, intercept_s, penalty_s = (float(c) for c in coef)
     return MinorLinkDelay(penalty_s=penalty_s, pace=pace, intercept_s=intercept_s,
                           groups=groups.assign(residual_s=groups["median_s"] - design @ coef))
+
+
+@dataclass(frozen=True)
+class SignalDelay:
+    """The signal penalty the probes show, from :func:`signal_delay`.
+
+    Attributes
+    ----------
+    penalty
+        The scale of SUMO meso's signal penalty, ``--meso-tls-penalty``: the median over the
+        signalised turns read of their mean off-peak extra time ÷ their mean wait for the red
+        (NaN when fewer than ``min_groups`` turns are read).
+    groups
+        One row per signalised turn read: ``edge_id``, ``to_edge_id``, ``observations``,
+        ``extra_s`` (mean off-peak time beyond the pace and fixed time of the minor-link
+        fit), ``red_wait_s`` and ``ratio``.
+    """
+
+    penalty: float
+    groups: pd.DataFrame
+
+
+def signal_delay(
+    trips: pd.DataFrame,
+    edges: pd.DataFrame,
+    red_wait_s: Mapping[tuple[str, str], float],
+    minor: MinorLinkDelay,
+    *,
+    min_observations: int = 10,
+    min_edge_time_s: float = 3.0,
+    min_red_wait_s: float = 1.0,
+    min_groups: int = 5,
+    free_flow_intervals_s: Sequence[tuple[float, float]] = FREE_FLOW_INTERVALS_S,
+) -> SignalDelay:
+    """Return the signal penalty the probes' off-peak crossings of traffic lights show.
+
+    Meso charges a car that crosses a signal ``--meso-tls-penalty`` × the mean wait for the
+    red of a random arrival (:attr:`calibration.network.Network.signal_red_wait_s`). Off-peak,
+    an arrival is random to the cycle, so the mean extra time of a signalised turn's
+    traversals over what the same edge would take off signals (the minor-link fit's pace
+    and fixed time, ``minor``) is that penalty × the red wait. A turn is read with at least
+    ``min_observations`` traversals and a red wait of at least ``min_red_wait_s``; the
+    median of their ratios is robust to a turn whose signal runs otherwise than its
+    programme (actuated) or whose queue reaches back.
+    """
+    if min_observations < 1 or min_groups < 1:
+        msg = f"min_observations and min_groups must be at least 1, got {min_observations} and {min_groups}."
+        raise InputError(msg)
+    edge_ids = edges.index.astype(str)
+    at_limit_s = (edges["length_m"].to_numpy(dtype=float)
+                  / np.maximum(edges["speed_limit_mps"].to_numpy(dtype=float), 1e-9))
+    columns = ["edge_id", "to_edge_id", "observations", "extra_s", "red_wait_s", "ratio"]
+    if not np.isfinite(minor.pace) or not red_wait_s:
+        return SignalDelay(penalty=float("nan"), groups=pd.DataFrame(columns=columns))
+    edge_code, next_code, duration_s = off_peak_traversals(trips, edge_ids, free_flow_intervals_s)
+    names = np.asarray(edge_ids, dtype=object)
+    turns = pd.MultiIndex.from_arrays([names[edge_code], names[next_code]])
+    waits = pd.Series(red_wait_s, dtype=float)
+    wait = waits.reindex(turns).to_numpy() if len(waits) else np.full(len(turns), np.nan)
+    read = np.isfinite(wait) & (at_limit_s[edge_code] >= min_edge_time_s)
+    extra_s = duration_s - (minor.pace * at_limit_s[edge_code] + minor.intercept_s)
+    traversals = pd.DataFrame({"edge_id": names[edge_code][read], "to_edge_id": names[next_code][read],
+                               "extra_s": extra_s[read], "red_wait_s": wait[read]})
+    grouped = (traversals.groupby(["edge_id", "to_edge_id"])
+               .agg(observations=("extra_s", "size"), extra_s=("extra_s", "mean"), red_wait_s=("red_wait_s", "first"))
+               .reset_index())
+    grouped = grouped[(grouped["observations"] >= min_observations) & (grouped["red_wait_s"] >= min_red_wait_s)]
+    groups = grouped.assign(ratio=grouped["extra_s"] / grouped["red_wait_s"])[columns].reset_index(drop=True)
+    penalty = float(np.median(groups["ratio"])) if len(groups) >= min_groups else float("nan")
+    return SignalDelay(penalty=penalty, groups=groups)
 
 
 def least_absolute_deviations(design: np.ndarray, target: np.ndarray) -> np.ndarray:

@@ -9,8 +9,10 @@ from __future__ import annotations
 import gzip
 import subprocess
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -44,6 +46,11 @@ class Network:
         The turns (from edge, to edge) off traffic lights where no passenger connection
         has priority (a lowercase link state: yield, stop, right before left): those on
         which SUMO meso charges ``--meso-minor-penalty``.
+    signal_red_wait_s
+        Each signalised turn (from edge, to edge) → the mean wait for the red of a car
+        arriving at a random moment of its signal's cycle, by SUMO meso's rule (the sum over
+        the red runs of the cycle of their squared durations ÷ twice the cycle, from the
+        programme's phase durations): ``--meso-tls-penalty`` × this is what meso charges.
     """
 
     net_file: Path
@@ -51,6 +58,7 @@ class Network:
     successors: dict[str, set[str]]
     has_geo: bool
     minor_turns: frozenset[tuple[str, str]] = frozenset()
+    signal_red_wait_s: Mapping[tuple[str, str], float] = field(default_factory=dict)
 
     @property
     def edge_length_m(self) -> dict[str, float]:
@@ -179,7 +187,7 @@ def read_network(net_file: Path) -> Network:
 def _read_network(net_file: Path) -> Network:
     import sumolib
 
-    net = sumolib.net.readNet(str(net_file), withInternal=False)
+    net = sumolib.net.readNet(str(net_file), withInternal=False, withPrograms=True)
     has_geo = bool(net.hasGeoProj())
     rows = []
     successors: dict[str, set[str]] = {}
@@ -228,7 +236,47 @@ def _read_network(net_file: Path) -> Network:
     known = set(edges.index)
     successors = {e: {s for s in succ if s in known} for e, succ in successors.items()}
     minor = frozenset((a, b) for a, b in minor_turns if a in known and b in known)
-    return Network(net_file=net_file, edges=edges, successors=successors, has_geo=has_geo, minor_turns=minor)
+    red_wait = {turn: wait for turn, wait in signal_red_waits(net).items() if turn[0] in known and turn[1] in known}
+    return Network(net_file=net_file, edges=edges, successors=successors, has_geo=has_geo, minor_turns=minor,
+                   signal_red_wait_s=red_wait)
+
+
+def signal_red_waits(net: Any) -> dict[tuple[str, str], float]:
+    """Return each signalised turn's mean wait for the red at a random arrival, in s (SUMO meso's rule).
+
+    ``net`` is a sumolib network read with its programmes. A link's red runs (states
+    ``r`` and ``u``, wrapping round the cycle) of durations r_i give Σ r_i² ÷ (2 × cycle);
+    the first programme of a signal counts, and a turn over several lanes takes the mean
+    of its links. Signals without a programme are left out.
+    """
+    waits: dict[tuple[str, str], list[float]] = {}
+    for tls in net.getTrafficLights():
+        programs = tls.getPrograms()
+        if not programs:
+            continue
+        phases = [(float(phase.duration), phase.state) for phase in next(iter(programs.values())).getPhases()]
+        cycle_s = sum(duration for duration, _ in phases)
+        if cycle_s <= 0:
+            continue
+        for in_lane, out_lane, index in tls.getConnections():
+            red = [(duration, index < len(state) and state[index] in "ru") for duration, state in phases]
+            waits.setdefault((in_lane.getEdge().getID(), out_lane.getEdge().getID()), []).append(
+                _red_wait_s(red, cycle_s))
+    return {turn: float(np.mean(values)) for turn, values in waits.items()}
+
+
+def _red_wait_s(red: list[tuple[float, bool]], cycle_s: float) -> float:
+    """Return Σ (red run)² ÷ (2 × cycle) over a cycle of (duration, is red) phases, wrapping round."""
+    if all(is_red for _, is_red in red):
+        return cycle_s / 2
+    first_green = next(i for i, (_, is_red) in enumerate(red) if not is_red)
+    squares, run = 0.0, 0.0
+    for duration, is_red in [*red[first_green:], *red[:first_green], (0.0, False)]:
+        if is_red:
+            run += duration
+        else:
+            squares, run = squares + run * run, 0.0
+    return squares / (2 * cycle_s)
 
 
 def _midpoint(shape: list[tuple[float, float]]) -> tuple[float, float]:

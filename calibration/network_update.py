@@ -33,7 +33,7 @@ from calibration._validate import reject_trips, require_columns
 from calibration.units import DAY_S, HOUR_S
 
 if TYPE_CHECKING:
-    from calibration.junction_delay import MinorLinkDelay
+    from calibration.junction_delay import MinorLinkDelay, SignalDelay
 
 FREE_FLOW_INTERVALS_S: tuple[tuple[float, float], ...] = (
     (22 * HOUR_S, 6 * HOUR_S),
@@ -75,6 +75,9 @@ class SpeedUpdate:
     minor_delay
         The time a minor turn costs as the same traversals show it
         (:func:`calibration.junction_delay.minor_link_delay`), or None when not read.
+    signal_delay
+        The signal penalty as the same traversals show it
+        (:func:`calibration.junction_delay.signal_delay`), or None when not read.
     """
 
     speeds: pd.DataFrame
@@ -83,6 +86,7 @@ class SpeedUpdate:
     typical_ratios: dict[str, float]
     typical_spread: float = float("nan")
     minor_delay: MinorLinkDelay | None = None
+    signal_delay: SignalDelay | None = None
 
     @property
     def speed_factor(self) -> float:
@@ -120,6 +124,14 @@ class SpeedUpdate:
         On the demo twin's days (truth 0.5 s), samples of the size of its probes read 0.45-0.54 s.
         """
         return float("nan") if self.minor_delay is None else float(self.minor_delay.penalty_s)
+
+    @property
+    def tls_penalty(self) -> float:
+        """Return the signal penalty as the probes show it, SUMO's ``--meso-tls-penalty`` (NaN if unknown).
+
+        On the demo twin (truth 0.5) its draw-4 probes read 0.52, samples of that size from its days 0.51-0.53.
+        """
+        return float("nan") if self.signal_delay is None else float(self.signal_delay.penalty)
 
     @property
     def new_speed_mps(self) -> dict[str, float]:

@@ -92,7 +92,15 @@ def update_speed_limits(trips: pd.DataFrame, network: Network,
         logger.info("minor links: too few edges with %d off-peak probe traversals to read their delay "
                     "(%d left by a turn without priority, %d by a major one)", config.min_observations,
                     delay.n_minor, delay.n_major)
-    return dataclasses.replace(update, minor_delay=delay)
+    signals = junction_delay.signal_delay(trips, network.edges, network.signal_red_wait_s, delay,
+                                          min_observations=config.min_observations)
+    if np.isfinite(signals.penalty):
+        logger.info("signals: the probes' off-peak crossings take %.2f × the mean wait for the red (meso's signal "
+                    "penalty; %d signalised turns read)", signals.penalty, len(signals.groups))
+    else:
+        logger.info("signals: too few signalised turns with %d off-peak probe traversals to read the signal "
+                    "penalty (%d read)", config.min_observations, len(signals.groups))
+    return dataclasses.replace(update, minor_delay=delay, signal_delay=signals)
 
 
 @writer()
@@ -102,6 +110,8 @@ def write_network_outputs(net_file: Path, update: network_update.SpeedUpdate, ou
     io.write_table(out_dir / "speed_limits.parquet", update.speeds)
     if update.minor_delay is not None:
         io.write_table(out_dir / "minor_link_delay.parquet", update.minor_delay.groups)
+    if update.signal_delay is not None:
+        io.write_table(out_dir / "signal_delay.parquet", update.signal_delay.groups)
     if not enabled:
         return Path(net_file)
     return write_speed_patched_network(net_file, update.new_speed_mps, out_dir / "network.patched.net.xml")

@@ -202,6 +202,8 @@ def plan_supply(config: SupplyConfig, speeds: SpeedUpdate) -> tuple[SupplyConfig
         measured["speed_dev"] = speeds.speed_dev
     if config.minor_penalty_from_probes:
         measured["meso_minor_penalty"] = speeds.minor_penalty_s
+    if config.tls_penalty_from_probes:
+        measured["meso_tls_penalty"] = speeds.tls_penalty
     names, fixed = supply.measured_parameters(names, measured)
     if fixed:
         logger.info("%s measured from the probes' off-peak traversals away from signals; %s %s",

@@ -58,3 +58,31 @@ def test_speed_patch_changes_only_the_named_edges(tmp_path, adlershof_file, adle
     assert patched.loc[edge, "speed_limit_mps"] == pytest.approx(7.5)
     others = patched.index != edge
     assert (patched.loc[others, "speed_limit_mps"] == adlershof.edges.loc[others, "speed_limit_mps"]).all()
+
+
+def test_turns_carry_their_priority_and_their_wait_for_the_red(adlershof):
+    import sumolib
+
+    from calibration.network import _red_wait_s
+
+    # SUMO's rule: each red run r of a cycle C adds r² / (2C), wrapping round the cycle
+    cycle = [(77.0, False), (3.0, False), (5.0, True), (5.0, True)]  # the bundled network's first signal, link 0
+    assert _red_wait_s(cycle, 90.0) == pytest.approx(10.0**2 / 180)
+    wrapped = [(77.0, True), (3.0, True), (5.0, False), (5.0, True)]  # one red run of 85 s over the cycle's end
+    assert _red_wait_s(wrapped, 90.0) == pytest.approx(85.0**2 / 180)
+    assert _red_wait_s([(30.0, True)], 30.0) == 15.0
+    # the bundled network: a signalised turn's wait lies within half its cycle; the minor
+    # turns are those whose every passenger connection has a lowercase state
+    assert len(adlershof.signal_red_wait_s) > 50
+    assert all(0 <= w <= 60 for w in adlershof.signal_red_wait_s.values())
+    net = sumolib.net.readNet(str(adlershof.net_file))
+    for (a, b) in list(adlershof.minor_turns)[:50]:
+        states = {c.getState() for c in net.getEdge(a).getOutgoing()[net.getEdge(b)]}
+        assert not any(state.isupper() for state in states), (a, b, states)
+    major = [(e, s) for e, succ in adlershof.successors.items() for s in succ
+             if (e, s) not in adlershof.minor_turns and (e, s) not in adlershof.signal_red_wait_s]
+    assert major
+    for (a, b) in major[:50]:
+        states = {c.getState() for c in net.getEdge(a).getOutgoing()[net.getEdge(b)]}
+        assert any(state.isupper() for state in states) or any(c.getTLSID() for c in
+                                                               net.getEdge(a).getOutgoing()[net.getEdge(b)])
