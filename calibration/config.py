@@ -218,8 +218,9 @@ class SupplyConfig(_Section):
         False, description="fix meso_minor_penalty at the extra time the probes' off-peak traversals take on "
                            "edges left by a turn without priority (calibration.junction_delay) instead of "
                            "calibrating it (false: SPSA or the screening has it)")
-    # SPSA left the signal penalty at 0.19-0.4 on the demo twin's draws (truth 0.5), where the
-    # probes' off-peak crossings show 0.52 × the mean wait for the red.
+    # SPSA moves the signal penalty widely on the demo twin (truth 0.5): draw 4, with the minor
+    # penalty measured, ran at 0.19-0.27 for most iterations and ended at 0.50. The probes'
+    # off-peak crossings show 0.52 × the mean wait for the red.
     tls_penalty_from_probes: bool = Field(
         False, description="fix meso_tls_penalty at the probes' off-peak extra time at signals ÷ the mean wait for "
                            "the red (calibration.junction_delay) instead of calibrating it (false: SPSA or the "
