@@ -107,13 +107,10 @@ def minor_link_delay(
     """
     require_columns(trips, ("trip_id", "edges", "exit_times_s"), "trips")
     require_columns(edges, ("length_m", "speed_limit_mps"), "edges")
-    if min_observations < 1 or min_groups < 1:
-        msg = f"min_observations and min_groups must be at least 1, got {min_observations} and {min_groups}."
-        raise InputError(msg)
+    _check_minimums(min_observations, min_groups)
 
     edge_ids = edges.index.astype(str)
-    at_limit_s = (edges["length_m"].to_numpy(dtype=float)
-                  / np.maximum(edges["speed_limit_mps"].to_numpy(dtype=float), 1e-9))
+    at_limit_s = _time_at_limit_s(edges)
     signalised = (edges["signalised"].to_numpy(dtype=bool) if "signalised" in edges
                   else np.zeros(len(edge_ids), dtype=bool))
     edge_code, next_code, duration_s = off_peak_traversals(trips, edge_ids, free_flow_intervals_s)
@@ -185,12 +182,9 @@ def signal_delay(
     median of their ratios is robust to a turn whose signal runs otherwise than its
     programme (actuated) or whose queue reaches back.
     """
-    if min_observations < 1 or min_groups < 1:
-        msg = f"min_observations and min_groups must be at least 1, got {min_observations} and {min_groups}."
-        raise InputError(msg)
+    _check_minimums(min_observations, min_groups)
     edge_ids = edges.index.astype(str)
-    at_limit_s = (edges["length_m"].to_numpy(dtype=float)
-                  / np.maximum(edges["speed_limit_mps"].to_numpy(dtype=float), 1e-9))
+    at_limit_s = _time_at_limit_s(edges)
     columns = ["edge_id", "to_edge_id", "observations", "extra_s", "red_wait_s", "ratio"]
     if not np.isfinite(minor.pace) or not red_wait_s:
         return SignalDelay(penalty=float("nan"), groups=pd.DataFrame(columns=columns))
@@ -210,6 +204,19 @@ def signal_delay(
     groups = grouped.assign(ratio=grouped["extra_s"] / grouped["red_wait_s"])[columns].reset_index(drop=True)
     penalty = float(np.median(groups["ratio"])) if len(groups) >= min_groups else float("nan")
     return SignalDelay(penalty=penalty, groups=groups)
+
+
+
+def _check_minimums(min_observations: int, min_groups: int) -> None:
+    if min_observations < 1 or min_groups < 1:
+        msg = f"min_observations and min_groups must be at least 1, got {min_observations} and {min_groups}."
+        raise InputError(msg)
+
+
+def _time_at_limit_s(edges: pd.DataFrame) -> np.ndarray:
+    """Return each edge's time at its speed limit, s (in the table's order)."""
+    return (edges["length_m"].to_numpy(dtype=float)
+            / np.maximum(edges["speed_limit_mps"].to_numpy(dtype=float), 1e-9))
 
 
 def least_absolute_deviations(design: np.ndarray, target: np.ndarray) -> np.ndarray:
