@@ -214,13 +214,18 @@ class SupplyConfig(_Section):
     # With the interval-mean term (λ = 20) SPSA raised the minor penalty to 2.0-2.4 s on the
     # demo twin (truth 0.5): a fixed delay at every turn without priority lifts the interval
     # means without a queue. The probes show it directly (0.45-0.54 s on the demo's days).
+    # Fixed there with λ = 20, ν = 5 and q = 2 at own seeds, two demo draws of three had every
+    # main interval within 10 % (the defaults: one), draw 4's MSE rose 4,645 → 7,041 s²; not
+    # yet run on jam, so off by default (docs/method.md, "SPSA").
     minor_penalty_from_probes: bool = Field(
         False, description="fix meso_minor_penalty at the extra time the probes' off-peak traversals take on "
                            "edges left by a turn without priority (calibration.junction_delay) instead of "
                            "calibrating it (false: SPSA or the screening has it)")
     # SPSA moves the signal penalty widely on the demo twin (truth 0.5): draw 4, with the minor
     # penalty measured, ran at 0.19-0.27 for most iterations and ended at 0.50. The probes'
-    # off-peak crossings show 0.52 × the mean wait for the red.
+    # off-peak crossings show 0.52 × the mean wait for the red. Fixed there, the screening
+    # kept meso_tls_flow_penalty and SPSA formed queues at every signal: 1.5-2.1 × the
+    # typical-day floor on two demo draws. Off by default.
     tls_penalty_from_probes: bool = Field(
         False, description="fix meso_tls_penalty at the probes' off-peak extra time at signals ÷ the mean wait for "
                            "the red (calibration.junction_delay) instead of calibrating it (false: SPSA or the "
