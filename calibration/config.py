@@ -215,8 +215,9 @@ class SupplyConfig(_Section):
     # demo twin (truth 0.5): a fixed delay at every turn without priority lifts the interval
     # means without a queue. The probes show it directly (0.45-0.54 s on the demo's days).
     # Fixed there with λ = 20, ν = 5 and q = 2 at own seeds, two demo draws of three had every
-    # main interval within 10 % (the defaults: one), draw 4's MSE rose 4,645 → 7,041 s²; not
-    # yet run on jam, so off by default (docs/method.md, "SPSA").
+    # main interval within 10 % (the defaults: one), draw 4's MSE rose 4,645 → 7,041 s²; jam's
+    # draw 4 got its PM right but AM +17 %, 13,739 against 9,883 s². Off by default
+    # (docs/method.md, "SPSA").
     minor_penalty_from_probes: bool = Field(
         False, description="fix meso_minor_penalty at the extra time the probes' off-peak traversals take on "
                            "edges left by a turn without priority (calibration.junction_delay) instead of "
