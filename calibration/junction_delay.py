@@ -29,7 +29,12 @@ from scipy.optimize import linprog
 
 from calibration._errors import InputError
 from calibration._validate import require_columns
-from calibration.network_update import FREE_FLOW_INTERVALS_S, off_peak_traversals
+from calibration.network_update import (
+    FREE_FLOW_INTERVALS_S,
+    off_peak_traversals,
+    signalised_edges,
+    time_at_limit_s,
+)
 
 
 @dataclass(frozen=True)
@@ -110,9 +115,8 @@ def minor_link_delay(
     _check_minimums(min_observations, min_groups)
 
     edge_ids = edges.index.astype(str)
-    at_limit_s = _time_at_limit_s(edges)
-    signalised = (edges["signalised"].to_numpy(dtype=bool) if "signalised" in edges
-                  else np.zeros(len(edge_ids), dtype=bool))
+    at_limit_s = time_at_limit_s(edges)
+    signalised = signalised_edges(edges)
     edge_code, next_code, duration_s = off_peak_traversals(trips, edge_ids, free_flow_intervals_s)
     read = ~signalised[edge_code] & (at_limit_s[edge_code] >= min_edge_time_s)
     edge_code, next_code, duration_s = edge_code[read], next_code[read], duration_s[read]
@@ -184,7 +188,7 @@ def signal_delay(
     """
     _check_minimums(min_observations, min_groups)
     edge_ids = edges.index.astype(str)
-    at_limit_s = _time_at_limit_s(edges)
+    at_limit_s = time_at_limit_s(edges)
     columns = ["edge_id", "to_edge_id", "observations", "extra_s", "red_wait_s", "ratio"]
     if not np.isfinite(minor.pace) or not red_wait_s:
         return SignalDelay(penalty=float("nan"), groups=pd.DataFrame(columns=columns))
@@ -206,17 +210,10 @@ def signal_delay(
     return SignalDelay(penalty=penalty, groups=groups)
 
 
-
 def _check_minimums(min_observations: int, min_groups: int) -> None:
     if min_observations < 1 or min_groups < 1:
         msg = f"min_observations and min_groups must be at least 1, got {min_observations} and {min_groups}."
         raise InputError(msg)
-
-
-def _time_at_limit_s(edges: pd.DataFrame) -> np.ndarray:
-    """Return each edge's time at its speed limit, s (in the table's order)."""
-    return (edges["length_m"].to_numpy(dtype=float)
-            / np.maximum(edges["speed_limit_mps"].to_numpy(dtype=float), 1e-9))
 
 
 def least_absolute_deviations(design: np.ndarray, target: np.ndarray) -> np.ndarray:

@@ -243,14 +243,13 @@ def free_flow_speed_limits(
     edge_ids = edges.index.astype(str)
     lengths_m = edges["length_m"].to_numpy(dtype=float)
     old_mps = edges["speed_limit_mps"].to_numpy(dtype=float)
-    signalised = (edges["signalised"].to_numpy(dtype=bool) if "signalised" in edges
-                  else np.zeros(len(edge_ids), dtype=bool))
+    signalised = signalised_edges(edges)
 
     edge_code, _, duration_s = off_peak_traversals(trips, edge_ids, free_flow_intervals_s)
     speed_mps = pd.Series(lengths_m[edge_code] / duration_s)
     observations, free_flow_mps, spread = _edge_percentiles(edge_code, speed_mps, len(edge_ids), percentile)
     # An edge is read when it has enough traversals and takes long enough to time at its limit.
-    timeable = lengths_m / np.maximum(old_mps, 1e-9) >= min_edge_time_s
+    timeable = time_at_limit_s(edges) >= min_edge_time_s
     eligible = (observations >= min_observations) & timeable
     ratio = free_flow_mps / np.maximum(old_mps, 1e-9)
     typical_ratios, typical, eligible = _typical_ratios(ratio, eligible, signalised, min_kind_edges=min_kind_edges,
@@ -274,6 +273,18 @@ def free_flow_speed_limits(
     })
     return SpeedUpdate(speeds=speeds, percentile=float(percentile), min_observations=min_observations,
                        typical_ratios=typical_ratios, typical_spread=typical_spread)
+
+
+def time_at_limit_s(edges: pd.DataFrame) -> np.ndarray:
+    """Return each edge's time at its speed limit, s (in the table's order)."""
+    return (edges["length_m"].to_numpy(dtype=float)
+            / np.maximum(edges["speed_limit_mps"].to_numpy(dtype=float), 1e-9))
+
+
+def signalised_edges(edges: pd.DataFrame) -> np.ndarray:
+    """Return whether each edge ends at a traffic light (all False without a ``signalised`` column)."""
+    return (edges["signalised"].to_numpy(dtype=bool) if "signalised" in edges
+            else np.zeros(len(edges), dtype=bool))
 
 
 def off_peak_traversals(
