@@ -247,6 +247,7 @@ class SupplyConfig(_Section):
     a: float | None = Field(None, gt=0, description="step gain; None sizes the first step")
     tol: float = Field(0.002, ge=0, description="stop when total travel time changes less (relative)")
     patience: int = Field(3, ge=1, description="iterations in a row the tol rule must hold to stop")
+    min_iter: int = Field(0, ge=0, description="iterations done before the tol rule may stop SPSA (0: from the first)")
     gain_replications: int = Field(
         4, ge=1, description="gradient estimates at the start that size the step gain a (when a is None)")
     verify_replications: int = Field(

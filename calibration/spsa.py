@@ -217,6 +217,7 @@ def spsa_minimize(
     max_iter: int = 25,
     tol: float = 0.002,
     patience: int = 1,
+    min_iter: int = 0,
     max_step: float | None = 0.2,
     initial_step: float = 0.1,
     gain_replications: int = 1,
@@ -259,6 +260,11 @@ def spsa_minimize(
         The paper's rule is ``patience=1``; with a noisy simulation loss one small change
         happens by chance (measured on the demo twin: a stop at iteration 9 of 25, far from
         the optimum), so the supply stage uses 3.
+    min_iter
+        Iterations that must be done before the ``tol`` rule may stop the run (0: from the
+        first). Total travel time is dominated by the trips that flow freely and barely moves
+        while the queues change: on the demo twin it held within 0.2 % for three iterations
+        in a row at iteration 5 of 25 while the loss was still falling by 5-15 % an iteration.
     max_step
         Cap on the largest coordinate of the first step; larger steps are scaled down,
         keeping their direction. The cap shrinks as the gain does,
@@ -309,7 +315,7 @@ def spsa_minimize(
         msg = f"`names` must be {p} distinct names, one per coordinate of x0; got {names}."
         raise InputError(msg)
     _check_options(a=a, c=c, A=A, q=q, max_iter=max_iter, tol=tol, max_step=max_step,
-                   initial_step=initial_step, seed=seed, patience=patience,
+                   initial_step=initial_step, seed=seed, patience=patience, min_iter=min_iter,
                    gain_replications=gain_replications, block_ratio=block_ratio)
 
     history: list[SPSAIteration] = []
@@ -334,7 +340,7 @@ def spsa_minimize(
         recent = history[-patience:]
         # A standstill far above the best loss is a plateau, not convergence.
         best = min((rec.loss for rec in history), default=np.inf)
-        return len(recent) == patience and all(
+        return len(history) >= min_iter and len(recent) == patience and all(
             rec.relative_change < tol and not _on_plateau(rec, best, block_ratio) for rec in recent)
 
     status = 0 if converged() else None
@@ -475,14 +481,14 @@ def _check_options(**options: Any) -> None:
         "a": lambda v: v is None or v > 0, "c": lambda v: v > 0, "A": lambda v: v is None or v >= 0,
         "q": lambda v: count(v, 1), "max_iter": lambda v: count(v, 1), "tol": lambda v: v >= 0,
         "max_step": lambda v: v is None or v > 0, "initial_step": lambda v: v > 0,
-        "seed": lambda v: count(v, 0), "patience": lambda v: count(v, 1),
+        "seed": lambda v: count(v, 0), "patience": lambda v: count(v, 1), "min_iter": lambda v: count(v, 0),
         "gain_replications": lambda v: count(v, 1),
         "block_ratio": lambda v: v is None or v > 1,
     }
     bad = [f"{name}={value!r}" for name, value in options.items() if not rules[name](value)]
     if bad:
         msg = ("Invalid SPSA options: " + ", ".join(bad) + " (a, c, max_step, initial_step > 0; "
-               "A, tol >= 0; q, max_iter, patience integers >= 1; seed an integer >= 0; block_ratio > 1).")
+               "A, tol >= 0; q, max_iter, patience integers >= 1; seed, min_iter integers >= 0; block_ratio > 1).")
         raise InputError(msg)
 
 

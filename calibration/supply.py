@@ -101,8 +101,9 @@ def calibrated_values(result, fixed: Mapping[str, param_space.ParameterValue] | 
 def stop_reason(result, *, max_iter: int, tol: float | None = None, patience: int | None = None) -> str:
     """Return why SPSA stopped, in a modeller's words: ``stopped after 9 of 25 iterations: …``."""
     if result.status == 0:
-        rule = (f"total travel time changed by less than {tol:.2%} in {patience} iteration(s) in a row "
-                f"(supply.tol, supply.patience)") if tol is not None and patience is not None else result.message
+        rule = result.message if tol is None or patience is None else (
+            f"total travel time changed by less than {tol:.2%} in {patience} iteration(s) in a row "
+            f"(supply.tol, supply.patience, supply.min_iter)")
         why = f"converged: {rule}"
     elif result.status == 1:
         why = f"reached supply.max_iter ({max_iter})"

@@ -42,7 +42,8 @@ def calibrate_supply(
     progress = supply.progress_reporter(config.max_iter, problem.names, tol=config.tol, patience=config.patience)
     result = spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
-        max_iter=config.max_iter, tol=config.tol, patience=config.patience, seed=seed, resume_from=resume_from,
+        max_iter=config.max_iter, tol=config.tol, patience=config.patience, min_iter=config.min_iter, seed=seed,
+        resume_from=resume_from,
         log_loss=config.log_loss, max_step=config.max_step, block_ratio=config.block_ratio,
         gain_replications=config.gain_replications, callback=progress,
     )

@@ -24,6 +24,6 @@ def test_the_stop_reason_says_early_or_at_max_iter():
     early = SimpleNamespace(status=0, nit=9, fun=1234.4, message="…")
     assert stop_reason(early, max_iter=25, tol=0.002, patience=3) == (
         "stopped after 9 of 25 iterations, converged: total travel time changed by less than 0.20% "
-        "in 3 iteration(s) in a row (supply.tol, supply.patience); lowest loss L = 1,234 s²")
+        "in 3 iteration(s) in a row (supply.tol, supply.patience, supply.min_iter); lowest loss L = 1,234 s²")
     at_max = SimpleNamespace(status=1, nit=25, fun=99.0, message="…")
     assert "reached supply.max_iter (25)" in stop_reason(at_max, max_iter=25)

@@ -268,6 +268,28 @@ def test_patience_needs_the_rule_to_hold_several_iterations_in_a_row() -> None:
     assert [rec.relative_change < 0.01 for rec in three.history[1:]] == [True, False, True, True, True]
 
 
+def test_min_iter_holds_the_tol_rule_off_and_resuming_goes_on_past_an_early_stop() -> None:
+    # Total travel time flat from the start while the loss falls: the rule fires at once.
+    calls = []
+
+    def evaluate(points: list[np.ndarray]) -> list[Evaluation]:
+        calls.append(None)
+        return [Evaluation(loss=100.0 / len(calls), total_travel_time_s=1000.0) for _ in points]
+
+    early = spsa_minimize(evaluate, X0, max_iter=20, tol=0.01, patience=3)
+    assert early.success and early.nit == 4  # k = 1, 2, 3 below tol
+    held = spsa_minimize(evaluate, X0, max_iter=20, tol=0.01, patience=3, min_iter=10)
+    assert held.success and held.nit == 10
+    # A run that stopped early is continued, not returned, once min_iter asks for more.
+    calls.clear()
+    resumed = spsa_minimize(evaluate, X0, max_iter=20, tol=0.01, patience=3, min_iter=8, resume_from=early)
+    assert resumed.nit == 8 and len(calls) == 4
+    assert resumed.history[:4] == early.history
+    # min_iter beyond max_iter: the rule never fires.
+    capped = spsa_minimize(evaluate, X0, max_iter=6, tol=0.01, patience=3, min_iter=30)
+    assert not capped.success and capped.status == 1 and capped.nit == 6
+
+
 def band_plateau(points: list[np.ndarray]) -> list[Evaluation]:
     """A quadratic with its minimum at u0 = 0.9 behind a flat band 0.45 ≤ u0 ≤ 0.8 (a queue on both sides)."""
     return [Evaluation(loss=1.0 if 0.45 <= u[0] <= 0.8 else float((u[0] - 0.9) ** 2 + (u[1] - 0.5) ** 2) + 0.01)
@@ -395,6 +417,8 @@ def test_records_are_read_only() -> None:
         {"c": 0.0},
         {"tol": -1.0},
         {"patience": 0},
+        {"min_iter": -1},
+        {"min_iter": 2.5},
         {"block_ratio": 1.0},
         {"lower": np.ones(4)},
         {"upper": np.ones(3)},
