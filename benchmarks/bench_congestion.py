@@ -325,7 +325,17 @@ def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3) -> dict[
                                                     "geh_all_links_share")})
     draw["method_detail"] = measured
     draw["truth"] = truth.probe_figures((intervals_s[1][0], intervals_s[-2][1]))
+    draw["calibrated"] = calibrated_summary(run)
     return draw
+
+
+def calibrated_summary(run: Path) -> dict[str, Any]:
+    """Return the run's calibrated parameters and how SPSA ended (from ``supply/calibrated_parameters.json``)."""
+    path = run / "supply" / "calibrated_parameters.json"
+    if not path.exists():
+        return {}
+    record = json.loads(path.read_text())
+    return {key: record[key] for key in ("parameters", "iterations", "status") if key in record}
 
 
 def measure(args: argparse.Namespace) -> None:
