@@ -165,15 +165,16 @@ class ScreeningConfig(_Section):
     keep_ratio: float = Field(
         2.0, ge=0, description="keep a parameter whose effect exceeds keep_ratio × √2 × the seed noise")
     # At SUMO's defaults the model forms too little queue for a jam headway to act: the
-    # screening dropped all three on eight draws of the demo and jam twins. Off by default:
-    # kept with ν = 5 on three demo draws, it met the time-loss target on two of them against
-    # one, but at a median MSE of 5,695 against 4,645 s² (docs/method.md, "Supply screening").
+    # screening dropped all three on eight draws of the demo and jam twins. Kept, with the
+    # speed spread and the minor penalty measured, λ = 20, ν = 5 and q = 2 at own seeds, three
+    # draws of six had every main interval within 10 % (the paper's loss: one); alone it
+    # did not help (docs/method.md, "Supply screening").
     queue_parameters: list[str] = Field(
         default_factory=lambda: list(param_space.JAM_HEADWAYS),
         description="parameters that act only where segments jam, kept whatever their screened effect when "
                     "the probes show queues (queue_share)")
     queue_share: float | None = Field(
-        None, ge=0, le=1, description="the probes show queues when at least this share of their trips is "
+        0.02, ge=0, le=1, description="the probes show queues when at least this share of their trips is "
                                       "below cleaning.min_speed_mph (0.02 is a few per cent); null: the "
                                       "screening alone decides")
 
@@ -204,22 +205,21 @@ class SupplyConfig(_Section):
         True, description="fix speed_factor at the probes' typical free-flow speed ÷ limit on unsignalised "
                           "edges instead of calibrating it (false: SPSA calibrates it with the rest)")
     # SPSA left it at 0.05-0.21 on the twins (truth 0.2); at 0.09 the demo's draw 4 had every
-    # main interval 13-25 % short of the truth's time loss, the same θ at 0.2 within 4 %. Off by
-    # default: measured (0.188) and SPSA run on the rest, the demo's peaks came out 15-35 % short
-    # and the MSE 1.4-2.7 × higher on two draws of three, jam's draw 4 6.6 × (docs/method.md, "SPSA").
+    # main interval 13-25 % short of the truth's time loss, the same θ at 0.2 within 4 %. Measured
+    # with the paper's loss alone, the peaks came out 15-35 % short; it is the default together
+    # with the loss terms and the minor penalty measured (docs/method.md, "SPSA").
     speed_dev_from_probes: bool = Field(
-        False, description="fix speed_dev at the spread of the probes' off-peak speeds on unsignalised edges "
+        True, description="fix speed_dev at the spread of the probes' off-peak speeds on unsignalised edges "
                           "(interquartile range ÷ 1.349 ÷ median, times the speed factor) instead of "
                           "calibrating it (false: SPSA or the screening has it)")
     # With the interval-mean term (λ = 20) SPSA raised the minor penalty to 2.0-2.4 s on the
     # demo twin (truth 0.5): a fixed delay at every turn without priority lifts the interval
     # means without a queue. The probes show it directly (0.45-0.54 s on the demo's days).
-    # Fixed there with λ = 20, ν = 5 and q = 2 at own seeds, two demo draws of three had every
-    # main interval within 10 % (the defaults: one), draw 4's MSE rose 4,645 → 7,041 s²; jam's
-    # draw 4 got its PM right but AM +17 %, 13,739 against 9,883 s². Off by default
-    # (docs/method.md, "SPSA").
+    # Fixed there with λ = 20, ν = 5 and q = 2 at own seeds, three draws of six (demo and jam)
+    # had every main interval within 10 % (the paper's loss: one), median MSE 0.60 × (demo) and
+    # 0.87 × (jam) the typical-day floor (0.65 ×, 0.89 ×) (docs/method.md, "SPSA").
     minor_penalty_from_probes: bool = Field(
-        False, description="fix meso_minor_penalty at the extra time the probes' off-peak traversals take on "
+        True, description="fix meso_minor_penalty at the extra time the probes' off-peak traversals take on "
                            "edges left by a turn without priority (calibration.junction_delay) instead of "
                            "calibrating it (false: SPSA or the screening has it)")
     # SPSA moves the signal penalty widely on the demo twin (truth 0.5): draw 4, with the minor
@@ -232,9 +232,11 @@ class SupplyConfig(_Section):
                            "the red (calibration.junction_delay) instead of calibrating it (false: SPSA or the "
                            "screening has it)")
     max_iter: int = Field(25, ge=1)
-    replications: int = Field(1, ge=1, description="q gradient replications per iteration")
+    # Two replications at their own seeds average each gradient over two SUMO seeds: the
+    # iterations' losses came closer together. It doubles SPSA's time.
+    replications: int = Field(2, ge=1, description="q gradient replications per iteration")
     replication_seeds: Literal["shared", "own"] = Field(
-        "shared", description="SUMO seeds of an iteration's replications (the gain estimate's too): shared, one "
+        "own", description="SUMO seeds of an iteration's replications (the gain estimate's too): shared, one "
                               "seed for every ± pair; own, a seed per pair, so that they average over seeds")
     # Small on purpose: near capacity the loss has a cliff on the congested side (one ±
     # pair in four near the truth gridlocked at c = 0.1), and a wide perturbation averages
@@ -247,7 +249,11 @@ class SupplyConfig(_Section):
     a: float | None = Field(None, gt=0, description="step gain; None sizes the first step")
     tol: float = Field(0.002, ge=0, description="stop when total travel time changes less (relative)")
     patience: int = Field(3, ge=1, description="iterations in a row the tol rule must hold to stop")
-    min_iter: int = Field(0, ge=0, description="iterations done before the tol rule may stop SPSA (0: from the first)")
+    # Total travel time is made of the trips that flow freely and barely moves while the queues
+    # change: on the demo twin's draw 3 it held within 0.2 % at iterations 3-5 of 25 while the
+    # loss was 49,000-64,000 s²; the same run held to 25 iterations ended at 16,000-18,000 s².
+    min_iter: int = Field(13, ge=0, description="iterations done before the tol rule may stop SPSA (0: from the "
+                                                "first, as the paper)")
     gain_replications: int = Field(
         4, ge=1, description="gradient estimates at the start that size the step gain a (when a is None)")
     verify_replications: int = Field(
@@ -264,17 +270,16 @@ class SupplyConfig(_Section):
                                "mean so far, SPSA goes back to the best iterate (step blocking) and the tol "
                                "rule ignores that iteration; null: never")
     max_step: float = Field(0.1, gt=0, le=1, description="largest step of one coordinate (normalised)")
-    # Off by default. While most steps hit max_step (88-96 % on the demo twin) a step is
-    # ± the cap along the perturbation and only the sign of L+ − L− counts: on one seed
-    # λ = 0, 10, 40 and 200 gave the same run to the last digit (the side that jammed had
-    # the worse interval means too); on the others it helped one and not the other
-    # (docs/method.md, "SPSA").
+    # While most steps hit max_step (88-96 % on the demo twin) a step is ± the cap along the
+    # perturbation and only the sign of L+ − L− counts, so the weight picks the side that has
+    # the interval means nearer. With the minor penalty free it lifted the off-peak by raising
+    # it to 2.0-2.4 s (truth 0.5); with it measured, 20 is the default (docs/method.md, "SPSA").
     interval_mean_weight: float = Field(
-        0.0, ge=0, description="λ of the loss term λ × mean over main intervals of (their mean travel-time "
+        20.0, ge=0, description="λ of the loss term λ × mean over main intervals of (their mean travel-time "
                                "error)²; 0 is the paper's loss, the MSE alone")
-    # Off by default until measured on the presets' probe draws (docs/method.md, "SPSA").
+    # Asks whether the model's queues are as large as the probes' (docs/method.md, "SPSA").
     distribution_weight: float = Field(
-        0.0, ge=0, description="ν of the loss term ν × mean over main intervals of W2² between the interval's "
+        5.0, ge=0, description="ν of the loss term ν × mean over main intervals of W2² between the interval's "
                                "simulated and observed trip times (how far the model's queues are from the "
                                "probes' in size, whichever trips met them); 0: off")
 

@@ -63,7 +63,8 @@ def _city(small_twin: Path, city_dir: Path) -> Path:
         "trips": str(small_twin / "input" / "trips.parquet"), "counts": str(small_twin / "input" / "counts.parquet"),
         "network": str(small_twin / "input" / "network.net.xml"), "output_dir": "run", "result_storage": "cache",
         "city": "twin-small", "penetration_rate": spec["penetration_rate"], "seed": spec["seed"],
-        "supply": {"max_iter": 1, "gain_replications": 1, "verify_replications": 0, "screening": {"enabled": False}},
+        "supply": {"max_iter": 1, "gain_replications": 1, "replications": 1, "verify_replications": 0,
+                   "screening": {"enabled": False}},
         "zoning": {"n_zones": 8},
     }
     assert config["penetration_rate"] != 0.075  # not trajcal's default, to see the city's value arrive

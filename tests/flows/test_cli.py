@@ -179,8 +179,10 @@ def twin_config(tmp_path_factory) -> Path:
     raw["supply"]["screening"] |= {"parameters": ["meso_tls_penalty", "speed_factor", "speed_dev", "min_gap",
                                                   "meso_minor_penalty", "rerouting_period"],
                                    "noise_replicates": 1}
-    raw["supply"]["speed_dev_from_probes"] = True  # off by default; the measure is tested here in SUMO
-    raw["supply"]["minor_penalty_from_probes"] = True  # the same
+    # the speed spread and the minor penalty are measured by default (their reads tested here in SUMO);
+    # one replication keeps the test short (two, at their own seeds: tests/flows/test_supply.py)
+    assert raw["supply"]["speed_dev_from_probes"] and raw["supply"]["minor_penalty_from_probes"]
+    raw["supply"]["replications"] = 1
     config.write_text(yaml.safe_dump(raw))
     return config
 

@@ -73,7 +73,7 @@ def test_one_spsa_iteration_on_two_dask_workers_then_from_cache(prefect_harness,
         result_storage=tmp_path / "cache")
     # one iteration's fan-out; the final candidates' re-runs are the supply flow test's
     config = SupplyConfig(parameters=["speed_factor"], max_iter=1, tol=0.0, c=0.15, gain_replications=1,
-                          verify_replications=0)
+                          replications=1, verify_replications=0)
     for folder in ("first", "again"):  # a profile is written only into a folder that exists
         (tmp_path / folder).mkdir()
     client = distributed.Client(cluster.scheduler_address)

@@ -102,7 +102,7 @@ def test_calibrate_on_a_disk_that_fills_mid_run(tmpfs, small_twin_config, tmp_pa
                                                       "result_storage": str(disk / "cache")}
     # SPSA as short as it goes: the disk fills after it, in the evaluation and scenario writes
     raw["supply"] |= {"parameters": ["meso_tauff"], "max_iter": 1, "tol": 0.0, "gain_replications": 1,
-                      "verify_replications": 0}
+                      "replications": 1, "verify_replications": 0}
     config = tmp_path / "config.yaml"
     config.write_text(yaml.safe_dump(raw))
     env = dict(os.environ, PREFECT_HOME=str(tmp_path / "prefect-home"), PYTHONPATH=str(ROOT))

@@ -49,7 +49,8 @@ def _supply_flow(tmp_path):
 
 def test_spsa_on_sumo_moves_speed_factor_toward_truth(prefect_harness, adlershof_file, supply_case, tmp_path):
     routes, obs_file = supply_case
-    config = SupplyConfig(parameters=["speed_factor"], max_iter=4, tol=0.0, c=0.15, gain_replications=1)
+    config = SupplyConfig(parameters=["speed_factor"], max_iter=4, tol=0.0, c=0.15, gain_replications=1,
+                          replications=1)
     result = _supply_flow(tmp_path)(adlershof_file, [routes], obs_file, config, SimulationConfig(), seed=11)
     frame = result.history_frame()
     assert len(frame) == 4 and result.nfev == 8

@@ -41,7 +41,7 @@ def weekly_case(small_twin, tmp_path):
         network=small_twin / "input" / "network.net.xml", root_dir=tmp_path / "weeks", weeks=1,
         weekdays=["mon", "tue"], penetration_rate=spec["penetration_rate"], seed=spec["seed"],
         # one SPSA iteration over the paper's seven (no screening), no BIC search: seconds
-        supply={"max_iter": 1, "screening": {"enabled": False}}, zoning={"n_zones": 8},
+        supply={"max_iter": 1, "replications": 1, "screening": {"enabled": False}}, zoning={"n_zones": 8},
     )
     return config, partitions, next_week
 
