@@ -136,7 +136,9 @@ def test_distribution_term_from_sumo_runs_is_smaller_at_the_truth(adlershof_file
     routes, obs_file = supply_case
     observed = pd.read_parquet(obs_file)
     hours = [(h * 3600.0, (h + 1) * 3600.0) for h in range(7, 9)]
-    terms = LossTerms.from_config(SupplyConfig(distribution_weight=2.0), hours, score_slow=True)
+    # the distribution term alone (the interval-mean term, on by default, is tested in test_evaluation)
+    terms = LossTerms.from_config(SupplyConfig(distribution_weight=2.0, interval_mean_weight=0.0), hours,
+                                  score_slow=True)
     assert terms.distribution_weight == 2.0 and terms.intervals_s == tuple(hours)
     config = SupplyConfig(distribution_weight=2.0)
     assert LossTerms.from_config(config, None, score_slow=True).distribution_weight == 0.0
