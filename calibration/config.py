@@ -251,7 +251,7 @@ class SupplyConfig(_Section):
     patience: int = Field(3, ge=1, description="iterations in a row the tol rule must hold to stop")
     # Total travel time is made of the trips that flow freely and barely moves while the queues
     # change: on the demo twin's draw 3 it held within 0.2 % at iterations 3-5 of 25 while the
-    # loss was 49,000-64,000 s²; the same run held to 25 iterations ended at 16,000-18,000 s².
+    # loss was 48,500-64,400 s²; held to 25 iterations, the same run's MSE fell 14,293 → 10,051 s².
     min_iter: int = Field(13, ge=0, description="iterations done before the tol rule may stop SPSA (0: from the "
                                                 "first, as the paper)")
     gain_replications: int = Field(

@@ -264,7 +264,7 @@ def spsa_minimize(
         Iterations that must be done before the ``tol`` rule may stop the run (0: from the
         first). Total travel time is dominated by the trips that flow freely and barely moves
         while the queues change: on the demo twin it held within 0.2 % for three iterations
-        in a row at iteration 5 of 25 while the loss was still falling by 5-15 % an iteration.
+        in a row at iteration 5 of 25 while the loss was still falling by 5-10 % an iteration.
     max_step
         Cap on the largest coordinate of the first step; larger steps are scaled down,
         keeping their direction. The cap shrinks as the gain does,
