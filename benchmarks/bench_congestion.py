@@ -26,6 +26,10 @@ Writes ``benchmarks/results/congestion.json``::
                     "floor_typical_day": {"tt_mse_s2"}, "floor": {"tt_mse_s2"},
                     "baseline1": {...}, "baseline2": {...}}]}
 
+``truth_day_spread`` beside them is the yardstick of the time-loss target: each of the truth's
+days against the mean of its other days, and how many of them are within 10 % in every main
+interval (``spread --twin <twin>`` adds it to results measured before it).
+
 A preset the installed ``trajcal twin`` does not offer is recorded as missing. Run::
 
     .venv/bin/python benchmarks/bench_congestion.py --presets demo jam --probe-seeds 2 3 4
@@ -120,6 +124,29 @@ def truth_time_loss(truth: TwinTruth, intervals_s: list[tuple[float, float]],
     return time_loss_by_interval(t["scheduled_depart_s"].to_numpy(float), t["time_loss_s"].to_numpy(float),
                                  t["depart_delay_s"].to_numpy(float), t["arrived"].to_numpy(bool), intervals_s,
                                  limit_loss_s=limit_loss)
+
+
+def truth_day_spread(truth: TwinTruth, intervals_s: list[tuple[float, float]],
+                     target: float | None = None) -> dict[str, Any]:
+    """Return how far each of the truth's days is from the mean of its other days, per main interval.
+
+    The yardstick for the time-loss target: a model of the typical weekday is one more
+    realisation beside the truth's days, so a day of the truth itself is as near the others'
+    mean as a perfect model could be expected to come (time loss against the limits).
+    """
+    target = TARGETS["time_loss_rel_error"] if target is None else target
+    main = list(range(1, len(intervals_s) - 1))
+    labels = [interval_labels(intervals_s)[k] for k in main]
+    loss = np.array([truth_time_loss(truth, intervals_s, day=d)["limit_loss_s"].to_numpy(float)[main]
+                     for d in range(truth.n_days)])
+    others = (loss.sum(axis=0) - loss) / max(truth.n_days - 1, 1)
+    error = loss / others - 1
+    within = np.all(np.abs(error) <= target, axis=1)
+    return {"n_days": truth.n_days, "days_within_target_every_interval": int(within.sum()),
+            "target": target,
+            "sd_rel_by_interval": dict(zip(labels, (loss.std(axis=0, ddof=1) / loss.mean(axis=0)).tolist(),
+                                           strict=True)),
+            "error_by_day": [dict(zip(labels, row.tolist(), strict=True)) for row in error]}
 
 
 def sim_time_loss(sim: SimulationResult, scheduled: pd.Series, at_limits_s: pd.Series,
@@ -325,6 +352,7 @@ def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3) -> dict[
                                                     "geh_all_links_share")})
     draw["method_detail"] = measured
     draw["truth"] = truth.probe_figures((intervals_s[1][0], intervals_s[-2][1]))
+    draw["truth"]["day_spread"] = truth_day_spread(truth, intervals_s)
     draw["calibrated"] = calibrated_summary(run)
     return draw
 
@@ -346,11 +374,27 @@ def measure(args: argparse.Namespace) -> None:
     entry["draws"] = [d for d in entry["draws"] if d.get("probe_seed") != args.probe_seed] + [draw]
     entry.update({k: draw["truth"][k] for k in ("truth_outside_model", "slow_probe_share",
                                                 "mean_depart_delay_s", "outside_model_class")})
+    if "day_spread" in draw["truth"]:
+        entry["truth_day_spread"] = draw["truth"]["day_spread"]
     entry["summary"] = summarise(entry["draws"])
     entry["note"] = args.note
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps({k: draw[k] for k in ("probe_seed", "method", "floor_typical_day", "floor")}, indent=1))
+
+
+def spread(args: argparse.Namespace) -> None:
+    """Print the truth's day-to-day spread of one twin and write it under ``--label`` in ``--output``."""
+    twin_dir = Path(args.twin)
+    config = _config(twin_dir)
+    figures = truth_day_spread(TwinTruth(twin_dir), [(b * HOUR_S, e * HOUR_S) for b, e in config["intervals_h"]])
+    print(f"{figures['days_within_target_every_interval']} of {figures['n_days']} days within "
+          f"{figures['target']:.0%} of the other days' mean in every main interval; spread (sd) "
+          + ", ".join(f"{k} {v:.1%}" for k, v in figures["sd_rel_by_interval"].items()))
+    if args.output.exists():
+        result = json.loads(args.output.read_text())
+        result.setdefault("presets", {}).setdefault(args.label, {"draws": []})["truth_day_spread"] = figures
+        args.output.write_text(json.dumps(result, indent=2) + "\n")
 
 
 def _config(twin_dir: Path) -> dict:
@@ -418,6 +462,7 @@ def benchmark(args: argparse.Namespace) -> None:
             entry["draws"].append(draw)
             entry.update({k: draw["truth"][k] for k in ("truth_outside_model", "slow_probe_share",
                                                         "mean_depart_delay_s", "outside_model_class")})
+            entry["truth_day_spread"] = draw["truth"]["day_spread"]
             entry["summary"] = summarise(entry["draws"])
             _forget_measured_failures(entry)
             _write(output, result, args)
@@ -623,6 +668,10 @@ def main() -> None:
     m.add_argument("--runs", type=int, default=3)
     m.add_argument("--note", default="")
     m.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
+    s = sub.add_parser("spread", help="the truth's own day-to-day spread of the time loss (one twin)")
+    s.add_argument("--twin", type=Path, required=True)
+    s.add_argument("--label", default="demo")
+    s.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
     c = sub.add_parser("combine", help="one results file from several")
     c.add_argument("parts", nargs="+", type=Path)
     c.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
@@ -631,6 +680,8 @@ def main() -> None:
         diagnose(args)
     elif args.command == "combine":
         combine(args)
+    elif args.command == "spread":
+        spread(args)
     elif args.command == "measure":
         measure(args)
     else:
