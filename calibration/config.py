@@ -269,6 +269,12 @@ class SupplyConfig(_Section):
         1.5, gt=1, description="when every run of an iteration loses over this many times the best iteration "
                                "mean so far, SPSA goes back to the best iterate (step blocking) and the tol "
                                "rule ignores that iteration; null: never")
+    # A gridlocked side of a ± pair loses ~1,000 × the other; unclipped, that pair outweighs the
+    # iteration's other replication and pushes SPSA off the cliff along its random direction
+    # (on jam draw 3, three such iterations took back `meso_taujj`'s climb towards the truth).
+    max_pair_ratio: float | None = Field(
+        None, gt=1, description="with log_loss: the largest L+/L− ratio one ± pair counts with (a gridlocked "
+                                "side counts as this much worse, no more); null: no clip")
     max_step: float = Field(0.1, gt=0, le=1, description="largest step of one coordinate (normalised)")
     # While most steps hit max_step (88-96 % on the demo twin) a step is ± the cap along the
     # perturbation and only the sign of L+ − L− counts, so the weight picks the side that has
@@ -284,6 +290,13 @@ class SupplyConfig(_Section):
                                "probes' in size, whichever trips met them); 0: off")
 
     _known = field_validator("parameters")(_known_parameter_names)
+
+    @model_validator(mode="after")
+    def _pair_ratio_needs_log_loss(self) -> SupplyConfig:
+        if self.max_pair_ratio is not None and not self.log_loss:
+            msg = "max_pair_ratio clips the pairs' log-loss differences: set log_loss: true or max_pair_ratio: null"
+            raise ValueError(msg)
+        return self
 
     @property
     def screened(self) -> bool:

@@ -102,6 +102,7 @@ class SPSAOptions:
     log_loss: bool = False
     gain_replications: int = 1
     block_ratio: float | None = None
+    max_pair_ratio: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -226,6 +227,7 @@ def spsa_minimize(
     resume_from: SPSAResult | None = None,
     log_loss: bool = False,
     block_ratio: float | None = None,
+    max_pair_ratio: float | None = None,
 ) -> SPSAResult:
     """Return the SPSA minimiser of a noisy loss over a box, evaluating 2q points per call.
 
@@ -295,6 +297,14 @@ def spsa_minimize(
         the perturbation forms the queues: L+ ≈ L−, so the gradient and the steps vanish and
         the ``tol`` rule reads the standstill as convergence (measured on the demo twin: stuck at
         2.6 times the best loss from iteration 9, stopped at 13 of 25). None disables it.
+    max_pair_ratio
+        With ``log_loss``: the largest ratio between the two sides of one ± pair that its
+        difference quotient counts (``|log L+ − log L−|`` is clipped at ``log max_pair_ratio``).
+        A gridlocked side loses hundreds of times the other; unclipped, that one pair outweighs
+        the iteration's other replications twenty to one and throws the step along its random
+        direction, away from the queues (jam twin: three such iterations took back
+        `meso_taujj`'s climb towards the truth). Clipped, it still says "not that way" as
+        strongly as a pair whose one side lost ``max_pair_ratio`` times the other. None: no clip.
     resume_from
         A previous result to continue: its history is kept, its ``x`` is the next ``theta``,
         and its resolved ``a`` and ``A`` are reused when ``a``/``A`` are None. The other gain,
@@ -316,7 +326,11 @@ def spsa_minimize(
         raise InputError(msg)
     _check_options(a=a, c=c, A=A, q=q, max_iter=max_iter, tol=tol, max_step=max_step,
                    initial_step=initial_step, seed=seed, patience=patience, min_iter=min_iter,
-                   gain_replications=gain_replications, block_ratio=block_ratio)
+                   gain_replications=gain_replications, block_ratio=block_ratio,
+                   max_pair_ratio=max_pair_ratio)
+    if max_pair_ratio is not None and not log_loss:
+        msg = "`max_pair_ratio` clips the pairs' log-loss differences: it needs `log_loss=True`."
+        raise InputError(msg)
 
     history: list[SPSAIteration] = []
     theta = x0
@@ -331,7 +345,7 @@ def spsa_minimize(
         lower=_frozen(lower), upper=_frozen(upper), a=a, A=0.1 * max_iter if A is None else A,
         c=c, alpha=alpha, gamma=gamma, q=q, seed=seed, max_step=max_step, initial_step=initial_step,
         gain_replications=gain_replications,
-        log_loss=log_loss, block_ratio=block_ratio,
+        log_loss=log_loss, block_ratio=block_ratio, max_pair_ratio=max_pair_ratio,
     )
     if resume_from is not None:
         _check_resume(resume_from, options, x0, names)
@@ -394,7 +408,8 @@ def _iterate(
     # The actual difference of the projected points, not 2 c_k Δ: after projection the two
     # points may be closer than 2 c_k, and dividing by 2 c_k would understate the slope.
     pairs = zip(descended[0::2], descended[1::2], plus, minus, strict=True)
-    estimates = np.array([(lp - lm) / (tp - tm) for lp, lm, tp, tm in pairs])
+    pair_cap = np.inf if o.max_pair_ratio is None else np.log(o.max_pair_ratio)
+    estimates = np.array([np.clip(lp - lm, -pair_cap, pair_cap) / (tp - tm) for lp, lm, tp, tm in pairs])
     gradient = estimates.mean(axis=0)
     largest_gradient = float(np.mean(np.max(np.abs(estimates), axis=1)))
     if o.a is not None:
@@ -484,11 +499,13 @@ def _check_options(**options: Any) -> None:
         "seed": lambda v: count(v, 0), "patience": lambda v: count(v, 1), "min_iter": lambda v: count(v, 0),
         "gain_replications": lambda v: count(v, 1),
         "block_ratio": lambda v: v is None or v > 1,
+        "max_pair_ratio": lambda v: v is None or v > 1,
     }
     bad = [f"{name}={value!r}" for name, value in options.items() if not rules[name](value)]
     if bad:
         msg = ("Invalid SPSA options: " + ", ".join(bad) + " (a, c, max_step, initial_step > 0; "
-               "A, tol >= 0; q, max_iter, patience integers >= 1; seed, min_iter integers >= 0; block_ratio > 1).")
+               "A, tol >= 0; q, max_iter, patience integers >= 1; seed, min_iter integers >= 0; "
+               "block_ratio, max_pair_ratio > 1).")
         raise InputError(msg)
 
 

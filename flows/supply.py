@@ -45,6 +45,7 @@ def calibrate_supply(
         max_iter=config.max_iter, tol=config.tol, patience=config.patience, min_iter=config.min_iter, seed=seed,
         resume_from=resume_from,
         log_loss=config.log_loss, max_step=config.max_step, block_ratio=config.block_ratio,
+        max_pair_ratio=config.max_pair_ratio,
         gain_replications=config.gain_replications, callback=progress,
     )
     progress.finish(result)

@@ -50,3 +50,12 @@ def test_rerouting_details_are_screened_with_devices_fitted_only_when_the_probab
                         "rerouting_adaptation_steps": {"rerouting_probability": 0.5}}
     assert screening_contexts(names, {"rerouting_probability": 0.3}) == {}  # devices already fitted
     assert screening_contexts(["rerouting_period"], {}) == {}  # the probability stays 0: nothing to screen at
+
+
+def test_max_pair_ratio_is_off_by_default_and_needs_the_log_loss():
+    assert validate_config(_run({})).supply.max_pair_ratio is None
+    assert validate_config(_run({"max_pair_ratio": 2.0})).supply.max_pair_ratio == 2.0
+    with pytest.raises(ConfigError, match="max_pair_ratio"):
+        validate_config(_run({"max_pair_ratio": 2.0, "log_loss": False}))
+    with pytest.raises(ConfigError, match="max_pair_ratio"):
+        validate_config(_run({"max_pair_ratio": 1.0}))

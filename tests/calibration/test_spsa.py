@@ -332,6 +332,45 @@ def test_blocking_changes_nothing_on_a_run_without_plateaus() -> None:
     np.testing.assert_array_equal(plain.x, with_blocking.x)
 
 
+def fixed_losses(*batches: list[float]) -> Batch:
+    """Return a batch evaluator that hands out ``batches`` in turn, whatever the points."""
+    queue = iter(batches)
+    return lambda points: [Evaluation(loss=v) for v in next(queue)]
+
+
+def test_max_pair_ratio_clips_a_gridlocked_pair_to_the_ratio() -> None:
+    # Pair 1's plus side gridlocked (1,000 × its minus side); pair 2's plus side lost 2 ×.
+    batch = [1000.0, 1.0, 2.0, 1.0]
+    settings = {"q": 2, "a": 0.01, "max_iter": 1, "log_loss": True, "seed": 3}
+
+    def slopes(rec: SPSAIteration, differences: tuple[float, float]) -> np.ndarray:
+        plus, minus = np.array(rec.theta_plus), np.array(rec.theta_minus)
+        return np.mean([d / (plus[r] - minus[r]) for r, d in enumerate(differences)], axis=0)
+
+    raw = spsa_minimize(fixed_losses(batch), X0, **settings).history[0]
+    np.testing.assert_allclose(raw.gradient, slopes(raw, (np.log(1000.0), np.log(2.0))))
+    clipped = spsa_minimize(fixed_losses(batch), X0, max_pair_ratio=2.0, **settings).history[0]
+    np.testing.assert_allclose(clipped.gradient, slopes(clipped, (np.log(2.0), np.log(2.0))))
+    # A pair within the ratio keeps its difference; the raw losses are recorded as they came.
+    wide = spsa_minimize(fixed_losses(batch), X0, max_pair_ratio=10.0, **settings).history[0]
+    np.testing.assert_allclose(wide.gradient, slopes(wide, (np.log(10.0), np.log(2.0))))
+    assert wide.loss_plus == (1000.0, 2.0) and wide.loss_minus == (1.0, 1.0)
+
+
+def test_max_pair_ratio_changes_nothing_when_no_pair_reaches_it() -> None:
+    settings = {"max_iter": 20, "tol": 0.0, "seed": 4, "q": 2, "log_loss": True}
+    plain = spsa_minimize(noisy_quadratic(noise_sd=0.0), X0, **settings)
+    largest = max(max(lp / lm, lm / lp) for rec in plain.history
+                  for lp, lm in zip(rec.loss_plus, rec.loss_minus, strict=True))
+    clipped = spsa_minimize(noisy_quadratic(noise_sd=0.0), X0, max_pair_ratio=2 * largest, **settings)
+    assert_same_history(plain, clipped)
+
+
+def test_max_pair_ratio_needs_the_log_loss() -> None:
+    with pytest.raises(InputError, match="log_loss"):
+        spsa_minimize(noisy_quadratic(), X0, max_pair_ratio=2.0)
+
+
 def test_stopping_falls_back_to_loss_without_travel_time() -> None:
     result = spsa_minimize(lambda pts: [Evaluation(loss=3.0) for _ in pts], X0, max_iter=50, tol=1e-6)
 
@@ -420,6 +459,7 @@ def test_records_are_read_only() -> None:
         {"min_iter": -1},
         {"min_iter": 2.5},
         {"block_ratio": 1.0},
+        {"max_pair_ratio": 1.0, "log_loss": True},
         {"lower": np.ones(4)},
         {"upper": np.ones(3)},
         {"names": ["a", "a", "b", "c"]},
