@@ -304,7 +304,8 @@ def spsa_minimize(
         the iteration's other replications twenty to one and throws the step along its random
         direction, away from the queues (jam twin: three such iterations took back
         `meso_taujj`'s climb towards the truth). Clipped, it still says "not that way" as
-        strongly as a pair whose one side lost ``max_pair_ratio`` times the other. None: no clip.
+        strongly as a pair whose one side lost ``max_pair_ratio`` times the other (at 2 on that
+        draw `meso_taujj` came no nearer the truth). None: no clip.
     resume_from
         A previous result to continue: its history is kept, its ``x`` is the next ``theta``,
         and its resolved ``a`` and ``A`` are reused when ``a``/``A`` are None. The other gain,
