@@ -273,7 +273,8 @@ class SupplyConfig(_Section):
     # iteration's other replication and pushes SPSA off the cliff along its random direction
     # (on jam draw 3, three such iterations took back `meso_taujj`'s climb towards the truth).
     # Clipped at 2 there, SPSA kept `meso_taujj` at 1.45-1.58 s all the same (truth 1.8 s) and
-    # scored 11,534 s² against 9,635: off by default.
+    # scored 11,534 s² against 9,635; on jam draw 4 12,782 against 13,739, its PM 16 % short
+    # (2 % with the defaults): off by default.
     max_pair_ratio: float | None = Field(
         None, gt=1, description="with log_loss: the largest L+/L− ratio one ± pair counts with (a gridlocked "
                                 "side counts as this much worse, no more); null: no clip")
