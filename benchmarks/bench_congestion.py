@@ -327,7 +327,7 @@ def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3) -> dict[
     run = twin_dir / "run"
     scenarios = json.loads((run / "metrics.json").read_text())["scenarios"]
     config = _config(twin_dir)
-    intervals_s = [(b * HOUR_S, e * HOUR_S) for b, e in config["intervals_h"]]
+    intervals_s = _intervals_s(config)
     truth = TwinTruth(twin_dir)
     files = run_files(run)
     vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
@@ -372,35 +372,37 @@ def measure(args: argparse.Namespace) -> None:
     result = json.loads(args.output.read_text()) if args.output.exists() else {"presets": {}}
     entry = result.setdefault("presets", {}).setdefault(args.label, {"draws": []})
     entry["draws"] = [d for d in entry["draws"] if d.get("probe_seed") != args.probe_seed] + [draw]
-    entry.update({k: draw["truth"][k] for k in ("truth_outside_model", "slow_probe_share",
-                                                "mean_depart_delay_s", "outside_model_class")})
-    if "day_spread" in draw["truth"]:
-        entry["truth_day_spread"] = draw["truth"]["day_spread"]
+    _take_truth_figures(entry, draw)
     entry["summary"] = summarise(entry["draws"])
     entry["note"] = args.note
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(result, indent=2) + "\n")
+    _write_json(args.output, result)
     print(json.dumps({k: draw[k] for k in ("probe_seed", "method", "floor_typical_day", "floor")}, indent=1))
 
 
 def spread(args: argparse.Namespace) -> None:
     """Print the truth's day-to-day spread of one twin and write it under ``--label`` in ``--output``."""
     twin_dir = Path(args.twin)
-    config = _config(twin_dir)
-    figures = truth_day_spread(TwinTruth(twin_dir), [(b * HOUR_S, e * HOUR_S) for b, e in config["intervals_h"]])
+    figures = truth_day_spread(TwinTruth(twin_dir), _intervals_s(_config(twin_dir)))
     print(f"{figures['days_within_target_every_interval']} of {figures['n_days']} days within "
           f"{figures['target']:.0%} of the other days' mean in every main interval; spread (sd) "
           + ", ".join(f"{k} {v:.1%}" for k, v in figures["sd_rel_by_interval"].items()))
     if args.output.exists():
         result = json.loads(args.output.read_text())
         result.setdefault("presets", {}).setdefault(args.label, {"draws": []})["truth_day_spread"] = figures
-        args.output.write_text(json.dumps(result, indent=2) + "\n")
+        _write_json(args.output, result)
+    else:
+        print(f"{args.output} does not exist: nothing written")
 
 
 def _config(twin_dir: Path) -> dict:
     import yaml
 
     return yaml.safe_load((twin_dir / "config.yaml").read_text())
+
+
+def _intervals_s(config: dict) -> list[tuple[float, float]]:
+    """Return the run's time-of-day intervals in seconds (``intervals_h`` of its configuration)."""
+    return [(b * HOUR_S, e * HOUR_S) for b, e in config["intervals_h"]]
 
 
 def summarise(draws: list[dict]) -> dict[str, Any]:
@@ -460,9 +462,7 @@ def benchmark(args: argparse.Namespace) -> None:
                 _write(output, result, args)
                 continue
             entry["draws"].append(draw)
-            entry.update({k: draw["truth"][k] for k in ("truth_outside_model", "slow_probe_share",
-                                                        "mean_depart_delay_s", "outside_model_class")})
-            entry["truth_day_spread"] = draw["truth"]["day_spread"]
+            _take_truth_figures(entry, draw)
             entry["summary"] = summarise(entry["draws"])
             _forget_measured_failures(entry)
             _write(output, result, args)
@@ -481,6 +481,13 @@ def _supply_settings(args: argparse.Namespace) -> dict[str, Any]:
             raise SystemExit(f"--supply takes key=value, got {item!r}")
         settings[key] = yaml.safe_load(value)
     return settings
+
+
+def _take_truth_figures(entry: dict[str, Any], draw: dict[str, Any]) -> None:
+    """Copy a draw's figures of the twin's truth, the same for every draw of a preset, into its entry."""
+    entry.update({k: draw["truth"][k] for k in ("truth_outside_model", "slow_probe_share",
+                                                "mean_depart_delay_s", "outside_model_class")})
+    entry["truth_day_spread"] = draw["truth"]["day_spread"]
 
 
 def _forget_measured_failures(entry: dict[str, Any]) -> None:
@@ -508,6 +515,11 @@ def _presets() -> set[str]:
 def _write(output: Path, result: dict, args: argparse.Namespace) -> None:
     result["command"] = ("python benchmarks/bench_congestion.py --presets " + " ".join(args.presets)
                          + " --probe-seeds " + " ".join(str(s) for s in args.probe_seeds))
+    _write_json(output, result)
+
+
+def _write_json(output: Path, result: dict) -> None:
+    """Write ``result`` to ``output`` under a temporary name, then rename: no half-written results file."""
     output.parent.mkdir(parents=True, exist_ok=True)
     tmp = output.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(result, indent=2) + "\n")
@@ -521,7 +533,7 @@ def diagnose(args: argparse.Namespace) -> None:
     twin_dir = Path(args.twin)
     run = twin_dir / "run" if args.run is None else Path(args.run)
     config = _config(twin_dir)
-    intervals_s = [(b * HOUR_S, e * HOUR_S) for b, e in config["intervals_h"]]
+    intervals_s = _intervals_s(config)
     window_s = (intervals_s[1][0], intervals_s[-2][1])
     truth = TwinTruth(twin_dir)
     files = run_files(run)
@@ -627,8 +639,7 @@ def combine(args: argparse.Namespace) -> None:
             _forget_measured_failures(merged)
         commands.append(part.get("command", ""))
     result["command"] = " ; ".join(c for c in commands if c)
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(result, indent=2) + "\n")
+    _write_json(args.output, result)
 
 
 def _overrides(args: argparse.Namespace) -> dict:
