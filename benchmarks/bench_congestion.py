@@ -113,7 +113,11 @@ def route_time_at_limits_s(edges: pd.Series, network_edges: pd.DataFrame) -> np.
     differ in SUMO's time loss at the very same travel times).
     """
     per_edge = network_edges["length_m"] / network_edges["speed_limit_mps"]
-    return edges.map(lambda e: float(per_edge.reindex(list(e)).sum())).to_numpy(float)
+    # once per distinct route: a day's trips share a few thousand routes
+    index: dict[tuple, int] = {}
+    codes = np.fromiter((index.setdefault(tuple(e), len(index)) for e in edges), dtype=np.int64, count=len(edges))
+    per_route = np.array([float(per_edge.reindex(list(e)).sum()) for e in index], dtype=float)
+    return per_route[codes] if len(codes) else np.zeros(0)
 
 
 def truth_time_loss(truth: TwinTruth, intervals_s: list[tuple[float, float]],
@@ -237,24 +241,31 @@ def run_files(run: Path) -> dict[str, Any]:
     net = run / "network" / "network.patched.net.xml"
     if not net.exists():
         net = run / "network" / "network.net.xml"
+    draws = sorted((run / "demand" / "draws").glob("demand.draw*.rou.xml"),
+                   key=lambda p: int(p.name.removeprefix("demand.draw").removesuffix(".rou.xml")))
     return {"net": net, "routes": run / "demand" / "demand.rou.xml", "parameters": answer.get("parameters"),
-            "measured": answer.get("measured", [])}
+            "measured": answer.get("measured", []), "route_draws": draws}
 
 
-def measure_scenario(sims: list[SimulationResult], scheduled: pd.Series, at_limits_s: pd.Series, truth: TwinTruth,
+def measure_scenario(sims: list[SimulationResult], scheduled: pd.Series | list[pd.Series],
+                     at_limits_s: pd.Series | list[pd.Series], truth: TwinTruth,
                      intervals_s: list[tuple[float, float]], reference_day: int | None = None) -> dict[str, Any]:
     """Return time loss per main interval against the truth's, and GEH on all link-hours 7-22 h.
 
-    ``sims`` are runs of one scenario on different seeds. The model's figure is their mean,
-    as the truth's is its mean over the twin's days (the typical weekday both stand for):
-    one run alone adds its seed's noise (which queue broke down when) to the error. Each
-    run's own errors are kept beside it (``..._by_seed``), GEH is the worst run's and the
-    throughput the lowest. With ``reference_day`` the errors against that one day (the
-    tagged trips' day) follow.
+    ``sims`` are runs of one scenario on different seeds (and, when the run wrote several,
+    departure draws: then ``scheduled`` and ``at_limits_s`` are lists, one per run). The
+    model's figure is their mean, as the truth's is its mean over the twin's days (the
+    typical weekday both stand for): one run alone adds its seed's noise (which queue broke
+    down when) to the error. Each run's own errors are kept beside it (``..._by_seed``), GEH
+    is the worst run's and the throughput the lowest. With ``reference_day`` the errors
+    against that one day (the tagged trips' day) follow.
     """
     main = list(range(1, len(intervals_s) - 1))
     labels = interval_labels(intervals_s)
-    tables = [sim_time_loss(sim, scheduled, at_limits_s, intervals_s) for sim in sims]
+    schedules = scheduled if isinstance(scheduled, list) else [scheduled] * len(sims)
+    limits = at_limits_s if isinstance(at_limits_s, list) else [at_limits_s] * len(sims)
+    tables = [sim_time_loss(sim, sched, at, intervals_s)
+              for sim, sched, at in zip(sims, schedules, limits, strict=True)]
     ours = sum(t[["time_loss_s", "limit_loss_s", "depart_delay_s"]] for t in tables) / len(tables)
     true = truth_time_loss(truth, intervals_s)
     main_s = [intervals_s[k] for k in main]
@@ -292,11 +303,11 @@ def measure_scenario(sims: list[SimulationResult], scheduled: pd.Series, at_limi
 
 
 def one_draw(preset: str, probe_seed: int, work: Path, log: Path, supply: dict[str, Any] | None = None,
-             runs: int = 3) -> dict[str, Any]:
+             runs: int = 3, departures: dict[str, Any] | None = None) -> dict[str, Any]:
     """Build the twin of ``preset`` with probe draw ``probe_seed``, calibrate it, measure it.
 
-    ``supply`` are settings of the run's ``supply`` section that differ from the defaults
-    (a variant measured side by side against the recorded draws).
+    ``supply`` and ``departures`` are settings of the run's sections of those names that
+    differ from the defaults (a variant measured side by side against the recorded draws).
     """
     env = dict(os.environ, PYTHONPATH=str(ROOT), PREFECT_HOME=str(work / "prefect-home"),
                PREFECT_SERVER_ANALYTICS_ENABLED="false")
@@ -305,17 +316,19 @@ def one_draw(preset: str, probe_seed: int, work: Path, log: Path, supply: dict[s
     # The draws of a preset are one city: its simulated days are kept once for all of them.
     twin_s = _run(["twin", "--preset", preset, "--probe-seed", str(probe_seed), "--out", str(twin_dir),
                    "--day-cache", str(work.parent / "days")], env, log)
-    if supply:
+    variant = {name: dict(settings) for name, settings in (("supply", supply), ("departures", departures))
+               if settings}
+    if variant:
         import yaml
 
         config = _config(twin_dir)
-        config.setdefault("supply", {}).update(supply)
+        for name, settings in variant.items():
+            config.setdefault(name, {}).update(settings)
         (twin_dir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
     calibrate_s = _run(["calibrate", "--config", str(twin_dir / "config.yaml")], env, log)
     draw = measure_draw(twin_dir, probe_seed, runs=runs)
     draw["wall_s"] = {"twin": twin_s, "calibrate": calibrate_s}
-    if supply:
-        draw["supply"] = dict(supply)
+    draw.update(variant)
     return draw
 
 
@@ -330,11 +343,15 @@ def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3) -> dict[
     intervals_s = _intervals_s(config)
     truth = TwinTruth(twin_dir)
     files = run_files(run)
-    vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
-    sims = [run_simulation(files["net"], [files["routes"]], parameters=files["parameters"],
-                           seed=int(config["seed"]) + r, record_routes=True, timeout_s=3600.0) for r in range(runs)]
-    scheduled = vehicles.set_index("vehicle_id")["depart_s"]
-    at_limits = pd.Series(route_time_at_limits_s(vehicles["edges"], truth.edges), index=scheduled.index)
+    # run r on departure draw r when the run wrote several (departures.draws), each with its vehicles
+    routes = [[files["routes"], *files["route_draws"]][r % (1 + len(files["route_draws"]))] for r in range(runs)]
+    sims = [run_simulation(files["net"], [route_file], parameters=files["parameters"],
+                           seed=int(config["seed"]) + r, record_routes=True, timeout_s=3600.0)
+            for r, route_file in enumerate(routes)]
+    vehicles = {p: read_route_vehicles(p) for p in set(routes)}
+    scheduled = [vehicles[p].set_index("vehicle_id")["depart_s"] for p in routes]
+    at_limits = [pd.Series(route_time_at_limits_s(vehicles[p]["edges"], truth.edges), index=s.index)
+                 for p, s in zip(routes, scheduled, strict=True)]
     observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
     day = floor_case(truth.truth_dir, observed).day
     measured = measure_scenario(sims, scheduled, at_limits, truth, intervals_s, reference_day=day)
@@ -350,7 +367,7 @@ def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3) -> dict[
     draw = {"probe_seed": probe_seed, **{NAMES[n]: figures(n) for n in NAMES}}
     draw["method"].update({k: measured[k] for k in ("time_loss_error_by_interval", "time_loss_error_by_interval_sumo",
                                                     "geh_all_links_share")})
-    draw["method_detail"] = measured
+    draw["method_detail"] = {**measured, "departure_draws": len({str(p) for p in routes})}
     draw["truth"] = truth.probe_figures((intervals_s[1][0], intervals_s[-2][1]))
     draw["truth"]["day_spread"] = truth_day_spread(truth, intervals_s)
     draw["calibrated"] = calibrated_summary(run)
@@ -456,7 +473,8 @@ def benchmark(args: argparse.Namespace) -> None:
             folder.mkdir(parents=True, exist_ok=True)
             print(f"[bench] {preset} probe seed {seed}: {folder}", flush=True)
             try:
-                draw = one_draw(preset, seed, folder, folder / "log.txt", _supply_settings(args), runs=args.runs)
+                draw = one_draw(preset, seed, folder, folder / "log.txt", _settings(args.supply), runs=args.runs,
+                                departures=_settings(args.departures))
             except Exception as error:  # a failed draw is recorded, the others still run
                 entry.setdefault("failed", []).append({"probe_seed": seed, "error": str(error)})
                 _write(output, result, args)
@@ -470,15 +488,15 @@ def benchmark(args: argparse.Namespace) -> None:
                              indent=1), flush=True)
 
 
-def _supply_settings(args: argparse.Namespace) -> dict[str, Any]:
-    """Return ``--supply key=value`` as settings, each value read as YAML (``1.0``, ``true``)."""
+def _settings(items: list[str] | None) -> dict[str, Any]:
+    """Return ``--supply`` or ``--departures`` ``key=value`` items as settings, each value read as YAML (``1.0``)."""
     import yaml
 
     settings = {}
-    for item in args.supply or ():
+    for item in items or ():
         key, sep, value = item.partition("=")
         if not sep:
-            raise SystemExit(f"--supply takes key=value, got {item!r}")
+            raise SystemExit(f"--supply and --departures take key=value, got {item!r}")
         settings[key] = yaml.safe_load(value)
     return settings
 
@@ -661,6 +679,8 @@ def main() -> None:
     parser.add_argument("--supply", nargs="*", default=[],
                         help="supply settings key=value for every draw's calibration, e.g. distribution_weight=1 "
                              "(a variant: write it to its own --output)")
+    parser.add_argument("--departures", nargs="*", default=[],
+                        help="departures settings key=value for every draw's run, e.g. draws=5 (a variant)")
     parser.add_argument("--runs", type=int, default=3,
                         help="SUMO runs (seeds) of the calibrated scenario for the time loss and GEH")
     d = sub.add_parser("diagnose", help="the cross cases of one finished run on the twin's truth")

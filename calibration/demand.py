@@ -29,6 +29,17 @@ def probe_vehicle_id(trip_id: str) -> str:
     return f"{PROBE_PREFIX}{trip_id}"
 
 
+def departure_draw_seed(seed: int, j: int) -> int:
+    """Return the random seed of departure draw ``j`` of a run with ``seed``; draw 0 is the run's own.
+
+    Draw 0 keeps ``seed``, so one draw (``departures.draws: 1``) writes the route file it always did.
+    """
+    if j < 0:
+        msg = f"a departure draw is numbered from 0; got j={j}"
+        raise ValueError(msg)
+    return seed if j == 0 else 7 * 10**6 + seed * 1000 + j
+
+
 @dataclass(frozen=True)
 class Demand:
     """One weekday of vehicles.

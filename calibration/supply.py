@@ -131,6 +131,19 @@ def iteration_seed(seed: int, k: int, r: int = 0) -> int:
     return seed * 1000 + k + 1 if r == 0 else (2 + r) * 10**6 + seed * 1000 + k + 1
 
 
+def iteration_draw(k: int, r: int, n_draws: int) -> int:
+    """Return the departure draw that SPSA iteration ``k``'s replication ``r`` runs on, of ``n_draws``.
+
+    The + and − runs of a pair share it (as they share their seed). Draw ``(k + r) mod n``:
+    over ``n_draws`` iterations every draw is run equally often by every replication, and a
+    resumed run goes on where it stopped.
+    """
+    if n_draws < 1 or k < 0 or r < 0:
+        msg = f"need n_draws >= 1 and k, r >= 0; got n_draws={n_draws}, k={k}, r={r}"
+        raise ValueError(msg)
+    return (k + r) % n_draws
+
+
 def verification_seed(seed: int, r: int) -> int:
     """Return the SUMO seed of the ``r``-th re-simulation of each final candidate.
 

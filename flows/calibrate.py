@@ -70,7 +70,8 @@ def calibration_stages(config: RunConfig) -> RunManifest:
     with evaluations_on(_evaluation_runner(config)):
         spsa = calibrate_supply.fn(sim_net, [routes], observed, supply_config, config.simulation, config.seed,
                                    fixed=measured, intervals_s=config.intervals_s,
-                                   score_slow=config.cleaning.score_slow_trips)
+                                   score_slow=config.cleaning.score_slow_trips,
+                                   route_draws=[[p] for p in demand.files.route_draws()])
     supply_files = {**screening_files, **supply.write_supply(spsa, out / "supply", measured)}
     # Stage 10: the calibrated model beside the paper's two baselines (and the floors, for a twin's truth_dir).
     upsampled = evaluation.build_baseline_demand(demand.counted.trips, config.intervals_s,

@@ -10,7 +10,7 @@ from prefect import flow
 from calibration.assignment import IntervalSystem
 from calibration.cleaning import CleaningResult
 from calibration.config import RunConfig
-from calibration.demand import Demand
+from calibration.demand import Demand, departure_draw_seed
 from calibration.flow_estimation import FlowEstimate
 from calibration.network import Network
 from calibration.network_update import SpeedUpdate
@@ -30,12 +30,19 @@ class DemandFiles:
     zones
         ``taz`` (SUMO), ``geoparquet``, ``geojson`` (QGIS), ``edges`` (edge → zone table).
     demand
-        ``routes`` (the SUMO route file), ``vehicles`` and ``path_flow`` (tables).
+        ``routes`` (the SUMO route file), ``vehicles`` and ``path_flow`` (tables), and
+        ``routes_draw<j>`` for each further departure draw (``departures.draws``).
     """
 
     network: Path
     zones: dict[str, Path]
     demand: dict[str, Path]
+
+    def route_draws(self) -> list[Path]:
+        """Return the route files of the further departure draws, draw 1 first (none with one draw)."""
+        draws = {int(key.removeprefix("routes_draw")): path for key, path in self.demand.items()
+                 if key.startswith("routes_draw")}
+        return [draws[j] for j in sorted(draws)]
 
 
 @dataclass(frozen=True)
@@ -98,6 +105,12 @@ def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, co
     weekday = demand.build_demand(systems, estimates, path_set, counted, counts, config.intervals_s,
                                   config.departures, config.seed)
     demand_files = demand.write_demand(weekday, estimates, systems, out / "demand")
+    # The same vehicles and routes with their departures drawn anew, for SPSA to average over.
+    draws = [demand.build_demand(systems, estimates, path_set, counted, counts, config.intervals_s,
+                                 config.departures, departure_draw_seed(config.seed, j))
+             for j in range(1, config.departures.draws)]
+    if draws:
+        demand_files = {**demand_files, **demand.write_departure_draws(draws, out / "demand" / "draws")}
     return DemandStages(files=DemandFiles(network=sim_net, zones=zone_files, demand=demand_files),
                         cleaned=cleaned, counted=counted, penetration_rates=rates, path_set=path_set,
                         systems=systems, estimates=estimates, weekday=weekday, speeds=speeds)

@@ -247,6 +247,13 @@ def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_
 
 
 @writer()
+def write_departure_draws(draws: list[demand.Demand], out_dir: Path) -> dict[str, Path]:
+    """Write the demand's further departure draws as route files ``routes_draw<j>`` (j from 1)."""
+    return {f"routes_draw{j}": demand.write_route_file(d, out_dir / f"demand.draw{j}.rou.xml")
+            for j, d in enumerate(draws, start=1)}
+
+
+@writer()
 def write_demand(result: demand.Demand, estimates: list[flow_estimation.FlowEstimate],
                  systems: list[assignment.IntervalSystem], out_dir: Path) -> dict[str, Path]:
     """Write the route file, the vehicle table and the flows per interval."""

@@ -64,14 +64,19 @@ def write_observed(probe_trips: pd.DataFrame, out_file: Path) -> Path:
 
 def _submitter(
     problem: supply.SupplyProblem, net_file: Path, route_files: Sequence[Path], observed_file: Path,
-    simulation: SimulationConfig, terms: supply.LossTerms,
-) -> Callable[[np.ndarray, int, str], PrefectFuture]:
-    """Return ``submit(u, seed, label)``: one `evaluate_theta` run of point u, the rest of its inputs fixed."""
+    simulation: SimulationConfig, terms: supply.LossTerms, route_draws: Sequence[Sequence[Path]] = (),
+) -> Callable[..., PrefectFuture]:
+    """Return ``submit(u, seed, label, draw=0)``: one `evaluate_theta` run of point u, the rest of its inputs fixed.
+
+    Draw 0 runs ``route_files``, draw j ≥ 1 ``route_draws[j - 1]`` (modulo their number):
+    the same demand with its departures drawn anew.
+    """
     version = sumo_version()
-    inputs = (Path(net_file), [Path(p) for p in route_files], Path(observed_file))
-    def submit(u: np.ndarray, seed: int, label: str) -> PrefectFuture:
-        return evaluate_theta.submit(problem.values(u), *inputs, seed, simulation, version, label=label,
-                                     terms=terms)
+    draws = [[Path(p) for p in files] for files in (route_files, *route_draws)]
+
+    def submit(u: np.ndarray, seed: int, label: str, draw: int = 0) -> PrefectFuture:
+        return evaluate_theta.submit(problem.values(u), Path(net_file), draws[draw % len(draws)], Path(observed_file),
+                                     seed, simulation, version, label=label, terms=terms)
 
     return submit
 
@@ -80,6 +85,7 @@ def batch_evaluator(
     problem: supply.SupplyProblem, *, net_file: Path, route_files: Sequence[Path],
     observed_file: Path, seed: int, simulation: SimulationConfig,
     terms: supply.LossTerms = supply.MSE_ALONE, first_k: int = 0, own_replication_seeds: bool = False,
+    route_draws: Sequence[Sequence[Path]] = (),
 ) -> Callable[[list[np.ndarray]], list[Evaluation]]:
     """Return SPSA's batch function: submit all 2q points at once, wait for all of them.
 
@@ -87,9 +93,11 @@ def batch_evaluator(
     random numbers within the iteration, a new seed for the next); with
     ``own_replication_seeds`` each ± pair r has its own, ``iteration_seed(seed, k, r)``,
     so that q replications average the gradient over q seeds. ``first_k`` is the first
-    iteration this evaluator serves (a resumed run's count).
+    iteration this evaluator serves (a resumed run's count). With ``route_draws`` (further
+    departure draws of the demand) pair r runs draw ``supply.iteration_draw(k, r, n)``.
     """
-    submit = _submitter(problem, net_file, route_files, observed_file, simulation, terms)
+    submit = _submitter(problem, net_file, route_files, observed_file, simulation, terms, route_draws)
+    n_draws = 1 + len(route_draws)
     calls = {"k": first_k}
 
     def evaluate_batch(points: list[np.ndarray]) -> list[Evaluation]:
@@ -98,7 +106,8 @@ def batch_evaluator(
         submitted_at = time.time()
         # points come as (+, −) pairs, one per replication
         futures = [submit(u, supply.iteration_seed(seed, k, i // 2 if own_replication_seeds else 0),
-                          f"k{k}-{'plus' if i % 2 == 0 else 'minus'}{i // 2}")
+                          f"k{k}-{'plus' if i % 2 == 0 else 'minus'}{i // 2}",
+                          draw=supply.iteration_draw(k, i // 2, n_draws))
                    for i, u in enumerate(points)]
         return record_remote(futures, stage=evaluate_theta.name, submitted_at=submitted_at)
 
@@ -108,12 +117,15 @@ def batch_evaluator(
 def verify_candidates(
     problem: supply.SupplyProblem, candidates: dict[str, np.ndarray], *, net_file: Path,
     route_files: Sequence[Path], observed_file: Path, seed: int, simulation: SimulationConfig,
-    replications: int, terms: supply.LossTerms = supply.MSE_ALONE,
+    replications: int, terms: supply.LossTerms = supply.MSE_ALONE, route_draws: Sequence[Sequence[Path]] = (),
 ) -> dict[str, list[float]]:
-    """Return each candidate's losses over ``replications`` fresh SUMO seeds, all runs submitted at once."""
-    submit = _submitter(problem, net_file, route_files, observed_file, simulation, terms)
+    """Return each candidate's losses over ``replications`` fresh SUMO seeds, all runs submitted at once.
+
+    Replication r of every candidate runs departure draw r (of ``route_files`` and ``route_draws``, in turn).
+    """
+    submit = _submitter(problem, net_file, route_files, observed_file, simulation, terms, route_draws)
     submitted_at = time.time()
-    futures = {name: [submit(u, supply.verification_seed(seed, r), f"verify-{name.replace(' ', '-')}-{r}")
+    futures = {name: [submit(u, supply.verification_seed(seed, r), f"verify-{name.replace(' ', '-')}-{r}", draw=r)
                       for r in range(replications)]
                for name, u in candidates.items()}
     results = iter(record_remote([f for runs in futures.values() for f in runs], stage=evaluate_theta.name,

@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from calibration.demand import build_demand
+from calibration.demand import build_demand, departure_draw_seed
 
 H = 3600.0
 INTERVALS = [(0.0, 7 * H), (7 * H, 10 * H)]
@@ -57,3 +57,20 @@ def test_reference_day_probes_replay_themselves_and_stand_in_for_path_vehicles()
     assert sorted(tagged["trip_id"]) == ["c", "d"]
     assert sorted(tagged["depart_s"]) == [7.25 * H, 9 * H]
     assert len(demand.vehicles) == 10
+
+
+def test_a_departure_draw_keeps_the_vehicles_and_probes_and_draws_the_times_anew():
+    trips = probes()
+    vehicles = pd.DataFrame({"interval": [1], "path_id": [0], "vehicles": [200]})
+    draws = [build_demand(vehicles, PATHS, trips, intervals_s=INTERVALS, reference_date="d1", jitter_s=60.0,
+                          seed=departure_draw_seed(3, j)).vehicles for j in range(3)]
+    assert departure_draw_seed(3, 0) == 3  # draw 0 is the route file one draw always wrote
+    assert len({departure_draw_seed(3, j) for j in range(20)}) == 20
+    for other in draws[1:]:
+        assert len(other) == len(draws[0])
+        probe_times = [d[d["is_probe"]].set_index("vehicle_id")["depart_s"].sort_index() for d in (draws[0], other)]
+        pd.testing.assert_series_equal(*probe_times)  # the tagged probes keep their observed departures
+        background = [np.sort(d.loc[~d["is_probe"], "depart_s"].to_numpy()) for d in (draws[0], other)]
+        assert not np.allclose(*background)
+    with pytest.raises(ValueError, match="numbered from 0"):
+        departure_draw_seed(3, -1)

@@ -358,3 +358,14 @@ def test_the_slow_share_is_the_share_of_scored_trips_flagged_slow():
     assert supply.slow_share(observed) == 0.25
     assert supply.slow_share(observed.drop(columns="slow")) == 0.0
     assert np.isnan(supply.slow_share(observed.iloc[:0]))
+
+
+def test_every_replication_runs_every_departure_draw_equally_often():
+    for n_draws in (1, 2, 5):
+        for q in (1, 2, 3):
+            runs = [supply.iteration_draw(k, r, n_draws) for k in range(n_draws * 3) for r in range(q)]
+            assert sorted(set(runs)) == list(range(n_draws))
+            assert len({runs.count(j) for j in range(n_draws)}) == 1  # balanced over n_draws iterations
+    assert [supply.iteration_draw(k, 1, 5) for k in range(3)] == [1, 2, 3]  # pairs of one iteration differ
+    with pytest.raises(ValueError, match="n_draws"):
+        supply.iteration_draw(0, 0, 0)

@@ -76,3 +76,27 @@ def test_departures_follow_the_hourly_counts_on_the_counted_links(prefect_harnes
     # counts'. Only a little at the small preset (0.081 against 0.085): most of its paths have one or two
     # probes, whose weights a path's fixed total normalises away; the demo twin moves more (benchmarks).
     assert errors[True] < 0.97 * errors[False], errors
+
+
+def test_departure_draws_are_route_files_of_the_same_vehicles_that_sumo_runs(
+        prefect_harness, small_twin, small_twin_config):
+    from calibration.scenario import read_route_vehicles
+    from flows.demand import estimate_demand
+
+    config = small_twin_config.model_copy(
+        update={"departures": small_twin_config.departures.model_copy(update={"draws": 3})})
+    out = estimate_demand(config)
+    draws = out.route_draws()
+    assert [p.name for p in draws] == ["demand.draw1.rou.xml", "demand.draw2.rou.xml"]
+    first = read_route_vehicles(out.demand["routes"])
+    for path in draws:
+        other = read_route_vehicles(path)
+        assert len(other) == len(first)
+        assert sorted(map(tuple, other["edges"])) == sorted(map(tuple, first["edges"]))  # the same routes
+        probes = [f[f["vehicle_id"].str.startswith("probe_")].set_index("vehicle_id")["depart_s"].sort_index()
+                  for f in (first, other)]
+        pd.testing.assert_series_equal(*probes)  # the tagged probes keep their observed departures
+        assert not first["depart_s"].sort_values().reset_index(drop=True).equals(
+            other["depart_s"].sort_values().reset_index(drop=True))
+    sim = run_simulation(out.network, [draws[-1]], record_routes=False)
+    assert sim.summary["loaded"] == len(first) and sim.throughput > 0.98
