@@ -144,14 +144,15 @@ class DeparturesConfig(_Section):
         20, ge=1, description="a counted link's probe entries in an interval before its profile is read")
     max_factor: float = Field(2.0, ge=1, description="a window's weight is clipped to [1/max_factor, max_factor]")
     jitter_s: float = Field(300.0, ge=0, description="each drawn departure moves by up to this, s")
-    # Near capacity which vehicle leaves when moves a peak's queue: on the jam twin's draw 3
-    # five draws of one demand gave the calibrated θ's AM time loss −4 % to +14 % of the
-    # truth's, the true θ's +5 % to +38 % (one SUMO seed). SPSA fitted to one draw fits its
-    # chance bunching; the probes' days average over it.
+    # One reference day is one realisation: jam draw 3's had a PM 14 % lighter than the
+    # truth's ten-day mean, and its calibrated PM came out 22 % short of that mean. Near
+    # capacity which vehicle leaves when moves a queue too: five departure draws of one
+    # demand gave the calibrated θ's AM −12 % to +16 % (benchmarks.md, "Departure draws").
     draws: int = Field(
-        1, ge=1, le=20, description="realisations of the weekday's departure times (the same vehicles and routes); "
-                                    "SPSA's ± pairs and the final candidates' runs take them in turn, so the loss "
-                                    "averages over which vehicle leaves when; the scenario is the first")
+        1, ge=1, le=20, description="the weekday drawn this many times: draw j replays the j-th probe day's trips "
+                                    "as its tagged vehicles (the reference day first) and draws the other "
+                                    "vehicles' departures anew; SPSA's ± pairs and the final candidates' runs take "
+                                    "them in turn, each scored on its own day's probes; the scenario is the first")
 
 
 class ScreeningConfig(_Section):

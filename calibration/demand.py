@@ -29,6 +29,19 @@ def probe_vehicle_id(trip_id: str) -> str:
     return f"{PROBE_PREFIX}{trip_id}"
 
 
+def probe_days(trips: pd.DataFrame) -> list:
+    """Return the days of the probe trips, the reference day (the most trips) first, then by trips and date.
+
+    Draw j of the weekday (``departures.draws``) replays day ``probe_days(...)[j]``'s probes.
+    """
+    counts = trips["date"].value_counts()
+    if not len(counts):
+        return []
+    first = counts.idxmax()  # as build_demand picks it
+    others = sorted((d for d in counts.index if d != first), key=lambda d: (-counts[d], str(d)))
+    return [first, *others]
+
+
 def departure_draw_seed(seed: int, j: int) -> int:
     """Return the random seed of departure draw ``j`` of a run with ``seed``; draw 0 is the run's own.
 

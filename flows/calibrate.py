@@ -56,6 +56,10 @@ def calibration_stages(config: RunConfig) -> RunManifest:
     # Every tagged trip is scored, the ones below the speed rule (the queues) flagged.
     slow_ids = demand.cleaned.slow["trip_id"].tolist() if demand.cleaned.slow is not None else []
     observed = supply.write_observed_task(demand.weekday, demand.counted.trips, out / "supply", slow_ids)
+    # each further draw of the weekday is scored on its own day's tagged probes
+    draws = [([routes_j], supply.write_observed_task(weekday_j, demand.counted.trips,
+                                                     out / "supply" / "draws" / f"draw{j}", slow_ids))
+             for j, (weekday_j, routes_j) in enumerate(zip(demand.draws, demand.files.route_draws(), strict=True), 1)]
     supply_config, measured = supply.plan_supply(config.supply, demand.speeds)
     screening = None
     screening_files: dict[str, Path] = {}
@@ -70,8 +74,7 @@ def calibration_stages(config: RunConfig) -> RunManifest:
     with evaluations_on(_evaluation_runner(config)):
         spsa = calibrate_supply.fn(sim_net, [routes], observed, supply_config, config.simulation, config.seed,
                                    fixed=measured, intervals_s=config.intervals_s,
-                                   score_slow=config.cleaning.score_slow_trips,
-                                   route_draws=[[p] for p in demand.files.route_draws()])
+                                   score_slow=config.cleaning.score_slow_trips, draws=draws)
     supply_files = {**screening_files, **supply.write_supply(spsa, out / "supply", measured)}
     # Stage 10: the calibrated model beside the paper's two baselines (and the floors, for a twin's truth_dir).
     upsampled = evaluation.build_baseline_demand(demand.counted.trips, config.intervals_s,

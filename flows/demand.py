@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from prefect import flow
@@ -10,7 +10,7 @@ from prefect import flow
 from calibration.assignment import IntervalSystem
 from calibration.cleaning import CleaningResult
 from calibration.config import RunConfig
-from calibration.demand import Demand, departure_draw_seed
+from calibration.demand import Demand, departure_draw_seed, probe_days
 from calibration.flow_estimation import FlowEstimate
 from calibration.network import Network
 from calibration.network_update import SpeedUpdate
@@ -69,6 +69,8 @@ class DemandStages:
         The drawn full-scale weekday demand.
     speeds
         The free-flow speed limits from the probes.
+    draws
+        The weekday's further draws (``departures.draws``), each with another day's probes tagged.
     """
 
     files: DemandFiles
@@ -80,6 +82,7 @@ class DemandStages:
     estimates: list[FlowEstimate]
     weekday: Demand
     speeds: SpeedUpdate
+    draws: list[Demand] = field(default_factory=list)
 
     @property
     def first_main_system(self) -> IntervalSystem:
@@ -105,15 +108,16 @@ def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, co
     weekday = demand.build_demand(systems, estimates, path_set, counted, counts, config.intervals_s,
                                   config.departures, config.seed)
     demand_files = demand.write_demand(weekday, estimates, systems, out / "demand")
-    # The same vehicles and routes with their departures drawn anew, for SPSA to average over.
+    # The weekday again with another day's probes tagged and the departures drawn anew, for SPSA to average over.
+    days = probe_days(counted.trips)
     draws = [demand.build_demand(systems, estimates, path_set, counted, counts, config.intervals_s,
-                                 config.departures, departure_draw_seed(config.seed, j))
+                                 config.departures, departure_draw_seed(config.seed, j), days[j % len(days)])
              for j in range(1, config.departures.draws)]
     if draws:
         demand_files = {**demand_files, **demand.write_departure_draws(draws, out / "demand" / "draws")}
     return DemandStages(files=DemandFiles(network=sim_net, zones=zone_files, demand=demand_files),
                         cleaned=cleaned, counted=counted, penetration_rates=rates, path_set=path_set,
-                        systems=systems, estimates=estimates, weekday=weekday, speeds=speeds)
+                        systems=systems, estimates=estimates, weekday=weekday, speeds=speeds, draws=draws)
 
 
 @flow(name="trajcal-demand", log_prints=True)

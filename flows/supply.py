@@ -23,14 +23,15 @@ def calibrate_supply(
     config: SupplyConfig = SupplyConfig(), simulation: SimulationConfig = SimulationConfig(),
     seed: int = 0, fixed: dict | None = None, resume_from: SPSAResult | None = None,
     intervals_s: list[tuple[float, float]] | None = None, score_slow: bool = True,
-    route_draws: list[list[Path]] | None = None,
+    draws: list[tuple[list[Path], Path]] | None = None,
 ) -> SPSAResult:
     """Return the SPSA result of calibrating ``config.parameters`` against observed trip times.
 
     ``intervals_s`` are the run's time-of-day intervals, for the loss's interval-mean term;
     ``score_slow`` False leaves the tagged trips below the speed rule out of the loss (the paper's rule).
-    ``route_draws`` are the route files of the demand's further departure draws: the ± pairs
-    and the final candidates' runs take ``route_files`` and them in turn.
+    ``draws`` are the route files and observed file of each further draw of the weekday
+    (``departures.draws``): the ± pairs and the final candidates' runs take the first
+    (``route_files``, ``observed_file``) and them in turn.
     With ``config.verify_replications`` > 0 the result's ``calibrated`` point is the final
     candidate that re-simulated best (``calibration.spsa.final_candidates``).
     """
@@ -41,7 +42,7 @@ def calibrate_supply(
     evaluate_batch = supply.batch_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, first_k=len(resume_from.history) if resume_from is not None else 0,
-        terms=terms, own_replication_seeds=config.replication_seeds == "own", route_draws=route_draws or ())
+        terms=terms, own_replication_seeds=config.replication_seeds == "own", draws=draws or ())
     progress = supply.progress_reporter(config.max_iter, problem.names, tol=config.tol, patience=config.patience)
     result = spsa_minimize(
         evaluate_batch, problem.x0, names=problem.names, a=config.a, c=config.c, q=config.replications,
@@ -59,7 +60,7 @@ def calibrate_supply(
     losses = supply.verify_candidates(
         problem, candidates, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, replications=config.verify_replications, terms=terms,
-        route_draws=route_draws or ())
+        draws=draws or ())
     return with_verification(result, candidates, losses)
 
 

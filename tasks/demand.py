@@ -210,8 +210,11 @@ def estimate_flows(system: assignment.IntervalSystem, config: FlowConfig) -> flo
 @task(cache_policy=CONTENT_INPUTS, persist_result=True)
 def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_estimation.FlowEstimate],
                  path_set: paths.PathSet, cleaned: cleaning.CleaningResult, counts: pd.DataFrame,
-                 intervals_s: list[tuple[float, float]], config: DeparturesConfig, seed: int) -> demand.Demand:
-    """Return the weekday's whole vehicles with departure times, plus the tagged probes.
+                 intervals_s: list[tuple[float, float]], config: DeparturesConfig, seed: int,
+                 reference_date: object | None = None) -> demand.Demand:
+    """Return the weekday's whole vehicles with departure times, plus the tagged probes of ``reference_date``.
+
+    ``reference_date`` None: the day with the most probe trips.
 
     Departures follow the probes', each weighted for the trips cleaning dropped in its
     half hour (``CleaningResult.departure_weights``) and, with ``config.follow_counts``,
@@ -240,7 +243,7 @@ def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_
                     *(np.quantile(per_trip[moved], [0.05, 0.95]) if moved.any() else (1.0, 1.0)))
     with_paths = trips.assign(path_id=trips["trip_id"].map(path_set.trip_path), weight=weight)
     result = demand.build_demand(path_vehicles, path_set.paths, with_paths, intervals_s=intervals_s,
-                                 jitter_s=config.jitter_s, seed=seed)
+                                 reference_date=reference_date, jitter_s=config.jitter_s, seed=seed)
     logger.info("demand: %d vehicles, %d of them tagged probe trips of %s",
                 len(result.vehicles), int(result.vehicles["is_probe"].sum()), result.reference_date)
     return result

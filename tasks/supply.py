@@ -64,19 +64,20 @@ def write_observed(probe_trips: pd.DataFrame, out_file: Path) -> Path:
 
 def _submitter(
     problem: supply.SupplyProblem, net_file: Path, route_files: Sequence[Path], observed_file: Path,
-    simulation: SimulationConfig, terms: supply.LossTerms, route_draws: Sequence[Sequence[Path]] = (),
+    simulation: SimulationConfig, terms: supply.LossTerms, draws: Sequence[tuple[Sequence[Path], Path]] = (),
 ) -> Callable[..., PrefectFuture]:
     """Return ``submit(u, seed, label, draw=0)``: one `evaluate_theta` run of point u, the rest of its inputs fixed.
 
-    Draw 0 runs ``route_files``, draw j ≥ 1 ``route_draws[j - 1]`` (modulo their number):
-    the same demand with its departures drawn anew.
+    Draw 0 runs ``route_files`` scored on ``observed_file``, draw j ≥ 1 the route files and
+    observed file of ``draws[j - 1]`` (modulo their number): the weekday drawn again.
     """
     version = sumo_version()
-    draws = [[Path(p) for p in files] for files in (route_files, *route_draws)]
+    runs = [([Path(p) for p in files], Path(observed)) for files, observed in ((route_files, observed_file), *draws)]
 
     def submit(u: np.ndarray, seed: int, label: str, draw: int = 0) -> PrefectFuture:
-        return evaluate_theta.submit(problem.values(u), Path(net_file), draws[draw % len(draws)], Path(observed_file),
-                                     seed, simulation, version, label=label, terms=terms)
+        files, observed = runs[draw % len(runs)]
+        return evaluate_theta.submit(problem.values(u), Path(net_file), files, observed, seed, simulation, version,
+                                     label=label, terms=terms)
 
     return submit
 
@@ -85,7 +86,7 @@ def batch_evaluator(
     problem: supply.SupplyProblem, *, net_file: Path, route_files: Sequence[Path],
     observed_file: Path, seed: int, simulation: SimulationConfig,
     terms: supply.LossTerms = supply.MSE_ALONE, first_k: int = 0, own_replication_seeds: bool = False,
-    route_draws: Sequence[Sequence[Path]] = (),
+    draws: Sequence[tuple[Sequence[Path], Path]] = (),
 ) -> Callable[[list[np.ndarray]], list[Evaluation]]:
     """Return SPSA's batch function: submit all 2q points at once, wait for all of them.
 
@@ -93,11 +94,12 @@ def batch_evaluator(
     random numbers within the iteration, a new seed for the next); with
     ``own_replication_seeds`` each ± pair r has its own, ``iteration_seed(seed, k, r)``,
     so that q replications average the gradient over q seeds. ``first_k`` is the first
-    iteration this evaluator serves (a resumed run's count). With ``route_draws`` (further
-    departure draws of the demand) pair r runs draw ``supply.iteration_draw(k, r, n)``.
+    iteration this evaluator serves (a resumed run's count). With ``draws`` (the route files
+    and observed file of each further draw of the weekday) pair r runs draw
+    ``supply.iteration_draw(k, r, n)``.
     """
-    submit = _submitter(problem, net_file, route_files, observed_file, simulation, terms, route_draws)
-    n_draws = 1 + len(route_draws)
+    submit = _submitter(problem, net_file, route_files, observed_file, simulation, terms, draws)
+    n_draws = 1 + len(draws)
     calls = {"k": first_k}
 
     def evaluate_batch(points: list[np.ndarray]) -> list[Evaluation]:
@@ -117,13 +119,14 @@ def batch_evaluator(
 def verify_candidates(
     problem: supply.SupplyProblem, candidates: dict[str, np.ndarray], *, net_file: Path,
     route_files: Sequence[Path], observed_file: Path, seed: int, simulation: SimulationConfig,
-    replications: int, terms: supply.LossTerms = supply.MSE_ALONE, route_draws: Sequence[Sequence[Path]] = (),
+    replications: int, terms: supply.LossTerms = supply.MSE_ALONE,
+    draws: Sequence[tuple[Sequence[Path], Path]] = (),
 ) -> dict[str, list[float]]:
     """Return each candidate's losses over ``replications`` fresh SUMO seeds, all runs submitted at once.
 
-    Replication r of every candidate runs departure draw r (of ``route_files`` and ``route_draws``, in turn).
+    Replication r of every candidate runs draw r of the weekday (the first, then ``draws``, in turn).
     """
-    submit = _submitter(problem, net_file, route_files, observed_file, simulation, terms, route_draws)
+    submit = _submitter(problem, net_file, route_files, observed_file, simulation, terms, draws)
     submitted_at = time.time()
     futures = {name: [submit(u, supply.verification_seed(seed, r), f"verify-{name.replace(' ', '-')}-{r}", draw=r)
                       for r in range(replications)]

@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from calibration.demand import build_demand, departure_draw_seed
+from calibration.demand import build_demand, departure_draw_seed, probe_days
 
 H = 3600.0
 INTERVALS = [(0.0, 7 * H), (7 * H, 10 * H)]
@@ -74,3 +74,11 @@ def test_a_departure_draw_keeps_the_vehicles_and_probes_and_draws_the_times_anew
         assert not np.allclose(*background)
     with pytest.raises(ValueError, match="numbered from 0"):
         departure_draw_seed(3, -1)
+
+
+def test_probe_days_start_with_the_reference_day_then_by_trips():
+    trips = pd.DataFrame({"date": ["d3", "d1", "d1", "d2", "d2", "d2", "d4"]})
+    assert probe_days(trips) == ["d2", "d1", "d3", "d4"]
+    vehicles = build_demand(VEHICLES.assign(vehicles=10), PATHS, probes(), intervals_s=INTERVALS, seed=0)
+    assert vehicles.reference_date == probe_days(probes())[0]  # build_demand's own choice
+    assert probe_days(trips.iloc[:0]) == []

@@ -20,6 +20,8 @@ import pandas as pd
 import pytest
 import yaml
 
+from calibration.scenario import read_route_vehicles
+
 pytestmark = pytest.mark.sumo
 
 TRAJCAL = [sys.executable, "-m", "flows.cli"]
@@ -124,6 +126,12 @@ def _check_outputs(run: Path, log: str) -> None:
     assert lines.crs.to_epsg() == 4326 and (lines.geom_type == "LineString").all()
     assert list(lines["edge_id"]) == list(calibrated_edges["edge_id"])
     assert (run / "scenario" / "scenario.sumocfg").exists()
+    # the weekday's second draw (departures.draws: 2) tags the other day's probes and is scored on them
+    draw1 = read_route_vehicles(run / "demand" / "draws" / "demand.draw1.rou.xml")
+    observed = [pd.read_parquet(run / "supply" / sub / "observed_travel_times.parquet")["vehicle_id"]
+                for sub in (".", "draws/draw1")]
+    assert len(observed[1]) > 50 and observed[1].isin(set(draw1["vehicle_id"])).all()
+    assert not set(observed[0]) & set(observed[1])
     # speed_factor and its spread are measured from the probes, not calibrated, and the scenario drives with them
     supply_result = json.loads((run / "supply" / "calibrated_parameters.json").read_text())
     assert supply_result["measured"] == ["meso_minor_penalty", "speed_dev", "speed_factor"]
@@ -183,6 +191,8 @@ def twin_config(tmp_path_factory) -> Path:
     # one replication keeps the test short (two, at their own seeds: tests/flows/test_supply.py)
     assert raw["supply"]["speed_dev_from_probes"] and raw["supply"]["minor_penalty_from_probes"]
     raw["supply"]["replications"] = 1
+    # two draws of the weekday: SPSA's iterations alternate between the reference day and the next (resumed too)
+    raw["departures"]["draws"] = 2
     config.write_text(yaml.safe_dump(raw))
     return config
 

@@ -78,8 +78,9 @@ def test_departures_follow_the_hourly_counts_on_the_counted_links(prefect_harnes
     assert errors[True] < 0.97 * errors[False], errors
 
 
-def test_departure_draws_are_route_files_of_the_same_vehicles_that_sumo_runs(
+def test_each_draw_of_the_weekday_tags_another_days_probes_and_sumo_runs_it(
         prefect_harness, small_twin, small_twin_config):
+    from calibration.demand import probe_days
     from calibration.scenario import read_route_vehicles
     from flows.demand import estimate_demand
 
@@ -88,15 +89,20 @@ def test_departure_draws_are_route_files_of_the_same_vehicles_that_sumo_runs(
     out = estimate_demand(config)
     draws = out.route_draws()
     assert [p.name for p in draws] == ["demand.draw1.rou.xml", "demand.draw2.rou.xml"]
+    trips = pd.read_parquet(small_twin / "input" / "trips.parquet")
+    days = probe_days(trips)
     first = read_route_vehicles(out.demand["routes"])
-    for path in draws:
+    tagged = [set(first.loc[first["vehicle_id"].str.startswith("probe_"), "vehicle_id"])]
+    for j, path in enumerate(draws, start=1):
         other = read_route_vehicles(path)
-        assert len(other) == len(first)
-        assert sorted(map(tuple, other["edges"])) == sorted(map(tuple, first["edges"]))  # the same routes
-        probes = [f[f["vehicle_id"].str.startswith("probe_")].set_index("vehicle_id")["depart_s"].sort_index()
-                  for f in (first, other)]
-        pd.testing.assert_series_equal(*probes)  # the tagged probes keep their observed departures
-        assert not first["depart_s"].sort_values().reset_index(drop=True).equals(
-            other["depart_s"].sort_values().reset_index(drop=True))
+        # the QP's vehicles again (a day's probes stand in for some of them)
+        assert abs(len(other) / len(first) - 1) < 0.02
+        probes = other[other["vehicle_id"].str.startswith("probe_")]
+        day = trips[trips["date"] == days[j % len(days)]].set_index("trip_id")
+        ids = probes["vehicle_id"].str.removeprefix("probe_")
+        assert len(probes) > 100 and ids.isin(day.index).all()  # draw j replays day j's probes ...
+        assert probes["depart_s"].to_numpy() == pytest.approx(day.loc[ids, "depart_s"].to_numpy(), abs=0.01)
+        tagged.append(set(probes["vehicle_id"]))
+    assert not tagged[0] & tagged[1] and not tagged[1] & tagged[2]  # ... each another day's
     sim = run_simulation(out.network, [draws[-1]], record_routes=False)
-    assert sim.summary["loaded"] == len(first) and sim.throughput > 0.98
+    assert sim.summary["loaded"] == len(read_route_vehicles(draws[-1])) and sim.throughput > 0.98

@@ -168,7 +168,7 @@ def test_replications_share_the_iterations_seed_or_have_their_own(prefect_harnes
         assert first != second
 
 
-def test_replications_run_the_departure_draws_in_turn(prefect_harness, adlershof_file, supply_case,
+def test_replications_run_the_draws_of_the_weekday_in_turn(prefect_harness, adlershof_file, supply_case,
                                                       route_file_factory, tmp_path):
     # Shared seeds: without draws both pairs are the same runs (the test above); on another draw they differ.
     routes, obs_file = supply_case
@@ -177,9 +177,9 @@ def test_replications_run_the_departure_draws_in_turn(prefect_harness, adlershof
                           gain_replications=1, verify_replications=0, replication_seeds="shared")
     flow = _supply_flow(tmp_path)
     pairs = {}
-    for name, draws in {"same": [[routes]], "other": [[redrawn]]}.items():
+    for name, draws in {"same": [([routes], obs_file)], "other": [([redrawn], obs_file)]}.items():
         (iteration,) = flow(adlershof_file, [routes], obs_file, config, SimulationConfig(), seed=11,
-                            route_draws=draws).history
+                            draws=draws).history
         pairs[name] = [sorted([iteration.loss_plus[r], iteration.loss_minus[r]]) for r in (0, 1)]
     assert pairs["same"][0] == pairs["same"][1]  # draw 1 is draw 0's file: the same runs
     assert pairs["other"][0] == pairs["same"][0]  # pair 0 runs draw 0 ...
