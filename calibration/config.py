@@ -145,9 +145,10 @@ class DeparturesConfig(_Section):
     max_factor: float = Field(2.0, ge=1, description="a window's weight is clipped to [1/max_factor, max_factor]")
     jitter_s: float = Field(300.0, ge=0, description="each drawn departure moves by up to this, s")
     # One reference day is one realisation: jam draw 3's had a PM 14 % lighter than the
-    # truth's ten-day mean, and its calibrated PM came out 22 % short of that mean. Near
-    # capacity which vehicle leaves when moves a queue too: five departure draws of one
-    # demand gave the calibrated θ's AM −12 % to +16 % (benchmarks.md, "Departure draws").
+    # truth's ten-day mean, and its calibrated PM came out 22 % short of that mean. Five
+    # draws were mixed on the three twin draws that miss (MSE 0.79 × the floor against 1.26 ×
+    # on one, 1.41 × against 0.86 × on another): one by default (benchmarks.md, "Draws of the
+    # weekday").
     draws: int = Field(
         1, ge=1, le=20, description="the weekday drawn this many times: draw j replays the j-th probe day's trips "
                                     "as its tagged vehicles (the reference day first) and draws the other "
