@@ -44,6 +44,7 @@ calibrated, and the truth re-simulated), each with the same figures::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -332,10 +333,13 @@ def one_draw(preset: str, probe_seed: int, work: Path, log: Path, supply: dict[s
     return draw
 
 
-def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3) -> dict[str, Any]:
+def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3,
+                 parameters: Path | None = None) -> dict[str, Any]:
     """Return one draw's figures from a calibrated twin (``<twin_dir>/run``): ``runs`` more SUMO runs.
 
     The first run has the run's seed, the others the next ones (see `measure_scenario`).
+    ``parameters``: another run's ``calibrated_parameters.json`` to run instead of this
+    run's θ (e.g. the defaults' θ on a variant's draws of the weekday, side by side).
     """
     run = twin_dir / "run"
     scenarios = json.loads((run / "metrics.json").read_text())["scenarios"]
@@ -343,11 +347,20 @@ def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3) -> dict[
     intervals_s = _intervals_s(config)
     truth = TwinTruth(twin_dir)
     files = run_files(run)
-    # run r on departure draw r when the run wrote several (departures.draws), each with its vehicles
-    routes = [[files["routes"], *files["route_draws"]][r % (1 + len(files["route_draws"]))] for r in range(runs)]
-    sims = [run_simulation(files["net"], [route_file], parameters=files["parameters"],
+    theta = files["parameters"] if parameters is None else json.loads(Path(parameters).read_text())["parameters"]
+    # run r on draw r of the weekday when the run wrote several (departures.draws), each with its vehicles
+    draws = [files["routes"], *files["route_draws"]]
+    routes = [draws[r % len(draws)] for r in range(runs)]
+    sims = [run_simulation(files["net"], [route_file], parameters=theta,
                            seed=int(config["seed"]) + r, record_routes=True, timeout_s=3600.0)
             for r, route_file in enumerate(routes)]
+    # each run's MSE on its own draw's tagged probes (draw 0: the reference day's)
+    observed_files = [run / "supply" / "observed_travel_times.parquet",
+                      *[run / "supply" / "draws" / f"draw{j}" / "observed_travel_times.parquet"
+                        for j in range(1, len(draws))]]
+    window_s = (intervals_s[1][0], intervals_s[-2][1])
+    mse_by_run = [travel_time_loss(sim, pd.read_parquet(observed_files[r % len(draws)]), window_s=window_s).mse_s2
+                  for r, sim in enumerate(sims)]
     vehicles = {p: read_route_vehicles(p) for p in set(routes)}
     scheduled = [vehicles[p].set_index("vehicle_id")["depart_s"] for p in routes]
     at_limits = [pd.Series(route_time_at_limits_s(vehicles[p]["edges"], truth.edges), index=s.index)
@@ -367,7 +380,10 @@ def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3) -> dict[
     draw = {"probe_seed": probe_seed, **{NAMES[n]: figures(n) for n in NAMES}}
     draw["method"].update({k: measured[k] for k in ("time_loss_error_by_interval", "time_loss_error_by_interval_sumo",
                                                     "geh_all_links_share")})
-    draw["method_detail"] = {**measured, "departure_draws": len({str(p) for p in routes})}
+    draw["method_detail"] = {**measured, "departure_draws": len({str(p) for p in routes}),
+                             "tt_mse_s2_by_run_on_its_draws_probes": mse_by_run}
+    if parameters is not None:
+        draw["method_detail"]["parameters_from"] = str(parameters)
     draw["truth"] = truth.probe_figures((intervals_s[1][0], intervals_s[-2][1]))
     draw["truth"]["day_spread"] = truth_day_spread(truth, intervals_s)
     draw["calibrated"] = calibrated_summary(run)
@@ -385,7 +401,7 @@ def calibrated_summary(run: Path) -> dict[str, Any]:
 
 def measure(args: argparse.Namespace) -> None:
     """Write one draw measured on an already calibrated twin, under ``--label`` in the results."""
-    draw = measure_draw(Path(args.twin), args.probe_seed, runs=args.runs)
+    draw = measure_draw(Path(args.twin), args.probe_seed, runs=args.runs, parameters=args.parameters)
     result = json.loads(args.output.read_text()) if args.output.exists() else {"presets": {}}
     entry = result.setdefault("presets", {}).setdefault(args.label, {"draws": []})
     entry["draws"] = [d for d in entry["draws"] if d.get("probe_seed") != args.probe_seed] + [draw]
@@ -615,6 +631,35 @@ def diagnose(args: argparse.Namespace) -> None:
         Path(args.output).write_text(json.dumps(out, indent=2) + "\n")
 
 
+def scan(args: argparse.Namespace) -> None:
+    """Print and write the loss along one parameter at a run's calibrated θ, on the reference day (SPSA's loss)."""
+    twin_dir = Path(args.twin)
+    run = twin_dir / "run"
+    config = _config(twin_dir)
+    intervals_s = _intervals_s(config)
+    files = run_files(run)
+    observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
+    supply = config.get("supply", {})
+    terms = LossTerms(intervals_s=tuple(intervals_s), interval_mean_weight=float(supply.get("interval_mean_weight", 0)),
+                      distribution_weight=float(supply.get("distribution_weight", 0)))
+    out: dict[str, Any] = {"parameter": args.parameter, "calibrated": files["parameters"][args.parameter],
+                           "terms": dataclasses.asdict(terms), "runs": []}
+    for value in args.values:
+        for seed in args.seeds:
+            sim = run_simulation(files["net"], [files["routes"]], parameters={**files["parameters"],
+                                                                              args.parameter: value},
+                                 seed=seed, record_routes=True, timeout_s=3600.0)
+            loss = travel_time_loss(sim, observed, window_s=(intervals_s[1][0], intervals_s[-2][1]), terms=terms)
+            out["runs"].append({"value": value, "seed": seed, "loss_s2": loss.loss_s2, "mse_s2": loss.mse_s2,
+                                "interval_bias_s2": loss.interval_bias_s2, "distribution_s2": loss.distribution_s2})
+            print(f"{args.parameter} {value}, seed {seed}: L {loss.loss_s2:,.0f} s², MSE {loss.mse_s2:,.0f} s²",
+                  flush=True)
+    means = pd.DataFrame(out["runs"]).groupby("value")["loss_s2"].agg(["mean", "min", "max"])
+    print(means.round(0).to_string())
+    if args.output:
+        _write_json(Path(args.output), out)
+
+
 def with_trucks(routes: Path, truth_meta: dict[str, Any], share: float, out: Path, seed: int = 0) -> Path:
     """Write ``routes`` with ``share`` of its vehicles that are no probes made the truth's trucks; return ``out``.
 
@@ -698,11 +743,19 @@ def main() -> None:
     m.add_argument("--label", default="demo")
     m.add_argument("--runs", type=int, default=3)
     m.add_argument("--note", default="")
+    m.add_argument("--parameters", type=Path, default=None,
+                   help="another run's supply/calibrated_parameters.json to measure instead of this run's θ")
     m.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
     s = sub.add_parser("spread", help="the truth's own day-to-day spread of the time loss (one twin)")
     s.add_argument("--twin", type=Path, required=True)
     s.add_argument("--label", default="demo")
     s.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
+    n = sub.add_parser("scan", help="the loss along one parameter at a run's calibrated θ")
+    n.add_argument("--twin", type=Path, required=True)
+    n.add_argument("--parameter", required=True)
+    n.add_argument("--values", nargs="+", type=float, required=True)
+    n.add_argument("--seeds", nargs="+", type=int, default=[101, 102])
+    n.add_argument("--output", type=Path, default=None)
     c = sub.add_parser("combine", help="one results file from several")
     c.add_argument("parts", nargs="+", type=Path)
     c.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
@@ -711,6 +764,8 @@ def main() -> None:
         diagnose(args)
     elif args.command == "combine":
         combine(args)
+    elif args.command == "scan":
+        scan(args)
     elif args.command == "spread":
         spread(args)
     elif args.command == "measure":
