@@ -254,7 +254,7 @@ def measure_scenario(sims: list[SimulationResult], scheduled: pd.Series | list[p
     """Return time loss per main interval against the truth's, and GEH on all link-hours 7-22 h.
 
     ``sims`` are runs of one scenario on different seeds (and, when the run wrote several,
-    departure draws: then ``scheduled`` and ``at_limits_s`` are lists, one per run). The
+    draws of the weekday: then ``scheduled`` and ``at_limits_s`` are lists, one per run). The
     model's figure is their mean, as the truth's is its mean over the twin's days (the
     typical weekday both stand for): one run alone adds its seed's noise (which queue broke
     down when) to the error. Each run's own errors are kept beside it (``..._by_seed``), GEH

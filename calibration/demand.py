@@ -43,7 +43,7 @@ def probe_days(trips: pd.DataFrame) -> list:
 
 
 def departure_draw_seed(seed: int, j: int) -> int:
-    """Return the random seed of departure draw ``j`` of a run with ``seed``; draw 0 is the run's own.
+    """Return the seed of the departures of draw ``j`` of the weekday, of a run with ``seed``.
 
     Draw 0 keeps ``seed``, so one draw (``departures.draws: 1``) writes the route file it always did.
     """

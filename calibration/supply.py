@@ -132,7 +132,7 @@ def iteration_seed(seed: int, k: int, r: int = 0) -> int:
 
 
 def iteration_draw(k: int, r: int, n_draws: int) -> int:
-    """Return the departure draw that SPSA iteration ``k``'s replication ``r`` runs on, of ``n_draws``.
+    """Return the draw of the weekday that SPSA iteration ``k``'s replication ``r`` runs on, of ``n_draws``.
 
     The + and − runs of a pair share it (as they share their seed). Draw ``(k + r) mod n``:
     over ``n_draws`` iterations every draw is run equally often by every replication, and a

@@ -31,7 +31,7 @@ class DemandFiles:
         ``taz`` (SUMO), ``geoparquet``, ``geojson`` (QGIS), ``edges`` (edge → zone table).
     demand
         ``routes`` (the SUMO route file), ``vehicles`` and ``path_flow`` (tables), and
-        ``routes_draw<j>`` for each further departure draw (``departures.draws``).
+        ``routes_draw<j>`` for each further draw of the weekday (``departures.draws``).
     """
 
     network: Path
@@ -39,7 +39,7 @@ class DemandFiles:
     demand: dict[str, Path]
 
     def route_draws(self) -> list[Path]:
-        """Return the route files of the further departure draws, draw 1 first (none with one draw)."""
+        """Return the route files of the weekday's further draws, draw 1 first (none with one draw)."""
         draws = {int(key.removeprefix("routes_draw")): path for key, path in self.demand.items()
                  if key.startswith("routes_draw")}
         return [draws[j] for j in sorted(draws)]

@@ -251,7 +251,7 @@ def build_demand(systems: list[assignment.IntervalSystem], estimates: list[flow_
 
 @writer()
 def write_departure_draws(draws: list[demand.Demand], out_dir: Path) -> dict[str, Path]:
-    """Write the demand's further departure draws as route files ``routes_draw<j>`` (j from 1)."""
+    """Write the weekday's further draws (each another day's probes tagged) as route files ``routes_draw<j>``, j ≥ 1."""
     return {f"routes_draw{j}": demand.write_route_file(d, out_dir / f"demand.draw{j}.rou.xml")
             for j, d in enumerate(draws, start=1)}
 
