@@ -244,17 +244,21 @@ def run_files(run: Path) -> dict[str, Any]:
         net = run / "network" / "network.net.xml"
     draws = sorted((run / "demand" / "draws").glob("demand.draw*.rou.xml"),
                    key=lambda p: int(p.name.removeprefix("demand.draw").removesuffix(".rou.xml")))
+    # each draw's tagged probes: draw 0 the reference day's, draw j ≥ 1 under supply/draws/draw<j>
+    observed = [run / "supply" / "observed_travel_times.parquet",
+                *[run / "supply" / "draws" / f"draw{j}" / "observed_travel_times.parquet"
+                  for j in range(1, len(draws) + 1)]]
     return {"net": net, "routes": run / "demand" / "demand.rou.xml", "parameters": answer.get("parameters"),
-            "measured": answer.get("measured", []), "route_draws": draws}
+            "measured": answer.get("measured", []), "route_draws": draws, "observed": observed}
 
 
-def measure_scenario(sims: list[SimulationResult], scheduled: pd.Series | list[pd.Series],
-                     at_limits_s: pd.Series | list[pd.Series], truth: TwinTruth,
-                     intervals_s: list[tuple[float, float]], reference_day: int | None = None) -> dict[str, Any]:
+def measure_scenario(sims: list[SimulationResult], scheduled: list[pd.Series], at_limits_s: list[pd.Series],
+                     truth: TwinTruth, intervals_s: list[tuple[float, float]],
+                     reference_day: int | None = None) -> dict[str, Any]:
     """Return time loss per main interval against the truth's, and GEH on all link-hours 7-22 h.
 
     ``sims`` are runs of one scenario on different seeds (and, when the run wrote several,
-    draws of the weekday: then ``scheduled`` and ``at_limits_s`` are lists, one per run). The
+    draws of the weekday); ``scheduled`` and ``at_limits_s`` are each run's vehicles'. The
     model's figure is their mean, as the truth's is its mean over the twin's days (the
     typical weekday both stand for): one run alone adds its seed's noise (which queue broke
     down when) to the error. Each run's own errors are kept beside it (``..._by_seed``), GEH
@@ -263,10 +267,8 @@ def measure_scenario(sims: list[SimulationResult], scheduled: pd.Series | list[p
     """
     main = list(range(1, len(intervals_s) - 1))
     labels = interval_labels(intervals_s)
-    schedules = scheduled if isinstance(scheduled, list) else [scheduled] * len(sims)
-    limits = at_limits_s if isinstance(at_limits_s, list) else [at_limits_s] * len(sims)
     tables = [sim_time_loss(sim, sched, at, intervals_s)
-              for sim, sched, at in zip(sims, schedules, limits, strict=True)]
+              for sim, sched, at in zip(sims, scheduled, at_limits_s, strict=True)]
     ours = sum(t[["time_loss_s", "limit_loss_s", "depart_delay_s"]] for t in tables) / len(tables)
     true = truth_time_loss(truth, intervals_s)
     main_s = [intervals_s[k] for k in main]
@@ -355,18 +357,15 @@ def measure_draw(twin_dir: Path, probe_seed: int | None, runs: int = 3,
                            seed=int(config["seed"]) + r, record_routes=True, timeout_s=3600.0)
             for r, route_file in enumerate(routes)]
     # each run's MSE on its own draw's tagged probes (draw 0: the reference day's)
-    observed_files = [run / "supply" / "observed_travel_times.parquet",
-                      *[run / "supply" / "draws" / f"draw{j}" / "observed_travel_times.parquet"
-                        for j in range(1, len(draws))]]
+    observed_by_draw = [pd.read_parquet(p) for p in files["observed"]]
     window_s = (intervals_s[1][0], intervals_s[-2][1])
-    mse_by_run = [travel_time_loss(sim, pd.read_parquet(observed_files[r % len(draws)]), window_s=window_s).mse_s2
+    mse_by_run = [travel_time_loss(sim, observed_by_draw[r % len(draws)], window_s=window_s).mse_s2
                   for r, sim in enumerate(sims)]
     vehicles = {p: read_route_vehicles(p) for p in set(routes)}
     scheduled = [vehicles[p].set_index("vehicle_id")["depart_s"] for p in routes]
     at_limits = [pd.Series(route_time_at_limits_s(vehicles[p]["edges"], truth.edges), index=s.index)
                  for p, s in zip(routes, scheduled, strict=True)]
-    observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
-    day = floor_case(truth.truth_dir, observed).day
+    day = floor_case(truth.truth_dir, observed_by_draw[0]).day
     measured = measure_scenario(sims, scheduled, at_limits, truth, intervals_s, reference_day=day)
 
     def figures(name: str) -> dict[str, Any]:
@@ -574,7 +573,7 @@ def diagnose(args: argparse.Namespace) -> None:
     if args.truck_share:
         files["routes"] = with_trucks(files["routes"], truth.meta, args.truck_share,
                                       Path(tempfile.mkdtemp(prefix="trucks-")) / "demand.rou.xml")
-    observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
+    observed = pd.read_parquet(files["observed"][0])
     floor = floor_case(truth.truth_dir, observed)
     vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
     method_sched = vehicles.set_index("vehicle_id")["depart_s"]
@@ -605,7 +604,7 @@ def diagnose(args: argparse.Namespace) -> None:
         # unit weights: the two extra terms as they are, to read what λ or ν would favour
         loss = travel_time_loss(sim, obs, window_s=window_s, terms=LossTerms(
             intervals_s=tuple(intervals_s), interval_mean_weight=1.0, distribution_weight=1.0))
-        measured = measure_scenario([sim], sched, at_limits, truth, intervals_s, reference_day=floor.day)
+        measured = measure_scenario([sim], [sched], [at_limits], truth, intervals_s, reference_day=floor.day)
         tagged = sim.trips[sim.trips["vehicle_id"].isin(set(obs["vehicle_id"]))]
         start_s = tagged["vehicle_id"].map(sched)
         errors = (trip_time_s(tagged.set_index("vehicle_id")).reindex(obs["vehicle_id"]).to_numpy(float)
@@ -638,7 +637,7 @@ def scan(args: argparse.Namespace) -> None:
     config = _config(twin_dir)
     intervals_s = _intervals_s(config)
     files = run_files(run)
-    observed = pd.read_parquet(run / "supply" / "observed_travel_times.parquet")
+    observed = pd.read_parquet(files["observed"][0])
     supply = config.get("supply", {})
     terms = LossTerms(intervals_s=tuple(intervals_s), interval_mean_weight=float(supply.get("interval_mean_weight", 0)),
                       distribution_weight=float(supply.get("distribution_weight", 0)))

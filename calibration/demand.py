@@ -37,7 +37,7 @@ def probe_days(trips: pd.DataFrame) -> list:
     counts = trips["date"].value_counts()
     if not len(counts):
         return []
-    first = counts.idxmax()  # as build_demand picks it
+    first = counts.idxmax()
     others = sorted((d for d in counts.index if d != first), key=lambda d: (-counts[d], str(d)))
     return [first, *others]
 
@@ -156,7 +156,7 @@ def build_demand(
     trips = trips.copy()
     trips["interval"] = interval_by_end(trips["depart_s"].to_numpy(float), intervals_s)
     if reference_date is None:
-        reference_date = trips["date"].value_counts().idxmax()
+        reference_date = probe_days(trips)[0]
     reference = trips[trips["date"] == reference_date] if reference_date is not False else trips.iloc[:0]
     taken = reference.groupby(["interval", "path_id"]).size().rename("taken").reset_index()
 
@@ -230,7 +230,7 @@ def upsample_probes(
     rng = np.random.default_rng(seed)
     n_days = n_days or int(trips["date"].nunique())
     if reference_date is None:
-        reference_date = trips["date"].value_counts().idxmax()
+        reference_date = probe_days(trips)[0]
     intervals = interval_by_end(trips["depart_s"].to_numpy(float), intervals_s)
     factor = 1.0 / (np.asarray(penetration_rates, dtype=float)[intervals] * n_days)
     # stochastic rounding keeps the expected total exact
