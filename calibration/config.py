@@ -301,6 +301,12 @@ class SupplyConfig(_Section):
         5.0, ge=0, description="ν of the loss term ν × mean over main intervals of W2² between the interval's "
                                "simulated and observed trip times (how far the model's queues are from the "
                                "probes' in size, whichever trips met them); 0: off")
+    # The model is of a typical weekday; the reference day's peaks are one day's: on the jam
+    # twin its tagged PM trips took 208 s on average, every probe day's 241 s, the truth's
+    # ten days 242 s (docs/method.md, "SPSA"). The MSE stays on the reference day's trips.
+    interval_targets: Literal["reference_day", "all_days"] = Field(
+        "reference_day", description="whose trip times the λ and ν terms fit in each interval: the tagged trips' "
+                                     "own (reference_day) or every probe day's (all_days, the typical weekday)")
 
     _known = field_validator("parameters")(_known_parameter_names)
 

@@ -210,6 +210,77 @@ def slow_share(observed: pd.DataFrame) -> float:
     return float(observed["slow"].astype(bool).mean()) if "slow" in observed.columns else 0.0
 
 
+#: How many quantiles of an interval's trip times a typical-day target keeps (`IntervalTarget`).
+TARGET_QUANTILES = 200
+
+
+@dataclass(frozen=True)
+class IntervalTarget:
+    """One interval's trip times over every probe day: what the loss's two interval terms fit.
+
+    The model is of a typical weekday, and one day's peak is not typical: on the jam twin
+    the reference day's tagged PM trips took 208 s on average, every probe day's 241 s,
+    the truth's ten days 242 s. The trip-by-trip MSE has to stay on the reference day (its
+    trips are the ones the demand replays); the level and the spread of each interval need not.
+
+    Attributes
+    ----------
+    begin_s, end_s
+        The interval, in seconds since midnight.
+    mean_s
+        Ō_i: the mean trip time of every probe day's trips departing in it.
+    quantiles_s
+        Their trip times at the probability levels (j + 0.5) / m, j = 0 … m − 1.
+    n_trips, n_days
+        How many trips, and on how many days, stand behind them.
+    """
+
+    begin_s: float
+    end_s: float
+    mean_s: float
+    quantiles_s: tuple[float, ...]
+    n_trips: int
+    n_days: int
+
+    def quantiles_at(self, n: int) -> np.ndarray:
+        """Return the target's trip times at n plotting positions (k + 0.5) / n: a sample of n to pair sorted."""
+        m = len(self.quantiles_s)
+        return np.interp((np.arange(n) + 0.5) / n, (np.arange(m) + 0.5) / m, np.asarray(self.quantiles_s, float))
+
+
+def typical_day_targets(
+    probe_trips: pd.DataFrame, intervals_s: Sequence[tuple[float, float]], *, score_slow: bool = True,
+    n_quantiles: int = TARGET_QUANTILES,
+) -> tuple[IntervalTarget, ...]:
+    """Return each interval's `IntervalTarget` from every probe day's trips (``date``, ``depart_s``, ``arrival_s``).
+
+    A trip's time runs from ``depart_s`` (the car ready to leave) to ``arrival_s``, as the
+    tagged trips' ``observed_s`` does. ``score_slow`` False leaves the trips flagged ``slow``
+    out, as the paper's rule leaves them out of the MSE. An interval without trips has no target.
+    """
+    missing = {"date", "depart_s", "arrival_s"} - set(probe_trips.columns)
+    if missing:
+        msg = f"probe trips lack column(s) {sorted(missing)} needed for the typical weekday's interval targets."
+        raise InputError(msg)
+    trips = probe_trips
+    if not score_slow and "slow" in trips.columns:
+        trips = trips[~trips["slow"].fillna(False).astype(bool)]
+    depart_s = trips["depart_s"].to_numpy(float)
+    times_s = (trips["arrival_s"] - trips["depart_s"]).to_numpy(float)
+    dates = trips["date"].to_numpy()
+    levels = (np.arange(n_quantiles) + 0.5) / n_quantiles
+    targets = []
+    for begin_s, end_s in intervals_s:
+        inside = (depart_s >= begin_s) & (depart_s < end_s) & np.isfinite(times_s)
+        if not inside.any():
+            continue
+        targets.append(IntervalTarget(
+            begin_s=float(begin_s), end_s=float(end_s), mean_s=float(times_s[inside].mean()),
+            quantiles_s=tuple(float(q) for q in np.quantile(times_s[inside], levels)),
+            n_trips=int(inside.sum()), n_days=int(pd.unique(dates[inside]).size)))
+    return tuple(targets)
+
+
 @dataclass(frozen=True)
 class LossTerms:
     """What L(θ) adds to the trip MSE, and which trips it scores (see `travel_time_loss`).
@@ -225,22 +296,32 @@ class LossTerms:
         observed trip times.
     score_slow
         Whether the tagged trips below cleaning's speed rule are scored (False: the paper's rule).
+    targets
+        Every probe day's mean and spread of trip times per interval (`typical_day_targets`):
+        the two terms fit them instead of the tagged trips' own, the reference day's. Empty:
+        the reference day's.
     """
 
     intervals_s: tuple[tuple[float, float], ...] = ()
     interval_mean_weight: float = 0.0
     distribution_weight: float = 0.0
     score_slow: bool = True
+    targets: tuple[IntervalTarget, ...] = ()
 
     @classmethod
     def from_config(cls, config: SupplyConfig, intervals_s: Sequence[tuple[float, float]] | None,
-                    score_slow: bool) -> LossTerms:
-        """Return the terms a `SupplyConfig` asks for; without intervals the MSE alone."""
+                    score_slow: bool, targets: Sequence[IntervalTarget] = ()) -> LossTerms:
+        """Return the terms a `SupplyConfig` asks for; without intervals the MSE alone.
+
+        ``targets`` (every probe day's, `typical_day_targets`) are what the two interval
+        terms fit when ``config.interval_targets`` is ``"all_days"``; else they are left out.
+        """
         return cls(
             intervals_s=tuple((float(b), float(e)) for b, e in intervals_s or ()),
             interval_mean_weight=config.interval_mean_weight if intervals_s else 0.0,
             distribution_weight=config.distribution_weight if intervals_s else 0.0,
             score_slow=score_slow,
+            targets=tuple(targets) if intervals_s and config.interval_targets == "all_days" else (),
         )
 
 
@@ -307,6 +388,9 @@ def travel_time_loss(
     distance only its difference in size. The MSE alone rewards a model for removing a
     queue it cannot place exactly.
 
+    With ``terms.targets`` (every probe day's, `typical_day_targets`) both terms take Ō_i and
+    O_i from them instead: the tagged trips' simulated times against the typical weekday's.
+
     ``loss_s2`` = ``mse_s2`` + ``terms.interval_mean_weight`` × ``interval_bias_s2`` +
     ``terms.distribution_weight`` × ``distribution_s2``.
     """
@@ -330,10 +414,21 @@ def travel_time_loss(
     errors = sim_tt - observed_s
     mse_s2 = float(np.mean(errors**2))
     depart_s = obs["depart_s"].to_numpy(float)
-    groups = [inside for begin_s, end_s in terms.intervals_s if begin_s >= window_s[0] and end_s <= window_s[1]
-              if (inside := (depart_s >= begin_s) & (depart_s < end_s)).any()]
-    bias_s2 = float(np.mean([errors[g].mean() ** 2 for g in groups])) if groups else 0.0
-    distribution_s2 = float(np.mean([wasserstein2_s2(sim_tt[g], observed_s[g]) for g in groups])) if groups else 0.0
+    targets = {(t.begin_s, t.end_s): t for t in terms.targets}
+    biases, distances = [], []
+    for begin_s, end_s in terms.intervals_s:
+        inside = (depart_s >= begin_s) & (depart_s < end_s)
+        if begin_s < window_s[0] or end_s > window_s[1] or not inside.any():
+            continue
+        target = targets.get((begin_s, end_s))
+        if target is None:  # the tagged trips' own: the reference day's
+            biases.append(errors[inside].mean() ** 2)
+            distances.append(wasserstein2_s2(sim_tt[inside], observed_s[inside]))
+        else:  # the typical weekday's: every probe day's
+            biases.append((sim_tt[inside].mean() - target.mean_s) ** 2)
+            distances.append(wasserstein2_s2(sim_tt[inside], target.quantiles_at(int(inside.sum()))))
+    bias_s2 = float(np.mean(biases)) if biases else 0.0
+    distribution_s2 = float(np.mean(distances)) if distances else 0.0
     return LossBreakdown(
         mse_s2=mse_s2,
         n_trips=len(obs),

@@ -60,6 +60,10 @@ def calibration_stages(config: RunConfig) -> RunManifest:
     draws = [([routes_j], supply.write_observed_task(weekday_j, demand.counted.trips,
                                                      out / "supply" / "draws" / f"draw{j}", slow_ids))
              for j, (weekday_j, routes_j) in enumerate(zip(demand.draws, demand.files.route_draws(), strict=True), 1)]
+    # every probe day's trip times per interval: the typical weekday (supply.interval_targets)
+    targets = supply.write_interval_targets(demand.counted.trips, config.intervals_s,
+                                            out / "supply" / "interval_targets.csv", slow_ids,
+                                            config.cleaning.score_slow_trips)
     supply_config, measured = supply.plan_supply(config.supply, demand.speeds)
     screening = None
     screening_files: dict[str, Path] = {}
@@ -68,14 +72,15 @@ def calibration_stages(config: RunConfig) -> RunManifest:
         with evaluations_on(_evaluation_runner(config)):
             screening = screen_supply.fn(sim_net, [routes], observed, supply_config, config.simulation, config.seed,
                                          fixed=measured, intervals_s=config.intervals_s,
-                                         score_slow=config.cleaning.score_slow_trips)
+                                         score_slow=config.cleaning.score_slow_trips, targets=targets)
         supply_config, screening_files = supply.apply_screening(supply_config, screening, out / "supply")
     # SPSA's evaluations on the runner the configuration names, as task runs of this flow.
     with evaluations_on(_evaluation_runner(config)):
         spsa = calibrate_supply.fn(sim_net, [routes], observed, supply_config, config.simulation, config.seed,
                                    fixed=measured, intervals_s=config.intervals_s,
-                                   score_slow=config.cleaning.score_slow_trips, draws=draws)
-    supply_files = {**screening_files, **supply.write_supply(spsa, out / "supply", measured)}
+                                   score_slow=config.cleaning.score_slow_trips, draws=draws, targets=targets)
+    supply_files = {**screening_files, **supply.write_supply(spsa, out / "supply", measured),
+                    "interval_targets_csv": out / "supply" / "interval_targets.csv"}
     # Stage 10: the calibrated model beside the paper's two baselines (and the floors, for a twin's truth_dir).
     upsampled = evaluation.build_baseline_demand(demand.counted.trips, config.intervals_s,
                                                  demand.penetration_rates, demand.weekday.reference_date,

@@ -11,7 +11,7 @@ from calibration.config import SimulationConfig, SupplyConfig
 from calibration.parameters import DEFAULT_PARAMETERS, SCREENED_BY_DEFAULT, screening_contexts
 from calibration.screening import ScreeningResult, screen_parameters
 from calibration.spsa import SPSAResult, final_candidates, spsa_minimize, with_verification
-from calibration.supply import LossTerms, SupplyProblem
+from calibration.supply import IntervalTarget, LossTerms, SupplyProblem
 from tasks import supply
 
 
@@ -23,7 +23,7 @@ def calibrate_supply(
     config: SupplyConfig = SupplyConfig(), simulation: SimulationConfig = SimulationConfig(),
     seed: int = 0, fixed: dict | None = None, resume_from: SPSAResult | None = None,
     intervals_s: list[tuple[float, float]] | None = None, score_slow: bool = True,
-    draws: list[tuple[list[Path], Path]] | None = None,
+    draws: list[tuple[list[Path], Path]] | None = None, targets: tuple[IntervalTarget, ...] = (),
 ) -> SPSAResult:
     """Return the SPSA result of calibrating ``config.parameters`` against observed trip times.
 
@@ -31,14 +31,15 @@ def calibrate_supply(
     ``score_slow`` False leaves the tagged trips below the speed rule out of the loss (the paper's rule).
     ``draws`` are the route files and observed file of each further draw of the weekday
     (``departures.draws``): the ± pairs and the final candidates' runs take the first
-    (``route_files``, ``observed_file``) and them in turn.
+    (``route_files``, ``observed_file``) and them in turn. ``targets`` are every probe day's
+    trip times per interval, which the interval terms fit with ``config.interval_targets: all_days``.
     With ``config.verify_replications`` > 0 the result's ``calibrated`` point is the final
     candidate that re-simulated best (``calibration.spsa.final_candidates``).
     """
     # The screening is a step of the calibration flow; called alone with none listed, the paper's seven.
     names = config.parameters if config.parameters is not None else DEFAULT_PARAMETERS
     problem = SupplyProblem(tuple(names), initial=config.initial, fixed=fixed or {})
-    terms = LossTerms.from_config(config, intervals_s, score_slow)
+    terms = LossTerms.from_config(config, intervals_s, score_slow, targets)
     evaluate_batch = supply.batch_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, first_k=len(resume_from.history) if resume_from is not None else 0,
@@ -69,12 +70,12 @@ def screen_supply(
     net_file: Path, route_files: list[Path], observed_file: Path,
     config: SupplyConfig = SupplyConfig(), simulation: SimulationConfig = SimulationConfig(),
     seed: int = 0, fixed: dict | None = None, intervals_s: list[tuple[float, float]] | None = None,
-    score_slow: bool = True,
+    score_slow: bool = True, targets: tuple[IntervalTarget, ...] = (),
 ) -> ScreeningResult:
     """Return the screening of ``config.screening.parameters`` (all when None) from SPSA's start point.
 
-    Every run is SPSA's evaluation with SPSA's loss (the same ``intervals_s`` and
-    ``score_slow`` as :func:`calibrate_supply`), all submitted at once; ``fixed`` are the
+    Every run is SPSA's evaluation with SPSA's loss (the same ``intervals_s``, ``score_slow``
+    and ``targets`` as :func:`calibrate_supply`), all submitted at once; ``fixed`` are the
     parameters fixed by measurement, held at their values. When the probes show queues the
     jam headways are kept whatever their effect (``config.screening.queue_share``).
     """
@@ -83,7 +84,7 @@ def screen_supply(
     problem = SupplyProblem(names, initial=config.initial, fixed=fixed or {})
     evaluate_batch = supply.screening_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file, seed=seed,
-        simulation=simulation, terms=LossTerms.from_config(config, intervals_s, score_slow))
+        simulation=simulation, terms=LossTerms.from_config(config, intervals_s, score_slow, targets))
     keep, keep_reason = supply.screening_keeps(config, names, observed_file)
     return screen_parameters(
         evaluate_batch, problem.x0, names=names, method=screening.method, step=screening.step,

@@ -19,7 +19,8 @@ from prefect.futures import PrefectFuture
 from calibration import io, profiling, report, supply
 from calibration import parameters as param_space
 from calibration.config import SimulationConfig, SupplyConfig
-from calibration.demand import Demand
+from calibration.demand import Demand, probe_days
+from calibration.evaluation import interval_label
 from calibration.network_update import SpeedUpdate
 from calibration.screening import ScreeningResult, kept_for_queues
 from calibration.simulation import sumo_version
@@ -198,6 +199,32 @@ def write_observed_task(weekday: Demand, trips: pd.DataFrame, out_dir: Path,
                           len(probes), int(probes["slow"].sum()),
                           "scored" if len(probes) and probes["slow"].any() else "none")
     return write_observed(probes, out_dir / "observed_travel_times.parquet")
+
+
+@writer(outputs=("out_file",))
+def write_interval_targets(trips: pd.DataFrame, intervals_s: Sequence[tuple[float, float]],
+                           out_file: Path, slow_trip_ids: Sequence[str] = (),
+                           score_slow: bool = True) -> tuple[supply.IntervalTarget, ...]:
+    """Return every probe day's trip times per interval (the typical weekday) and write them as a table.
+
+    ``trips`` are every day's trips to score; the table beside each interval's mean over
+    every day gives the reference day's (the tagged trips' day), to read how typical it is.
+    """
+    trips = trips.assign(slow=trips["trip_id"].isin(set(slow_trip_ids)))
+    targets = supply.typical_day_targets(trips, intervals_s, score_slow=score_slow)
+    reference = trips[trips["date"] == probe_days(trips)[0]] if len(trips) else trips
+    own = {(t.begin_s, t.end_s): t for t in supply.typical_day_targets(reference, intervals_s, score_slow=score_slow)}
+    table = pd.DataFrame([{
+        "interval": interval_label(t.begin_s, t.end_s), "begin_s": t.begin_s, "end_s": t.end_s,
+        "days": t.n_days, "trips": t.n_trips, "mean_s": round(t.mean_s, 1),
+        "median_s": round(float(np.median(t.quantiles_s)), 1), "p90_s": round(float(t.quantiles_at(10)[9]), 1),
+        "reference_day_mean_s": round(own[t.begin_s, t.end_s].mean_s, 1) if (t.begin_s, t.end_s) in own else None,
+    } for t in targets])
+    io.write_text(out_file, table.to_csv(index=False))
+    get_run_logger().info("typical weekday from %d probe days: %s", max((t.n_days for t in targets), default=0),
+                          ", ".join(f"{r.interval} {r.mean_s:.0f} s (reference day {r.reference_day_mean_s} s)"
+                                    for r in table.itertuples()))
+    return targets
 
 
 @task(cache_policy=NO_CACHE)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -340,6 +341,50 @@ def test_distribution_term_sees_the_size_of_a_queue_not_which_trip_met_it():
                               terms=LossTerms(intervals_s=halves))
     assert missed.distribution_s2 == pytest.approx((220.0**2 / 2 + 600.0**2) / 2)
     assert missed.loss_s2 == pytest.approx(missed.mse_s2)  # weight 0: the paper's loss
+
+
+def test_typical_day_targets_take_every_probe_days_trips():
+    # Two days: the 1-2 h interval's trips take 100 and 300 s on day 1, 200 s on day 2.
+    trips = pd.DataFrame({"date": ["d1", "d1", "d2", "d2"], "depart_s": [3700.0, 4000.0, 5000.0, 9000.0],
+                          "arrival_s": [3800.0, 4300.0, 5200.0, 9100.0], "slow": [False, True, False, False]})
+    first, second = supply.typical_day_targets(trips, [(3600.0, 7200.0), (7200.0, 10800.0)], n_quantiles=3)
+    assert (first.mean_s, first.n_trips, first.n_days) == (200.0, 3, 2)
+    assert first.quantiles_s == pytest.approx(np.quantile([100.0, 200.0, 300.0], [1 / 6, 0.5, 5 / 6]))
+    assert (second.mean_s, second.n_days) == (100.0, 1)
+    # the paper's rule leaves the slow trip out here too; an interval without trips has no target
+    paper = supply.typical_day_targets(trips, [(3600.0, 7200.0), (0.0, 3600.0)], score_slow=False)
+    assert len(paper) == 1 and paper[0].mean_s == 150.0
+    with pytest.raises(InputError, match="date"):
+        supply.typical_day_targets(trips.drop(columns="date"), [(3600.0, 7200.0)])
+
+
+def test_interval_terms_fit_the_typical_day_when_given_its_targets():
+    window, halves = (3600.0, 7200.0), ((3600.0, 5400.0), (5400.0, 7200.0))
+    # The run gives p1 120 s and p2 180 s (1:00-1:30); p3 unfinished, charged 50 + 600 s.
+    # Every probe day's trips of 1:00-1:30 took 200 s on average, spread 100-300 s.
+    typical = supply.IntervalTarget(3600.0, 5400.0, mean_s=200.0, quantiles_s=(100.0, 300.0), n_trips=40, n_days=5)
+    terms = LossTerms(intervals_s=halves, interval_mean_weight=1.0, distribution_weight=1.0, targets=(typical,))
+    loss = travel_time_loss(_sim(), _observed(), window_s=window, unfinished_penalty_s=600.0, terms=terms)
+    own = travel_time_loss(_sim(), _observed(), window_s=window, unfinished_penalty_s=600.0,
+                           terms=dataclasses.replace(terms, targets=()))
+    # 1:00-1:30 against the target: mean 150 s against 200 s; sorted (120, 180) against (100, 300).
+    # 1:30-2:00 has no target: against its own tagged trip, as without targets.
+    assert loss.interval_bias_s2 == pytest.approx((50.0**2 + 600.0**2) / 2)
+    assert loss.distribution_s2 == pytest.approx(((20.0**2 + 120.0**2) / 2 + 600.0**2) / 2)
+    assert own.interval_bias_s2 == pytest.approx((0.0 + 600.0**2) / 2)
+    assert loss.mse_s2 == own.mse_s2  # the trip-by-trip term stays on the tagged trips
+    assert typical.quantiles_at(4) == pytest.approx([100.0, 150.0, 250.0, 300.0])
+
+
+def test_loss_terms_take_the_targets_only_when_the_configuration_asks():
+    from calibration.config import SupplyConfig
+
+    hours = [(3600.0, 7200.0)]
+    target = supply.IntervalTarget(3600.0, 7200.0, 1.0, (1.0,), 1, 1)
+    assert LossTerms.from_config(SupplyConfig(), hours, True, (target,)).targets == ()
+    assert LossTerms.from_config(SupplyConfig(interval_targets="all_days"), hours, True, (target,)).targets == (
+        target,)
+    assert LossTerms.from_config(SupplyConfig(interval_targets="all_days"), None, True, (target,)).targets == ()
 
 
 def test_wasserstein2_is_the_mean_squared_gap_of_sorted_samples():

@@ -132,6 +132,12 @@ def _check_outputs(run: Path, log: str) -> None:
                 for sub in (".", "draws/draw1")]
     assert len(observed[1]) > 50 and observed[1].isin(set(draw1["vehicle_id"])).all()
     assert not set(observed[0]) & set(observed[1])
+    # the typical weekday the interval terms fit: both days' trips, the reference day's beside them
+    targets = pd.read_csv(run / "supply" / "interval_targets.csv")
+    assert targets["interval"].tolist()[1:5] == ["07:00-10:00", "10:00-15:00", "15:00-19:00", "19:00-22:00"]
+    assert (targets["days"] == 2).all() and (targets["mean_s"] > 0).all()
+    assert (targets["trips"] > len(observed[0]) / len(targets)).any()  # more than one day's tagged trips
+    assert (targets["mean_s"] != targets["reference_day_mean_s"]).any()
     # speed_factor and its spread are measured from the probes, not calibrated, and the scenario drives with them
     supply_result = json.loads((run / "supply" / "calibrated_parameters.json").read_text())
     assert supply_result["measured"] == ["meso_minor_penalty", "speed_dev", "speed_factor"]
@@ -193,6 +199,8 @@ def twin_config(tmp_path_factory) -> Path:
     raw["supply"]["replications"] = 1
     # two draws of the weekday: SPSA's iterations alternate between the reference day and the next (resumed too)
     raw["departures"]["draws"] = 2
+    # the interval terms fit both probe days' trip times (the typical weekday)
+    raw["supply"]["interval_targets"] = "all_days"
     config.write_text(yaml.safe_dump(raw))
     return config
 
