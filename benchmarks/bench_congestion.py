@@ -39,6 +39,12 @@ method's demand with the true parameters, the true demand with the calibrated on
 calibrated, and the truth re-simulated), each with the same figures::
 
     .venv/bin/python benchmarks/bench_congestion.py diagnose --twin demo/twin
+
+``waits`` says how typical the reference day is (each main interval's mean trip time on it and
+over every probe day) and where trips wait to get on, truth against the model::
+
+    .venv/bin/python benchmarks/bench_congestion.py waits --twin jam/twin --output waits.json \
+        --edges=142575661#1,-318210373#1,-318210373#0
 """
 
 from __future__ import annotations
@@ -659,6 +665,119 @@ def scan(args: argparse.Namespace) -> None:
         _write_json(Path(args.output), out)
 
 
+def waits(args: argparse.Namespace) -> None:
+    """Print and write how typical the reference day is, and where the trips wait to get on, truth against model.
+
+    Per main interval: the mean trip time of the reference day's tagged trips, of every probe
+    day's and of the truth's every trip over its days and on the reference day; the mean wait
+    to get on in the truth (ten days, reference day) and in one run of the method's demand at
+    the calibrated θ and at the true θ (the truth's network; the reference day's seed). Then
+    the access edges with the longest waits in ``--interval`` (default the third main one, the PM).
+    """
+    twin_dir = Path(args.twin)
+    run = twin_dir / "run"
+    intervals_s = _intervals_s(_config(twin_dir))
+    main = intervals_s[1:-1]
+    truth = TwinTruth(twin_dir)
+    files = run_files(run)
+    observed = pd.read_parquet(files["observed"][0])
+    floor = floor_case(truth.truth_dir, observed)
+    vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
+    vehicles["origin_edge"] = vehicles["edges"].map(lambda e: e[0])
+    paths = pd.read_parquet(truth.truth_dir / "path_flow.parquet").drop_duplicates("path_id").set_index("path_id")
+    trips = truth.trips.assign(origin_edge=paths["origin_edge"].reindex(truth.trips["path_id"]).to_numpy(),
+                               trip_s=truth.trips["arrival_s"] - truth.trips["scheduled_depart_s"])
+    probes = pd.read_parquet(twin_dir / "input" / "trips.parquet")
+    probes = probes[probes["trip_id"].isin(set(trips.loc[trips["is_probe"] & (trips["abnormal"] == ""), "trip_id"]))]
+    probes = probes.assign(trip_s=probes["arrival_s"] - probes["depart_s"])
+    cases = {"calibrated θ": (files["net"], files["routes"], files["parameters"]),
+             "true θ": (truth.network_file, files["routes"], truth.parameters),
+             # the drivers' routes are observed: rerouting on top of them adapts twice
+             "true θ, no rerouting": (truth.network_file, files["routes"], {**truth.parameters,
+                                                                             "rerouting_probability": 0.0})}
+    if args.edges:  # the reference day's true demand at the true θ (the floor's run), for its edges
+        cases["truth's day"] = (truth.network_file, floor.route_file, truth.parameters)
+    waited, driven = {}, {}
+    for name, (net, routes, params) in cases.items():
+        sim = run_simulation(net, [routes], parameters=params, seed=floor.seed, timeout_s=3600.0,
+                             record_routes=bool(args.edges))
+        driven[name] = sim.trips
+        if routes == files["routes"]:
+            waited[name] = vehicles.merge(sim.trips[["vehicle_id", "depart_delay_s"]], on="vehicle_id")
+
+    def inside(frame: pd.DataFrame, column: str, begin_s: float, end_s: float) -> pd.DataFrame:
+        return frame[(frame[column] >= begin_s) & (frame[column] < end_s)]
+
+    rows = []
+    for begin_s, end_s in main:
+        t = inside(trips, "scheduled_depart_s", begin_s, end_s)
+        day = t[t["day"] == floor.day]
+        row = {"interval": interval_labels([(begin_s, end_s)])[0],
+               "tagged_reference_day_s": inside(observed, "depart_s", begin_s, end_s)["observed_s"].mean(),
+               "probes_every_day_s": inside(probes, "depart_s", begin_s, end_s)["trip_s"].mean(),
+               "truth_days_s": t["trip_s"].mean(), "truth_reference_day_s": day["trip_s"].mean(),
+               "wait_truth_days_s": t["depart_delay_s"].mean(),
+               "wait_truth_reference_day_s": day["depart_delay_s"].mean()}
+        for name, frame in waited.items():
+            row[f"wait_{name}_s"] = inside(frame, "depart_s", begin_s, end_s)["depart_delay_s"].mean()
+        rows.append(row)
+    by_interval = pd.DataFrame(rows)
+    begin_s, end_s = main[args.interval]
+    t = inside(trips, "scheduled_depart_s", begin_s, end_s)
+    edges = pd.DataFrame({
+        "trips_a_day": t.groupby("origin_edge").size() / truth.n_days,
+        "trips_method": inside(vehicles, "depart_s", begin_s, end_s).groupby("origin_edge").size(),
+        "wait_truth_days_s": t.groupby("origin_edge")["depart_delay_s"].mean(),
+        "wait_truth_reference_day_s": t[t["day"] == floor.day].groupby("origin_edge")["depart_delay_s"].mean(),
+        # on how many days its trips waited over a minute on average
+        "days_over_60_s": t.groupby(["origin_edge", "day"])["depart_delay_s"].mean().gt(60).groupby(level=0).sum(),
+        **{f"wait_{name}_s": inside(frame, "depart_s", begin_s, end_s).groupby("origin_edge")["depart_delay_s"].mean()
+           for name, frame in waited.items()},
+    }).sort_values("wait_truth_days_s", ascending=False).head(args.top)
+    on_edges = edge_times(driven, args.edges, (args.window[0] * HOUR_S, args.window[1] * HOUR_S))
+    with pd.option_context("display.width", 250, "display.max_columns", 30):
+        print(by_interval.round(1).to_string(index=False))
+        print(f"access edges, {interval_labels([(begin_s, end_s)])[0]}, reference day {floor.day}:")
+        print(edges.round(1).to_string())
+        if args.edges:
+            print(f"vehicles entering each edge {args.window[0]:g}-{args.window[1]:g} h and their mean time on it:")
+            print(on_edges.round(1).to_string())
+    if args.output:
+        _write_json(Path(args.output), {"twin": str(twin_dir), "reference_day": int(floor.day),
+                                        "by_interval": by_interval.to_dict(orient="records"),
+                                        "access_edges": edges.reset_index(names="origin_edge").to_dict(
+                                            orient="records"),
+                                        "edges": {"window_h": list(args.window),
+                                                  "by_edge": on_edges.reset_index(names="edge").to_dict(
+                                                      orient="records")}})
+
+
+def edge_times(runs: dict[str, pd.DataFrame], edges: list[str] | None,
+               window_s: tuple[float, float]) -> pd.DataFrame:
+    """Return, per run and edge, how many vehicles entered the edge in ``window_s`` and their mean time on it.
+
+    A vehicle's time on an edge runs from leaving the previous one (its actual departure for
+    the first) to leaving this one; routes as driven (``record_routes``).
+    """
+    wanted = set(edges or ())
+    entries: dict[tuple[str, str], list[float]] = {(name, e): [] for name in runs for e in wanted}
+    for name, trips in runs.items():
+        if not wanted or "edges" not in trips.columns:
+            continue
+        for route, exits, depart in zip(trips["edges"], trips["exit_times_s"], trips["depart_s"], strict=True):
+            if not isinstance(route, (list, np.ndarray)) or not wanted.intersection(route):
+                continue
+            entered = depart
+            for edge, left in zip(route, exits, strict=False):
+                if edge in wanted and window_s[0] <= entered < window_s[1] and left >= entered:
+                    entries[name, edge].append(left - entered)
+                entered = left
+    table = pd.DataFrame({f"{name} {what}": pd.Series({e: (len(v) if what == "n" else np.mean(v) if v else np.nan)
+                                                        for (n, e), v in entries.items() if n == name})
+                          for name in runs for what in ("n", "s")})
+    return table.reindex(list(edges or ()))
+
+
 def with_trucks(routes: Path, truth_meta: dict[str, Any], share: float, out: Path, seed: int = 0) -> Path:
     """Write ``routes`` with ``share`` of its vehicles that are no probes made the truth's trucks; return ``out``.
 
@@ -755,6 +874,15 @@ def main() -> None:
     n.add_argument("--values", nargs="+", type=float, required=True)
     n.add_argument("--seeds", nargs="+", type=int, default=[101, 102])
     n.add_argument("--output", type=Path, default=None)
+    w = sub.add_parser("waits", help="how typical the reference day is; where trips wait to get on, truth and model")
+    w.add_argument("--twin", type=Path, required=True)
+    w.add_argument("--interval", type=int, default=2, help="which main interval's access edges (0: the first)")
+    w.add_argument("--top", type=int, default=8)
+    w.add_argument("--edges", type=lambda text: [e for e in text.split(",") if e], default=None,
+                   help="edges whose entries and mean time to show, the truth's day run too: "
+                        "--edges=a,-b,c (with '=', as edge ids may start with '-')")
+    w.add_argument("--window", nargs=2, type=float, default=[17.0, 18.5], help="hours of the edges' entries")
+    w.add_argument("--output", type=Path, default=None)
     c = sub.add_parser("combine", help="one results file from several")
     c.add_argument("parts", nargs="+", type=Path)
     c.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
@@ -765,6 +893,8 @@ def main() -> None:
         combine(args)
     elif args.command == "scan":
         scan(args)
+    elif args.command == "waits":
+        waits(args)
     elif args.command == "spread":
         spread(args)
     elif args.command == "measure":
