@@ -44,6 +44,7 @@ if TYPE_CHECKING:  # for the signatures only
     from calibration.paths import PathSet
     from calibration.screening import ScreeningResult
     from calibration.spsa import SPSAResult
+    from calibration.supply import IntervalTarget
 
 __all__ = [
     "ReportFigure",
@@ -785,13 +786,16 @@ def write_report(
     screening: ScreeningResult | None = None,
     penetration: PenetrationCheck | None = None,
     match_quality: pd.DataFrame | None = None,
+    targets: Sequence[IntervalTarget] = (),
 ) -> Path:
     """Write the run's report as ONE self-contained HTML file (atomically); return its path.
 
     It holds the comparison table (the paper's Table 1 and the extra figures), every
     figure of :func:`report_figures` embedded as base64 PNG (or ``figures`` when given),
     the SPSA parameter table start → end with units, and the configuration YAML; with
-    ``match_quality`` (trips matched from raw GPS) a section on the matching.
+    ``match_quality`` (trips matched from raw GPS) a section on the matching. ``targets``
+    (every probe day's trip times per interval) add the typical weekday's mean beside each
+    interval's observed one.
     """
     table = format_comparison(comparison_table(fits)) if fits else pd.DataFrame()
     if figures is None:
@@ -811,9 +815,11 @@ def write_report(
     ]
     if fits:
         parts.append("<h2>By time-of-day interval</h2>")
+        if targets:
+            parts.append(_TYPICAL_DAY_TEXT.format(days=max(t.n_days for t in targets)))
         for name, fit in fits.items():
             parts.append(f"<h3>{html.escape(name)}</h3>")
-            parts.append(_interval_html(fit.by_interval))
+            parts.append(_interval_html(fit.by_interval, targets))
     if _CALIBRATED in fits and len(fits[_CALIBRATED].edges):
         parts += ["<h2>Where the travel-time error sits</h2>", _EDGE_ERRORS_TEXT,
                   edge_error_table(fits[_CALIBRATED].edges).to_html(index=False, escape=True, border=0,
@@ -882,16 +888,29 @@ def penetration_html(check: PenetrationCheck) -> str:
             + "<h3>By interval</h3>" + table(check.intervals, "label", "interval"))
 
 
-def _interval_html(by_interval: pd.DataFrame) -> str:
+_TYPICAL_DAY_TEXT = (
+    "<p><i>every probe day</i> is the mean trip time of the probe trips of all {days} days that depart in "
+    "the interval: the typical weekday the model is of. The reference day's tagged trips (<i>mean "
+    "observed</i>) are one day, and a sample of it; with <code>supply.interval_targets: all_days</code> "
+    "SPSA fits each interval's mean and spread to every probe day's.</p>")
+
+
+def _interval_html(by_interval: pd.DataFrame, targets: Sequence[IntervalTarget] = ()) -> str:
     columns = {"label": "interval", "n_trips": "trips", "throughput": "throughput",
                "n_compared": "tagged trips compared", "mse_s2": "MSE (s²)", "mape": "MAPE",
                "within_15pct": "within 15%", "mean_simulated_s": "mean simulated (s)",
                "mean_observed_s": "mean observed (s)", "geh_share_below_5": "GEH < 5",
                "n_count_windows": "count windows"}
     frame = by_interval[list(columns)].rename(columns=columns).copy()
+    seconds = ["MSE (s²)", "mean simulated (s)", "mean observed (s)"]
+    if targets:
+        typical = {interval_label(t.begin_s, t.end_s): t.mean_s for t in targets}
+        frame.insert(int(frame.columns.get_loc("mean observed (s)")) + 1, "every probe day (s)",
+                     [typical.get(label, np.nan) for label in frame["interval"]])
+        seconds.append("every probe day (s)")
     for column in ("throughput", "MAPE", "within 15%", "GEH < 5"):
         frame[column] = [f"{v:.1%}" if np.isfinite(v) else "–" for v in frame[column]]
-    for column in ("MSE (s²)", "mean simulated (s)", "mean observed (s)"):
+    for column in seconds:
         frame[column] = [f"{v:,.0f}" if np.isfinite(v) else "–" for v in frame[column]]
     return frame.to_html(index=False, escape=True, border=0, classes="table")
 

@@ -99,7 +99,7 @@ def calibration_stages(config: RunConfig) -> RunManifest:
     report_file = evaluation.write_report_task(out / "report.html", fits, spsa, config, network,
                                                demand.files.zones["geoparquet"], demand.path_set,
                                                demand.counted.trips, demand.first_main_system, measured,
-                                               screening, penetration=penetration,
+                                               screening, penetration=penetration, targets=targets,
                                                match_quality_file=(Path(trips_file).with_name("match_quality.parquet")
                                                                    if trips_file != Path(config.trips) else None))
     evaluation.publish_artifacts(fits, report_file, scenario_cfg)

@@ -245,8 +245,12 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
                       system: IntervalSystem | None = None, measured: Mapping | None = None,
                       screening: ScreeningResult | None = None,
                       penetration: PenetrationCheck | None = None,
-                      match_quality_file: Path | None = None) -> Path:
-    """Write the one-file HTML report of the run; return its path (``measured``: parameters fixed by measurement)."""
+                      match_quality_file: Path | None = None,
+                      targets: Sequence[supply.IntervalTarget] = ()) -> Path:
+    """Write the one-file HTML report of the run; return its path.
+
+    ``measured``: parameters fixed by measurement; ``targets``: every probe day's trip times per interval.
+    """
     zones = None
     if zones_file is not None and Path(zones_file).exists():
         import geopandas
@@ -256,7 +260,8 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
         Path(out_file), fits, spsa=spsa, config_yaml=dump_config(config), zones=zones, network=network,
         path_set=path_set, trips=trips, system=system, title=f"trajcal calibration report: {config.city}",
         fixed_parameters=measured, screening=screening, penetration=penetration,
-        match_quality=pd.read_parquet(match_quality_file) if match_quality_file is not None else None)
+        match_quality=pd.read_parquet(match_quality_file) if match_quality_file is not None else None,
+        targets=targets)
     get_run_logger().info("report: %s", path)
     return path
 

@@ -150,6 +150,19 @@ def test_parameter_table_lists_the_measured_parameters_as_fixed(spsa_result):
     assert table.loc["min_gap", "SUMO"] == "minGap"
 
 
+def test_report_sets_the_typical_weekday_beside_each_intervals_observed_mean(tmp_path, fits):
+    from calibration.supply import IntervalTarget
+
+    label = fits["Calibrated"].by_interval["label"].iloc[1]
+    begin_s, end_s = fits["Calibrated"].by_interval[["begin_s", "end_s"]].iloc[1]
+    typical = IntervalTarget(float(begin_s), float(end_s), mean_s=4321.0, quantiles_s=(4321.0,), n_trips=9, n_days=7)
+    text = write_report(tmp_path / "r.html", fits, targets=(typical,)).read_text()
+    assert "every probe day (s)" in text and "all 7 days" in text
+    row = re.search(rf"<td>{label}</td>(.*?)</tr>", text, re.S).group(1)
+    assert "4,321" in row
+    assert "every probe day" not in write_report(tmp_path / "plain.html", fits).read_text()
+
+
 def test_report_names_the_verified_choice(tmp_path, fits, spsa_result):
     from calibration.spsa import final_candidates, with_verification
 
