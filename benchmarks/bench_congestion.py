@@ -689,7 +689,10 @@ def waits(args: argparse.Namespace) -> None:
                                trip_s=truth.trips["arrival_s"] - truth.trips["scheduled_depart_s"])
     probes = pd.read_parquet(twin_dir / "input" / "trips.parquet")
     probes = probes[probes["trip_id"].isin(set(trips.loc[trips["is_probe"] & (trips["abnormal"] == ""), "trip_id"]))]
-    probes = probes.assign(trip_s=probes["arrival_s"] - probes["depart_s"])
+    probes = probes.assign(trip_s=probes["arrival_s"] - probes["depart_s"],
+                           limits_s=route_time_at_limits_s(probes["edges"], truth.edges))
+    tagged = observed.merge(vehicles[["vehicle_id", "edges"]], on="vehicle_id")
+    tagged["limits_s"] = route_time_at_limits_s(tagged["edges"], truth.edges)
     cases = {"calibrated θ": (files["net"], files["routes"], files["parameters"]),
              "true θ": (truth.network_file, files["routes"], truth.parameters),
              # the drivers' routes are observed: rerouting on top of them adapts twice
@@ -715,6 +718,10 @@ def waits(args: argparse.Namespace) -> None:
         row = {"interval": interval_labels([(begin_s, end_s)])[0],
                "tagged_reference_day_s": inside(observed, "depart_s", begin_s, end_s)["observed_s"].mean(),
                "probes_every_day_s": inside(probes, "depart_s", begin_s, end_s)["trip_s"].mean(),
+               # their time at the speed limits: a target of every day's trips fits the tagged ones
+               # only when the two take routes alike
+               "limits_tagged_s": inside(tagged, "depart_s", begin_s, end_s)["limits_s"].mean(),
+               "limits_every_day_s": inside(probes, "depart_s", begin_s, end_s)["limits_s"].mean(),
                "truth_days_s": t["trip_s"].mean(), "truth_reference_day_s": day["trip_s"].mean(),
                "wait_truth_days_s": t["depart_delay_s"].mean(),
                "wait_truth_reference_day_s": day["depart_delay_s"].mean()}
