@@ -816,7 +816,8 @@ def write_report(
     if fits:
         parts.append("<h2>By time-of-day interval</h2>")
         if targets:
-            parts.append(_TYPICAL_DAY_TEXT.format(days=max(t.n_days for t in targets)))
+            n_days = max(t.n_days for t in targets)
+            parts.append(_TYPICAL_DAY_TEXT.format(days="one probe day" if n_days == 1 else f"{n_days} probe days"))
         for name, fit in fits.items():
             parts.append(f"<h3>{html.escape(name)}</h3>")
             parts.append(_interval_html(fit.by_interval, targets))
@@ -889,8 +890,8 @@ def penetration_html(check: PenetrationCheck) -> str:
 
 
 _TYPICAL_DAY_TEXT = (
-    "<p><i>every probe day</i> is the mean trip time of the probe trips of all {days} days that depart in "
-    "the interval: the typical weekday the model is of. The reference day's tagged trips (<i>mean "
+    "<p><i>every probe day</i> is the mean trip time of the probe trips that depart in the interval, "
+    "over the {days}: the typical weekday the model is of. The reference day's tagged trips (<i>mean "
     "observed</i>) are one day, and a sample of it; with <code>supply.interval_targets: all_days</code> "
     "SPSA fits each interval's mean and spread to every probe day's.</p>")
 

@@ -157,7 +157,7 @@ def test_report_sets_the_typical_weekday_beside_each_intervals_observed_mean(tmp
     begin_s, end_s = fits["Calibrated"].by_interval[["begin_s", "end_s"]].iloc[1]
     typical = IntervalTarget(float(begin_s), float(end_s), mean_s=4321.0, quantiles_s=(4321.0,), n_trips=9, n_days=7)
     text = write_report(tmp_path / "r.html", fits, targets=(typical,)).read_text()
-    assert "every probe day (s)" in text and "all 7 days" in text
+    assert "every probe day (s)" in text and "over the 7 probe days" in text
     row = re.search(rf"<td>{label}</td>(.*?)</tr>", text, re.S).group(1)
     assert "4,321" in row
     assert "every probe day" not in write_report(tmp_path / "plain.html", fits).read_text()
