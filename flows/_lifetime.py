@@ -16,6 +16,7 @@ import types
 from collections.abc import Iterator
 from typing import Any
 
+from calibration._errors import TrajcalError
 from calibration.simulation import ending_with_parent
 
 
@@ -38,9 +39,23 @@ def start_temporary_server():
     # Prefect keeps one temporary server per port (None: any); the first made is the one
     # every later SubprocessASGIServer() call returns.
     server = _ServerEndingWithParent()
-    server.start()
+    try:
+        server.start()
+    except RuntimeError as exc:  # Prefect's own line says only that it timed out
+        if "ephemeral Prefect API server" not in str(exc):
+            raise
+        raise TrajcalError(server_timeout_message(get_current_settings().server.ephemeral.startup_timeout_seconds)
+                           ) from exc
     _started.append(server)
     return server
+
+
+def server_timeout_message(timeout_s: float) -> str:
+    """Return what to do when Prefect's temporary server did not answer within ``timeout_s``."""
+    return (f"Prefect's temporary server did not answer within {timeout_s:g} s (a busy machine?). Run the "
+            "same command again when the load is lower, allow it longer with "
+            "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS=600, or point PREFECT_API_URL at a running "
+            "Prefect server (prefect server start).")
 
 
 _started: list = []

@@ -246,3 +246,15 @@ def test_killed_run_resumes_from_cache_and_matches_an_uninterrupted_run(twin_con
     assert not computed, computed
     # the writers too, while their files are as they left them; a deleted one is written again
     assert again["write_demand"] == again["write_report_task"] == "Cached", again
+
+
+def test_a_server_that_does_not_start_in_time_says_what_to_do(tmp_path):
+    # Prefect's real temporary server, given no time at all to answer (a machine too busy for it)
+    env = _env(tmp_path) | {"PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "0"}
+    code = ("import sys\nfrom calibration._errors import TrajcalError\nfrom flows import _lifetime\n"
+            "try:\n    _lifetime.start_temporary_server()\nexcept TrajcalError as exc:\n"
+            "    print(exc)\n    sys.exit(2)\n")
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert "did not answer within 0 s" in done.stdout
+    assert "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS=600" in done.stdout and "PREFECT_API_URL" in done.stdout
