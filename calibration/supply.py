@@ -242,10 +242,14 @@ class IntervalTarget:
     n_trips: int
     n_days: int
 
+    def quantile_s(self, levels: float | np.ndarray) -> np.ndarray:
+        """Return the target's trip times at the probability ``levels`` (interpolated between its quantiles)."""
+        m = len(self.quantiles_s)
+        return np.interp(levels, (np.arange(m) + 0.5) / m, np.asarray(self.quantiles_s, float))
+
     def quantiles_at(self, n: int) -> np.ndarray:
         """Return the target's trip times at n plotting positions (k + 0.5) / n: a sample of n to pair sorted."""
-        m = len(self.quantiles_s)
-        return np.interp((np.arange(n) + 0.5) / n, (np.arange(m) + 0.5) / m, np.asarray(self.quantiles_s, float))
+        return self.quantile_s((np.arange(n) + 0.5) / n)
 
 
 def typical_day_targets(

@@ -217,7 +217,7 @@ def write_interval_targets(trips: pd.DataFrame, intervals_s: Sequence[tuple[floa
     table = pd.DataFrame([{
         "interval": interval_label(t.begin_s, t.end_s), "begin_s": t.begin_s, "end_s": t.end_s,
         "days": t.n_days, "trips": t.n_trips, "mean_s": round(t.mean_s, 1),
-        "median_s": round(float(np.median(t.quantiles_s)), 1), "p90_s": round(float(t.quantiles_at(10)[9]), 1),
+        "median_s": round(float(t.quantile_s(0.5)), 1), "p90_s": round(float(t.quantile_s(0.9)), 1),
         "reference_day_mean_s": round(own[t.begin_s, t.end_s].mean_s, 1) if (t.begin_s, t.end_s) in own else None,
     } for t in targets])
     io.write_text(out_file, table.to_csv(index=False))

@@ -374,6 +374,7 @@ def test_interval_terms_fit_the_typical_day_when_given_its_targets():
     assert own.interval_bias_s2 == pytest.approx((0.0 + 600.0**2) / 2)
     assert loss.mse_s2 == own.mse_s2  # the trip-by-trip term stays on the tagged trips
     assert typical.quantiles_at(4) == pytest.approx([100.0, 150.0, 250.0, 300.0])
+    assert typical.quantile_s(0.5) == pytest.approx(200.0) and typical.quantile_s(0.9) == pytest.approx(300.0)
 
 
 def test_loss_terms_take_the_targets_only_when_the_configuration_asks():
