@@ -67,6 +67,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from calibration import metrics  # noqa: E402
+from calibration import parameters as param_space  # noqa: E402
 from calibration.cleaning import MPS_PER_MPH  # noqa: E402
 from calibration.network import read_network  # noqa: E402
 from calibration.scenario import read_route_vehicles  # noqa: E402
@@ -578,7 +579,14 @@ def diagnose(args: argparse.Namespace) -> None:
     files = run_files(run)
     if args.truck_share:
         files["routes"] = with_trucks(files["routes"], truth.meta, args.truck_share,
-                                      Path(tempfile.mkdtemp(prefix="trucks-")) / "demand.rou.xml")
+                                      Path(tempfile.mkdtemp(prefix="trucks-")) / "demand.rou.xml",
+                                      attributes=_settings(args.truck_type) if args.truck_type else None)
+    if args.more_from:
+        more_s = (args.more_window[0] * HOUR_S, args.more_window[1] * HOUR_S)
+        files["routes"], added = with_more_departures(files["routes"], args.more_from, args.more_share, more_s,
+                                                      Path(tempfile.mkdtemp(prefix="more-")) / "demand.rou.xml")
+        print(f"{added} vehicles more from {args.more_from}, {args.more_window[0]:g}-{args.more_window[1]:g} h",
+              flush=True)
     observed = pd.read_parquet(files["observed"][0])
     floor = floor_case(truth.truth_dir, observed)
     vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
@@ -759,6 +767,117 @@ def waits(args: argparse.Namespace) -> None:
                                                       orient="records")}})
 
 
+def ablate(args: argparse.Namespace) -> None:
+    """Print and write what each of the truth's features outside the model class does to its own day.
+
+    The reference day's true demand at the true θ (the floor's run), then the same with one
+    feature switched off at a time (rerouting, the trucks made cars of the default type, the
+    speed spread at SUMO's default) and with all three off (inside trajcal's model class):
+    per main interval the time loss against the truth's ten days and the wait to get on,
+    and with ``--edges`` the vehicles entering each edge in ``--window`` and their time on it.
+    One SUMO run per case, the floor's seed.
+    """
+    twin_dir = Path(args.twin)
+    intervals_s = _intervals_s(_config(twin_dir))
+    truth = TwinTruth(twin_dir)
+    observed = pd.read_parquet(run_files(twin_dir / "run")["observed"][0])
+    floor = floor_case(truth.truth_dir, observed)
+    true_day = read_route_vehicles(floor.route_file)
+    sched = true_day.set_index("vehicle_id")["depart_s"]
+    limits = pd.Series(route_time_at_limits_s(true_day["edges"], truth.edges), index=sched.index)
+    work = Path(tempfile.mkdtemp(prefix="ablate-"))
+    cars = work / "cars.rou.xml"  # every vehicle the default type: θ's cars
+    cars.write_text(floor.route_file.read_text().replace(' type="truck"', ""))
+    no_rerouting = {"rerouting_probability": 0.0}
+    no_spread = param_space.defaults(["speed_dev"])  # SUMO's own spread
+    cases = {"truth's features (the floor)": (floor.route_file, {}),
+             "no rerouting": (floor.route_file, no_rerouting),
+             "trucks as cars": (cars, {}),
+             f"speed spread {no_spread['speed_dev']:g}": (floor.route_file, no_spread),
+             "all three off (trajcal's model class)": (cars, {**no_rerouting, **no_spread})}
+    if args.only:
+        cases = {k: v for k, v in cases.items() if any(o in k for o in args.only)}
+    out: dict[str, Any] = {"twin": str(twin_dir), "reference_day": int(floor.day), "seed": int(floor.seed),
+                           "cases": {}}
+    driven = {}
+    for name, (routes, changes) in cases.items():
+        start = time.perf_counter()
+        sim = run_simulation(truth.network_file, [routes], parameters={**truth.parameters, **changes},
+                             seed=floor.seed, record_routes=True, timeout_s=3600.0,
+                             max_teleports=args.max_teleports)
+        measured = measure_scenario([sim], [sched], [limits], truth, intervals_s, reference_day=floor.day)
+        driven[name] = sim.trips
+        out["cases"][name] = {
+            "changes": changes, "throughput": float(sim.throughput), "teleports": sim.summary.get("teleports", 0.0),
+            "gridlocked": bool(sim.summary.get("gridlocked")),
+            "wall_s": time.perf_counter() - start,
+            **{k: measured[k] for k in ("time_loss_error_by_interval", "time_loss_error_by_interval_reference_day",
+                                        "time_loss_s_by_interval", "depart_delay_s_by_interval",
+                                        "truth_depart_delay_s_by_interval", "geh_all_links_share")}}
+        print(f"{name}: time loss " + ", ".join(f"{k} {v:+.1%}" for k, v in
+                                                 measured["time_loss_error_by_interval"].items())
+              + " (reference day " + ", ".join(f"{v:+.1%}" for v in
+                                               measured["time_loss_error_by_interval_reference_day"].values())
+              + f"); wait {', '.join(f'{v:.0f}' for v in measured['depart_delay_s_by_interval'].values())} s "
+              f"(truth's days {', '.join(f'{v:.0f}' for v in measured['truth_depart_delay_s_by_interval'].values())}"
+              f"); throughput {sim.throughput:.1%}, {sim.summary.get('teleports', 0):.0f} teleports", flush=True)
+    if args.edges:
+        on_edges = edge_times(driven, args.edges, (args.window[0] * HOUR_S, args.window[1] * HOUR_S))
+        with pd.option_context("display.width", 250, "display.max_columns", 30):
+            print(f"vehicles entering each edge {args.window[0]:g}-{args.window[1]:g} h and their mean time on it:")
+            print(on_edges.round(1).to_string())
+        out["edges"] = {"window_h": list(args.window),
+                        "by_edge": on_edges.reset_index(names="edge").to_dict(orient="records")}
+    if args.output:
+        _write_json(Path(args.output), out)
+
+
+def access(args: argparse.Namespace) -> None:
+    """Print and write, per access edge, its departures in a window: the truth's, the probes' scaled, the method's.
+
+    Where the truth queues to get on, a few per cent of demand decide the queue: per access edge
+    (those with the truth's longest waits in the window) the truth's departures a day by
+    scheduled time, every probe day's probes ÷ (penetration × days), the method's vehicles (its
+    one weekday), and the truth's mean wait. No SUMO run.
+    """
+    twin_dir = Path(args.twin)
+    config = _config(twin_dir)
+    truth = TwinTruth(twin_dir)
+    begin_s, end_s = args.window[0] * HOUR_S, args.window[1] * HOUR_S
+    paths = pd.read_parquet(truth.truth_dir / "path_flow.parquet").drop_duplicates("path_id").set_index("path_id")
+    trips = truth.trips.assign(origin_edge=paths["origin_edge"].reindex(truth.trips["path_id"]).to_numpy())
+    trips = trips[(trips["scheduled_depart_s"] >= begin_s) & (trips["scheduled_depart_s"] < end_s)]
+    probes = pd.read_parquet(twin_dir / "input" / "trips.parquet")
+    probes = probes[(probes["depart_s"] >= begin_s) & (probes["depart_s"] < end_s)]
+    vehicles = pd.read_parquet(twin_dir / "run" / "demand" / "vehicles.parquet")
+    vehicles = vehicles[(vehicles["depart_s"] >= begin_s) & (vehicles["depart_s"] < end_s)]
+    rate = float(np.atleast_1d(config.get("penetration_rate", 0.075))[0])
+    table = pd.DataFrame({
+        "truth_a_day": trips.groupby("origin_edge").size() / truth.n_days,
+        "probes_scaled": probes.groupby(probes["edges"].map(lambda e: e[0])).size()
+        / (rate * probes["date"].nunique()),
+        "method": vehicles.groupby(vehicles["edges"].map(lambda e: e[0])).size(),
+        "wait_truth_s": trips.groupby("origin_edge")["depart_delay_s"].mean(),
+    }).sort_values("wait_truth_s", ascending=False).head(args.top)
+    table["probes_over_truth"] = table["probes_scaled"] / table["truth_a_day"] - 1
+    table["method_over_truth"] = table["method"] / table["truth_a_day"] - 1
+    # one of them day by day: a queue near capacity forms on some days and not on others
+    pick = args.edge or (table.index[0] if len(table) else "")
+    first = trips[trips["origin_edge"] == pick]
+    by_day = first.groupby("day").agg(departures=("trip_id", "size"), wait_s=("depart_delay_s", "mean"))
+    with pd.option_context("display.width", 200):
+        print(f"departures {args.window[0]:g}-{args.window[1]:g} h by access edge:")
+        print(table.round(3).to_string())
+        print(f"{pick} day by day (the truth):")
+        print(by_day.round(1).T.to_string())
+    if args.output:
+        _write_json(Path(args.output), {"twin": str(twin_dir), "window_h": list(args.window),
+                                        "access_edges": table.reset_index(names="origin_edge").to_dict(
+                                            orient="records"),
+                                        "by_day": {"edge": pick,
+                                                   "days": by_day.reset_index().to_dict(orient="records")}})
+
+
 def edge_times(runs: dict[str, pd.DataFrame], edges: list[str] | None,
                window_s: tuple[float, float]) -> pd.DataFrame:
     """Return, per run and edge, how many vehicles entered the edge in ``window_s`` and their mean time on it.
@@ -785,14 +904,16 @@ def edge_times(runs: dict[str, pd.DataFrame], edges: list[str] | None,
     return table.reindex(list(edges or ()))
 
 
-def with_trucks(routes: Path, truth_meta: dict[str, Any], share: float, out: Path, seed: int = 0) -> Path:
-    """Write ``routes`` with ``share`` of its vehicles that are no probes made the truth's trucks; return ``out``.
+def with_trucks(routes: Path, truth_meta: dict[str, Any], share: float, out: Path, seed: int = 0,
+                attributes: dict[str, str] | None = None) -> Path:
+    """Write ``routes`` with ``share`` of its vehicles that are no probes made trucks; return ``out``.
 
-    The truth's truck type is written into the file, so θ (the default type's) leaves them alone.
+    The truck type (the truth's, or ``attributes``: SUMO fills what they leave out from
+    its vClass defaults) is written into the file, so θ (the default type's) leaves them alone.
     """
     import re
 
-    truck = truth_meta["truth"]["vehicle_types"]["truck"]
+    truck = attributes or truth_meta["truth"]["vehicle_types"]["truck"]
     attributes = " ".join(f'{k}="{v}"' for k, v in truck.items())
     rng = np.random.default_rng(seed)
 
@@ -805,6 +926,36 @@ def with_trucks(routes: Path, truth_meta: dict[str, Any], share: float, out: Pat
     text = re.sub(r"<vehicle [^>]*>", retype, routes.read_text())
     out.write_text(text.replace("<routes>", f'<routes>\n    <vType id="truck" {attributes}/>', 1))
     return out
+
+
+def with_more_departures(routes: Path, edge: str, share: float, window_s: tuple[float, float], out: Path,
+                         seed: int = 0) -> tuple[Path, int]:
+    """Write ``routes`` with ``share`` more vehicles departing from ``edge`` in ``window_s``; return it and how many.
+
+    Each added vehicle copies a random one of the demand's own (no probe) departing there
+    then, on its route, within a minute of its departure: the access edge's demand a few
+    per cent higher, as the probes' sampling allows, the rest of the day unchanged.
+    """
+    import re
+
+    text = routes.read_text()
+    route_edges = dict(re.findall(r'<route id="([^"]+)" edges="([^"]+)"', text))
+    vehicles = re.findall(r'(<vehicle id="([^"]+)" depart="([0-9.]+)"[^>]*?(?:/>|>.*?</vehicle>))', text, flags=re.S)
+    rng = np.random.default_rng(seed)
+    rows = [(float(depart), tag) for tag, _, depart in vehicles]
+    added = 0
+    for tag, vid, depart in vehicles:
+        route = re.search(r'route="([^"]+)"', tag)
+        if (vid.startswith("probe_") or route is None or route_edges[route.group(1)].split()[0] != edge
+                or not window_s[0] <= float(depart) < window_s[1] or rng.random() >= share):
+            continue
+        at = float(depart) + rng.uniform(-60.0, 60.0)
+        rows.append((at, f'<vehicle id="more_{vid}" depart="{at:.2f}" route="{route.group(1)}"/>'))
+        added += 1
+    rows.sort(key=lambda row: row[0])  # SUMO loads a route file's departures in order
+    head = text[:text.index("<vehicle ")]
+    out.write_text(head + "\n    ".join(tag for _, tag in rows) + "\n</routes>\n")
+    return out, added
 
 
 def combine(args: argparse.Namespace) -> None:
@@ -861,6 +1012,13 @@ def main() -> None:
     d.add_argument("--sumo-option", nargs="*", help="extra SUMO options for every case")
     d.add_argument("--truck-share", type=float, default=0.0,
                    help="make this share of the method demand's non-probe vehicles the truth's trucks")
+    d.add_argument("--truck-type", nargs="*", default=None,
+                   help="the trucks' vType attributes key=value instead of the truth's, e.g. vClass=truck length=12")
+    d.add_argument("--more-from", default=None,
+                   help="an access edge whose departures in --more-window get --more-share more vehicles "
+                        "(--more-from=-a#1, with '=')")
+    d.add_argument("--more-share", type=float, default=0.05)
+    d.add_argument("--more-window", nargs=2, type=float, default=[16.0, 18.0], help="hours")
     d.add_argument("--output", type=Path, default=None)
     m = sub.add_parser("measure", help="one draw from an already calibrated twin")
     m.add_argument("--twin", type=Path, required=True)
@@ -890,6 +1048,22 @@ def main() -> None:
                         "--edges=a,-b,c (with '=', as edge ids may start with '-')")
     w.add_argument("--window", nargs=2, type=float, default=[17.0, 18.5], help="hours of the edges' entries")
     w.add_argument("--output", type=Path, default=None)
+    a = sub.add_parser("ablate", help="the truth's own day with each of its features outside the model class off")
+    a.add_argument("--twin", type=Path, required=True)
+    a.add_argument("--only", nargs="*", help="cases whose name contains one of these words")
+    a.add_argument("--edges", type=lambda text: [e for e in text.split(",") if e], default=None,
+                   help="edges whose entries and mean time to show: --edges=a,-b,c")
+    a.add_argument("--window", nargs=2, type=float, default=[17.0, 18.5], help="hours of the edges' entries")
+    a.add_argument("--max-teleports", type=int, default=None,
+                   help="stop a case's SUMO run after this many teleports (a gridlock; SUMO's --max-num-teleports)")
+    a.add_argument("--output", type=Path, default=None)
+    x = sub.add_parser("access", help="departures per access edge in a window: truth, probes scaled, method")
+    x.add_argument("--twin", type=Path, required=True)
+    x.add_argument("--window", nargs=2, type=float, default=[16.0, 18.0], help="hours of the departures")
+    x.add_argument("--top", type=int, default=5)
+    x.add_argument("--edge", default=None, help="the access edge to show day by day (default: the longest wait); "
+                                                "--edge=-a#1, with '='")
+    x.add_argument("--output", type=Path, default=None)
     c = sub.add_parser("combine", help="one results file from several")
     c.add_argument("parts", nargs="+", type=Path)
     c.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
@@ -902,6 +1076,10 @@ def main() -> None:
         scan(args)
     elif args.command == "waits":
         waits(args)
+    elif args.command == "ablate":
+        ablate(args)
+    elif args.command == "access":
+        access(args)
     elif args.command == "spread":
         spread(args)
     elif args.command == "measure":
