@@ -64,6 +64,10 @@ def calibration_stages(config: RunConfig) -> RunManifest:
     targets = supply.write_interval_targets(demand.counted.trips, config.intervals_s,
                                             out / "supply" / "interval_targets.csv", slow_ids,
                                             config.cleaning.score_slow_trips)
+    # where the probes waited to get on, every probe day: the queues at the network's edge
+    free_flow_s = network.edges["length_m"] / network.edges["speed_limit_mps"]
+    access_waits_csv = supply.write_access_waits(demand.counted.trips, free_flow_s, config.intervals_s,
+                                                 out / "supply" / "access_waits.csv")
     supply_config, measured = supply.plan_supply(config.supply, demand.speeds)
     screening = None
     screening_files: dict[str, Path] = {}
@@ -80,7 +84,8 @@ def calibration_stages(config: RunConfig) -> RunManifest:
                                    fixed=measured, intervals_s=config.intervals_s,
                                    score_slow=config.cleaning.score_slow_trips, draws=draws, targets=targets)
     supply_files = {**screening_files, **supply.write_supply(spsa, out / "supply", measured),
-                    "interval_targets_csv": out / "supply" / "interval_targets.csv"}
+                    "interval_targets_csv": out / "supply" / "interval_targets.csv",
+                    "access_waits_csv": access_waits_csv}
     # Stage 10: the calibrated model beside the paper's two baselines (and the floors, for a twin's truth_dir).
     upsampled = evaluation.build_baseline_demand(demand.counted.trips, config.intervals_s,
                                                  demand.penetration_rates, demand.weekday.reference_date,

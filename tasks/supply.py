@@ -18,6 +18,7 @@ from prefect.futures import PrefectFuture
 
 from calibration import io, profiling, report, supply
 from calibration import parameters as param_space
+from calibration.access_waits import access_waits
 from calibration.config import SimulationConfig, SupplyConfig
 from calibration.demand import Demand, probe_days
 from calibration.evaluation import interval_label
@@ -225,6 +226,23 @@ def write_interval_targets(trips: pd.DataFrame, intervals_s: Sequence[tuple[floa
                           ", ".join(f"{r.interval} {r.mean_s:.0f} s (reference day {r.reference_day_mean_s} s)"
                                     for r in table.itertuples()))
     return targets
+
+
+@writer(outputs=("out_file",))
+def write_access_waits(trips: pd.DataFrame, free_flow_s: pd.Series, intervals_s: Sequence[tuple[float, float]],
+                       out_file: Path) -> Path:
+    """Write where every probe day's probes waited to get on (`calibration.access_waits`); return the file.
+
+    Logs the three access edges and intervals with the most waiting, and on how many days.
+    """
+    table = access_waits(trips, free_flow_s, intervals_s)
+    labels = [interval_label(b, e) for b, e in intervals_s]
+    io.write_text(out_file, table.assign(interval=[labels[k] for k in table["interval"]]).round(1).to_csv(index=False))
+    if len(table):
+        get_run_logger().info("probes waited to get on longest at %s", "; ".join(
+            f"{r.edge_id} {labels[r.interval]} {r.mean_wait_s:.0f} s on average (over a minute on {r.days_over} of "
+            f"{r.days} days)" for r in table.head(3).itertuples()))
+    return Path(out_file)
 
 
 @task(cache_policy=NO_CACHE)

@@ -138,6 +138,12 @@ def _check_outputs(run: Path, log: str) -> None:
     assert (targets["days"] == 2).all() and (targets["mean_s"] > 0).all()
     assert (targets["trips"] > len(observed[0]) / len(targets)).any()  # more than one day's tagged trips
     assert (targets["mean_s"] != targets["reference_day_mean_s"]).any()
+    # where the probes waited to get on, both days: one row per access edge and interval, the longest first
+    waits = pd.read_csv(run / "supply" / "access_waits.csv")
+    assert len(waits) and set(waits["interval"]) <= set(targets["interval"])
+    assert (waits["days"] <= 2).all() and (waits["probes"] >= 20).all() and (waits["mean_wait_s"] >= 0).all()
+    assert waits["probe_wait_h"].is_monotonic_decreasing
+    assert json.loads((run / "manifest.json").read_text())["outputs"]["supply"]["access_waits_csv"]
     # speed_factor and its spread are measured from the probes, not calibrated, and the scenario drives with them
     supply_result = json.loads((run / "supply" / "calibrated_parameters.json").read_text())
     assert supply_result["measured"] == ["meso_minor_penalty", "speed_dev", "speed_factor"]

@@ -1,0 +1,62 @@
+"""Where the probes waited to get on: known answers on constructed trips."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from calibration._errors import InputError
+from calibration.access_waits import access_waits
+
+INTERVALS = [(0.0, 3600.0), (3600.0, 7200.0)]
+FREE_FLOW = pd.Series({"a": 10.0, "b": 20.0, "c": 5.0})
+
+
+def _trip(date: dt.date, depart_s: float, first_exit_s: float, first: str = "a") -> dict:
+    return {"date": date, "depart_s": depart_s, "edges": [first, "c"],
+            "exit_times_s": [first_exit_s, first_exit_s + 5.0]}
+
+
+def _days(n: int) -> list[dt.date]:
+    return [dt.date(2024, 3, 4) + dt.timedelta(days=d) for d in range(n)]
+
+
+def test_waits_are_the_first_edge_time_beyond_its_free_flow_time():
+    day1, day2 = _days(2)
+    # edge a, first interval: day 1 waits 0 and 10 s (first-edge times 10 and 20 s, 10 s at the limit),
+    # day 2 waits 100 and 140 s
+    trips = pd.DataFrame([_trip(day1, 100.0, 110.0), _trip(day1, 200.0, 220.0),
+                          _trip(day2, 100.0, 210.0), _trip(day2, 300.0, 450.0),
+                          _trip(day2, 4000.0, 4015.0, first="b")])  # b: 15 s < 20 s free flow → 0 wait
+    table = access_waits(trips, FREE_FLOW, INTERVALS, min_probes=1)
+    a = table[table["edge_id"] == "a"].iloc[0]
+    assert (a["interval"], a["begin_s"], a["end_s"]) == (0, 0.0, 3600.0)
+    assert (a["probes"], a["days"]) == (4, 2)
+    assert a["mean_wait_s"] == pytest.approx((0 + 10 + 100 + 140) / 4)
+    assert a["p90_wait_s"] == pytest.approx(np.quantile([0, 10, 100, 140], 0.9))
+    assert a["days_over"] == 1  # day 2's mean, 120 s, passes a minute; day 1's 5 s does not
+    assert a["probe_wait_h"] == pytest.approx(250 / 3600)
+    b = table[table["edge_id"] == "b"].iloc[0]
+    assert (b["interval"], b["mean_wait_s"], b["days_over"]) == (1, 0.0, 0)
+    assert table["edge_id"].tolist() == ["a", "b"]  # the longest total wait first
+
+
+def test_few_probes_are_left_out_and_trips_outside_the_intervals_are_ignored():
+    (day,) = _days(1)
+    trips = pd.DataFrame([_trip(day, 100.0 + i, 150.0 + i) for i in range(3)] + [_trip(day, 9000.0, 9100.0)])
+    assert access_waits(trips, FREE_FLOW, INTERVALS, min_probes=4).empty
+    table = access_waits(trips, FREE_FLOW, INTERVALS, min_probes=3)
+    assert table["probes"].tolist() == [3]
+
+
+def test_bad_input_says_what_is_wrong():
+    (day,) = _days(1)
+    with pytest.raises(InputError, match="exit_times_s"):
+        access_waits(pd.DataFrame({"date": [day], "depart_s": [1.0], "edges": [["a"]]}), FREE_FLOW, INTERVALS)
+    with pytest.raises(InputError, match="not in the network"):
+        access_waits(pd.DataFrame([_trip(day, 1.0, 20.0, first="zz")]), FREE_FLOW, INTERVALS)
+    assert list(access_waits(pd.DataFrame(columns=["date", "depart_s", "edges", "exit_times_s"]), FREE_FLOW,
+                             INTERVALS).columns)[:2] == ["edge_id", "interval"]
