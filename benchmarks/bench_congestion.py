@@ -865,6 +865,14 @@ def access(args: argparse.Namespace) -> None:
     pick = args.edge or (table.index[0] if len(table) else "")
     first = trips[trips["origin_edge"] == pick]
     by_day = first.groupby("day").agg(departures=("trip_id", "size"), wait_s=("depart_delay_s", "mean"))
+    # what its probes show of it: their first edge's time beyond its time at the limit (calibration.access_waits)
+    mine = probes[probes["edges"].map(lambda e: e[0] == pick)]
+    ahead_s = mine["exit_times_s"].map(lambda x: float(x[0])) - mine["depart_s"]
+    at_limit_s = float(truth.edges.loc[pick, "length_m"] / truth.edges.loc[pick, "speed_limit_mps"]) if pick else 0.0
+    day_of = {d: k for k, d in enumerate(truth.meta["dates"])}
+    by_day["probe_wait_s"] = (ahead_s - at_limit_s).clip(lower=0).groupby(
+        mine["date"].map(lambda d: day_of[str(d)])).mean()
+    by_day["probes"] = mine.groupby(mine["date"].map(lambda d: day_of[str(d)])).size()
     with pd.option_context("display.width", 200):
         print(f"departures {args.window[0]:g}-{args.window[1]:g} h by access edge:")
         print(table.round(3).to_string())

@@ -3,10 +3,10 @@
 A probe trip starts when its car is ready to leave, as a GPS trace records it, so the time
 from ``depart_s`` to leaving the first edge is the wait to get on plus the drive along that
 edge. Near capacity an access edge queues on some days and not on others: on the jam
-twin, one access edge's cars waited 74-88 s on two days and 290-670 s on eight, and the
-probes' first-edge times follow the truth's waits day by day within a few seconds
-(docs/benchmarks.md, "One access queue and the probes' sample"). This table says where
-and how often, for the modeller and for a model that has to form those queues.
+twin, one access edge's cars waited 74-88 s on two days and 290-590 s on eight, and its
+50-80 probes a day showed 76-78 s and 300-660 s on the same days (docs/benchmarks.md, "One
+access queue and the probes' sample"). This table says where and how often, for the
+modeller and for a model that has to form those queues.
 """
 
 from __future__ import annotations
