@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from calibration._arrays import interval_of
 from calibration._errors import InputError
 from calibration._validate import require_columns
 
@@ -74,9 +75,8 @@ def access_waits(
                           "depart_s": depart_s, "wait_s": wait_s})
     frame = frame[frame["edge_id"].notna() & np.isfinite(frame["wait_s"])]
     bounds = np.asarray(intervals_s, dtype=float)
-    k = np.searchsorted(bounds[:, 1], frame["depart_s"].to_numpy(float), side="right")
-    inside = (k < len(bounds)) & (frame["depart_s"].to_numpy(float) >= bounds[np.minimum(k, len(bounds) - 1), 0])
-    frame = frame.assign(interval=k)[inside]
+    frame = frame.assign(interval=interval_of(frame["depart_s"].to_numpy(float), intervals_s))
+    frame = frame[frame["interval"] >= 0]
     daily = frame.groupby(["edge_id", "interval", "date"])["wait_s"].mean()
     table = frame.groupby(["edge_id", "interval"]).agg(
         probes=("wait_s", "size"), days=("date", "nunique"), mean_wait_s=("wait_s", "mean"),
