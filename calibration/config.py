@@ -304,8 +304,8 @@ class SupplyConfig(_Section):
     # The model is of a typical weekday; the reference day's peaks are one day's: on the jam
     # twin its tagged PM trips took 208 s on average, every probe day's 241 s, the truth's
     # ten days 242 s (docs/method.md, "SPSA"). The MSE stays on the reference day's trips.
-    # On three draws all_days lowered the MSE on two and raised it on one, no draw within
-    # 10 % in every interval: off by default.
+    # On six draws all_days lowered the MSE on three, raised it on two, and kept every
+    # interval within 10 % on two draws against the defaults' three: off by default.
     interval_targets: Literal["reference_day", "all_days"] = Field(
         "reference_day", description="whose trip times the λ and ν terms fit in each interval: the tagged trips' "
                                      "own (reference_day) or every probe day's (all_days, the typical weekday)")
