@@ -70,6 +70,7 @@ from calibration import metrics  # noqa: E402
 from calibration import parameters as param_space  # noqa: E402
 from calibration.cleaning import MPS_PER_MPH  # noqa: E402
 from calibration.network import read_network  # noqa: E402
+from calibration.network_update import time_at_limit_s  # noqa: E402
 from calibration.scenario import read_route_vehicles  # noqa: E402
 from calibration.simulation import SimulationResult, run_simulation, trip_time_s  # noqa: E402
 from calibration.supply import LossTerms, travel_time_loss  # noqa: E402
@@ -212,6 +213,11 @@ class TwinTruth:
             validate="one_to_one")
         self.parameters = dict(self.meta["true_parameters"])
         self.flows = truth_link_hours(self.truth_dir, self.n_days)
+
+    def trips_with_origin(self) -> pd.DataFrame:
+        """Return the truth's trips with ``origin_edge``, the access edge each departs from."""
+        paths = pd.read_parquet(self.truth_dir / "path_flow.parquet").drop_duplicates("path_id").set_index("path_id")
+        return self.trips.assign(origin_edge=paths["origin_edge"].reindex(self.trips["path_id"]).to_numpy())
 
     def probe_figures(self, window_s: tuple[float, float]) -> dict[str, float]:
         """Return the share of probe trips below 5 mph (from the scheduled departure) and the mean wait."""
@@ -692,9 +698,8 @@ def waits(args: argparse.Namespace) -> None:
     floor = floor_case(truth.truth_dir, observed)
     vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
     vehicles["origin_edge"] = vehicles["edges"].map(lambda e: e[0])
-    paths = pd.read_parquet(truth.truth_dir / "path_flow.parquet").drop_duplicates("path_id").set_index("path_id")
-    trips = truth.trips.assign(origin_edge=paths["origin_edge"].reindex(truth.trips["path_id"]).to_numpy(),
-                               trip_s=truth.trips["arrival_s"] - truth.trips["scheduled_depart_s"])
+    trips = truth.trips_with_origin()
+    trips["trip_s"] = trips["arrival_s"] - trips["scheduled_depart_s"]
     probes = pd.read_parquet(twin_dir / "input" / "trips.parquet")
     probes = probes[probes["trip_id"].isin(set(trips.loc[trips["is_probe"] & (trips["abnormal"] == ""), "trip_id"]))]
     probes = probes.assign(trip_s=probes["arrival_s"] - probes["depart_s"],
@@ -844,8 +849,7 @@ def access(args: argparse.Namespace) -> None:
     config = _config(twin_dir)
     truth = TwinTruth(twin_dir)
     begin_s, end_s = args.window[0] * HOUR_S, args.window[1] * HOUR_S
-    paths = pd.read_parquet(truth.truth_dir / "path_flow.parquet").drop_duplicates("path_id").set_index("path_id")
-    trips = truth.trips.assign(origin_edge=paths["origin_edge"].reindex(truth.trips["path_id"]).to_numpy())
+    trips = truth.trips_with_origin()
     trips = trips[(trips["scheduled_depart_s"] >= begin_s) & (trips["scheduled_depart_s"] < end_s)]
     probes = pd.read_parquet(twin_dir / "input" / "trips.parquet")
     probes = probes[(probes["depart_s"] >= begin_s) & (probes["depart_s"] < end_s)]
@@ -868,7 +872,7 @@ def access(args: argparse.Namespace) -> None:
     # what its probes show of it: their first edge's time beyond its time at the limit (calibration.access_waits)
     mine = probes[probes["edges"].map(lambda e: e[0] == pick)]
     ahead_s = mine["exit_times_s"].map(lambda x: float(x[0])) - mine["depart_s"]
-    at_limit_s = float(truth.edges.loc[pick, "length_m"] / truth.edges.loc[pick, "speed_limit_mps"]) if pick else 0.0
+    at_limit_s = float(time_at_limit_s(truth.edges.loc[[pick]])[0]) if pick else 0.0
     day_of = {d: k for k, d in enumerate(truth.meta["dates"])}
     by_day["probe_wait_s"] = (ahead_s - at_limit_s).clip(lower=0).groupby(
         mine["date"].map(lambda d: day_of[str(d)])).mean()

@@ -19,6 +19,7 @@ import pandas as pd
 from calibration._arrays import interval_of
 from calibration._errors import InputError
 from calibration._validate import require_columns
+from calibration.network_update import time_at_limit_s
 
 __all__ = ["access_waits"]
 
@@ -28,7 +29,7 @@ COLUMNS = ["edge_id", "interval", "begin_s", "end_s", "probes", "days", "mean_wa
 
 def access_waits(
     probe_trips: pd.DataFrame,
-    free_flow_s: pd.Series,
+    edges: pd.DataFrame,
     intervals_s: Sequence[tuple[float, float]],
     *,
     min_probes: int = 20,
@@ -41,8 +42,9 @@ def access_waits(
     probe_trips
         Every probe day's trips: ``date``, ``depart_s`` (the car ready to leave),
         ``edges`` and ``exit_times_s`` (one per edge).
-    free_flow_s
-        Each edge's time at its speed limit, by edge id (length ÷ limit).
+    edges
+        The network's edge table (``calibration.network.read_network``): ``length_m``,
+        ``speed_limit_mps`` by edge id, for each first edge's time at its limit.
     intervals_s
         The intervals to group the departures by.
     min_probes
@@ -64,6 +66,7 @@ def access_waits(
         return pd.DataFrame(columns=COLUMNS)
     first_edge = probe_trips["edges"].map(lambda e: e[0] if len(e) else None)
     first_exit = probe_trips["exit_times_s"].map(lambda x: float(x[0]) if len(x) else np.nan)
+    free_flow_s = pd.Series(time_at_limit_s(edges), index=edges.index)
     unknown = sorted(set(first_edge.dropna()) - set(free_flow_s.index))
     if unknown:
         msg = (f"{len(unknown)} first edge(s) of the probe trips are not in the network "

@@ -65,8 +65,8 @@ def calibration_stages(config: RunConfig) -> RunManifest:
                                             out / "supply" / "interval_targets.csv", slow_ids,
                                             config.cleaning.score_slow_trips)
     # where the probes waited to get on, every probe day: the queues at the network's edge
-    free_flow_s = network.edges["length_m"] / network.edges["speed_limit_mps"]
-    access_waits_csv = supply.write_access_waits(demand.counted.trips, free_flow_s, config.intervals_s,
+    access_waits_csv = supply.write_access_waits(demand.counted.trips, network.edges[["length_m", "speed_limit_mps"]],
+                                                 config.intervals_s,
                                                  out / "supply" / "access_waits.csv")
     supply_config, measured = supply.plan_supply(config.supply, demand.speeds)
     screening = None

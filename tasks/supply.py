@@ -229,13 +229,13 @@ def write_interval_targets(trips: pd.DataFrame, intervals_s: Sequence[tuple[floa
 
 
 @writer(outputs=("out_file",))
-def write_access_waits(trips: pd.DataFrame, free_flow_s: pd.Series, intervals_s: Sequence[tuple[float, float]],
+def write_access_waits(trips: pd.DataFrame, edges: pd.DataFrame, intervals_s: Sequence[tuple[float, float]],
                        out_file: Path) -> Path:
     """Write where every probe day's probes waited to get on (`calibration.access_waits`); return the file.
 
     Logs the three access edges and intervals with the most waiting, and on how many days.
     """
-    table = access_waits(trips, free_flow_s, intervals_s)
+    table = access_waits(trips, edges, intervals_s)
     labels = [interval_label(b, e) for b, e in intervals_s]
     io.write_text(out_file, table.assign(interval=[labels[k] for k in table["interval"]]).round(1).to_csv(index=False))
     if len(table):

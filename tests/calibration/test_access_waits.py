@@ -12,7 +12,8 @@ from calibration._errors import InputError
 from calibration.access_waits import access_waits
 
 INTERVALS = [(0.0, 3600.0), (3600.0, 7200.0)]
-FREE_FLOW = pd.Series({"a": 10.0, "b": 20.0, "c": 5.0})
+# times at the limit a 10 s, b 20 s, c 5 s
+EDGES = pd.DataFrame({"length_m": [100.0, 200.0, 50.0], "speed_limit_mps": 10.0}, index=["a", "b", "c"])
 
 
 def _trip(date: dt.date, depart_s: float, first_exit_s: float, first: str = "a") -> dict:
@@ -31,7 +32,7 @@ def test_waits_are_the_first_edge_time_beyond_its_free_flow_time():
     trips = pd.DataFrame([_trip(day1, 100.0, 110.0), _trip(day1, 200.0, 220.0),
                           _trip(day2, 100.0, 210.0), _trip(day2, 300.0, 450.0),
                           _trip(day2, 4000.0, 4015.0, first="b")])  # b: 15 s < 20 s free flow → 0 wait
-    table = access_waits(trips, FREE_FLOW, INTERVALS, min_probes=1)
+    table = access_waits(trips, EDGES, INTERVALS, min_probes=1)
     a = table[table["edge_id"] == "a"].iloc[0]
     assert (a["interval"], a["begin_s"], a["end_s"]) == (0, 0.0, 3600.0)
     assert (a["probes"], a["days"]) == (4, 2)
@@ -47,16 +48,16 @@ def test_waits_are_the_first_edge_time_beyond_its_free_flow_time():
 def test_few_probes_are_left_out_and_trips_outside_the_intervals_are_ignored():
     (day,) = _days(1)
     trips = pd.DataFrame([_trip(day, 100.0 + i, 150.0 + i) for i in range(3)] + [_trip(day, 9000.0, 9100.0)])
-    assert access_waits(trips, FREE_FLOW, INTERVALS, min_probes=4).empty
-    table = access_waits(trips, FREE_FLOW, INTERVALS, min_probes=3)
+    assert access_waits(trips, EDGES, INTERVALS, min_probes=4).empty
+    table = access_waits(trips, EDGES, INTERVALS, min_probes=3)
     assert table["probes"].tolist() == [3]
 
 
 def test_bad_input_says_what_is_wrong():
     (day,) = _days(1)
     with pytest.raises(InputError, match="exit_times_s"):
-        access_waits(pd.DataFrame({"date": [day], "depart_s": [1.0], "edges": [["a"]]}), FREE_FLOW, INTERVALS)
+        access_waits(pd.DataFrame({"date": [day], "depart_s": [1.0], "edges": [["a"]]}), EDGES, INTERVALS)
     with pytest.raises(InputError, match="not in the network"):
-        access_waits(pd.DataFrame([_trip(day, 1.0, 20.0, first="zz")]), FREE_FLOW, INTERVALS)
-    assert list(access_waits(pd.DataFrame(columns=["date", "depart_s", "edges", "exit_times_s"]), FREE_FLOW,
+        access_waits(pd.DataFrame([_trip(day, 1.0, 20.0, first="zz")]), EDGES, INTERVALS)
+    assert list(access_waits(pd.DataFrame(columns=["date", "depart_s", "edges", "exit_times_s"]), EDGES,
                              INTERVALS).columns)[:2] == ["edge_id", "interval"]
