@@ -6,12 +6,13 @@ edge. Near capacity an access edge queues on some days and not on others: on the
 twin, one access edge's cars waited 74-88 s on two days and 290-590 s on eight, and its
 50-80 probes a day showed 76-78 s and 300-660 s on the same days (docs/benchmarks.md, "One
 access queue and the probes' sample"). This table says where and how often, for the
-modeller and for a model that has to form those queues.
+modeller and for a model that has to form those queues: `model_access_waits` reads the same
+from one simulated day and `compare_access_waits` puts the two side by side.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -21,10 +22,11 @@ from calibration._errors import InputError
 from calibration._validate import require_columns
 from calibration.network_update import time_at_limit_s
 
-__all__ = ["access_waits"]
+__all__ = ["access_waits", "compare_access_waits", "model_access_waits"]
 
 COLUMNS = ["edge_id", "interval", "begin_s", "end_s", "probes", "days", "mean_wait_s", "p90_wait_s",
            "days_over", "probe_wait_h"]
+MODEL_COLUMNS = ["edge_id", "interval", "vehicles", "mean_wait_s", "p90_wait_s", "wait_h"]
 
 
 def access_waits(
@@ -91,3 +93,80 @@ def access_waits(
     table["end_s"] = bounds[table["interval"].to_numpy(int), 1] if len(table) else []
     table = table.sort_values(["probe_wait_h", "edge_id"], ascending=[False, True], kind="stable")
     return table[COLUMNS].reset_index(drop=True)
+
+
+def model_access_waits(sim_trips: pd.DataFrame, edges: pd.DataFrame,
+                       intervals_s: Sequence[tuple[float, float]]) -> pd.DataFrame:
+    """Return, per access edge and interval, how long one simulated day's vehicles waited to get on.
+
+    The wait is read as `access_waits` reads the probes': from the scheduled departure
+    (SUMO's ``depart`` less its ``departDelay``) to leaving the first edge, less that
+    edge's time at the limit. Only vehicles that arrived have their exit times recorded;
+    one still waiting at the end of the day is not in the table (its trip is a
+    throughput loss, reported as such).
+
+    Parameters
+    ----------
+    sim_trips
+        A SUMO run's trips with routes recorded (``SimulationResult.trips`` of
+        ``run_simulation(record_routes=True)``): ``depart_s``, ``depart_delay_s``,
+        ``edges``, ``exit_times_s``.
+    edges, intervals_s
+        As for `access_waits`.
+
+    Returns
+    -------
+    DataFrame
+        ``edge_id``, ``interval``, ``vehicles``, ``mean_wait_s``, ``p90_wait_s``, ``wait_h``,
+        the longest total first.
+    """
+    require_columns(sim_trips, ("depart_s", "edges", "exit_times_s"), "simulated trips",
+                    fix="run SUMO with record_routes=True so that every vehicle's edges and exit times are recorded")
+    driven = sim_trips[sim_trips["exit_times_s"].map(lambda x: isinstance(x, (list, tuple, np.ndarray)) and len(x) > 0)]
+    delay_s = (driven["depart_delay_s"].fillna(0.0).to_numpy(float) if "depart_delay_s" in driven.columns
+               else np.zeros(len(driven)))
+    frame = pd.DataFrame({"date": 0, "depart_s": driven["depart_s"].to_numpy(float) - delay_s,
+                          "edges": driven["edges"].to_numpy(), "exit_times_s": driven["exit_times_s"].to_numpy()})
+    table = access_waits(frame, edges, intervals_s, min_probes=1)
+    return table.rename(columns={"probes": "vehicles", "probe_wait_h": "wait_h"})[MODEL_COLUMNS]
+
+
+def compare_access_waits(probes: pd.DataFrame, models: Mapping[str, pd.DataFrame], *,
+                         over_s: float = 60.0) -> pd.DataFrame:
+    """Return the probes' waits to get on beside each simulated day's, one row per scenario, edge and interval.
+
+    Parameters
+    ----------
+    probes
+        `access_waits`' table (every probe day).
+    models
+        Scenario name → its `model_access_waits` table.
+    over_s
+        A wait above it is a queue: the probes queued there on ``days_over`` of ``days``
+        days; the model ``queues`` when its mean wait passes it.
+
+    Returns
+    -------
+    DataFrame
+        ``scenario``, the probes' ``edge_id``, ``interval``, ``begin_s``, ``end_s``, ``probes``,
+        ``days``, ``days_over``, ``probe_mean_wait_s``, ``probe_p90_wait_s``, then the
+        scenario's ``vehicles``, ``mean_wait_s``, ``p90_wait_s`` (NaN where none of its
+        vehicles departed there), and ``probes_queued`` (over ``over_s`` on most probe days)
+        and ``model_queued``; scenarios in ``models``' order, each in the probes' order.
+    """
+    left = probes.rename(columns={"mean_wait_s": "probe_mean_wait_s", "p90_wait_s": "probe_p90_wait_s"})
+    left = left[["edge_id", "interval", "begin_s", "end_s", "probes", "days", "days_over",
+                 "probe_mean_wait_s", "probe_p90_wait_s"]]
+    frames = []
+    for name, model in models.items():
+        merged = left.merge(model[["edge_id", "interval", "vehicles", "mean_wait_s", "p90_wait_s"]],
+                            on=["edge_id", "interval"], how="left")
+        merged["vehicles"] = merged["vehicles"].fillna(0).astype(int)
+        frames.append(merged.assign(scenario=name))
+    if not frames:
+        return pd.DataFrame(columns=["scenario", *left.columns, "vehicles", "mean_wait_s", "p90_wait_s",
+                                     "probes_queued", "model_queued"])
+    table = pd.concat(frames, ignore_index=True)
+    table["probes_queued"] = table["days_over"] > table["days"] / 2
+    table["model_queued"] = table["mean_wait_s"].fillna(0.0) > over_s
+    return table[["scenario", *[c for c in table.columns if c != "scenario"]]]

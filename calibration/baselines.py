@@ -28,6 +28,7 @@ the same insertion and teleport rules, so the throughputs are comparable.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -36,6 +37,7 @@ import pandas as pd
 
 from calibration import parameters as param_space
 from calibration._errors import InputError
+from calibration.access_waits import model_access_waits
 from calibration.demand import Demand, upsample_probes
 from calibration.evaluation import ScenarioFit, evaluate_scenario
 from calibration.scenario import read_route_vehicles
@@ -149,6 +151,7 @@ def simulate_and_evaluate(
     work_dir: Path | None = None,
     microscopic: bool = False,
     max_teleports: int | None = None,
+    access_edges: pd.DataFrame | None = None,
 ) -> tuple[ScenarioFit, SimulationResult]:
     """Return the fit of one full-weekday SUMO meso run of ``route_file``, and the run itself.
 
@@ -157,7 +160,9 @@ def simulate_and_evaluate(
     the calibrated scenario's ``loss_s2`` is L(θ) at the calibrated θ. ``microscopic``
     runs SUMO micro instead (a floor of a twin whose truth was micro). With
     ``max_teleports`` a gridlocked run stops there (``sim.summary["gridlocked"]`` is 1):
-    its trips not yet arrived count as not completed, as in SPSA's runs.
+    its trips not yet arrived count as not completed, as in SPSA's runs. With
+    ``access_edges`` (``length_m``, ``speed_limit_mps`` by edge id: the network the
+    probes' waits were read against) the fit carries where its vehicles waited to get on.
     """
     if vehicles is None:
         vehicles = read_route_vehicles(route_file)
@@ -167,6 +172,8 @@ def simulate_and_evaluate(
         record_routes=True, work_dir=work_dir, microscopic=microscopic, max_teleports=max_teleports,
     )
     fit = evaluate_scenario(sim, observed, counts, vehicles, intervals_s, edge_length_m=edge_length_m)
+    if access_edges is not None:
+        fit = dataclasses.replace(fit, access_waits=model_access_waits(sim.trips, access_edges, intervals_s))
     return fit, sim
 
 

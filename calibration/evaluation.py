@@ -144,6 +144,10 @@ class ScenarioFit:
         arrived, for the length distribution.
     summary
         SUMO's run summary (``SimulationResult.summary``).
+    access_waits
+        Where its vehicles waited to get on, per access edge and interval
+        (:func:`calibration.access_waits.model_access_waits`); empty unless the run was
+        given the edge table to read the waits against.
     """
 
     n_trips: int
@@ -171,6 +175,7 @@ class ScenarioFit:
     summary: Mapping[str, float] = field(default_factory=dict)
     n_slow: int = 0
     mse_s2_paper_rule: float = float("nan")
+    access_waits: pd.DataFrame = field(default_factory=pd.DataFrame)
 
     def as_row(self) -> dict[str, float]:
         """Return the scalar figures as one flat row (for tables, logs and artifacts)."""

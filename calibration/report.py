@@ -29,6 +29,7 @@ from matplotlib.patches import Polygon as PolygonPatch
 
 from calibration import io
 from calibration import parameters as param_space
+from calibration.access_waits import compare_access_waits
 from calibration.baselines import CALIBRATED as _CALIBRATED
 from calibration.baselines import FLOOR as _FLOOR
 from calibration.baselines import TYPICAL_DAY_FLOOR as _TYPICAL_DAY_FLOOR
@@ -523,6 +524,91 @@ def edge_error_summary(edges: pd.DataFrame, *, top: int = 3) -> list[str]:
             for row in _over_represented(edges).head(top).itertuples(index=False)]
 
 
+def _access_compared(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit]) -> pd.DataFrame:
+    """Return the probes' waits to get on beside those of the fits that carry theirs."""
+    return compare_access_waits(probes, {n: fit.access_waits for n, fit in fits.items() if len(fit.access_waits)})
+
+
+def _access_shown(fits: Mapping[str, ScenarioFit]) -> list[str]:
+    """Return the scenarios the access-wait table and figure show: the calibrated model and the floors."""
+    return [n for n in (_CALIBRATED, _FLOOR, _TYPICAL_DAY_FLOOR) if n in fits and len(fits[n].access_waits)]
+
+
+def access_wait_table(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit], *, top: int = 10) -> pd.DataFrame:
+    """Return the ``top`` access edges and intervals by the probes' waiting hours, each model's wait beside."""
+    compared = _access_compared(probes, fits)
+    shown = _access_shown(fits)
+    head = probes.head(top)
+    table = pd.DataFrame({
+        "#": np.arange(1, len(head) + 1),
+        "edge": head["edge_id"].to_numpy(),
+        "interval": [interval_label(b, e) for b, e in zip(head["begin_s"], head["end_s"], strict=True)],
+        "probes": head["probes"].to_numpy(),
+        "days over a minute": [f"{o} of {d}" for o, d in zip(head["days_over"], head["days"], strict=True)],
+        "probes' mean wait (s)": [f"{v:,.0f}" for v in head["mean_wait_s"]],
+        "probes' p90 (s)": [f"{v:,.0f}" for v in head["p90_wait_s"]],
+    })
+    for name in shown:
+        rows = compared[compared["scenario"] == name].head(top)
+        table[f"{name}: mean wait (s)"] = [f"{v:,.0f}" if np.isfinite(v) else "–" for v in rows["mean_wait_s"]]
+        table[f"{name}: p90 (s)"] = [f"{v:,.0f}" if np.isfinite(v) else "–" for v in rows["p90_wait_s"]]
+    if _CALIBRATED in shown:
+        rows = compared[compared["scenario"] == _CALIBRATED].head(top)
+        table["calibrated model"] = [
+            "misses the queue" if p and not m else "queues, probes mostly not" if m and not p else
+            "queues too" if p else "" for p, m in zip(rows["probes_queued"], rows["model_queued"], strict=True)]
+    return table
+
+
+def access_wait_summary(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit]) -> str:
+    """Return one sentence on the queues to get on the probes saw on most days and the calibrated model misses."""
+    if _CALIBRATED not in fits or not len(fits[_CALIBRATED].access_waits):
+        return ""
+    compared = _access_compared(probes, fits)
+    calibrated = compared[compared["scenario"] == _CALIBRATED]
+    queued = calibrated[calibrated["probes_queued"]]
+    missed = queued[~queued["model_queued"]]
+    if not len(queued):
+        return "On no access edge did the probes wait over a minute to get on on most days."
+    text = (f"The probes waited over a minute to get on on most days at {len(queued)} access edge-interval(s); "
+            f"the calibrated model forms {len(queued) - len(missed)} of those queues")
+    if len(missed):
+        text += ", misses " + "; ".join(
+            f"{r.edge_id} {interval_label(r.begin_s, r.end_s)} (probes {r.probe_mean_wait_s:.0f} s, model "
+            f"{r.mean_wait_s:.0f} s)" for r in missed.head(3).itertuples())
+    return text + "."
+
+
+@_styled
+def plot_access_waits(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit], *, top: int = 10) -> Figure:
+    """Return the probes' mean wait to get on (p90 as a whisker) beside each model's, for the ``top`` access edges."""
+    compared = _access_compared(probes, fits)
+    shown = _access_shown(fits)
+    head = probes.head(top)
+    labels = [f"{r.edge_id}\n{interval_label(r.begin_s, r.end_s)} ({r.days_over} of {r.days} days > 1 min)"
+              for r in head.itertuples()]
+    fig = _figure(11, 1.0 + 0.55 * max(len(head), 1) * (1 + len(shown)) / 2)
+    ax = fig.subplots()
+    y = np.arange(len(head))[::-1].astype(float)
+    height = 0.8 / (1 + len(shown))
+    series = [("probes, every day", head["mean_wait_s"].to_numpy(float), head["p90_wait_s"].to_numpy(float))]
+    for name in shown:
+        rows = compared[compared["scenario"] == name].head(top)
+        series.append((name, rows["mean_wait_s"].to_numpy(float), rows["p90_wait_s"].to_numpy(float)))
+    for j, (name, mean, p90) in enumerate(series):
+        offset = ((len(series) - 1) / 2 - j) * height
+        color = "#333333" if j == 0 else _COLORS[(j - 1) % len(_COLORS)]
+        ax.barh(y + offset, np.nan_to_num(mean), height, color=color, label=f"{name}: mean (whisker: p90)")
+        ax.errorbar(np.nan_to_num(p90), y + offset, fmt="|", color=color, markersize=8, linestyle="none")
+    ax.axvline(60.0, color="#999999", linestyle="--", linewidth=1, label="a minute")
+    ax.set_yticks(y, labels)
+    ax.set_xlabel("wait to get on: first edge's time beyond its time at the limit (s)")
+    ax.set_title("Where cars waited to get on: the probes (every probe day) and the model (its one weekday)")
+    ax.grid(axis="x", alpha=0.3)
+    ax.legend(loc="lower right")
+    return fig
+
+
 def _over_represented(edges: pd.DataFrame) -> pd.DataFrame:
     """Return the rows of an edge-error table whose trips carry more of the error than of the trips."""
     return edges[edges["excess_share"] > 0]
@@ -722,6 +808,7 @@ def report_figures(
     trips: pd.DataFrame | None = None,
     system: IntervalSystem | None = None,
     screening: ScreeningResult | None = None,
+    access_waits: pd.DataFrame | None = None,
 ) -> list[ReportFigure]:
     """Return the report's figures as PNG: those whose inputs are given, in report order.
 
@@ -729,7 +816,8 @@ def report_figures(
     counted links' hourly profiles when they have counts; the SPSA history with ``spsa``;
     the map of where the calibrated model's error sits with ``network``; the zone map
     with ``zones`` and ``network``; the path clusters with ``path_set``,
-    ``trips`` and ``network``; G with ``system``.
+    ``trips`` and ``network``; G with ``system``; where cars waited to get on with
+    ``access_waits`` (the probes') and fits that carry their own.
     """
     figures: list[ReportFigure] = []
 
@@ -756,6 +844,10 @@ def report_figures(
         add("edge-errors", f"{_CALIBRATED}: where the travel-time error sits — the edges whose trips carry "
             "more of the squared error than of the trips, numbered as in the table of that name.",
             plot_edge_errors(fits[_CALIBRATED].edges, network, _CALIBRATED))
+    if access_waits is not None and len(access_waits) and _access_shown(fits):
+        add("access-waits", "Where cars waited to get on: the probes' mean wait on their first edge over every "
+            "probe day beside each model's on its one weekday, the access edges with the most waiting first.",
+            plot_access_waits(access_waits, fits))
     if zones is not None and network is not None:
         add("zones", "The zones (TAZ) over the network.", plot_zones(zones, network))
     if path_set is not None and trips is not None and network is not None and len(path_set.od_pairs):
@@ -787,6 +879,7 @@ def write_report(
     penetration: PenetrationCheck | None = None,
     match_quality: pd.DataFrame | None = None,
     targets: Sequence[IntervalTarget] = (),
+    access_waits: pd.DataFrame | None = None,
 ) -> Path:
     """Write the run's report as ONE self-contained HTML file (atomically); return its path.
 
@@ -795,12 +888,13 @@ def write_report(
     the SPSA parameter table start → end with units, and the configuration YAML; with
     ``match_quality`` (trips matched from raw GPS) a section on the matching. ``targets``
     (every probe day's trip times per interval) add the typical weekday's mean beside each
-    interval's observed one.
+    interval's observed one; ``access_waits`` (where every probe day's probes waited to get on,
+    :func:`calibration.access_waits.access_waits`) a section comparing them with the models'.
     """
     table = format_comparison(comparison_table(fits)) if fits else pd.DataFrame()
     if figures is None:
         figures = report_figures(fits, spsa=spsa, zones=zones, network=network, path_set=path_set,
-                                 trips=trips, system=system, screening=screening)
+                                 trips=trips, system=system, screening=screening, access_waits=access_waits)
     parts = [
         "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
         f"<title>{html.escape(title)}</title>", f"<style>{_CSS}</style></head><body>",
@@ -825,6 +919,10 @@ def write_report(
         parts += ["<h2>Where the travel-time error sits</h2>", _EDGE_ERRORS_TEXT,
                   edge_error_table(fits[_CALIBRATED].edges).to_html(index=False, escape=True, border=0,
                                                                     classes="table")]
+    if access_waits is not None and len(access_waits) and _access_shown(fits):
+        parts += ["<h2>Where cars waited to get on</h2>", _ACCESS_WAITS_TEXT,
+                  f"<p>{html.escape(access_wait_summary(access_waits, fits))}</p>",
+                  access_wait_table(access_waits, fits).to_html(index=False, escape=True, border=0, classes="table")]
     if screening is not None:
         parts += ["<h2>Parameter screening</h2>",
                   f"<p>{html.escape(screening.message)} {screening.nfev} SUMO runs "
@@ -926,6 +1024,17 @@ _EDGE_ERRORS_TEXT = (
     "that is <b>not counted</b> is where a link count would tell the calibration the most: the probes "
     "alone decide its demand. The full table, every scenario, is <code>evaluation/edge_errors.parquet</code>; "
     "the calibrated one as a map layer, <code>evaluation/edge_errors.geojson</code>.</p>")
+
+
+_ACCESS_WAITS_TEXT = (
+    "<p>A probe trip starts when its car is ready to leave, so its first edge's time beyond the time at the "
+    "limit is its wait to get on. Near capacity an access edge queues on some days and not on others; the "
+    "probes' columns are over every probe day (<i>days over a minute</i>: on how many of them the day's "
+    "mean wait passed a minute), each model's over its one weekday's vehicles that arrived, read the same "
+    "way from their scheduled departure. A queue the probes saw on most days that the calibrated model "
+    "does not form is demand or capacity it is missing there. The full table, every scenario, is "
+    "<code>evaluation/access_waits.csv</code>; the calibrated one as a map layer, "
+    "<code>evaluation/access_waits.geojson</code>.</p>")
 
 
 def _slug(name: str) -> str:

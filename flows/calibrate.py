@@ -65,9 +65,9 @@ def calibration_stages(config: RunConfig) -> RunManifest:
                                             out / "supply" / "interval_targets.csv", slow_ids,
                                             config.cleaning.score_slow_trips)
     # where the probes waited to get on, every probe day: the queues at the network's edge
-    access_waits_csv = supply.write_access_waits(demand.counted.trips, network.edges[["length_m", "speed_limit_mps"]],
-                                                 config.intervals_s,
-                                                 out / "supply" / "access_waits.csv")
+    access_edges = network.edges[["length_m", "speed_limit_mps"]]
+    waits = supply.probe_access_waits(demand.counted.trips, access_edges, config.intervals_s)
+    access_waits_csv = supply.write_access_waits(waits, config.intervals_s, out / "supply" / "access_waits.csv")
     supply_config, measured = supply.plan_supply(config.supply, demand.speeds)
     screening = None
     screening_files: dict[str, Path] = {}
@@ -95,16 +95,17 @@ def calibration_stages(config: RunConfig) -> RunManifest:
                                       config.seed, measured)
     floor = evaluation.plan_floor(config.truth_dir, net_file, observed, out / "evaluation")
     fits = evaluation.evaluate_scenarios({**cases, **floor}, counts=counts, intervals_s=config.intervals_s,
-                                         simulation=config.simulation)
+                                         simulation=config.simulation, access_edges=access_edges)
     fits, floor_by_day = evaluation.select_typical_day_floor(fits)
     evaluation_files = evaluation.write_evaluation(fits, out / "evaluation", out / "metrics.json", floor_by_day,
-                                                   network)
+                                                   network, waits, config.intervals_s)
     scenario_cfg = evaluation.write_scenario_task(out / "scenario", sim_net, routes, cases["Calibrated"].parameters,
                                                   demand.files.zones["taz"], config.seed, config.simulation)
     report_file = evaluation.write_report_task(out / "report.html", fits, spsa, config, network,
                                                demand.files.zones["geoparquet"], demand.path_set,
                                                demand.counted.trips, demand.first_main_system, measured,
                                                screening, penetration=penetration, targets=targets,
+                                               access_waits=waits,
                                                match_quality_file=(Path(trips_file).with_name("match_quality.parquet")
                                                                    if trips_file != Path(config.trips) else None))
     evaluation.publish_artifacts(fits, report_file, scenario_cfg)

@@ -20,10 +20,11 @@ from prefect.cache_policies import NO_CACHE
 
 from calibration import baselines, io, report, scenario, supply
 from calibration import parameters as param_space
+from calibration.access_waits import compare_access_waits
 from calibration.assignment import IntervalSystem
 from calibration.config import RunConfig, SimulationConfig, dump_config
 from calibration.demand import Demand, write_route_file
-from calibration.evaluation import ScenarioFit, comparison_table, metrics_document
+from calibration.evaluation import ScenarioFit, comparison_table, interval_label, metrics_document
 from calibration.network import Network, read_network
 from calibration.paths import PathSet
 from calibration.plausibility import PenetrationCheck
@@ -137,8 +138,12 @@ def select_typical_day_floor(fits: Mapping[str, ScenarioFit]) -> tuple[dict[str,
       task_run_name="simulate-{name}", tags=["sumo"])
 def simulate_scenario(name: str, case: ScenarioCase, counts: pd.DataFrame,
                       intervals_s: list[tuple[float, float]], simulation: SimulationConfig,
-                      sumo: str) -> ScenarioFit:
-    """Return the fit of one scenario's full-weekday SUMO meso run (cached under its inputs and SUMO)."""
+                      sumo: str, access_edges: pd.DataFrame | None = None) -> ScenarioFit:
+    """Return the fit of one scenario's full-weekday SUMO meso run (cached under its inputs and SUMO).
+
+    ``access_edges``: the city network's lengths and limits, to read where the vehicles
+    waited to get on as the probes' waits were read.
+    """
     vehicles = pd.read_parquet(case.vehicles_file) if case.vehicles_file is not None else None
     # A gridlocked scenario stops at max_teleports as SPSA's runs do: near capacity a floor
     # re-simulated on another seed can jam, and would otherwise run until timeout_s, twice.
@@ -148,7 +153,7 @@ def simulate_scenario(name: str, case: ScenarioCase, counts: pd.DataFrame,
         edge_length_m=read_network(case.net_file).edges["length_m"], seed=case.seed,
         additional_files=case.additional_files, timeout_s=simulation.timeout_s,
         time_to_teleport_s=simulation.time_to_teleport_s, microscopic=case.microscopic,
-        max_teleports=simulation.max_teleports,
+        max_teleports=simulation.max_teleports, access_edges=access_edges,
     )
     logger = get_run_logger()
     if sim.summary.get("gridlocked"):
@@ -161,10 +166,12 @@ def simulate_scenario(name: str, case: ScenarioCase, counts: pd.DataFrame,
 
 def evaluate_scenarios(cases: Mapping[str, ScenarioCase], *, counts: pd.DataFrame,
                        intervals_s: Sequence[tuple[float, float]], simulation: SimulationConfig,
-                       required: Sequence[str] = (baselines.CALIBRATED,)) -> dict[str, ScenarioFit]:
+                       required: Sequence[str] = (baselines.CALIBRATED,),
+                       access_edges: pd.DataFrame | None = None) -> dict[str, ScenarioFit]:
     """Return the fit of every scenario, ``simulation.workers`` SUMO runs at a time.
 
-    Called inside a flow. A scenario not in ``required`` whose run fails is left out
+    Called inside a flow. With ``access_edges`` (``length_m``, ``speed_limit_mps``) each fit
+    carries where its vehicles waited to get on. A scenario not in ``required`` whose run fails is left out
     with a warning (a baseline that gridlocks past the timeout says something, but must
     not cost the calibration); a required one failing raises.
     """
@@ -174,7 +181,8 @@ def evaluate_scenarios(cases: Mapping[str, ScenarioCase], *, counts: pd.DataFram
     logger = get_run_logger()
     for start in range(0, len(names), simulation.workers):
         wave = names[start:start + simulation.workers]
-        futures = {n: simulate_scenario.submit(n, cases[n], counts, list(intervals_s), simulation, version)
+        futures = {n: simulate_scenario.submit(n, cases[n], counts, list(intervals_s), simulation, version,
+                                                     access_edges)
                    for n in wave}
         for name, future in futures.items():
             state = future.wait() or future.state
@@ -190,14 +198,29 @@ def evaluate_scenarios(cases: Mapping[str, ScenarioCase], *, counts: pd.DataFram
 @writer(outputs=("out_dir", "metrics_file"))
 def write_evaluation(fits: Mapping[str, ScenarioFit], out_dir: Path, metrics_file: Path | None = None,
                      floor_by_day: Mapping[str, float] | None = None,
-                     network: Network | None = None) -> dict[str, Path]:
+                     network: Network | None = None, probe_access_waits: pd.DataFrame | None = None,
+                     intervals_s: Sequence[tuple[float, float]] = ()) -> dict[str, Path]:
     """Write the evaluation's files; return their paths by name.
 
     The comparison table (CSV, Parquet), the by-interval figures, each scenario's trips and
     edge errors, metrics.json, and (with ``network``) the calibrated model's edge errors as GeoJSON.
+    With ``probe_access_waits`` (and ``intervals_s``, to label them) where the probes waited
+    to get on beside each scenario's vehicles (CSV), and with ``network`` too the calibrated
+    model's as GeoJSON lines.
     """
     out_dir = Path(out_dir)
     written = {}
+    if probe_access_waits is not None:
+        compared = compare_access_waits(probe_access_waits, {n: fit.access_waits for n, fit in fits.items()
+                                                             if len(fit.access_waits)})
+        labels = [interval_label(b, e) for b, e in intervals_s]
+        compared = compared.assign(interval=[labels[k] for k in compared["interval"]]) if labels else compared
+        written["access_waits_csv"] = io.write_text(out_dir / "access_waits.csv",
+                                                    compared.round(1).to_csv(index=False))
+        calibrated = compared[compared["scenario"] == baselines.CALIBRATED]
+        if network is not None and len(calibrated):
+            written["access_waits_geojson"] = io.write_edge_lines(
+                calibrated.drop(columns="scenario"), network.edges["shape_lonlat"], out_dir / "access_waits.geojson")
     if metrics_file is not None:
         extra = {"typical_day_floor_mse_by_day": dict(floor_by_day)} if floor_by_day else {}
         written["metrics"] = io.write_json(Path(metrics_file), metrics_document(fits, **extra))
@@ -246,10 +269,12 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
                       screening: ScreeningResult | None = None,
                       penetration: PenetrationCheck | None = None,
                       match_quality_file: Path | None = None,
-                      targets: Sequence[supply.IntervalTarget] = ()) -> Path:
+                      targets: Sequence[supply.IntervalTarget] = (),
+                      access_waits: pd.DataFrame | None = None) -> Path:
     """Write the one-file HTML report of the run; return its path.
 
-    ``measured``: parameters fixed by measurement; ``targets``: every probe day's trip times per interval.
+    ``measured``: parameters fixed by measurement; ``targets``: every probe day's trip times per
+    interval; ``access_waits``: where every probe day's probes waited to get on.
     """
     zones = None
     if zones_file is not None and Path(zones_file).exists():
@@ -261,7 +286,7 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
         path_set=path_set, trips=trips, system=system, title=f"trajcal calibration report: {config.city}",
         fixed_parameters=measured, screening=screening, penetration=penetration,
         match_quality=pd.read_parquet(match_quality_file) if match_quality_file is not None else None,
-        targets=targets)
+        targets=targets, access_waits=access_waits)
     get_run_logger().info("report: %s", path)
     return path
 

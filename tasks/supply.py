@@ -228,14 +228,19 @@ def write_interval_targets(trips: pd.DataFrame, intervals_s: Sequence[tuple[floa
     return targets
 
 
+@task(cache_policy=NO_CACHE)  # a few seconds over every probe day's trips
+def probe_access_waits(trips: pd.DataFrame, edges: pd.DataFrame,
+                       intervals_s: Sequence[tuple[float, float]]) -> pd.DataFrame:
+    """Return where every probe day's probes waited to get on (`calibration.access_waits`)."""
+    return access_waits(trips, edges, intervals_s)
+
+
 @writer(outputs=("out_file",))
-def write_access_waits(trips: pd.DataFrame, edges: pd.DataFrame, intervals_s: Sequence[tuple[float, float]],
-                       out_file: Path) -> Path:
-    """Write where every probe day's probes waited to get on (`calibration.access_waits`); return the file.
+def write_access_waits(table: pd.DataFrame, intervals_s: Sequence[tuple[float, float]], out_file: Path) -> Path:
+    """Write the probes' waits to get on (`probe_access_waits`); return the file.
 
     Logs the three access edges and intervals with the most waiting, and on how many days.
     """
-    table = access_waits(trips, edges, intervals_s)
     labels = [interval_label(b, e) for b, e in intervals_s]
     io.write_text(out_file, table.assign(interval=[labels[k] for k in table["interval"]]).round(1).to_csv(index=False))
     if len(table):

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from calibration._errors import InputError
-from calibration.access_waits import access_waits
+from calibration.access_waits import access_waits, compare_access_waits, model_access_waits
 
 INTERVALS = [(0.0, 3600.0), (3600.0, 7200.0)]
 # times at the limit a 10 s, b 20 s, c 5 s
@@ -61,3 +61,46 @@ def test_bad_input_says_what_is_wrong():
         access_waits(pd.DataFrame([_trip(day, 1.0, 20.0, first="zz")]), EDGES, INTERVALS)
     assert list(access_waits(pd.DataFrame(columns=["date", "depart_s", "edges", "exit_times_s"]), EDGES,
                              INTERVALS).columns)[:2] == ["edge_id", "interval"]
+
+
+def _sim(rows: list[tuple[str, float, float, list[str], list[float]]]) -> pd.DataFrame:
+    """SUMO-like trips: vehicle id, actual depart, depart delay, edges, exit times."""
+    return pd.DataFrame(rows, columns=["vehicle_id", "depart_s", "depart_delay_s", "edges", "exit_times_s"])
+
+
+def test_the_models_wait_is_read_from_the_scheduled_departure():
+    # v1 scheduled 100 s, inserted at 190 (90 s delay), leaves a at 200: 100 s on a, 90 s beyond its 10 s
+    # v2 inserted on time at 300, leaves at 310: no wait; v3 never arrived (no exit times): not counted
+    sim = _sim([("v1", 190.0, 90.0, ["a", "c"], [200.0, 205.0]), ("v2", 300.0, 0.0, ["a"], [310.0]),
+                ("v3", 400.0, 50.0, [], []), ("v4", 4000.0, 0.0, ["b"], [4030.0])])
+    table = model_access_waits(sim, EDGES, INTERVALS).set_index(["edge_id", "interval"])
+    assert table.loc[("a", 0), "vehicles"] == 2
+    assert table.loc[("a", 0), "mean_wait_s"] == pytest.approx(45.0)
+    assert table.loc[("a", 0), "wait_h"] == pytest.approx(90 / 3600)
+    assert table.loc[("b", 1), "mean_wait_s"] == pytest.approx(10.0)  # 30 s on b, 20 s at the limit
+    assert list(table.reset_index().columns) == ["edge_id", "interval", "vehicles", "mean_wait_s", "p90_wait_s",
+                                                 "wait_h"]
+    with pytest.raises(InputError, match="record_routes"):
+        model_access_waits(sim.drop(columns="exit_times_s"), EDGES, INTERVALS)
+
+
+def test_compare_sets_each_models_wait_beside_the_probes_and_says_who_queued():
+    days = _days(3)
+    # probes at a: 200 s waits on two days of three → queued on most days; at b: no wait
+    trips = pd.DataFrame([_trip(d, 100.0, 110.0 + (200.0 if k < 2 else 0.0)) for k, d in enumerate(days)]
+                         + [_trip(d, 4000.0, 4010.0, first="b") for d in days])
+    probes = access_waits(trips, EDGES, INTERVALS, min_probes=1)
+    model = model_access_waits(_sim([("v1", 100.0, 0.0, ["a"], [120.0])]), EDGES, INTERVALS)  # 10 s at a
+    queued_model = model_access_waits(_sim([("v1", 400.0, 300.0, ["a"], [410.0])]), EDGES, INTERVALS)  # 300 s
+    table = compare_access_waits(probes, {"Calibrated": model, "Floor": queued_model})
+    assert table["scenario"].tolist() == ["Calibrated", "Calibrated", "Floor", "Floor"]
+    calibrated = table[table["scenario"] == "Calibrated"].set_index("edge_id")
+    assert calibrated.loc["a", "probe_mean_wait_s"] == pytest.approx(400 / 3)
+    assert calibrated.loc["a", "days_over"] == 2 and bool(calibrated.loc["a", "probes_queued"])
+    assert calibrated.loc["a", "mean_wait_s"] == pytest.approx(10.0) and not calibrated.loc["a", "model_queued"]
+    # no simulated vehicle left from b: no wait to read, none counted
+    assert calibrated.loc["b", "vehicles"] == 0 and np.isnan(calibrated.loc["b", "mean_wait_s"])
+    assert not calibrated.loc["b", "probes_queued"] and not calibrated.loc["b", "model_queued"]
+    floor = table[table["scenario"] == "Floor"].set_index("edge_id")
+    assert bool(floor.loc["a", "model_queued"]) and floor.loc["a", "mean_wait_s"] == pytest.approx(300.0)
+    assert compare_access_waits(probes, {}).empty

@@ -14,10 +14,13 @@ import pytest
 from calibration import assignment, paths, zoning
 from calibration.evaluation import edge_errors, evaluate_scenario
 from calibration.report import (
+    access_wait_summary,
+    access_wait_table,
     comparison_markdown,
     edge_error_summary,
     edge_error_table,
     markdown_table,
+    plot_access_waits,
     plot_edge_errors,
     report_figures,
     result_markdown,
@@ -161,6 +164,42 @@ def test_report_sets_the_typical_weekday_beside_each_intervals_observed_mean(tmp
     row = re.search(rf"<td>{label}</td>(.*?)</tr>", text, re.S).group(1)
     assert "4,321" in row
     assert "every probe day" not in write_report(tmp_path / "plain.html", fits).read_text()
+
+
+def test_report_sets_the_models_waits_to_get_on_beside_the_probes(tmp_path, fits):
+    import dataclasses
+
+    # the probes queued at a1 on 8 of 10 days (300 s), barely at a2; the calibrated model does not
+    # queue at a1 and the floor does
+    probes = pd.DataFrame({"edge_id": ["a1", "a2"], "interval": [3, 1], "begin_s": [15 * 3600.0, 7 * 3600.0],
+                           "end_s": [24 * 3600.0, 10 * 3600.0], "probes": [400, 300], "days": [10, 10],
+                           "mean_wait_s": [300.0, 5.0], "p90_wait_s": [600.0, 12.0], "days_over": [8, 0],
+                           "probe_wait_h": [33.3, 0.4]})
+
+    def model(wait_a1: float) -> pd.DataFrame:
+        return pd.DataFrame({"edge_id": ["a1", "a2"], "interval": [3, 1], "vehicles": [4000, 3000],
+                             "mean_wait_s": [wait_a1, 4.0], "p90_wait_s": [2 * wait_a1, 9.0],
+                             "wait_h": [wait_a1 * 4000 / 3600, 3.3]})
+
+    with_waits = {**fits, "Calibrated": dataclasses.replace(fits["Calibrated"], access_waits=model(20.0)),
+                  "Floor": dataclasses.replace(fits["Calibrated"], access_waits=model(280.0))}
+    table = access_wait_table(probes, with_waits).set_index("edge")
+    assert table.loc["a1", "days over a minute"] == "8 of 10" and table.loc["a1", "interval"] == "15:00-24:00"
+    assert table.loc["a1", "Calibrated: mean wait (s)"] == "20" and table.loc["a1", "Floor: mean wait (s)"] == "280"
+    assert table.loc["a1", "calibrated model"] == "misses the queue" and table.loc["a2", "calibrated model"] == ""
+    assert access_wait_summary(probes, with_waits) == (
+        "The probes waited over a minute to get on on most days at 1 access edge-interval(s); the calibrated "
+        "model forms 0 of those queues, misses a1 15:00-24:00 (probes 300 s, model 20 s).")
+    fig = plot_access_waits(probes, with_waits)
+    ax = fig.axes[0]
+    widths = sorted(round(p.get_width()) for p in ax.patches)
+    assert widths == [4, 4, 5, 20, 280, 300]  # probes, Calibrated, Floor at each edge
+    text = write_report(tmp_path / "r.html", with_waits, access_waits=probes).read_text()
+    assert "<h2>Where cars waited to get on</h2>" in text and "misses the queue" in text
+    assert 'id="access-waits"' in text
+    # without the probes' table, or without a model's own waits, no section
+    assert "Where cars waited" not in write_report(tmp_path / "plain.html", with_waits).read_text()
+    assert "Where cars waited" not in write_report(tmp_path / "bare.html", fits, access_waits=probes).read_text()
 
 
 def test_report_names_the_verified_choice(tmp_path, fits, spsa_result):

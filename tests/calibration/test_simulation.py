@@ -125,12 +125,29 @@ def test_a_gridlocked_scenario_stops_at_max_teleports_and_counts_its_lost_trips(
     observed = pd.DataFrame({"vehicle_id": tagged["vehicle_id"], "depart_s": tagged["depart_s"], "observed_s": 60.0})
     counts = pd.DataFrame({"edge_id": pd.Series(dtype=str), "begin_s": pd.Series(dtype=float),
                            "end_s": pd.Series(dtype=float), "count": pd.Series(dtype=float)})
+    intervals = [(0.0, 1.0), (1.0, 600.0), (600.0, 601.0)]
     fit, sim = simulate_and_evaluate(
         adlershof_file, routes, {"meso_tls_penalty": 2.0, "min_gap": 5.0}, observed=observed, counts=counts,
-        vehicles=vehicles, intervals_s=[(0.0, 1.0), (1.0, 600.0), (600.0, 601.0)],
-        edge_length_m=adlershof.edges["length_m"], time_to_teleport_s=10.0, max_teleports=20)
+        vehicles=vehicles, intervals_s=intervals,
+        edge_length_m=adlershof.edges["length_m"], time_to_teleport_s=10.0, max_teleports=20,
+        access_edges=adlershof.edges[["length_m", "speed_limit_mps"]])
     assert sim.summary["gridlocked"] == 1.0
     assert sim.summary["teleports"] > 20
     # the vehicles SUMO had not yet loaded or brought home are not completed, and the fit says so
     assert fit.throughput < 0.9
     assert fit.n_compared < fit.n_tagged
+    # where its vehicles waited to get on: every arrived vehicle counted once, its wait from the
+    # scheduled departure at least its insertion delay less its first edge's time at the limit
+    waits = fit.access_waits
+    arrived = sim.trips[sim.trips["exit_times_s"].map(lambda x: isinstance(x, list) and len(x) > 0)]
+    assert waits["vehicles"].sum() == len(arrived)
+    first = arrived["edges"].str[0]
+    scheduled_s = arrived["depart_s"] - arrived["depart_delay_s"]
+    for row in waits.itertuples():
+        begin_s, end_s = intervals[row.interval]
+        from_edge = arrived[(first == row.edge_id) & (scheduled_s >= begin_s) & (scheduled_s < end_s)]
+        free_flow_s = adlershof.edges.loc[row.edge_id, "length_m"] / adlershof.edges.loc[row.edge_id,
+                                                                                         "speed_limit_mps"]
+        assert row.vehicles == len(from_edge)
+        assert row.mean_wait_s >= from_edge["depart_delay_s"].mean() - free_flow_s - 1e-9
+    assert waits["mean_wait_s"].max() > 0 and waits["wait_h"].is_monotonic_decreasing

@@ -125,6 +125,18 @@ def _check_outputs(run: Path, log: str) -> None:
     lines = geopandas.read_file(run / "evaluation" / "edge_errors.geojson")
     assert lines.crs.to_epsg() == 4326 and (lines.geom_type == "LineString").all()
     assert list(lines["edge_id"]) == list(calibrated_edges["edge_id"])
+    # where cars waited to get on: the probes' every day beside each scenario's one weekday, the
+    # calibrated one as map lines too
+    access = pd.read_csv(run / "evaluation" / "access_waits.csv")
+    assert set(access["scenario"]) == set(scenarios)
+    probes_waits = pd.read_csv(run / "supply" / "access_waits.csv")
+    calibrated_access = access[access["scenario"] == "Calibrated"]
+    assert list(calibrated_access["edge_id"]) == list(probes_waits["edge_id"])
+    assert calibrated_access["vehicles"].gt(0).mean() > 0.9 and calibrated_access["mean_wait_s"].dropna().ge(0).all()
+    access_lines = geopandas.read_file(run / "evaluation" / "access_waits.geojson")
+    assert len(access_lines) == len(calibrated_access) and access_lines.crs.to_epsg() == 4326
+    assert "<h2>Where cars waited to get on</h2>" in html and 'id="access-waits"' in html
+    assert json.loads((run / "manifest.json").read_text())["outputs"]["evaluation"]["access_waits_csv"]
     assert (run / "scenario" / "scenario.sumocfg").exists()
     # the weekday's second draw (departures.draws: 2) tags the other day's probes and is scored on them
     draw1 = read_route_vehicles(run / "demand" / "draws" / "demand.draw1.rou.xml")
