@@ -890,6 +890,88 @@ def access(args: argparse.Namespace) -> None:
                                                    "days": by_day.reset_index().to_dict(orient="records")}})
 
 
+def access_demand(args: argparse.Namespace) -> None:
+    """The access correction on finished runs at their calibrated θ, beside the unmoved demand; print and write.
+
+    Per twin (its ``run`` folder): the gaps where the calibrated model's wait to get on is a
+    minute or more off the probes' (two runs, the run's seed and the next), the strength
+    chosen per gap from runs at ``--strengths`` (`calibration.access_demand`), then both
+    demands ``--runs`` times (seeds from the run's): time loss per main interval against the
+    truth's ten-day mean and its reference day, the reference day's MSE (the first run, the
+    evaluation's seed) and the throughput.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    out: dict[str, Any] = {}
+    pool = ThreadPoolExecutor(args.workers)
+    for twin in args.twin:
+        out[str(twin)] = _access_demand_twin(Path(twin), args, pool)
+        if args.output:
+            _write_json(Path(args.output), out)
+
+
+def _access_demand_twin(twin_dir: Path, args: argparse.Namespace, pool: Any) -> dict[str, Any]:
+    """Return `access_demand`'s figures of one twin."""
+    from calibration.access_demand import correct_access_demand, hourly_intervals
+    from calibration.access_waits import access_waits, model_access_waits
+    from calibration.demand import Demand, write_route_file
+
+    config = _config(twin_dir)
+    intervals_s = _intervals_s(config)
+    window_s = (intervals_s[1][0], intervals_s[-2][1])
+    truth = TwinTruth(twin_dir)
+    run = twin_dir / "run"
+    files = run_files(run)
+    seed = int(config["seed"])
+    edges = truth.edges[["length_m", "speed_limit_mps"]]
+    probe_trips = pd.read_parquet(twin_dir / "input" / "trips.parquet")
+    probes = access_waits(probe_trips, edges, intervals_s)
+    probes_hourly = access_waits(probe_trips, edges, hourly_intervals(intervals_s), min_probes=1)
+    vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
+    work = Path(tempfile.mkdtemp(prefix="access-"))
+    written: dict[int, Path] = {}
+
+    def simulate(batch: list[tuple[pd.DataFrame, int]]) -> list[SimulationResult]:
+        for frame, _ in batch:  # one route file per demand, written before its runs share it
+            if id(frame) not in written:
+                written[id(frame)] = write_route_file(Demand(frame), work / f"demand{len(written)}.rou.xml")
+        return list(pool.map(lambda item: run_simulation(
+            files["net"], [written[id(item[0])]], parameters=files["parameters"], seed=item[1],
+            record_routes=True, timeout_s=3600.0), batch))
+
+    def waits(sims: list[SimulationResult]) -> list[pd.DataFrame]:
+        return [model_access_waits(sim.trips, edges, intervals_s) for sim in sims]
+
+    start = time.perf_counter()
+    seeds = [seed + r for r in range(args.runs)]
+    base = simulate([(vehicles, k) for k in seeds])
+    correction = correct_access_demand(
+        vehicles, probes, lambda batch: waits(simulate(list(batch))), seeds=seeds[:2],
+        base_waits=waits(base[:2]), strengths=args.strengths, seed=seed,
+        probes_hourly=None if args.whole_interval else probes_hourly)
+    final = simulate([(correction.vehicles, k) for k in seeds]) if correction.moved else base
+    observed = pd.read_parquet(files["observed"][0])
+    day = floor_case(truth.truth_dir, observed).day
+    entry: dict[str, Any] = {"gaps": correction.gaps.round(3).to_dict(orient="records"),
+                             "vehicles_moved": int(len(correction.vehicles) - len(vehicles))}
+    for name, sims, frame in (("unmoved", base, vehicles), ("corrected", final, correction.vehicles)):
+        scheduled = frame.set_index("vehicle_id")["depart_s"]
+        at_limits = pd.Series(route_time_at_limits_s(frame["edges"], truth.edges), index=scheduled.index)
+        measured = measure_scenario(sims, [scheduled] * len(sims), [at_limits] * len(sims), truth, intervals_s,
+                                    reference_day=day)
+        mse = [travel_time_loss(sim, observed, window_s=window_s).mse_s2 for sim in sims]
+        entry[name] = {"tt_mse_s2": mse[0], "tt_mse_s2_by_run": mse, **measured}
+        print(f"{twin_dir} {name}: MSE {mse[0]:,.0f} s² (runs {', '.join(f'{m:,.0f}' for m in mse)}), time loss "
+              + ", ".join(f"{k} {v:+.1%}" for k, v in measured["time_loss_error_by_interval"].items())
+              + "; reference day " + ", ".join(
+                  f"{v:+.1%}" for v in measured["time_loss_error_by_interval_reference_day"].values())
+              + f"; throughput {measured['throughput_run']:.3f}", flush=True)
+    with pd.option_context("display.width", 250, "display.max_columns", 30):
+        print(correction.gaps.round(1).to_string(), flush=True)
+    entry["wall_s"] = time.perf_counter() - start
+    return entry
+
+
 def edge_times(runs: dict[str, pd.DataFrame], edges: list[str] | None,
                window_s: tuple[float, float]) -> pd.DataFrame:
     """Return, per run and edge, how many vehicles entered the edge in ``window_s`` and their mean time on it.
@@ -1076,6 +1158,13 @@ def main() -> None:
     x.add_argument("--edge", default=None, help="the access edge to show day by day (default: the longest wait); "
                                                 "--edge=-a#1, with '='")
     x.add_argument("--output", type=Path, default=None)
+    q = sub.add_parser("access-demand", help="the access correction on finished runs, beside the unmoved demand")
+    q.add_argument("--twin", nargs="+", required=True, help="twin folders, each with its calibrated run/")
+    q.add_argument("--strengths", type=float, nargs="+", default=[1.0, 2.0])
+    q.add_argument("--runs", type=int, default=3, help="SUMO runs of each demand for the figures")
+    q.add_argument("--whole-interval", action="store_true", help="move the whole interval, not the hours queued")
+    q.add_argument("--workers", type=int, default=2)
+    q.add_argument("--output", type=Path)
     c = sub.add_parser("combine", help="one results file from several")
     c.add_argument("parts", nargs="+", type=Path)
     c.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
@@ -1090,6 +1179,8 @@ def main() -> None:
         waits(args)
     elif args.command == "ablate":
         ablate(args)
+    elif args.command == "access-demand":
+        access_demand(args)
     elif args.command == "access":
         access(args)
     elif args.command == "spread":

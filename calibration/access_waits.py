@@ -25,7 +25,7 @@ from calibration.network_update import time_at_limit_s
 __all__ = ["access_waits", "compare_access_waits", "model_access_waits"]
 
 COLUMNS = ["edge_id", "interval", "begin_s", "end_s", "probes", "days", "mean_wait_s", "p90_wait_s",
-           "days_over", "probe_wait_h"]
+           "days_over", "daily_sd_wait_s", "probe_wait_h"]
 MODEL_COLUMNS = ["edge_id", "interval", "vehicles", "mean_wait_s", "p90_wait_s", "wait_h"]
 
 
@@ -59,8 +59,10 @@ def access_waits(
     DataFrame
         ``edge_id``, ``interval`` (its index), ``begin_s``, ``end_s``, ``probes``, ``days``
         (probe days with a departure there), ``mean_wait_s`` and ``p90_wait_s`` (each trip's
-        first-edge time less the edge's free-flow time, at least 0), ``days_over`` and
-        ``probe_wait_h`` (the probes' waiting hours over all days), the longest total first.
+        first-edge time less the edge's free-flow time, at least 0), ``days_over``,
+        ``daily_sd_wait_s`` (the spread of the days' mean waits: near capacity the queue comes
+        and goes from day to day) and ``probe_wait_h`` (the probes' waiting hours over all
+        days), the longest total first.
     """
     require_columns(probe_trips, ("date", "depart_s", "edges", "exit_times_s"), "probe trips",
                     fix="give every probe day's map-matched trips, with their edges' exit times")
@@ -87,6 +89,7 @@ def access_waits(
         probes=("wait_s", "size"), days=("date", "nunique"), mean_wait_s=("wait_s", "mean"),
         p90_wait_s=("wait_s", lambda w: float(np.quantile(w, 0.9))), probe_wait_h=("wait_s", "sum"))
     table["days_over"] = daily.gt(over_s).groupby(level=["edge_id", "interval"]).sum()
+    table["daily_sd_wait_s"] = daily.groupby(level=["edge_id", "interval"]).std(ddof=1).fillna(0.0)
     table["probe_wait_h"] /= 3600.0
     table = table[table["probes"] >= min_probes].reset_index()
     table["begin_s"] = bounds[table["interval"].to_numpy(int), 0] if len(table) else []
@@ -149,17 +152,22 @@ def compare_access_waits(probes: pd.DataFrame, models: Mapping[str, pd.DataFrame
     -------
     DataFrame
         ``scenario``, the probes' ``edge_id``, ``interval``, ``begin_s``, ``end_s``, ``probes``,
-        ``days``, ``days_over``, ``probe_mean_wait_s``, ``probe_p90_wait_s``, then the
-        scenario's ``vehicles``, ``mean_wait_s``, ``p90_wait_s`` (NaN where none of its
-        vehicles departed there), and ``probes_queued`` (over ``over_s`` on most probe days)
+        ``days``, ``days_over``, ``probe_mean_wait_s``, ``probe_p90_wait_s``,
+        ``daily_sd_wait_s``, then the scenario's ``vehicles``, ``mean_wait_s``, ``p90_wait_s``
+        (NaN where none of its vehicles departed there; ``se_wait_s`` too where its table has
+        it), and ``probes_queued`` (over ``over_s`` on most probe days)
         and ``model_queued``; scenarios in ``models``' order, each in the probes' order.
     """
     left = probes.rename(columns={"mean_wait_s": "probe_mean_wait_s", "p90_wait_s": "probe_p90_wait_s"})
+    if "daily_sd_wait_s" not in left.columns:
+        left = left.assign(daily_sd_wait_s=np.nan)
     left = left[["edge_id", "interval", "begin_s", "end_s", "probes", "days", "days_over",
-                 "probe_mean_wait_s", "probe_p90_wait_s"]]
+                 "probe_mean_wait_s", "probe_p90_wait_s", "daily_sd_wait_s"]]
     frames = []
     for name, model in models.items():
-        merged = left.merge(model[["edge_id", "interval", "vehicles", "mean_wait_s", "p90_wait_s"]],
+        # several runs' mean (calibration.access_demand.mean_waits) carries its standard error
+        extra = ["se_wait_s"] if "se_wait_s" in model.columns else []
+        merged = left.merge(model[["edge_id", "interval", "vehicles", "mean_wait_s", "p90_wait_s", *extra]],
                             on=["edge_id", "interval"], how="left")
         merged["vehicles"] = merged["vehicles"].fillna(0).astype(int)
         frames.append(merged.assign(scenario=name))

@@ -333,6 +333,32 @@ class SupplyConfig(_Section):
         return list(param_space.DEFAULT_PARAMETERS)
 
 
+class AccessDemandConfig(_Section):
+    """After SPSA: departures at access edges whose queue the model misses, within the probes' sampling error.
+
+    ``calibration.access_demand``: where the calibrated model's mean wait to get on at an
+    access edge is more than ``over_s`` off the probes' (every probe day), that edge's
+    departures in that interval move up or down by ``strengths`` × 1/√n (n: the probe
+    departures they were read from), whichever SUMO runs at the calibrated θ bring nearest.
+    """
+
+    enabled: bool = Field(False, description="move the departures at access edges whose wait to get on the "
+                                            "calibrated model misses by more than over_s")
+    strengths: list[float] = Field(
+        default_factory=lambda: [1.0, 2.0],
+        description="multiples of the probes' sampling error 1/sqrt(n) tried (beside 0)")
+    over_s: float = Field(60.0, gt=0, description="a wait this far off the probes' is a gap, s")
+    seeds: int = Field(2, ge=1, le=10, description="SUMO runs per strength (the run's seed and the next ones)")
+
+    @field_validator("strengths")
+    @classmethod
+    def _strengths(cls, value: list[float]) -> list[float]:
+        if not value or any(not 0 < v <= 5 for v in value):
+            msg = "access_demand.strengths must be multiples of the sampling error in (0, 5], e.g. [1, 2]"
+            raise ValueError(msg)
+        return value
+
+
 class SimulationConfig(_Section):
     """SUMO settings shared by every run."""
 
@@ -426,6 +452,7 @@ class MethodSettings(_Section):
     flow: FlowConfig = FlowConfig()
     departures: DeparturesConfig = DeparturesConfig()
     supply: SupplyConfig = SupplyConfig()
+    access_demand: AccessDemandConfig = AccessDemandConfig()
     simulation: SimulationConfig = SimulationConfig()
     matching: MatchingConfig = MatchingConfig()
 

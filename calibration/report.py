@@ -579,6 +579,21 @@ def access_wait_summary(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit]) -
     return text + "."
 
 
+def access_correction_table(gaps: pd.DataFrame) -> pd.DataFrame:
+    """Return the access correction's gaps (`calibration.access_demand.AccessCorrection.gaps`) for the report."""
+    waits = [c for c in gaps.columns if c.startswith("wait_s_")]
+    return pd.DataFrame({
+        "edge": gaps["edge_id"].to_numpy(),
+        "interval": [interval_label(b, e) for b, e in zip(gaps["begin_s"], gaps["end_s"], strict=True)],
+        "probes' mean wait (s)": [f"{v:,.0f}" for v in gaps["probe_mean_wait_s"]],
+        "model before (s)": [f"{v:,.0f}" for v in gaps["mean_wait_s"]],
+        **{f"{c.removeprefix('wait_s_')} × se (s)": [f"{v:,.0f}" for v in gaps[c]] for c in waits},
+        "sampling error": [f"{v:.1%}" for v in gaps["sampling_se"]],
+        "kept": [f"{v:g} × se" for v in gaps["strength"]],
+        "departures moved": [f"{v:+,d}" for v in gaps["moved"]],
+    })
+
+
 @_styled
 def plot_access_waits(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit], *, top: int = 10) -> Figure:
     """Return the probes' mean wait to get on (p90 as a whisker) beside each model's, for the ``top`` access edges."""
@@ -880,6 +895,7 @@ def write_report(
     match_quality: pd.DataFrame | None = None,
     targets: Sequence[IntervalTarget] = (),
     access_waits: pd.DataFrame | None = None,
+    access_correction: pd.DataFrame | None = None,
 ) -> Path:
     """Write the run's report as ONE self-contained HTML file (atomically); return its path.
 
@@ -889,7 +905,8 @@ def write_report(
     ``match_quality`` (trips matched from raw GPS) a section on the matching. ``targets``
     (every probe day's trip times per interval) add the typical weekday's mean beside each
     interval's observed one; ``access_waits`` (where every probe day's probes waited to get on,
-    :func:`calibration.access_waits.access_waits`) a section comparing them with the models'.
+    :func:`calibration.access_waits.access_waits`) a section comparing them with the models';
+    ``access_correction`` (the gaps of :mod:`calibration.access_demand`) what moved there.
     """
     table = format_comparison(comparison_table(fits)) if fits else pd.DataFrame()
     if figures is None:
@@ -923,6 +940,11 @@ def write_report(
         parts += ["<h2>Where cars waited to get on</h2>", _ACCESS_WAITS_TEXT,
                   f"<p>{html.escape(access_wait_summary(access_waits, fits))}</p>",
                   access_wait_table(access_waits, fits).to_html(index=False, escape=True, border=0, classes="table")]
+    if access_correction is not None:
+        parts += ["<h3>Access correction</h3>", _ACCESS_CORRECTION_TEXT,
+                  access_correction_table(access_correction).to_html(index=False, escape=True, border=0,
+                                                                     classes="table")
+                  if len(access_correction) else "<p>No gap: nothing moved.</p>"]
     if screening is not None:
         parts += ["<h2>Parameter screening</h2>",
                   f"<p>{html.escape(screening.message)} {screening.nfev} SUMO runs "
@@ -1035,6 +1057,15 @@ _ACCESS_WAITS_TEXT = (
     "does not form is demand or capacity it is missing there. The full table, every scenario, is "
     "<code>evaluation/access_waits.csv</code>; the calibrated one as a map layer, "
     "<code>evaluation/access_waits.geojson</code>.</p>")
+
+
+_ACCESS_CORRECTION_TEXT = (
+    "<p>Where the calibrated model's mean wait to get on was over a minute off the probes', that access "
+    "edge's departures in that interval moved by 1 or 2 × the sampling error of the probe count they were read "
+    "from (1/√n), up where the model waited too little and down where too long, whichever SUMO runs at the "
+    "calibrated parameters brought nearest the probes' wait (0: left). The tables above are of the corrected "
+    "demand; <code>demand/access/access_correction.csv</code> holds this table "
+    "(<code>access_demand</code> in the configuration).</p>")
 
 
 def _slug(name: str) -> str:

@@ -7,7 +7,10 @@ from typing import Any
 
 from prefect import flow
 
+from calibration import baselines
+from calibration.access_demand import hourly_intervals
 from calibration.config import RunConfig
+from flows.access import correct_access
 from flows.demand import demand_stages
 from flows.matching import matched_trips_file
 from flows.supply import calibrate_supply, screen_supply
@@ -93,24 +96,40 @@ def calibration_stages(config: RunConfig) -> RunManifest:
     baseline_files = evaluation.write_baseline_demand(upsampled, out / "baselines")
     cases = evaluation.plan_scenarios(sim_net, demand.files.demand, baseline_files, spsa, observed,
                                       config.seed, measured)
+    access_files: dict[str, Path] = {}
+    correction = None
+    if config.access_demand.enabled:
+        # where the calibrated model's waits to get on miss the probes', its departures there move
+        # within the probes' sampling error (calibration.access_demand)
+        hourly = supply.probe_access_waits(demand.counted.trips, access_edges, hourly_intervals(config.intervals_s),
+                                           min_probes=1)
+        cases[baselines.CALIBRATED], correction = correct_access(
+            cases[baselines.CALIBRATED], demand.weekday.vehicles, demand.weekday.reference_date, waits, hourly,
+            access_edges, counts, config.intervals_s, config.simulation, config.access_demand,
+            out / "demand" / "access")
+        access_files = {"access_correction_csv": out / "demand" / "access" / "access_correction.csv"}
+        if correction.moved:
+            access_files["routes_access"] = cases[baselines.CALIBRATED].route_file
     floor = evaluation.plan_floor(config.truth_dir, net_file, observed, out / "evaluation")
     fits = evaluation.evaluate_scenarios({**cases, **floor}, counts=counts, intervals_s=config.intervals_s,
                                          simulation=config.simulation, access_edges=access_edges)
     fits, floor_by_day = evaluation.select_typical_day_floor(fits)
     evaluation_files = evaluation.write_evaluation(fits, out / "evaluation", out / "metrics.json", floor_by_day,
                                                    network, waits, config.intervals_s)
-    scenario_cfg = evaluation.write_scenario_task(out / "scenario", sim_net, routes, cases["Calibrated"].parameters,
+    scenario_cfg = evaluation.write_scenario_task(out / "scenario", sim_net, cases[baselines.CALIBRATED].route_file,
+                                                  cases[baselines.CALIBRATED].parameters,
                                                   demand.files.zones["taz"], config.seed, config.simulation)
     report_file = evaluation.write_report_task(out / "report.html", fits, spsa, config, network,
                                                demand.files.zones["geoparquet"], demand.path_set,
                                                demand.counted.trips, demand.first_main_system, measured,
                                                screening, penetration=penetration, targets=targets,
                                                access_waits=waits,
+                                               access_correction=correction.gaps if correction else None,
                                                match_quality_file=(Path(trips_file).with_name("match_quality.parquet")
                                                                    if trips_file != Path(config.trips) else None))
     evaluation.publish_artifacts(fits, report_file, scenario_cfg)
     return run_folder.finish_run(config, network, trips, counts, RunOutputs(
-        network=sim_net, zones=demand.files.zones, demand=demand.files.demand, supply=supply_files,
+        network=sim_net, zones=demand.files.zones, demand={**demand.files.demand, **access_files}, supply=supply_files,
         evaluation=evaluation_files, scenario=scenario_cfg, report=report_file,
     ))
 

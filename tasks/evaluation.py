@@ -31,7 +31,7 @@ from calibration.plausibility import PenetrationCheck
 from calibration.screening import ScreeningResult
 from calibration.simulation import sumo_version
 from calibration.spsa import SPSAResult
-from tasks.caching import CONTENT_INPUTS
+from tasks.caching import CONTENT_INPUTS, ContentInputs
 from tasks.writing import writer
 
 
@@ -134,7 +134,9 @@ def select_typical_day_floor(fits: Mapping[str, ScenarioFit]) -> tuple[dict[str,
     return kept, by_day
 
 
-@task(cache_policy=CONTENT_INPUTS, persist_result=True, retries=1, retry_delay_seconds=2,
+# The name only labels the run: the access correction's run of the calibrated model at its
+# seed is the evaluation's, from the cache.
+@task(cache_policy=ContentInputs(exclude=["name"]), persist_result=True, retries=1, retry_delay_seconds=2,
       task_run_name="simulate-{name}", tags=["sumo"])
 def simulate_scenario(name: str, case: ScenarioCase, counts: pd.DataFrame,
                       intervals_s: list[tuple[float, float]], simulation: SimulationConfig,
@@ -270,11 +272,13 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
                       penetration: PenetrationCheck | None = None,
                       match_quality_file: Path | None = None,
                       targets: Sequence[supply.IntervalTarget] = (),
-                      access_waits: pd.DataFrame | None = None) -> Path:
+                      access_waits: pd.DataFrame | None = None,
+                      access_correction: pd.DataFrame | None = None) -> Path:
     """Write the one-file HTML report of the run; return its path.
 
     ``measured``: parameters fixed by measurement; ``targets``: every probe day's trip times per
-    interval; ``access_waits``: where every probe day's probes waited to get on.
+    interval; ``access_waits``: where every probe day's probes waited to get on;
+    ``access_correction``: the access correction's gaps.
     """
     zones = None
     if zones_file is not None and Path(zones_file).exists():
@@ -286,7 +290,7 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
         path_set=path_set, trips=trips, system=system, title=f"trajcal calibration report: {config.city}",
         fixed_parameters=measured, screening=screening, penetration=penetration,
         match_quality=pd.read_parquet(match_quality_file) if match_quality_file is not None else None,
-        targets=targets, access_waits=access_waits)
+        targets=targets, access_waits=access_waits, access_correction=access_correction)
     get_run_logger().info("report: %s", path)
     return path
 

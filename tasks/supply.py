@@ -229,10 +229,10 @@ def write_interval_targets(trips: pd.DataFrame, intervals_s: Sequence[tuple[floa
 
 
 @task(cache_policy=NO_CACHE)  # a few seconds over every probe day's trips
-def probe_access_waits(trips: pd.DataFrame, edges: pd.DataFrame,
-                       intervals_s: Sequence[tuple[float, float]]) -> pd.DataFrame:
+def probe_access_waits(trips: pd.DataFrame, edges: pd.DataFrame, intervals_s: Sequence[tuple[float, float]],
+                       min_probes: int = 20) -> pd.DataFrame:
     """Return where every probe day's probes waited to get on (`calibration.access_waits`)."""
-    return access_waits(trips, edges, intervals_s)
+    return access_waits(trips, edges, intervals_s, min_probes=min_probes)
 
 
 @writer(outputs=("out_file",))
