@@ -261,7 +261,12 @@ def run_files(run: Path) -> dict[str, Any]:
     observed = [run / "supply" / "observed_travel_times.parquet",
                 *[run / "supply" / "draws" / f"draw{j}" / "observed_travel_times.parquet"
                   for j in range(1, len(draws) + 1)]]
-    return {"net": net, "routes": run / "demand" / "demand.rou.xml", "parameters": answer.get("parameters"),
+    # the calibrated scenario's demand: the access correction's when it moved departures
+    routes = run / "demand" / "access" / "demand.rou.xml"
+    if not routes.exists():
+        routes = run / "demand" / "demand.rou.xml"
+    return {"net": net, "routes": routes, "vehicles": routes.with_name("vehicles.parquet"),
+            "parameters": answer.get("parameters"),
             "measured": answer.get("measured", []), "route_draws": draws, "observed": observed}
 
 
@@ -595,7 +600,7 @@ def diagnose(args: argparse.Namespace) -> None:
               flush=True)
     observed = pd.read_parquet(files["observed"][0])
     floor = floor_case(truth.truth_dir, observed)
-    vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
+    vehicles = pd.read_parquet(files["vehicles"])
     method_sched = vehicles.set_index("vehicle_id")["depart_s"]
     true_day = read_route_vehicles(floor.route_file)
     true_sched = true_day.set_index("vehicle_id")["depart_s"]
@@ -696,7 +701,7 @@ def waits(args: argparse.Namespace) -> None:
     files = run_files(run)
     observed = pd.read_parquet(files["observed"][0])
     floor = floor_case(truth.truth_dir, observed)
-    vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
+    vehicles = pd.read_parquet(files["vehicles"])
     vehicles["origin_edge"] = vehicles["edges"].map(lambda e: e[0])
     trips = truth.trips_with_origin()
     trips["trip_s"] = trips["arrival_s"] - trips["scheduled_depart_s"]
@@ -853,7 +858,7 @@ def access(args: argparse.Namespace) -> None:
     trips = trips[(trips["scheduled_depart_s"] >= begin_s) & (trips["scheduled_depart_s"] < end_s)]
     probes = pd.read_parquet(twin_dir / "input" / "trips.parquet")
     probes = probes[(probes["depart_s"] >= begin_s) & (probes["depart_s"] < end_s)]
-    vehicles = pd.read_parquet(twin_dir / "run" / "demand" / "vehicles.parquet")
+    vehicles = pd.read_parquet(run_files(twin_dir / "run")["vehicles"])
     vehicles = vehicles[(vehicles["depart_s"] >= begin_s) & (vehicles["depart_s"] < end_s)]
     rate = float(np.atleast_1d(config.get("penetration_rate", 0.075))[0])
     table = pd.DataFrame({
@@ -908,12 +913,39 @@ def access_demand(args: argparse.Namespace) -> None:
         out[str(twin)] = _access_demand_twin(Path(twin), args, pool)
         if args.output:
             _write_json(Path(args.output), out)
+    if args.into:
+        _into_results(args.into, out)
+
+
+def _into_results(results: Path, measured: dict[str, Any]) -> None:
+    """Set the corrected demand's figures as each draw's method in a results file (`bench_congestion.py`'s own).
+
+    A twin folder is ``<work>/<preset>/seed<n>/twin``, as `one_draw` builds it; the figures
+    before the correction stay beside, as ``method_before_access_correction``.
+    """
+    result = json.loads(Path(results).read_text())
+    for twin, entry in measured.items():
+        preset, seed = Path(twin).parent.parent.name, int(Path(twin).parent.name.removeprefix("seed"))
+        draw = next(d for d in result["presets"][preset]["draws"] if d["probe_seed"] == seed)
+        corrected = entry["corrected"]
+        draw["method_before_access_correction"] = draw.get("method_before_access_correction", draw["method"])
+        draw["method"] = {key: corrected[key] for key in (
+            "tt_mse_s2", "throughput", "tt_mse_s2_paper_rule", "trips_compared", "slow_trips_compared",
+            "geh_counted_share", "time_loss_error_by_interval", "time_loss_error_by_interval_sumo",
+            "geh_all_links_share")}
+        draw["method_detail"] = {key: value for key, value in corrected.items() if key not in draw["method"]}
+        draw["access_correction"] = {"gaps": entry["gaps"], "vehicles_moved": entry["vehicles_moved"]}
+    for preset in result["presets"].values():
+        preset["summary"] = summarise(preset["draws"])
+    _write_json(Path(results), result)
 
 
 def _access_demand_twin(twin_dir: Path, args: argparse.Namespace, pool: Any) -> dict[str, Any]:
     """Return `access_demand`'s figures of one twin."""
     from calibration.access_demand import correct_access_demand, hourly_intervals
     from calibration.access_waits import access_waits, model_access_waits
+    from calibration.baselines import simulate_and_evaluate
+    from calibration.cleaning import clean_trips
     from calibration.demand import Demand, write_route_file
 
     config = _config(twin_dir)
@@ -924,7 +956,12 @@ def _access_demand_twin(twin_dir: Path, args: argparse.Namespace, pool: Any) -> 
     files = run_files(run)
     seed = int(config["seed"])
     edges = truth.edges[["length_m", "speed_limit_mps"]]
-    probe_trips = pd.read_parquet(twin_dir / "input" / "trips.parquet")
+    # the trips the run's demand counts: the plausible ones and the slow ones (flows.demand)
+    network = read_network(twin_dir / "input" / "network.net.xml")
+    cleaning_config = config.get("cleaning", {})
+    probe_trips = clean_trips(pd.read_parquet(twin_dir / "input" / "trips.parquet"), network.edges,
+                              network.successors, min_speed_mph=cleaning_config.get("min_speed_mph", 5.0),
+                              max_speed_mph=cleaning_config.get("max_speed_mph", 100.0)).for_demand().trips
     probes = access_waits(probe_trips, edges, intervals_s)
     probes_hourly = access_waits(probe_trips, edges, hourly_intervals(intervals_s), min_probes=1)
     vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
@@ -952,6 +989,7 @@ def _access_demand_twin(twin_dir: Path, args: argparse.Namespace, pool: Any) -> 
     final = simulate([(correction.vehicles, k) for k in seeds]) if correction.moved else base
     observed = pd.read_parquet(files["observed"][0])
     day = floor_case(truth.truth_dir, observed).day
+    counts = pd.read_parquet(twin_dir / "input" / "counts.parquet")
     entry: dict[str, Any] = {"gaps": correction.gaps.round(3).to_dict(orient="records"),
                              "vehicles_moved": int(len(correction.vehicles) - len(vehicles))}
     for name, sims, frame in (("unmoved", base, vehicles), ("corrected", final, correction.vehicles)):
@@ -960,8 +998,15 @@ def _access_demand_twin(twin_dir: Path, args: argparse.Namespace, pool: Any) -> 
         measured = measure_scenario(sims, [scheduled] * len(sims), [at_limits] * len(sims), truth, intervals_s,
                                     reference_day=day)
         mse = [travel_time_loss(sim, observed, window_s=window_s).mse_s2 for sim in sims]
-        entry[name] = {"tt_mse_s2": mse[0], "tt_mse_s2_by_run": mse, **measured}
-        print(f"{twin_dir} {name}: MSE {mse[0]:,.0f} s² (runs {', '.join(f'{m:,.0f}' for m in mse)}), time loss "
+        # the evaluation's own scoring of the run at the run's seed (what metrics.json says)
+        fit, _ = simulate_and_evaluate(files["net"], written[id(frame)], files["parameters"], observed=observed,
+                                       counts=counts, vehicles=frame, intervals_s=intervals_s,
+                                       edge_length_m=truth.edges["length_m"], seed=seed)
+        entry[name] = {"tt_mse_s2": fit.mse_s2, "throughput": fit.throughput,
+                       "tt_mse_s2_paper_rule": fit.mse_s2_paper_rule, "trips_compared": fit.n_compared,
+                       "slow_trips_compared": fit.n_slow, "geh_counted_share": fit.geh_share_below_5,
+                       "tt_mse_s2_by_run": mse, **measured}
+        print(f"{twin_dir} {name}: MSE {fit.mse_s2:,.0f} s² (runs {', '.join(f'{m:,.0f}' for m in mse)}), time loss "
               + ", ".join(f"{k} {v:+.1%}" for k, v in measured["time_loss_error_by_interval"].items())
               + "; reference day " + ", ".join(
                   f"{v:+.1%}" for v in measured["time_loss_error_by_interval_reference_day"].values())
@@ -1165,6 +1210,7 @@ def main() -> None:
     q.add_argument("--whole-interval", action="store_true", help="move the whole interval, not the hours queued")
     q.add_argument("--workers", type=int, default=2)
     q.add_argument("--output", type=Path)
+    q.add_argument("--into", type=Path, help="a results file whose draws' method figures become the corrected ones")
     c = sub.add_parser("combine", help="one results file from several")
     c.add_argument("parts", nargs="+", type=Path)
     c.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)

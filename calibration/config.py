@@ -342,7 +342,7 @@ class AccessDemandConfig(_Section):
     departures they were read from), whichever SUMO runs at the calibrated θ bring nearest.
     """
 
-    enabled: bool = Field(False, description="move the departures at access edges whose wait to get on the "
+    enabled: bool = Field(True, description="move the departures at access edges whose wait to get on the "
                                             "calibrated model misses by more than over_s")
     strengths: list[float] = Field(
         default_factory=lambda: [1.0, 2.0],

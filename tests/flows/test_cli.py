@@ -137,6 +137,13 @@ def _check_outputs(run: Path, log: str) -> None:
     assert len(access_lines) == len(calibrated_access) and access_lines.crs.to_epsg() == 4326
     assert "<h2>Where cars waited to get on</h2>" in html and 'id="access-waits"' in html
     assert json.loads((run / "manifest.json").read_text())["outputs"]["evaluation"]["access_waits_csv"]
+    # the access correction ran after SPSA and says what it moved (on the small twin's light queues, maybe nothing)
+    correction = pd.read_csv(run / "demand" / "access" / "access_correction.csv")
+    assert set(correction.columns) >= {"edge_id", "interval", "probe_mean_wait_s", "mean_wait_s", "strength", "moved"}
+    manifest_demand = json.loads((run / "manifest.json").read_text())["outputs"]["demand"]
+    assert manifest_demand["access_correction_csv"] and "<h3>Access correction</h3>" in html
+    assert ("routes_access" in manifest_demand) == bool(correction["moved"].ne(0).any())
+    assert "access waits: " in log
     assert (run / "scenario" / "scenario.sumocfg").exists()
     # the weekday's second draw (departures.draws: 2) tags the other day's probes and is scored on them
     draw1 = read_route_vehicles(run / "demand" / "draws" / "demand.draw1.rou.xml")
