@@ -935,8 +935,12 @@ def _into_results(results: Path, measured: dict[str, Any]) -> None:
             "geh_all_links_share")}
         draw["method_detail"] = {key: value for key, value in corrected.items() if key not in draw["method"]}
         draw["access_correction"] = {"gaps": entry["gaps"], "vehicles_moved": entry["vehicles_moved"]}
+    note = ("; the access correction (access_demand, on by default; it runs after SPSA and changes nothing "
+            "before it) applied at each draw's calibrated θ with `bench_congestion.py access-demand --into`")
     for preset in result["presets"].values():
         preset["summary"] = summarise(preset["draws"])
+        if note not in preset.get("defaults_at", ""):
+            preset["defaults_at"] = preset.get("defaults_at", "") + note
     _write_json(Path(results), result)
 
 

@@ -342,6 +342,9 @@ class AccessDemandConfig(_Section):
     departures they were read from), whichever SUMO runs at the calibrated θ bring nearest.
     """
 
+    # On the six default draws at their calibrated θ: every main interval within 10 % on four
+    # against three, the reference-day MSE lower on four and higher on one (a heavy-PM reference
+    # day); jam draw 3's PM queue needs more than two sampling errors (docs/method.md).
     enabled: bool = Field(True, description="move the departures at access edges whose wait to get on the "
                                             "calibrated model misses by more than over_s")
     strengths: list[float] = Field(
