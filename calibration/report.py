@@ -582,12 +582,14 @@ def access_wait_summary(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit]) -
 def access_correction_table(gaps: pd.DataFrame) -> pd.DataFrame:
     """Return the access correction's gaps (`calibration.access_demand.AccessCorrection.gaps`) for the report."""
     waits = [c for c in gaps.columns if c.startswith("wait_s_")]
+    windows = gaps[["window_begin_s", "window_end_s"] if "window_begin_s" in gaps.columns else ["begin_s", "end_s"]]
     return pd.DataFrame({
         "edge": gaps["edge_id"].to_numpy(),
         "interval": [interval_label(b, e) for b, e in zip(gaps["begin_s"], gaps["end_s"], strict=True)],
         "probes' mean wait (s)": [f"{v:,.0f}" for v in gaps["probe_mean_wait_s"]],
         "model before (s)": [f"{v:,.0f}" for v in gaps["mean_wait_s"]],
         **{f"{c.removeprefix('wait_s_')} × se (s)": [f"{v:,.0f}" for v in gaps[c]] for c in waits},
+        "hours moved": [interval_label(b, e) for b, e in windows.itertuples(index=False)],
         "sampling error": [f"{v:.1%}" for v in gaps["sampling_se"]],
         "kept": [f"{v:g} × se" for v in gaps["strength"]],
         "departures moved": [f"{v:+,d}" for v in gaps["moved"]],
@@ -1060,11 +1062,12 @@ _ACCESS_WAITS_TEXT = (
 
 
 _ACCESS_CORRECTION_TEXT = (
-    "<p>Where the calibrated model's mean wait to get on was over a minute off the probes', that access "
-    "edge's departures in that interval moved by 1 or 2 × the sampling error of the probe count they were read "
-    "from (1/√n), up where the model waited too little and down where too long, whichever SUMO runs at the "
-    "calibrated parameters brought nearest the probes' wait (0: left). The tables above are of the corrected "
-    "demand; <code>demand/access/access_correction.csv</code> holds this table "
+    "<p>Where the calibrated model's mean wait to get on was off the probes' by more than a minute and more "
+    "than twice the noise of both means (the probes' day-to-day spread, the model's over two seeds), that access "
+    "edge's departures in the hours its probes queued moved by 1 or 2 × the sampling error of the probe count "
+    "they were read from (1/√n), up where the model waited too little and down where too long, whichever SUMO "
+    "runs at the calibrated parameters brought nearest the probes' wait (0: left). The tables above are of the "
+    "corrected demand; <code>demand/access/access_correction.csv</code> holds this table "
     "(<code>access_demand</code> in the configuration).</p>")
 
 

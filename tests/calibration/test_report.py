@@ -197,13 +197,13 @@ def test_report_sets_the_models_waits_to_get_on_beside_the_probes(tmp_path, fits
     gaps = pd.DataFrame({"edge_id": ["a1"], "interval": [3], "begin_s": [15 * 3600.0], "end_s": [24 * 3600.0],
                          "probe_mean_wait_s": [300.0], "mean_wait_s": [20.0], "sampling_se": [0.05],
                          "strength": [2.0], "moved": [40], "wait_s_0": [20.0], "wait_s_1": [90.0],
-                         "wait_s_2": [240.0]})
+                         "wait_s_2": [240.0], "window_begin_s": [16 * 3600.0], "window_end_s": [19 * 3600.0]})
     text = write_report(tmp_path / "r.html", with_waits, access_waits=probes, access_correction=gaps).read_text()
     assert "<h2>Where cars waited to get on</h2>" in text and "misses the queue" in text
     assert 'id="access-waits"' in text
     row = re.search(r"<h3>Access correction</h3>.*?<td>a1</td>(.*?)</tr>", text, re.S).group(1)
-    assert re.findall(r"<td>([^<]*)</td>", row) == ["15:00-24:00", "300", "20", "20", "90", "240", "5.0%",
-                                                     "2 × se", "+40"]
+    assert re.findall(r"<td>([^<]*)</td>", row) == ["15:00-24:00", "300", "20", "20", "90", "240", "16:00-19:00",
+                                                     "5.0%", "2 × se", "+40"]
     assert "No gap: nothing moved." in write_report(tmp_path / "none.html", with_waits, access_waits=probes,
                                                     access_correction=gaps.iloc[:0]).read_text()
     # without the probes' table, or without a model's own waits, no section
