@@ -33,6 +33,8 @@ def _env(tmp_path: Path) -> dict:
     env.pop("PREFECT_API_URL", None)  # ephemeral mode, as on a fresh machine
     env["PREFECT_HOME"] = str(tmp_path / "prefect-home")
     env["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
+    # what a user sees: the session's Prefect harness (conftest) sets WARNING for this process
+    env["PREFECT_LOGGING_LEVEL"] = "INFO"
     env["PYTHONPATH"] = str(ROOT)
     env["PYTHONUNBUFFERED"] = "1"  # each log line reaches the test when it is written
     # SUMO's work folders in a temporary directory of this test's own, to see what is left there
@@ -143,6 +145,7 @@ def _check_outputs(run: Path, log: str) -> None:
     manifest_demand = json.loads((run / "manifest.json").read_text())["outputs"]["demand"]
     assert manifest_demand["access_correction_csv"] and "<h3>Access correction</h3>" in html
     assert ("routes_access" in manifest_demand) == bool(correction["moved"].ne(0).any())
+    assert "access waits: " in log
     assert (run / "scenario" / "scenario.sumocfg").exists()
     # the weekday's second draw (departures.draws: 2) tags the other day's probes and is scored on them
     draw1 = read_route_vehicles(run / "demand" / "draws" / "demand.draw1.rou.xml")
