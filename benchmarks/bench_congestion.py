@@ -948,9 +948,9 @@ def _access_demand_twin(twin_dir: Path, args: argparse.Namespace, pool: Any) -> 
     """Return `access_demand`'s figures of one twin."""
     from calibration.access_demand import correct_access_demand, hourly_intervals
     from calibration.access_waits import access_waits, model_access_waits
-    from calibration.baselines import simulate_and_evaluate
     from calibration.cleaning import clean_trips
     from calibration.demand import Demand, write_route_file
+    from calibration.evaluation import evaluate_scenario
 
     config = _config(twin_dir)
     intervals_s = _intervals_s(config)
@@ -1002,10 +1002,9 @@ def _access_demand_twin(twin_dir: Path, args: argparse.Namespace, pool: Any) -> 
         measured = measure_scenario(sims, [scheduled] * len(sims), [at_limits] * len(sims), truth, intervals_s,
                                     reference_day=day)
         mse = [travel_time_loss(sim, observed, window_s=window_s).mse_s2 for sim in sims]
-        # the evaluation's own scoring of the run at the run's seed (what metrics.json says)
-        fit, _ = simulate_and_evaluate(files["net"], written[id(frame)], files["parameters"], observed=observed,
-                                       counts=counts, vehicles=frame, intervals_s=intervals_s,
-                                       edge_length_m=truth.edges["length_m"], seed=seed)
+        # the evaluation's own scoring of the run at the run's seed (what metrics.json says): the
+        # first run has the evaluation's seed and options
+        fit = evaluate_scenario(sims[0], observed, counts, frame, intervals_s, edge_length_m=truth.edges["length_m"])
         entry[name] = {"tt_mse_s2": fit.mse_s2, "throughput": fit.throughput,
                        "tt_mse_s2_paper_rule": fit.mse_s2_paper_rule, "trips_compared": fit.n_compared,
                        "slow_trips_compared": fit.n_slow, "geh_counted_share": fit.geh_share_below_5,

@@ -179,12 +179,9 @@ def choose_strengths(gaps: pd.DataFrame, waits_by_strength: Mapping[float, Seque
     """
     strengths = sorted(waits_by_strength)
     distance = np.full((len(gaps), len(strengths)), np.inf)
-    keys = pd.MultiIndex.from_arrays([gaps["edge_id"], gaps["interval"]])
     for j, strength in enumerate(strengths):
-        tables = waits_by_strength[strength]
-        waits = [t.set_index(["edge_id", "interval"])["mean_wait_s"].reindex(keys).fillna(0.0).to_numpy(float)
-                 for t in tables]
-        distance[:, j] = np.abs(np.mean(waits, axis=0) - gaps["probe_mean_wait_s"].to_numpy(float))
+        distance[:, j] = np.abs(_mean_wait_at(gaps, waits_by_strength[strength])
+                                - gaps["probe_mean_wait_s"].to_numpy(float))
     return np.asarray(strengths, dtype=float)[np.argmin(distance, axis=1)] if len(gaps) else np.zeros(0)
 
 
@@ -267,10 +264,8 @@ def correct_access_demand(vehicles: pd.DataFrame, probes: pd.DataFrame, run_wait
     chosen = choose_strengths(gaps, waits)
     corrected = shift_access_departures(vehicles, gaps, chosen.tolist(), seed=seed)
     table = gaps.assign(strength=chosen, moved=[_moved(vehicles, corrected, g) for g in gaps.itertuples()])
-    keys = pd.MultiIndex.from_arrays([gaps["edge_id"], gaps["interval"]])
     for s, runs in waits.items():
-        table[f"wait_s_{s:g}"] = np.mean([t.set_index(["edge_id", "interval"])["mean_wait_s"].reindex(keys)
-                                          .fillna(0.0).to_numpy(float) for t in runs], axis=0)
+        table[f"wait_s_{s:g}"] = _mean_wait_at(gaps, runs)
     return AccessCorrection(corrected, table, tried)
 
 
@@ -291,6 +286,13 @@ def mean_waits(tables: Sequence[pd.DataFrame]) -> pd.DataFrame:
     mean["se_wait_s"] = (waits.std(axis=1, ddof=1) / np.sqrt(len(stacked)) if len(stacked) > 1
                          else np.zeros(len(mean)))
     return mean.reset_index()
+
+
+def _mean_wait_at(gaps: pd.DataFrame, tables: Sequence[pd.DataFrame]) -> np.ndarray:
+    """Return the runs' mean wait at each gap's edge and interval (no vehicle left there: no wait)."""
+    keys = pd.MultiIndex.from_arrays([gaps["edge_id"], gaps["interval"]])
+    return np.mean([t.set_index(["edge_id", "interval"])["mean_wait_s"].reindex(keys).fillna(0.0).to_numpy(float)
+                    for t in tables], axis=0)
 
 
 def _moved(before: pd.DataFrame, after: pd.DataFrame, gap) -> int:

@@ -9,7 +9,6 @@ import pandas as pd
 
 from calibration.access_demand import AccessCorrection, correct_access_demand
 from calibration.config import AccessDemandConfig, SimulationConfig
-from calibration.simulation import sumo_version
 from tasks import access_demand, evaluation
 from tasks.evaluation import ScenarioCase
 
@@ -27,32 +26,26 @@ def correct_access(case: ScenarioCase, vehicles: pd.DataFrame, reference_date: o
     """
     out_dir = Path(out_dir)
     seeds = [case.seed + r for r in range(config.seeds)]
-    version = sumo_version()
 
-    def run(cases: list[tuple[str, ScenarioCase]]) -> list[pd.DataFrame]:
-        tables = []
-        for start in range(0, len(cases), simulation.workers):
-            futures = [evaluation.simulate_scenario.submit(name, c, counts, list(intervals_s), simulation, version,
-                                                           access_edges)
-                       for name, c in cases[start:start + simulation.workers]]
-            tables += [future.result().access_waits for future in futures]
-        return tables
+    def run(cases: dict[str, ScenarioCase]) -> list[pd.DataFrame]:
+        fits = evaluation.evaluate_scenarios(cases, counts=counts, intervals_s=intervals_s, simulation=simulation,
+                                             required=tuple(cases), access_edges=access_edges)
+        return [fits[name].access_waits for name in cases]
 
     def run_waits(batch):
         # one folder per demand: a strength's runs on every seed share its route file
         folders: dict[int, dict[str, Path]] = {}
-        cases = []
+        cases = {}
         for frame, seed in batch:
             if id(frame) not in folders:
                 folders[id(frame)] = access_demand.write_access_demand(frame, reference_date,
                                                                        out_dir / "tried" / f"{len(folders) + 1}")
             files = folders[id(frame)]
-            cases.append((f"access-{len(folders)}-seed{seed}",
-                          dataclasses.replace(case, route_file=files["routes"], vehicles_file=files["vehicles"],
-                                              seed=seed)))
+            cases[f"access-{len(folders)}-seed{seed}"] = dataclasses.replace(
+                case, route_file=files["routes"], vehicles_file=files["vehicles"], seed=seed)
         return run(cases)
 
-    base = run([(f"access-0-seed{seed}", dataclasses.replace(case, seed=seed)) for seed in seeds])
+    base = run({f"access-0-seed{seed}": dataclasses.replace(case, seed=seed) for seed in seeds})
     correction = correct_access_demand(vehicles, probes, run_waits, seeds=seeds, base_waits=base,
                                        strengths=config.strengths, over_s=config.over_s,
                                        probes_hourly=probes_hourly, seed=case.seed)

@@ -37,8 +37,8 @@ def write_access_correction(correction: AccessCorrection, intervals_s: Sequence[
     io.write_text(out_file, gaps.assign(interval=[labels[k] for k in gaps["interval"]]).round(4).to_csv(index=False))
     logger = get_run_logger()
     if not len(gaps):
-        logger.info("access waits: the calibrated model's waits to get on are within a minute of the probes' "
-                    "everywhere; no departure moved")
+        logger.info("access waits: the calibrated model's waits to get on are within a minute (or the noise of "
+                    "both means) of the probes' everywhere; no departure moved")
     for gap in gaps.itertuples():
         logger.info("access waits: %s %s the probes waited %.0f s, the calibrated model %.0f s; %s", gap.edge_id,
                     labels[gap.interval], gap.probe_mean_wait_s, gap.mean_wait_s,
