@@ -87,7 +87,7 @@ def test_sumo_runs_side_by_side_each_report_their_own_usage(adlershof_file, rout
     seen: list[profiling.ChildUsage] = []
     stop = profiling.add_child_listener(seen.append)
     try:
-        small, large = route_file_factory(50, name="small"), route_file_factory(3000, seed=2, name="large")
+        small, large = route_file_factory(50, name="small"), route_file_factory(8000, seed=2, name="large")
         with ThreadPoolExecutor(2) as pool:
             results = list(pool.map(lambda r: run_simulation(adlershof_file, [r], record_routes=False),
                                     [small, large]))
