@@ -609,6 +609,12 @@ def diagnose(args: argparse.Namespace) -> None:
     true_limits = pd.Series(route_time_at_limits_s(true_day["edges"], truth.edges), index=true_sched.index)
     lengths = truth.edges["length_m"]
     extra = list(args.sumo_option or [])
+    additional: list[Path] = []
+    if args.local_edges:  # those edges with θ's meso values scaled, the rest of the network as it is
+        files["net"], type_file = with_local_meso_type(files["net"], files["parameters"], args.local_edges,
+                                                       _settings(args.local_scale),
+                                                       Path(tempfile.mkdtemp(prefix="local-")))
+        additional.append(type_file)
     cases = {
         "method demand, calibrated θ": (files["net"], files["routes"], files["parameters"], observed,
                                         method_sched, method_limits),
@@ -625,7 +631,8 @@ def diagnose(args: argparse.Namespace) -> None:
     for name, (net, routes, params, obs, sched, at_limits) in cases.items():
         start = time.perf_counter()
         sim = run_simulation(net, [routes], parameters={**params, **_overrides(args)}, seed=floor.seed,
-                             record_routes=True, timeout_s=3600.0, extra_options=extra)
+                             record_routes=True, timeout_s=3600.0, extra_options=extra, additional_files=additional,
+                             max_teleports=args.max_teleports)
         # unit weights: the two extra terms as they are, to read what λ or ν would favour
         loss = travel_time_loss(sim, obs, window_s=window_s, terms=LossTerms(
             intervals_s=tuple(intervals_s), interval_mean_weight=1.0, distribution_weight=1.0))
@@ -895,6 +902,104 @@ def access(args: argparse.Namespace) -> None:
                                                    "days": by_day.reset_index().to_dict(orient="records")}})
 
 
+def edge_times_cmd(args: argparse.Namespace) -> None:
+    """Print and write where a run's calibrated model is faster or slower than the probes on the edges.
+
+    The evaluation's own reading (`calibration.edge_times`, `evaluation/edge_times.csv` of a new
+    run) from one SUMO run of the run's calibrated demand at its θ and seed, against every
+    probe day's cleaned trips; the ``--top`` edge-intervals by vehicle-hours off in the main
+    intervals.
+    """
+    from calibration.cleaning import clean_trips
+    from calibration.edge_times import compare_edge_times, edge_times, model_edge_times
+
+    rows = []
+    for twin_dir in map(Path, args.twin):
+        config = _config(twin_dir)
+        intervals_s = _intervals_s(config)
+        files = run_files(twin_dir / "run")
+        network = read_network(twin_dir / "input" / "network.net.xml")
+        cleaning_config = config.get("cleaning", {})
+        trips = clean_trips(pd.read_parquet(twin_dir / "input" / "trips.parquet"), network.edges, network.successors,
+                            min_speed_mph=cleaning_config.get("min_speed_mph", 5.0),
+                            max_speed_mph=cleaning_config.get("max_speed_mph", 100.0)).for_demand().trips
+        probes = edge_times(trips, network.edges.index, intervals_s)
+        sim = run_simulation(files["net"], [files["routes"]], parameters=files["parameters"],
+                             seed=int(config["seed"]), record_routes=True, timeout_s=3600.0)
+        compared = compare_edge_times(probes, {"Calibrated": model_edge_times(sim.trips, network.edges.index,
+                                                                              intervals_s)})
+        main = compared[(compared["interval"] > 0) & (compared["interval"] < len(intervals_s) - 1)]
+        off = main[main["off"]]
+        labels = interval_labels(intervals_s)
+        print(f"{twin_dir}: {len(off)} of {len(main)} edge-intervals off; by interval, vehicle-hours "
+              "faster / slower: " + ", ".join(
+                  f"{labels[k]} {-g.loc[g['difference_s'] < 0, 'difference_h'].sum():.1f} / "
+                  f"{g.loc[g['difference_s'] > 0, 'difference_h'].sum():.1f}" for k, g in off.groupby("interval")))
+        with pd.option_context("display.width", 250, "display.max_columns", 30):
+            print(off.head(args.top).drop(columns=["scenario", "begin_s", "end_s"]).round(1).to_string(index=False))
+        rows.append({"twin": str(twin_dir), "edge_intervals": len(main), "off": len(off),
+                     "top": off.head(args.top).assign(interval=[labels[k] for k in off.head(args.top)["interval"]])
+                     .drop(columns=["scenario"]).to_dict(orient="records")})
+    if args.output:
+        _write_json(Path(args.output), {"edge_times": rows})
+
+
+def poisson_day(vehicles: pd.DataFrame, seed: int, jitter_s: float = 60.0) -> pd.DataFrame:
+    """Return one day of the weekday's demand: each non-probe vehicle k ~ Poisson(1) times, copies within a minute.
+
+    Every path and interval then varies from day to day as independent trips do (the twin's
+    truth draws its days so); the probes stay as observed. Copies are ``<id>_d<j>``.
+    """
+    rng = np.random.default_rng(seed)
+    k = np.where(vehicles["is_probe"].to_numpy(bool), 1, rng.poisson(1.0, len(vehicles)))
+    kept = vehicles[k >= 1]
+    extra = np.repeat(np.arange(len(vehicles)), np.maximum(k - 1, 0))
+    copies = vehicles.iloc[extra].copy()
+    copies["vehicle_id"] = [f"{v}_d{j}" for j, v in enumerate(copies["vehicle_id"])]
+    copies["depart_s"] = np.maximum(copies["depart_s"].to_numpy(float) + rng.uniform(-jitter_s, jitter_s, len(copies)),
+                                    0.0)
+    day = pd.concat([kept, copies], ignore_index=True)
+    return day.sort_values("depart_s", kind="stable").reset_index(drop=True)
+
+
+def poisson_days(args: argparse.Namespace) -> None:
+    """Print and write a run's time loss on ``--runs`` Poisson days of its demand, beside the truth's ten-day mean.
+
+    Day r is `poisson_day` of the run's calibrated demand (the corrected one where the run has
+    it) at seed 100 + r, run at the run's seed + r and its calibrated θ, as `measure_draw` runs
+    the one weekday: the two side by side say what the days' variation adds.
+    """
+    from calibration.demand import Demand, write_route_file
+
+    result = []
+    for twin_dir in map(Path, args.twin):
+        config = _config(twin_dir)
+        intervals_s = _intervals_s(config)
+        truth = TwinTruth(twin_dir)
+        files = run_files(twin_dir / "run")
+        vehicles = pd.read_parquet(files["vehicles"])
+        work = Path(tempfile.mkdtemp(prefix="days-"))
+        sims, scheduled, at_limits = [], [], []
+        for r in range(args.runs):
+            day = poisson_day(vehicles, 100 + r)
+            routes = write_route_file(Demand(day), work / f"day{r}.rou.xml")
+            sims.append(run_simulation(files["net"], [routes], parameters=files["parameters"],
+                                       seed=int(config["seed"]) + r, record_routes=True, timeout_s=3600.0))
+            scheduled.append(day.set_index("vehicle_id")["depart_s"])
+            at_limits.append(pd.Series(route_time_at_limits_s(day["edges"], truth.edges), index=scheduled[-1].index))
+        observed = pd.read_parquet(files["observed"][0])
+        measured = measure_scenario(sims, scheduled, at_limits, truth, intervals_s,
+                                    reference_day=floor_case(truth.truth_dir, observed).day)
+        print(f"{twin_dir}: time loss on {args.runs} Poisson days "
+              + ", ".join(f"{k} {v:+.1%}" for k, v in measured["time_loss_error_by_interval"].items())
+              + "; by day " + " | ".join(", ".join(f"{v:+.1%}" for v in by.values())
+                                         for by in measured["time_loss_error_by_interval_by_seed"]), flush=True)
+        result.append({"twin": str(twin_dir), "vehicles": len(vehicles),
+                       "days_vehicles": [len(s) for s in scheduled], **measured})
+    if args.output:
+        _write_json(Path(args.output), {"poisson_days": result})
+
+
 def access_demand(args: argparse.Namespace) -> None:
     """The access correction on finished runs at their calibrated θ, beside the unmoved demand; print and write.
 
@@ -1046,6 +1151,39 @@ def edge_times(runs: dict[str, pd.DataFrame], edges: list[str] | None,
     return table.reindex(list(edges or ()))
 
 
+def with_local_meso_type(net: Path, theta: dict[str, Any], edges: list[str], scale: dict[str, Any],
+                         out_dir: Path) -> tuple[Path, Path]:
+    """Write ``net`` with ``edges`` retyped to a meso edge type of their own, and that type; return both files.
+
+    The type carries θ's meso values (SUMO's defaults where θ has none), each key of ``scale``
+    (``tauff``, ``taufj``, ``taujf``, ``taujj``, ``tls_penalty``, ``minor_penalty``) times its
+    factor: a local capacity the global θ does not have. A meso type applies to the edges of
+    that type in the network (an additional file's ``<type><meso/></type>``).
+    """
+    import re
+
+    text = net.read_text()
+    for edge in edges:
+        text, found = re.subn(r'(<edge id="' + re.escape(edge) + r'"[^>]*?) type="[^"]*"', r'\1 type="trajcal.local"',
+                              text, count=1)
+        if not found:
+            raise SystemExit(f"edge {edge!r} with a type attribute is not in {net}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "network.net.xml").write_text(text)
+    attributes = {"tauff": "tauff", "taufj": "taufj", "taujf": "taujf", "taujj": "taujj",
+                  "tls_penalty": "tlsPenalty", "minor_penalty": "minorPenalty"}
+    values = {key: float(theta.get(f"meso_{key}", param_space.PARAMETER_SPACE[f"meso_{key}"].default))
+              * float(scale.get(key, 1.0)) for key in attributes}
+    unknown = set(scale) - set(attributes)
+    if unknown:
+        raise SystemExit(f"--local-scale knows {sorted(attributes)}, not {sorted(unknown)}")
+    junction = str(bool(theta.get("meso_junction_control", False))).lower()
+    meso = " ".join(f'{attributes[k]}="{v:.4f}"' for k, v in values.items())
+    (out_dir / "local.add.xml").write_text(f'<additional>\n  <type id="trajcal.local">\n    <meso {meso} '
+                                           f'junctionControl="{junction}"/>\n  </type>\n</additional>\n')
+    return out_dir / "network.net.xml", out_dir / "local.add.xml"
+
+
 def with_trucks(routes: Path, truth_meta: dict[str, Any], share: float, out: Path, seed: int = 0,
                 attributes: dict[str, str] | None = None) -> Path:
     """Write ``routes`` with ``share`` of its vehicles that are no probes made trucks; return ``out``.
@@ -1152,6 +1290,11 @@ def main() -> None:
     d.add_argument("--only", nargs="*", help="cases whose name contains one of these words")
     d.add_argument("--set", nargs="*", help="parameter overrides name=value for every case")
     d.add_argument("--sumo-option", nargs="*", help="extra SUMO options for every case")
+    d.add_argument("--local-edges", type=lambda text: [e for e in text.split(",") if e], default=None,
+                   help="edges given a meso type of their own in the calibrated cases: --local-edges=a,-b")
+    d.add_argument("--local-scale", nargs="*", default=[],
+                   help="their meso values as θ's times a factor: tauff=1.25 taujj=1.25 tls_penalty=1.1")
+    d.add_argument("--max-teleports", type=int, default=None, help="stop a gridlocked case's run there")
     d.add_argument("--truck-share", type=float, default=0.0,
                    help="make this share of the method demand's non-probe vehicles the truth's trucks")
     d.add_argument("--truck-type", nargs="*", default=None,
@@ -1206,6 +1349,14 @@ def main() -> None:
     x.add_argument("--edge", default=None, help="the access edge to show day by day (default: the longest wait); "
                                                 "--edge=-a#1, with '='")
     x.add_argument("--output", type=Path, default=None)
+    y = sub.add_parser("poisson-days", help="a run's time loss on Poisson days of its demand (day-to-day variation)")
+    y.add_argument("--twin", nargs="+", required=True, help="twin folders, each with its calibrated run/")
+    y.add_argument("--runs", type=int, default=3)
+    y.add_argument("--output", type=Path)
+    t = sub.add_parser("edge-times", help="where a run's calibrated model is faster or slower than the probes, by edge")
+    t.add_argument("--twin", nargs="+", required=True, help="twin folders, each with its calibrated run/")
+    t.add_argument("--top", type=int, default=10)
+    t.add_argument("--output", type=Path)
     q = sub.add_parser("access-demand", help="the access correction on finished runs, beside the unmoved demand")
     q.add_argument("--twin", nargs="+", required=True, help="twin folders, each with its calibrated run/")
     q.add_argument("--strengths", type=float, nargs="+", default=[1.0, 2.0])
@@ -1232,6 +1383,10 @@ def main() -> None:
         access_demand(args)
     elif args.command == "access":
         access(args)
+    elif args.command == "poisson-days":
+        poisson_days(args)
+    elif args.command == "edge-times":
+        edge_times_cmd(args)
     elif args.command == "spread":
         spread(args)
     elif args.command == "measure":

@@ -39,6 +39,7 @@ from calibration import parameters as param_space
 from calibration._errors import InputError
 from calibration.access_waits import model_access_waits
 from calibration.demand import Demand, upsample_probes
+from calibration.edge_times import model_edge_times
 from calibration.evaluation import ScenarioFit, evaluate_scenario
 from calibration.scenario import read_route_vehicles
 from calibration.simulation import SimulationResult, run_simulation
@@ -162,7 +163,8 @@ def simulate_and_evaluate(
     ``max_teleports`` a gridlocked run stops there (``sim.summary["gridlocked"]`` is 1):
     its trips not yet arrived count as not completed, as in SPSA's runs. With
     ``access_edges`` (``length_m``, ``speed_limit_mps`` by edge id: the network the
-    probes' waits were read against) the fit carries where its vehicles waited to get on.
+    probes' waits were read against) the fit carries where its vehicles waited to get on
+    and how long they took on each edge (`calibration.edge_times`).
     """
     if vehicles is None:
         vehicles = read_route_vehicles(route_file)
@@ -173,7 +175,8 @@ def simulate_and_evaluate(
     )
     fit = evaluate_scenario(sim, observed, counts, vehicles, intervals_s, edge_length_m=edge_length_m)
     if access_edges is not None:
-        fit = dataclasses.replace(fit, access_waits=model_access_waits(sim.trips, access_edges, intervals_s))
+        fit = dataclasses.replace(fit, access_waits=model_access_waits(sim.trips, access_edges, intervals_s),
+                                  edge_times=model_edge_times(sim.trips, access_edges.index, intervals_s))
     return fit, sim
 
 

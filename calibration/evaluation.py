@@ -148,6 +148,9 @@ class ScenarioFit:
         Where its vehicles waited to get on, per access edge and interval
         (:func:`calibration.access_waits.model_access_waits`); empty unless the run was
         given the edge table to read the waits against.
+    edge_times
+        How long its vehicles took on each edge, per interval
+        (:func:`calibration.edge_times.model_edge_times`); empty as ``access_waits``.
     """
 
     n_trips: int
@@ -176,6 +179,7 @@ class ScenarioFit:
     n_slow: int = 0
     mse_s2_paper_rule: float = float("nan")
     access_waits: pd.DataFrame = field(default_factory=pd.DataFrame)
+    edge_times: pd.DataFrame = field(default_factory=pd.DataFrame)
 
     def as_row(self) -> dict[str, float]:
         """Return the scalar figures as one flat row (for tables, logs and artifacts)."""

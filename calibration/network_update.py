@@ -287,15 +287,15 @@ def signalised_edges(edges: pd.DataFrame) -> np.ndarray:
             else np.zeros(len(edges), dtype=bool))
 
 
-def off_peak_traversals(
-    trips: pd.DataFrame, edge_ids: pd.Index, free_flow_intervals_s: Sequence[tuple[float, float]],
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return the edge, the next edge (positions in ``edge_ids``) and the duration in s of every off-peak traversal.
+def interior_traversals(
+    trips: pd.DataFrame, edge_ids: pd.Index,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Return the trip, edge, next edge (positions in ``edge_ids``), entry time and duration in s of every traversal.
 
     Interior edges only (not a trip's first or last, which it drives only part of); a
-    traversal runs from the previous edge's exit to its own and counts when it enters
-    inside ``free_flow_intervals_s``. Raises an InputError when a trip's exit times are
-    not one per edge or it uses an unknown edge.
+    traversal runs from the previous edge's exit to its own; those without finite times are
+    left out. Raises an InputError when a trip's exit times are not one per edge or it uses an
+    unknown edge.
     """
     codes, offsets = route_codes(trips["edges"], edge_ids)
     n_edges = np.diff(offsets)
@@ -311,17 +311,27 @@ def off_peak_traversals(
             f"drop such trips with calibration.cleaning.clean_trips first."
         )
         raise InputError(msg)
-
     exit_s = np.asarray(flat_values(trips["exit_times_s"]), dtype=float)
-    # Interior edges only (not a trip's first or last): a traversal runs from the previous edge's exit.
     position = np.arange(len(codes)) - offsets[trip_of]
     interior = np.flatnonzero((position >= 1) & (position <= n_edges[trip_of] - 2))
     entry_s = exit_s[interior - 1]
     duration_s = exit_s[interior] - entry_s
-    timed = np.isfinite(duration_s) & (duration_s > 0)
-    off_peak = timed & _in_intervals(np.mod(entry_s, DAY_S), free_flow_intervals_s)
-    chosen = interior[off_peak]
-    return codes[chosen], codes[chosen + 1], duration_s[off_peak]
+    timed = np.isfinite(duration_s) & (duration_s >= 0)
+    at = interior[timed]
+    return trip_of[at], codes[at], codes[at + 1], entry_s[timed], duration_s[timed]
+
+
+def off_peak_traversals(
+    trips: pd.DataFrame, edge_ids: pd.Index, free_flow_intervals_s: Sequence[tuple[float, float]],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the edge, the next edge (positions in ``edge_ids``) and the duration in s of every off-peak traversal.
+
+    Interior edges only (`interior_traversals`) that take some time and enter inside
+    ``free_flow_intervals_s``.
+    """
+    _, edge_code, next_code, entry_s, duration_s = interior_traversals(trips, edge_ids)
+    off_peak = (duration_s > 0) & _in_intervals(np.mod(entry_s, DAY_S), free_flow_intervals_s)
+    return edge_code[off_peak], next_code[off_peak], duration_s[off_peak]
 
 
 def _edge_percentiles(edge_code: np.ndarray, speed_mps: pd.Series, n_edges: int,

@@ -33,6 +33,7 @@ from calibration.access_waits import compare_access_waits
 from calibration.baselines import CALIBRATED as _CALIBRATED
 from calibration.baselines import FLOOR as _FLOOR
 from calibration.baselines import TYPICAL_DAY_FLOOR as _TYPICAL_DAY_FLOOR
+from calibration.edge_times import compare_edge_times
 from calibration.evaluation import ScenarioFit, comparison_table, interval_label
 from calibration.plausibility import OFF_FACTOR, PenetrationCheck
 
@@ -626,6 +627,95 @@ def plot_access_waits(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit], *, 
     return fig
 
 
+def _edge_times_compared(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit]) -> pd.DataFrame:
+    """Return the probes' edge times beside the calibrated model's, main intervals only, largest vehicle-hours first."""
+    if _CALIBRATED not in fits or not len(fits[_CALIBRATED].edge_times):
+        return pd.DataFrame()
+    compared = compare_edge_times(probes, {_CALIBRATED: fits[_CALIBRATED].edge_times})
+    last = len(fits[_CALIBRATED].by_interval) - 1  # the first interval is warm-up, the last cool-down
+    return compared[(compared["interval"] > 0) & (compared["interval"] < last)].reset_index(drop=True)
+
+
+def edge_time_table(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit], *, top: int = 10) -> pd.DataFrame:
+    """Return the ``top`` edges and intervals where the calibrated model's time is furthest off the probes'."""
+    compared = _edge_times_compared(probes, fits)
+    head = compared[compared["off"]].head(top) if len(compared) else compared
+    if not len(head):
+        return pd.DataFrame()
+    return pd.DataFrame({
+        "#": np.arange(1, len(head) + 1),
+        "edge": head["edge_id"].to_numpy(),
+        "interval": [interval_label(b, e) for b, e in zip(head["begin_s"], head["end_s"], strict=True)],
+        "probe traversals (days)": [f"{n:,} ({d})" for n, d in zip(head["traversals"], head["days"], strict=True)],
+        "probes' mean (s)": [f"{v:,.1f} ± {n:,.1f}" for v, n in zip(head["probe_mean_time_s"], head["noise_s"],
+                                                                    strict=True)],
+        "model's mean (s)": [f"{v:,.1f}" if np.isfinite(v) else "–" for v in head["mean_time_s"]],
+        "model − probes (s)": [f"{v:+,.1f}" for v in head["difference_s"]],
+        "model vehicles": [f"{v:,}" for v in head["vehicles"]],
+        "vehicle-hours off": [f"{v:+,.1f}" for v in head["difference_h"]],
+    })
+
+
+def edge_time_summary(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit], *, top: int = 3) -> str:
+    """Return one sentence on where the calibrated model's time on the edges is furthest off the probes'."""
+    compared = _edge_times_compared(probes, fits)
+    if not len(compared):
+        return ""
+    off = compared[compared["off"]]
+    if not len(off):
+        return ("On every edge the probes cover, the calibrated model's mean time is within the probes' "
+                "day-to-day noise (and 10 s) of theirs in every main interval.")
+    faster, slower = off[off["difference_s"] < 0], off[off["difference_s"] > 0]
+    text = (f"{len(off)} edge-interval(s) of {len(compared)} differ from the probes by more than their day-to-day "
+            f"noise and 10 s: the calibrated model is faster on {len(faster)} "
+            f"({-faster['difference_h'].sum():,.1f} vehicle-hours less), slower on {len(slower)} "
+            f"({slower['difference_h'].sum():,.1f} more). Largest: ")
+    return text + "; ".join(
+        f"{r.edge_id} {interval_label(r.begin_s, r.end_s)} ({r.probe_mean_time_s:.0f} s in the probes, "
+        f"{r.mean_time_s:.0f} s in the model)" for r in off.head(top).itertuples()) + "."
+
+
+@_styled
+def plot_edge_times(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit], network: Network) -> Figure:
+    """Return one map per main interval of where the calibrated model is slower (red) or faster (blue) than the probes.
+
+    Edges whose difference passes the probes' noise and 10 s are drawn, colour by the
+    difference a vehicle and width by the vehicle-hours it makes; the others grey.
+    """
+    compared = _edge_times_compared(probes, fits)
+    intervals = (compared[["interval", "begin_s", "end_s"]].drop_duplicates().sort_values("interval")
+                 if len(compared) else pd.DataFrame(columns=["interval", "begin_s", "end_s"]))
+    n = max(len(intervals), 1)
+    columns = 2 if n > 1 else 1
+    rows = int(np.ceil(n / columns))
+    fig = _figure(6.5 * columns, 6.0 * rows)
+    axes = np.atleast_1d(fig.subplots(rows, columns)).ravel()
+    off = compared[compared["off"] & compared["edge_id"].isin(network.edges.index)] if len(compared) else compared
+    limit = max(float(np.nanmax(np.abs(off["difference_s"]))) if len(off) else 1.0, 1.0)
+    widest = max(float(off["difference_h"].abs().max()) if len(off) else 1.0, 1e-9)
+    collection = None
+    for ax, interval in zip(axes, intervals.itertuples(), strict=False):
+        ax.add_collection(LineCollection(_edge_lines(network), colors="#cccccc", linewidths=0.5, zorder=1))
+        shown = off[off["interval"] == interval.interval]
+        if len(shown):
+            lines = [np.asarray(s, dtype=float) for s in network.edges["shape_lonlat"].reindex(shown["edge_id"])]
+            collection = LineCollection(lines, array=shown["difference_s"].to_numpy(float), cmap="RdBu_r",
+                                        norm=Normalize(-limit, limit), zorder=3,
+                                        linewidths=1.5 + 6.0 * shown["difference_h"].abs().to_numpy(float) / widest)
+            ax.add_collection(collection)
+        ax.autoscale_view()
+        _geo_aspect(ax, network)
+        ax.set_title(f"{interval_label(interval.begin_s, interval.end_s)}: {len(shown)} "
+                     f"edge{'' if len(shown) == 1 else 's'} off")
+    for ax in axes[len(intervals):]:
+        ax.set_axis_off()
+    if collection is not None:
+        fig.colorbar(collection, ax=list(axes), shrink=0.6,
+                     label="model − probes, mean time on the edge (s); width: vehicle-hours")
+    fig.suptitle(f"{_CALIBRATED}: where its vehicles take longer (red) or less long (blue) on an edge than the probes")
+    return fig
+
+
 def _over_represented(edges: pd.DataFrame) -> pd.DataFrame:
     """Return the rows of an edge-error table whose trips carry more of the error than of the trips."""
     return edges[edges["excess_share"] > 0]
@@ -826,6 +916,7 @@ def report_figures(
     system: IntervalSystem | None = None,
     screening: ScreeningResult | None = None,
     access_waits: pd.DataFrame | None = None,
+    edge_times: pd.DataFrame | None = None,
 ) -> list[ReportFigure]:
     """Return the report's figures as PNG: those whose inputs are given, in report order.
 
@@ -834,7 +925,8 @@ def report_figures(
     the map of where the calibrated model's error sits with ``network``; the zone map
     with ``zones`` and ``network``; the path clusters with ``path_set``,
     ``trips`` and ``network``; G with ``system``; where cars waited to get on with
-    ``access_waits`` (the probes') and fits that carry their own.
+    ``access_waits`` (the probes') and fits that carry their own; where the calibrated model's
+    time on the edges is off the probes' with ``edge_times`` (the probes') and ``network``.
     """
     figures: list[ReportFigure] = []
 
@@ -865,6 +957,10 @@ def report_figures(
         add("access-waits", "Where cars waited to get on: the probes' mean wait on their first edge over every "
             "probe day beside each model's on its one weekday, the access edges with the most waiting first.",
             plot_access_waits(access_waits, fits))
+    if edge_times is not None and network is not None and len(_edge_times_compared(edge_times, fits)):
+        add("edge-times", f"{_CALIBRATED}: each edge's mean time beside the probes' (every probe day), by main "
+            "interval — red where the model takes longer, blue where less long, beyond the probes' noise.",
+            plot_edge_times(edge_times, fits, network))
     if zones is not None and network is not None:
         add("zones", "The zones (TAZ) over the network.", plot_zones(zones, network))
     if path_set is not None and trips is not None and network is not None and len(path_set.od_pairs):
@@ -898,6 +994,7 @@ def write_report(
     targets: Sequence[IntervalTarget] = (),
     access_waits: pd.DataFrame | None = None,
     access_correction: pd.DataFrame | None = None,
+    edge_times: pd.DataFrame | None = None,
 ) -> Path:
     """Write the run's report as ONE self-contained HTML file (atomically); return its path.
 
@@ -908,12 +1005,15 @@ def write_report(
     (every probe day's trip times per interval) add the typical weekday's mean beside each
     interval's observed one; ``access_waits`` (where every probe day's probes waited to get on,
     :func:`calibration.access_waits.access_waits`) a section comparing them with the models';
-    ``access_correction`` (the gaps of :mod:`calibration.access_demand`) what moved there.
+    ``access_correction`` (the gaps of :mod:`calibration.access_demand`) what moved there;
+    ``edge_times`` (every probe day's, :func:`calibration.edge_times.edge_times`) where the
+    calibrated model's time on the edges is off theirs.
     """
     table = format_comparison(comparison_table(fits)) if fits else pd.DataFrame()
     if figures is None:
         figures = report_figures(fits, spsa=spsa, zones=zones, network=network, path_set=path_set,
-                                 trips=trips, system=system, screening=screening, access_waits=access_waits)
+                                 trips=trips, system=system, screening=screening, access_waits=access_waits,
+                                 edge_times=edge_times)
     parts = [
         "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
         f"<title>{html.escape(title)}</title>", f"<style>{_CSS}</style></head><body>",
@@ -947,6 +1047,11 @@ def write_report(
                   access_correction_table(access_correction).to_html(index=False, escape=True, border=0,
                                                                      classes="table")
                   if len(access_correction) else "<p>No gap: nothing moved.</p>"]
+    if edge_times is not None and len(_edge_times_compared(edge_times, fits)):
+        shown = edge_time_table(edge_times, fits)
+        parts += ["<h2>Where the model's time goes, edge by edge</h2>", _EDGE_TIMES_TEXT,
+                  f"<p>{html.escape(edge_time_summary(edge_times, fits))}</p>",
+                  shown.to_html(index=False, escape=True, border=0, classes="table") if len(shown) else ""]
     if screening is not None:
         parts += ["<h2>Parameter screening</h2>",
                   f"<p>{html.escape(screening.message)} {screening.nfev} SUMO runs "
@@ -1049,6 +1154,17 @@ _EDGE_ERRORS_TEXT = (
     "alone decide its demand. The full table, every scenario, is <code>evaluation/edge_errors.parquet</code>; "
     "the calibrated one as a map layer, <code>evaluation/edge_errors.geojson</code>.</p>")
 
+
+_EDGE_TIMES_TEXT = (
+    "<p>Each edge's mean time, from leaving the previous edge to leaving this one, over every probe day's "
+    "traversals beside the calibrated model's vehicles on its one weekday, by the interval they entered it "
+    "(a trip's first edge, which holds its wait to get on, and its last, driven in part, left out). Where "
+    "the model is faster by more than the probes' noise (± twice the standard error of their mean over "
+    "the days) it misses a queue there or upstream of a bottleneck beyond; where slower, it forms one the "
+    "probes did not meet. A chain of such edges ending at one junction points at that junction's capacity "
+    "(its signal penalty, a very short approach edge) or at the demand through it. The full table is "
+    "<code>evaluation/edge_times.csv</code>; the calibrated model's as a map layer, "
+    "<code>evaluation/edge_times.geojson</code> (one feature per edge and interval).</p>")
 
 _ACCESS_WAITS_TEXT = (
     "<p>A probe trip starts when its car is ready to leave, so its first edge's time beyond the time at the "

@@ -114,8 +114,10 @@ def calibration_stages(config: RunConfig) -> RunManifest:
     fits = evaluation.evaluate_scenarios({**cases, **floor}, counts=counts, intervals_s=config.intervals_s,
                                          simulation=config.simulation, access_edges=access_edges)
     fits, floor_by_day = evaluation.select_typical_day_floor(fits)
+    # each edge's time in every probe day's trips: where the model's time goes (calibration.edge_times)
+    edge_times = evaluation.probe_edge_times(demand.counted.trips, network.edges.index, config.intervals_s)
     evaluation_files = evaluation.write_evaluation(fits, out / "evaluation", out / "metrics.json", floor_by_day,
-                                                   network, waits, config.intervals_s)
+                                                   network, waits, config.intervals_s, edge_times)
     scenario_cfg = evaluation.write_scenario_task(out / "scenario", sim_net, cases[baselines.CALIBRATED].route_file,
                                                   cases[baselines.CALIBRATED].parameters,
                                                   demand.files.zones["taz"], config.seed, config.simulation)
@@ -125,6 +127,7 @@ def calibration_stages(config: RunConfig) -> RunManifest:
                                                screening, penetration=penetration, targets=targets,
                                                access_waits=waits,
                                                access_correction=correction.gaps if correction else None,
+                                               probe_edge_times=edge_times,
                                                match_quality_file=(Path(trips_file).with_name("match_quality.parquet")
                                                                    if trips_file != Path(config.trips) else None))
     evaluation.publish_artifacts(fits, report_file, scenario_cfg)

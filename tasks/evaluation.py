@@ -24,6 +24,7 @@ from calibration.access_waits import compare_access_waits
 from calibration.assignment import IntervalSystem
 from calibration.config import RunConfig, SimulationConfig, dump_config
 from calibration.demand import Demand, write_route_file
+from calibration.edge_times import compare_edge_times, edge_times
 from calibration.evaluation import ScenarioFit, comparison_table, interval_label, metrics_document
 from calibration.network import Network, read_network
 from calibration.paths import PathSet
@@ -197,25 +198,43 @@ def evaluate_scenarios(cases: Mapping[str, ScenarioCase], *, counts: pd.DataFram
     return {n: fits[n] for n in names if n in fits}
 
 
+@task(cache_policy=NO_CACHE)  # about a second over every probe day's trips
+def probe_edge_times(trips: pd.DataFrame, edge_ids: pd.Index,
+                     intervals_s: Sequence[tuple[float, float]]) -> pd.DataFrame:
+    """Return every probe day's time on each edge, per interval (`calibration.edge_times.edge_times`)."""
+    return edge_times(trips, edge_ids, intervals_s)
+
+
 @writer(outputs=("out_dir", "metrics_file"))
 def write_evaluation(fits: Mapping[str, ScenarioFit], out_dir: Path, metrics_file: Path | None = None,
                      floor_by_day: Mapping[str, float] | None = None,
                      network: Network | None = None, probe_access_waits: pd.DataFrame | None = None,
-                     intervals_s: Sequence[tuple[float, float]] = ()) -> dict[str, Path]:
+                     intervals_s: Sequence[tuple[float, float]] = (),
+                     probe_edge_times: pd.DataFrame | None = None) -> dict[str, Path]:
     """Write the evaluation's files; return their paths by name.
 
     The comparison table (CSV, Parquet), the by-interval figures, each scenario's trips and
     edge errors, metrics.json, and (with ``network``) the calibrated model's edge errors as GeoJSON.
     With ``probe_access_waits`` (and ``intervals_s``, to label them) where the probes waited
     to get on beside each scenario's vehicles (CSV), and with ``network`` too the calibrated
-    model's as GeoJSON lines.
+    model's as GeoJSON lines. With ``probe_edge_times`` each edge's time in the probes beside
+    each scenario's (CSV; the calibrated model's as GeoJSON lines with ``network``).
     """
     out_dir = Path(out_dir)
     written = {}
+    labels = [interval_label(b, e) for b, e in intervals_s]
+    if probe_edge_times is not None:
+        compared = compare_edge_times(probe_edge_times, {n: fit.edge_times for n, fit in fits.items()
+                                                         if len(fit.edge_times)})
+        compared = compared.assign(interval=[labels[k] for k in compared["interval"]]) if labels else compared
+        written["edge_times_csv"] = io.write_text(out_dir / "edge_times.csv", compared.round(2).to_csv(index=False))
+        calibrated = compared[compared["scenario"] == baselines.CALIBRATED]
+        if network is not None and len(calibrated):
+            written["edge_times_geojson"] = io.write_edge_lines(
+                calibrated.drop(columns="scenario"), network.edges["shape_lonlat"], out_dir / "edge_times.geojson")
     if probe_access_waits is not None:
         compared = compare_access_waits(probe_access_waits, {n: fit.access_waits for n, fit in fits.items()
                                                              if len(fit.access_waits)})
-        labels = [interval_label(b, e) for b, e in intervals_s]
         compared = compared.assign(interval=[labels[k] for k in compared["interval"]]) if labels else compared
         written["access_waits_csv"] = io.write_text(out_dir / "access_waits.csv",
                                                     compared.round(1).to_csv(index=False))
@@ -273,12 +292,14 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
                       match_quality_file: Path | None = None,
                       targets: Sequence[supply.IntervalTarget] = (),
                       access_waits: pd.DataFrame | None = None,
-                      access_correction: pd.DataFrame | None = None) -> Path:
+                      access_correction: pd.DataFrame | None = None,
+                      probe_edge_times: pd.DataFrame | None = None) -> Path:
     """Write the one-file HTML report of the run; return its path.
 
     ``measured``: parameters fixed by measurement; ``targets``: every probe day's trip times per
     interval; ``access_waits``: where every probe day's probes waited to get on;
-    ``access_correction``: the access correction's gaps.
+    ``access_correction``: the access correction's gaps; ``probe_edge_times``: every probe
+    day's time on each edge.
     """
     zones = None
     if zones_file is not None and Path(zones_file).exists():
@@ -290,7 +311,8 @@ def write_report_task(out_file: Path, fits: Mapping[str, ScenarioFit], spsa: SPS
         path_set=path_set, trips=trips, system=system, title=f"trajcal calibration report: {config.city}",
         fixed_parameters=measured, screening=screening, penetration=penetration,
         match_quality=pd.read_parquet(match_quality_file) if match_quality_file is not None else None,
-        targets=targets, access_waits=access_waits, access_correction=access_correction)
+        targets=targets, access_waits=access_waits, access_correction=access_correction,
+        edge_times=probe_edge_times)
     get_run_logger().info("report: %s", path)
     return path
 

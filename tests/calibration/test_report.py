@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 
 from calibration import assignment, paths, zoning
-from calibration.evaluation import edge_errors, evaluate_scenario
+from calibration.evaluation import edge_errors, evaluate_scenario, interval_label
 from calibration.report import (
     access_wait_summary,
     access_wait_table,
@@ -209,6 +209,48 @@ def test_report_sets_the_models_waits_to_get_on_beside_the_probes(tmp_path, fits
     # without the probes' table, or without a model's own waits, no section
     assert "Where cars waited" not in write_report(tmp_path / "plain.html", with_waits).read_text()
     assert "Where cars waited" not in write_report(tmp_path / "bare.html", fits, access_waits=probes).read_text()
+
+
+def test_report_shows_where_the_calibrated_models_time_on_the_edges_is_off_the_probes(tmp_path, fits, adlershof):
+    import dataclasses
+
+    from calibration.report import edge_time_summary, edge_time_table, plot_edge_times
+
+    slow, fine, quiet = (str(e) for e in adlershof.edges.index[:3])
+    begin_s, end_s = INTERVALS[1]
+    # the probes took 100 s on `slow` (noise 2 × 20 / √10 = 12.6 s), the model 40 s: off; `fine`
+    # within a second; `quiet` in the warm-up interval, not shown
+    probes = pd.DataFrame({"edge_id": [slow, fine, quiet], "interval": [1, 1, 0],
+                           "begin_s": [begin_s, begin_s, INTERVALS[0][0]], "end_s": [end_s, end_s, INTERVALS[0][1]],
+                           "traversals": [400, 300, 100], "days": 10, "mean_time_s": [100.0, 20.0, 50.0],
+                           "daily_sd_time_s": [20.0, 2.0, 1.0]})
+    model = pd.DataFrame({"edge_id": [slow, fine, quiet], "interval": [1, 1, 0],
+                          "begin_s": probes["begin_s"], "end_s": probes["end_s"], "vehicles": [3600, 2000, 900],
+                          "mean_time_s": [40.0, 20.5, 5.0]})
+    with_times = {**fits, "Calibrated": dataclasses.replace(fits["Calibrated"], edge_times=model)}
+    table = edge_time_table(probes, with_times)
+    assert table["edge"].tolist() == [slow]
+    assert table.loc[0, "probes' mean (s)"] == "100.0 ± 12.6" and table.loc[0, "model − probes (s)"] == "-60.0"
+    assert table.loc[0, "vehicle-hours off"] == "-60.0"
+    assert edge_time_summary(probes, with_times) == (
+        f"1 edge-interval(s) of 2 differ from the probes by more than their day-to-day noise and 10 s: the "
+        f"calibrated model is faster on 1 (60.0 vehicle-hours less), slower on 0 (0.0 more). Largest: {slow} "
+        f"{interval_label(begin_s, end_s)} (100 s in the probes, 40 s in the model).")
+    fig = plot_edge_times(probes, with_times, adlershof)
+    # one map per main interval the probes cover, here one
+    assert fig.axes[0].get_title() == f"{interval_label(begin_s, end_s)}: 1 edge off"
+    assert len(fig.axes[0].collections) == 2  # the network, the edge off
+    text = write_report(tmp_path / "r.html", with_times, network=adlershof, edge_times=probes).read_text()
+    assert "<h2>Where the model's time goes, edge by edge</h2>" in text and 'id="edge-times"' in text
+    assert f"<td>{slow}</td>" in text and f"<td>{fine}</td>" not in text
+    # the model within the noise everywhere: the sentence says so, no table
+    close = {**fits, "Calibrated": dataclasses.replace(fits["Calibrated"], edge_times=model.assign(
+        mean_time_s=[95.0, 20.0, 50.0]))}
+    assert edge_time_summary(probes, close).startswith("On every edge the probes cover")
+    assert edge_time_table(probes, close).empty
+    # without the probes' table, or without the model's own times, no section
+    assert "edge by edge" not in write_report(tmp_path / "plain.html", with_times).read_text()
+    assert "edge by edge" not in write_report(tmp_path / "bare.html", fits, edge_times=probes).read_text()
 
 
 def test_report_names_the_verified_choice(tmp_path, fits, spsa_result):

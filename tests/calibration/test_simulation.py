@@ -151,3 +151,16 @@ def test_a_gridlocked_scenario_stops_at_max_teleports_and_counts_its_lost_trips(
         assert row.vehicles == len(from_edge)
         assert row.mean_wait_s >= from_edge["depart_delay_s"].mean() - free_flow_s - 1e-9
     assert waits["mean_wait_s"].max() > 0 and waits["wait_h"].is_monotonic_decreasing
+    # how long they took on each edge: every interior traversal of an arrived vehicle, by the
+    # interval it entered the edge, read from SUMO's own exit times
+    entered = [(edge, exits[k - 1], exits[k] - exits[k - 1])
+               for route, exits in zip(arrived["edges"], arrived["exit_times_s"], strict=True)
+               for k, edge in enumerate(route) if 1 <= k <= len(route) - 2 and exits[k - 1] < intervals[-1][1]]
+    direct = pd.DataFrame(entered, columns=["edge_id", "entry_s", "time_s"])
+    times = fit.edge_times
+    assert times["vehicles"].sum() == len(direct) > 0
+    busiest = times.sort_values("vehicles", ascending=False).iloc[0]
+    begin_s, end_s = intervals[busiest["interval"]]
+    on = direct[(direct["edge_id"] == busiest["edge_id"]) & (direct["entry_s"] >= begin_s)
+                & (direct["entry_s"] < end_s)]
+    assert busiest["vehicles"] == len(on) and busiest["mean_time_s"] == pytest.approx(on["time_s"].mean())

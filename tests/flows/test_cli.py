@@ -139,6 +139,16 @@ def _check_outputs(run: Path, log: str) -> None:
     assert len(access_lines) == len(calibrated_access) and access_lines.crs.to_epsg() == 4326
     assert "<h2>Where cars waited to get on</h2>" in html and 'id="access-waits"' in html
     assert json.loads((run / "manifest.json").read_text())["outputs"]["evaluation"]["access_waits_csv"]
+    # each edge's time in the probes beside each scenario's, the calibrated one as map lines too
+    edge_times = pd.read_csv(run / "evaluation" / "edge_times.csv")
+    assert set(edge_times["scenario"]) == set(scenarios)
+    calibrated_times = edge_times[edge_times["scenario"] == "Calibrated"]
+    assert calibrated_times["vehicles"].gt(0).mean() > 0.9 and calibrated_times["probe_mean_time_s"].ge(0).all()
+    assert (calibrated_times["difference_s"].dropna().abs() < 600).all()
+    time_lines = geopandas.read_file(run / "evaluation" / "edge_times.geojson")
+    assert len(time_lines) == len(calibrated_times) and time_lines.crs.to_epsg() == 4326
+    assert "edge by edge</h2>" in html and 'id="edge-times"' in html
+    assert json.loads((run / "manifest.json").read_text())["outputs"]["evaluation"]["edge_times_csv"]
     # the access correction ran after SPSA and says what it moved (on the small twin's light queues, maybe nothing)
     correction = pd.read_csv(run / "demand" / "access" / "access_correction.csv")
     assert set(correction.columns) >= {"edge_id", "interval", "probe_mean_wait_s", "mean_wait_s", "strength", "moved"}
