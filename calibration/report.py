@@ -676,11 +676,13 @@ def edge_time_summary(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit], *, 
 
 
 @_styled
-def plot_edge_times(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit], network: Network) -> Figure:
+def plot_edge_times(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit], network: Network, *,
+                    top: int = 10) -> Figure:
     """Return one map per main interval of where the calibrated model is slower (red) or faster (blue) than the probes.
 
     Edges whose difference passes the probes' noise and 10 s are drawn, colour by the
-    difference a vehicle and width by the vehicle-hours it makes; the others grey.
+    difference a vehicle and width by the vehicle-hours it makes, the ``top`` numbered as
+    in the report's table; the others grey.
     """
     compared = _edge_times_compared(probes, fits)
     intervals = (compared[["interval", "begin_s", "end_s"]].drop_duplicates().sort_values("interval")
@@ -690,7 +692,9 @@ def plot_edge_times(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit], netwo
     rows = int(np.ceil(n / columns))
     fig = _figure(6.5 * columns, 6.0 * rows)
     axes = np.atleast_1d(fig.subplots(rows, columns)).ravel()
-    off = compared[compared["off"] & compared["edge_id"].isin(network.edges.index)] if len(compared) else compared
+    off = compared[compared["off"]] if len(compared) else compared
+    off = off.assign(rank=np.arange(1, len(off) + 1))  # as numbered in edge_time_table
+    off = off[off["edge_id"].isin(network.edges.index)]
     limit = max(float(np.nanmax(np.abs(off["difference_s"]))) if len(off) else 1.0, 1.0)
     widest = max(float(off["difference_h"].abs().max()) if len(off) else 1.0, 1e-9)
     collection = None
@@ -703,6 +707,11 @@ def plot_edge_times(probes: pd.DataFrame, fits: Mapping[str, ScenarioFit], netwo
                                         norm=Normalize(-limit, limit), zorder=3,
                                         linewidths=1.5 + 6.0 * shown["difference_h"].abs().to_numpy(float) / widest)
             ax.add_collection(collection)
+            for rank, line in zip(shown["rank"], lines, strict=True):
+                if rank <= top:
+                    ax.annotate(str(rank), line[len(line) // 2] if len(line) > 2 else line.mean(axis=0),
+                                ha="center", va="center", fontsize=8, fontweight="bold", zorder=5,
+                                bbox={"boxstyle": "circle,pad=0.2", "facecolor": "white", "edgecolor": "#333333"})
         ax.autoscale_view()
         _geo_aspect(ax, network)
         ax.set_title(f"{interval_label(interval.begin_s, interval.end_s)}: {len(shown)} "

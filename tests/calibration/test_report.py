@@ -240,6 +240,7 @@ def test_report_shows_where_the_calibrated_models_time_on_the_edges_is_off_the_p
     # one map per main interval the probes cover, here one
     assert fig.axes[0].get_title() == f"{interval_label(begin_s, end_s)}: 1 edge off"
     assert len(fig.axes[0].collections) == 2  # the network, the edge off
+    assert [t.get_text() for t in fig.axes[0].texts] == ["1"]  # numbered as in the table
     text = write_report(tmp_path / "r.html", with_times, network=adlershof, edge_times=probes).read_text()
     assert "<h2>Where the model's time goes, edge by edge</h2>" in text and 'id="edge-times"' in text
     assert f"<td>{slow}</td>" in text and f"<td>{fine}</td>" not in text
