@@ -93,8 +93,11 @@ def model_edge_times(sim_trips: pd.DataFrame, edge_ids: pd.Index,
     known = set(edge_ids)
     # internal edges (":…") and the like are not the city's: a route with one is read up to nowhere
     driven = driven[driven["edges"].map(lambda route: all(e in known for e in route))]
-    table = edge_times(driven.assign(date=0)[["date", "edges", "exit_times_s"]], edge_ids, intervals_s,
-                       min_traversals=1)
+    ids = driven["vehicle_id"] if "vehicle_id" in driven.columns else pd.Series(range(len(driven)), index=driven.index)
+    # a vehicle is named by its id where the trips' checks name a trip
+    frame = pd.DataFrame({"trip_id": ids.to_numpy(), "date": 0, "edges": driven["edges"].to_numpy(),
+                          "exit_times_s": driven["exit_times_s"].to_numpy()})
+    table = edge_times(frame, edge_ids, intervals_s, min_traversals=1)
     return table.drop(columns=["days", "daily_sd_time_s"]).rename(columns={"traversals": "vehicles"})
 
 

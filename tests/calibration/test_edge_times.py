@@ -60,6 +60,10 @@ def test_a_run_is_read_over_its_vehicles_that_arrived_on_the_citys_edges():
     assert list(table.columns) == ["edge_id", "interval", "begin_s", "end_s", "vehicles", "mean_time_s"]
     assert table.to_dict(orient="records") == [{"edge_id": "b", "interval": 1, "begin_s": 100.0, "end_s": 1000.0,
                                                 "vehicles": 2, "mean_time_s": 30.0}]
+    # a vehicle whose exit times do not match its route is named by its id
+    broken = sim.assign(exit_times_s=[[110.0, 130.0], *sim["exit_times_s"][1:]])
+    with pytest.raises(InputError, match="'v0'"):
+        model_edge_times(broken, EDGES, INTERVALS)
 
 
 def test_a_difference_is_off_beyond_ten_seconds_and_twice_the_noise_of_the_probes_days():
