@@ -229,6 +229,7 @@ def write_evaluation(fits: Mapping[str, ScenarioFit], out_dir: Path, metrics_fil
         compared = compared.assign(interval=[labels[k] for k in compared["interval"]]) if labels else compared
         written["edge_times_csv"] = io.write_text(out_dir / "edge_times.csv", compared.round(2).to_csv(index=False))
         calibrated = compared[compared["scenario"] == baselines.CALIBRATED]
+        _log_edge_times(calibrated)
         if network is not None and len(calibrated):
             written["edge_times_geojson"] = io.write_edge_lines(
                 calibrated.drop(columns="scenario"), network.edges["shape_lonlat"], out_dir / "edge_times.geojson")
@@ -262,6 +263,19 @@ def write_evaluation(fits: Mapping[str, ScenarioFit], out_dir: Path, metrics_fil
         "trips": io.write_table(out_dir / "tagged_trips.parquet", trips),
         "counts": io.write_table(out_dir / "link_counts.parquet", counts),
     }
+
+
+def _log_edge_times(calibrated: pd.DataFrame, top: int = 3) -> None:
+    """Log how many edge-intervals the calibrated model is off the probes on, and the largest (by vehicle-hours)."""
+    if not len(calibrated):
+        return
+    off = calibrated[calibrated["off"]]
+    get_run_logger().info(
+        "edge times: the calibrated model is off the probes (beyond 10 s and their day-to-day noise) on %d of %d "
+        "edge-intervals%s", len(off), len(calibrated),
+        ("; largest " + "; ".join(f"{r.edge_id} {r.interval} {r.probe_mean_time_s:.0f} s in the probes, "
+                                  f"{r.mean_time_s:.0f} s in the model" for r in off.head(top).itertuples()))
+        if len(off) else "")
 
 
 @writer()

@@ -156,6 +156,7 @@ def _check_outputs(run: Path, log: str) -> None:
     assert manifest_demand["access_correction_csv"] and "<h3>Access correction</h3>" in html
     assert ("routes_access" in manifest_demand) == bool(correction["moved"].ne(0).any())
     assert "access waits: " in log
+    assert "edge times: the calibrated model is off the probes" in log
     assert (run / "scenario" / "scenario.sumocfg").exists()
     # the weekday's second draw (departures.draws: 2) tags the other day's probes and is scored on them
     draw1 = read_route_vehicles(run / "demand" / "draws" / "demand.draw1.rou.xml")
