@@ -766,7 +766,7 @@ def waits(args: argparse.Namespace) -> None:
         **{f"wait_{name}_s": inside(frame, "depart_s", begin_s, end_s).groupby("origin_edge")["depart_delay_s"].mean()
            for name, frame in waited.items()},
     }).sort_values("wait_truth_days_s", ascending=False).head(args.top)
-    on_edges = edge_times(driven, args.edges, (args.window[0] * HOUR_S, args.window[1] * HOUR_S))
+    on_edges = named_edge_times(driven, args.edges, (args.window[0] * HOUR_S, args.window[1] * HOUR_S))
     with pd.option_context("display.width", 250, "display.max_columns", 30):
         print(by_interval.round(1).to_string(index=False))
         print(f"access edges, {interval_labels([(begin_s, end_s)])[0]}, reference day {floor.day}:")
@@ -839,7 +839,7 @@ def ablate(args: argparse.Namespace) -> None:
               f"(truth's days {', '.join(f'{v:.0f}' for v in measured['truth_depart_delay_s_by_interval'].values())}"
               f"); throughput {sim.throughput:.1%}, {sim.summary.get('teleports', 0):.0f} teleports", flush=True)
     if args.edges:
-        on_edges = edge_times(driven, args.edges, (args.window[0] * HOUR_S, args.window[1] * HOUR_S))
+        on_edges = named_edge_times(driven, args.edges, (args.window[0] * HOUR_S, args.window[1] * HOUR_S))
         with pd.option_context("display.width", 250, "display.max_columns", 30):
             print(f"vehicles entering each edge {args.window[0]:g}-{args.window[1]:g} h and their mean time on it:")
             print(on_edges.round(1).to_string())
@@ -902,6 +902,16 @@ def access(args: argparse.Namespace) -> None:
                                                    "days": by_day.reset_index().to_dict(orient="records")}})
 
 
+def counted_probe_trips(twin_dir: Path, config: dict, network: Any) -> pd.DataFrame:
+    """Return the probe trips a twin's run counts in its demand: the plausible ones and the slow ones (flows.demand)."""
+    from calibration.cleaning import clean_trips
+
+    cleaning_config = config.get("cleaning", {})
+    return clean_trips(pd.read_parquet(twin_dir / "input" / "trips.parquet"), network.edges, network.successors,
+                       min_speed_mph=cleaning_config.get("min_speed_mph", 5.0),
+                       max_speed_mph=cleaning_config.get("max_speed_mph", 100.0)).for_demand().trips
+
+
 def edge_times_cmd(args: argparse.Namespace) -> None:
     """Print and write where a run's calibrated model is faster or slower than the probes on the edges.
 
@@ -910,7 +920,6 @@ def edge_times_cmd(args: argparse.Namespace) -> None:
     probe day's cleaned trips; the ``--top`` edge-intervals by vehicle-hours off in the main
     intervals.
     """
-    from calibration.cleaning import clean_trips
     from calibration.edge_times import compare_edge_times, edge_times, model_edge_times
 
     rows = []
@@ -919,11 +928,7 @@ def edge_times_cmd(args: argparse.Namespace) -> None:
         intervals_s = _intervals_s(config)
         files = run_files(twin_dir / "run")
         network = read_network(twin_dir / "input" / "network.net.xml")
-        cleaning_config = config.get("cleaning", {})
-        trips = clean_trips(pd.read_parquet(twin_dir / "input" / "trips.parquet"), network.edges, network.successors,
-                            min_speed_mph=cleaning_config.get("min_speed_mph", 5.0),
-                            max_speed_mph=cleaning_config.get("max_speed_mph", 100.0)).for_demand().trips
-        probes = edge_times(trips, network.edges.index, intervals_s)
+        probes = edge_times(counted_probe_trips(twin_dir, config, network), network.edges.index, intervals_s)
         sim = run_simulation(files["net"], [files["routes"]], parameters=files["parameters"],
                              seed=int(config["seed"]), record_routes=True, timeout_s=3600.0)
         compared = compare_edge_times(probes, {"Calibrated": model_edge_times(sim.trips, network.edges.index,
@@ -1053,7 +1058,6 @@ def _access_demand_twin(twin_dir: Path, args: argparse.Namespace, pool: Any) -> 
     """Return `access_demand`'s figures of one twin."""
     from calibration.access_demand import correct_access_demand, hourly_intervals
     from calibration.access_waits import access_waits, model_access_waits
-    from calibration.cleaning import clean_trips
     from calibration.demand import Demand, write_route_file
     from calibration.evaluation import evaluate_scenario
 
@@ -1065,12 +1069,7 @@ def _access_demand_twin(twin_dir: Path, args: argparse.Namespace, pool: Any) -> 
     files = run_files(run)
     seed = int(config["seed"])
     edges = truth.edges[["length_m", "speed_limit_mps"]]
-    # the trips the run's demand counts: the plausible ones and the slow ones (flows.demand)
-    network = read_network(twin_dir / "input" / "network.net.xml")
-    cleaning_config = config.get("cleaning", {})
-    probe_trips = clean_trips(pd.read_parquet(twin_dir / "input" / "trips.parquet"), network.edges,
-                              network.successors, min_speed_mph=cleaning_config.get("min_speed_mph", 5.0),
-                              max_speed_mph=cleaning_config.get("max_speed_mph", 100.0)).for_demand().trips
+    probe_trips = counted_probe_trips(twin_dir, config, read_network(twin_dir / "input" / "network.net.xml"))
     probes = access_waits(probe_trips, edges, intervals_s)
     probes_hourly = access_waits(probe_trips, edges, hourly_intervals(intervals_s), min_probes=1)
     vehicles = pd.read_parquet(run / "demand" / "vehicles.parquet")
@@ -1125,7 +1124,7 @@ def _access_demand_twin(twin_dir: Path, args: argparse.Namespace, pool: Any) -> 
     return entry
 
 
-def edge_times(runs: dict[str, pd.DataFrame], edges: list[str] | None,
+def named_edge_times(runs: dict[str, pd.DataFrame], edges: list[str] | None,
                window_s: tuple[float, float]) -> pd.DataFrame:
     """Return, per run and edge, how many vehicles entered the edge in ``window_s`` and their mean time on it.
 
