@@ -154,6 +154,10 @@ class DeparturesConfig(_Section):
                                     "as its tagged vehicles (the reference day first) and draws the other "
                                     "vehicles' departures anew; SPSA's ± pairs and the final candidates' runs take "
                                     "them in turn, each scored on its own day's probes; the scenario is the first")
+    reference_day: Literal["most_trips", "typical"] = Field(
+        "most_trips", description="the probe day whose trips replay as the tagged vehicles: the one with the most "
+                                  "trips, or the typical one (its mean trip time in each main interval nearest "
+                                  "every probe day's; calibration.demand.probe_days)")
 
 
 class ScreeningConfig(_Section):

@@ -29,8 +29,23 @@ def probe_vehicle_id(trip_id: str) -> str:
     return f"{PROBE_PREFIX}{trip_id}"
 
 
-def probe_days(trips: pd.DataFrame) -> list:
-    """Return the days of the probe trips, the reference day (the most trips) first, then by trips and date.
+REFERENCE_DAY_MIN_TRIPS = 0.75  # "typical": of the busiest probe day's trips, so that the tagged sample stays large
+
+
+def probe_days(trips: pd.DataFrame, *, reference: str = "most_trips",
+               intervals_s: Sequence[tuple[float, float]] | None = None) -> list:
+    """Return the days of the probe trips, the reference day first.
+
+    ``reference="most_trips"``: the day with the most trips first, then by trips and date.
+    ``reference="typical"``: the days by how near their trips' mean trip time (arrival less
+    scheduled departure) in each main interval of ``intervals_s`` (all but the first and
+    the last) comes to every probe day's mean, in seconds as a root mean square over the
+    main intervals (the λ term's own measure of an interval; `typical_day_distance`), among
+    the days with at least ``REFERENCE_DAY_MIN_TRIPS`` of the busiest day's trips and trips
+    in every main interval that has any; then the others by trips. One day's peak is one realisation (on the jam twin
+    a day's PM is 10 % from the other days' mean as a standard deviation), and SPSA's
+    trip-by-trip term replays the reference day: a typical one keeps that term and the
+    typical weekday from pulling apart.
 
     Draw j of the weekday (``departures.draws``) replays day ``probe_days(...)[j]``'s probes.
     """
@@ -38,8 +53,40 @@ def probe_days(trips: pd.DataFrame) -> list:
     if not len(counts):
         return []
     first = counts.idxmax()
-    others = sorted((d for d in counts.index if d != first), key=lambda d: (-counts[d], str(d)))
-    return [first, *others]
+    by_trips = [first, *sorted((d for d in counts.index if d != first), key=lambda d: (-counts[d], str(d)))]
+    if reference == "most_trips":
+        return by_trips
+    if reference != "typical":
+        msg = f"reference {reference!r}: choose 'most_trips' or 'typical'."
+        raise ValueError(msg)
+    if intervals_s is None or len(intervals_s) < 3:
+        msg = "reference 'typical' needs intervals_s with a warm-up, at least one main interval and a cool-down."
+        raise ValueError(msg)
+    distance = typical_day_distance(trips, intervals_s)
+    eligible = distance[(counts.reindex(distance.index) >= REFERENCE_DAY_MIN_TRIPS * counts.max())].dropna()
+    typical = sorted(eligible.index, key=lambda d: (eligible[d], str(d)))
+    return [*typical, *(d for d in by_trips if d not in set(typical))]
+
+
+def typical_day_distance(trips: pd.DataFrame, intervals_s: Sequence[tuple[float, float]]) -> pd.Series:
+    """Return each probe day's root mean square, over the main intervals, of its mean trip time less every day's, s.
+
+    A trip belongs to the interval it departs in. A main interval without any trip is left
+    out; a day without trips in a main interval that other days have trips in is NaN.
+    """
+    main = list(intervals_s)[1:-1]
+    depart = trips["depart_s"].to_numpy(float)
+    time_s = trips["arrival_s"].to_numpy(float) - depart
+    squares = []
+    for begin, end in main:
+        inside = (depart >= begin) & (depart < end) & np.isfinite(time_s)
+        day_mean = pd.Series(time_s[inside]).groupby(trips["date"].to_numpy()[inside]).mean()
+        if inside.any():  # an interval without any probe trip says nothing of the days
+            squares.append((day_mean - time_s[inside].mean()) ** 2)
+    if not squares:
+        return pd.Series(np.nan, index=pd.unique(trips["date"]), name="rms_s")
+    table = pd.concat(squares, axis=1).reindex(trips["date"].unique())
+    return np.sqrt(table.mean(axis=1, skipna=False)).rename("rms_s")
 
 
 def departure_draw_seed(seed: int, j: int) -> int:
@@ -150,7 +197,7 @@ def build_demand(
         :meth:`calibration.cleaning.CleaningResult.departure_weights`).
     reference_date
         The day whose probes replay as tagged vehicles; default the day
-        with the most probe trips. None of them if ``reference_date`` is False.
+        with the most probe trips (`probe_days`). None of them if ``reference_date`` is False.
     """
     rng = np.random.default_rng(seed)
     trips = trips.copy()

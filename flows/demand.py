@@ -105,11 +105,12 @@ def demand_stages(config: RunConfig, net_file: Path, network: Network, trips, co
     systems = demand.build_interval_systems(counted, path_set, counts, network, config.intervals_s,
                                             rates, config.flow)
     estimates = [demand.estimate_flows(system, config.flow) for system in systems]
+    # The reference day first: its probes replay as the tagged vehicles SPSA and the evaluation score.
+    days = probe_days(counted.trips, reference=config.departures.reference_day, intervals_s=config.intervals_s)
     weekday = demand.build_demand(systems, estimates, path_set, counted, counts, config.intervals_s,
-                                  config.departures, config.seed)
+                                  config.departures, config.seed, days[0] if days else None)
     demand_files = demand.write_demand(weekday, estimates, systems, out / "demand")
     # The weekday again with another day's probes tagged and the departures drawn anew, for SPSA to average over.
-    days = probe_days(counted.trips)
     draws = [demand.build_demand(systems, estimates, path_set, counted, counts, config.intervals_s,
                                  config.departures, departure_draw_seed(config.seed, j), days[j % len(days)])
              for j in range(1, config.departures.draws)]

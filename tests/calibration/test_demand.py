@@ -82,3 +82,43 @@ def test_probe_days_start_with_the_reference_day_then_by_trips():
     vehicles = build_demand(VEHICLES.assign(vehicles=10), PATHS, probes(), intervals_s=INTERVALS, seed=0)
     assert vehicles.reference_date == probe_days(probes())[0]  # build_demand's own choice
     assert probe_days(trips.iloc[:0]) == []
+
+
+def _day_trips(date: str, n: int, am_s: float, pm_s: float) -> pd.DataFrame:
+    """``n`` trips of ``date``, half departing at 08:00 taking ``am_s``, half at 16:00 taking ``pm_s``."""
+    depart = np.where(np.arange(n) % 2 == 0, 8 * H, 16 * H)
+    time_s = np.where(depart == 8 * H, am_s, pm_s)
+    return pd.DataFrame({"trip_id": [f"{date}-{i}" for i in range(n)], "date": date, "depart_s": depart,
+                         "arrival_s": depart + time_s})
+
+
+DAY_INTERVALS = [(0.0, 7 * H), (7 * H, 10 * H), (10 * H, 15 * H), (15 * H, 19 * H), (19 * H, 24 * H)]
+
+
+def test_the_typical_reference_day_is_the_one_nearest_every_days_interval_means():
+    trips = pd.concat([
+        _day_trips("busy", 100, 300, 600),     # the most trips, and a heavy PM
+        _day_trips("light", 96, 300, 300),     # a light PM
+        _day_trips("typical", 90, 300, 450),   # every day's PM mean is about 450 s
+        _day_trips("sparse", 40, 300, 450),    # as typical, but too few trips (< 75 % of the busiest)
+    ], ignore_index=True)
+    assert probe_days(trips)[0] == "busy"  # the default: the most trips
+    days = probe_days(trips, reference="typical", intervals_s=DAY_INTERVALS)
+    assert days == ["typical", "busy", "light", "sparse"]  # nearest first (busy 145 s off, light 155 s), sparse last
+    # a day without PM trips is no candidate (10-15 h, where no day has trips, is left out)
+    am_only = _day_trips("am_only", 200, 300, 450).query("depart_s < 15 * 3600").assign(date="am_only")
+    with_am_only = pd.concat([trips, am_only], ignore_index=True)
+    assert probe_days(with_am_only, reference="typical", intervals_s=DAY_INTERVALS)[:3] == ["typical", "busy", "light"]
+
+
+def test_typical_day_distance_is_the_rms_over_main_intervals_in_seconds():
+    from calibration.demand import typical_day_distance
+
+    trips = pd.concat([_day_trips("a", 10, 300, 500), _day_trips("b", 10, 300, 300)], ignore_index=True)
+    # every day's means: AM 300 s, PM 400 s; each day 100 s off in the PM, 0 in the AM → √((0² + 100²) / 2)
+    distance = typical_day_distance(trips, [(0.0, 7 * H), (7 * H, 10 * H), (15 * H, 19 * H), (19 * H, 24 * H)])
+    assert distance.to_dict() == pytest.approx({"a": 100 / np.sqrt(2), "b": 100 / np.sqrt(2)})
+    with pytest.raises(ValueError, match="'most_trips' or 'typical'"):
+        probe_days(trips, reference="quietest")
+    with pytest.raises(ValueError, match="needs intervals_s"):
+        probe_days(trips, reference="typical")

@@ -84,15 +84,19 @@ def test_each_draw_of_the_weekday_tags_another_days_probes_and_sumo_runs_it(
     from calibration.scenario import read_route_vehicles
     from flows.demand import estimate_demand
 
-    config = small_twin_config.model_copy(
-        update={"departures": small_twin_config.departures.model_copy(update={"draws": 3})})
+    # the typical probe day as the reference: draw 0 tags it, the draws the next nearest days
+    config = small_twin_config.model_copy(update={"departures": small_twin_config.departures.model_copy(
+        update={"draws": 3, "reference_day": "typical"})})
     out = estimate_demand(config)
     draws = out.route_draws()
     assert [p.name for p in draws] == ["demand.draw1.rou.xml", "demand.draw2.rou.xml"]
     trips = pd.read_parquet(small_twin / "input" / "trips.parquet")
-    days = probe_days(trips)
+    days = probe_days(trips, reference="typical", intervals_s=config.intervals_s)
+    # (of two days the busier is always nearer the pooled means: the unit tests tell the rules apart)
     first = read_route_vehicles(out.demand["routes"])
     tagged = [set(first.loc[first["vehicle_id"].str.startswith("probe_"), "vehicle_id"])]
+    reference = set(trips.loc[trips["date"] == days[0], "trip_id"])
+    assert {v.removeprefix("probe_") for v in tagged[0]} <= reference and len(tagged[0]) > 100
     for j, path in enumerate(draws, start=1):
         other = read_route_vehicles(path)
         # the QP's vehicles again (a day's probes stand in for some of them)
