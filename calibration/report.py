@@ -1128,8 +1128,10 @@ def penetration_html(check: PenetrationCheck) -> str:
 _TYPICAL_DAY_TEXT = (
     "<p><i>every probe day</i> is the mean trip time of the probe trips that depart in the interval, "
     "over the {days}: the typical weekday the model is of. The reference day's tagged trips (<i>mean "
-    "observed</i>) are one day, and a sample of it; with <code>supply.interval_targets: all_days</code> "
-    "SPSA fits each interval's mean and spread to every probe day's.</p>")
+    "observed</i>) are one day, and a sample of it: the day with the most probe trips, or with "
+    "<code>departures.reference_day: typical</code> the day whose interval means come nearest every probe "
+    "day's. With <code>supply.interval_targets: all_days</code> SPSA fits each interval's mean and spread "
+    "to every probe day's.</p>")
 
 
 def _interval_html(by_interval: pd.DataFrame, targets: Sequence[IntervalTarget] = ()) -> str:
