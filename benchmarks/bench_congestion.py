@@ -1125,7 +1125,7 @@ def _access_demand_twin(twin_dir: Path, args: argparse.Namespace, pool: Any) -> 
 
 
 def named_edge_times(runs: dict[str, pd.DataFrame], edges: list[str] | None,
-               window_s: tuple[float, float]) -> pd.DataFrame:
+                     window_s: tuple[float, float]) -> pd.DataFrame:
     """Return, per run and edge, how many vehicles entered the edge in ``window_s`` and their mean time on it.
 
     A vehicle's time on an edge runs from leaving the previous one (its actual departure for

@@ -65,7 +65,7 @@ def probe_days(trips: pd.DataFrame, *, reference: str = "most_trips",
     distance = typical_day_distance(trips, intervals_s)
     eligible = distance[(counts.reindex(distance.index) >= REFERENCE_DAY_MIN_TRIPS * counts.max())].dropna()
     typical = sorted(eligible.index, key=lambda d: (eligible[d], str(d)))
-    return [*typical, *(d for d in by_trips if d not in set(typical))]
+    return [*typical, *(d for d in by_trips if d not in eligible.index)]
 
 
 def typical_day_distance(trips: pd.DataFrame, intervals_s: Sequence[tuple[float, float]]) -> pd.Series:
@@ -74,18 +74,18 @@ def typical_day_distance(trips: pd.DataFrame, intervals_s: Sequence[tuple[float,
     A trip belongs to the interval it departs in. A main interval without any trip is left
     out; a day without trips in a main interval that other days have trips in is NaN.
     """
-    main = list(intervals_s)[1:-1]
+    dates = trips["date"].to_numpy()
     depart = trips["depart_s"].to_numpy(float)
     time_s = trips["arrival_s"].to_numpy(float) - depart
     squares = []
-    for begin, end in main:
+    for begin, end in list(intervals_s)[1:-1]:
         inside = (depart >= begin) & (depart < end) & np.isfinite(time_s)
-        day_mean = pd.Series(time_s[inside]).groupby(trips["date"].to_numpy()[inside]).mean()
         if inside.any():  # an interval without any probe trip says nothing of the days
+            day_mean = pd.Series(time_s[inside]).groupby(dates[inside]).mean()
             squares.append((day_mean - time_s[inside].mean()) ** 2)
     if not squares:
-        return pd.Series(np.nan, index=pd.unique(trips["date"]), name="rms_s")
-    table = pd.concat(squares, axis=1).reindex(trips["date"].unique())
+        return pd.Series(np.nan, index=pd.unique(dates), name="rms_s")
+    table = pd.concat(squares, axis=1).reindex(pd.unique(dates))
     return np.sqrt(table.mean(axis=1, skipna=False)).rename("rms_s")
 
 

@@ -66,7 +66,8 @@ def calibration_stages(config: RunConfig) -> RunManifest:
     # every probe day's trip times per interval: the typical weekday (supply.interval_targets)
     targets = supply.write_interval_targets(demand.counted.trips, config.intervals_s,
                                             out / "supply" / "interval_targets.csv", slow_ids,
-                                            config.cleaning.score_slow_trips, demand.weekday.reference_date)
+                                            config.cleaning.score_slow_trips,
+                                            reference_date=demand.weekday.reference_date)
     # where the probes waited to get on, every probe day: the queues at the network's edge
     access_edges = network.edges[["length_m", "speed_limit_mps"]]
     waits = supply.probe_access_waits(demand.counted.trips, access_edges, config.intervals_s)

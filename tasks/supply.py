@@ -20,7 +20,7 @@ from calibration import io, profiling, report, supply
 from calibration import parameters as param_space
 from calibration.access_waits import access_waits
 from calibration.config import SimulationConfig, SupplyConfig
-from calibration.demand import Demand, probe_days
+from calibration.demand import Demand
 from calibration.evaluation import interval_label
 from calibration.network_update import SpeedUpdate
 from calibration.screening import ScreeningResult, kept_for_queues
@@ -205,18 +205,16 @@ def write_observed_task(weekday: Demand, trips: pd.DataFrame, out_dir: Path,
 @writer(outputs=("out_file",))
 def write_interval_targets(trips: pd.DataFrame, intervals_s: Sequence[tuple[float, float]],
                            out_file: Path, slow_trip_ids: Sequence[str] = (),
-                           score_slow: bool = True, reference_date: object | None = None,
+                           score_slow: bool = True, *, reference_date: object,
                            ) -> tuple[supply.IntervalTarget, ...]:
     """Return every probe day's trip times per interval (the typical weekday) and write them as a table.
 
     ``trips`` are every day's trips to score; the table beside each interval's mean over
-    every day gives the reference day's (the tagged trips' day, default the one with the
-    most trips), to read how typical it is.
+    every day gives ``reference_date``'s (the tagged trips' day, as the run's demand chose
+    it), to read how typical it is.
     """
     trips = trips.assign(slow=trips["trip_id"].isin(set(slow_trip_ids)))
     targets = supply.typical_day_targets(trips, intervals_s, score_slow=score_slow)
-    if reference_date is None and len(trips):
-        reference_date = probe_days(trips)[0]
     reference = trips[trips["date"] == reference_date]
     own = {(t.begin_s, t.end_s): t for t in supply.typical_day_targets(reference, intervals_s, score_slow=score_slow)}
     table = pd.DataFrame([{
