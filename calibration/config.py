@@ -154,6 +154,9 @@ class DeparturesConfig(_Section):
                                     "as its tagged vehicles (the reference day first) and draws the other "
                                     "vehicles' departures anew; SPSA's ± pairs and the final candidates' runs take "
                                     "them in turn, each scored on its own day's probes; the scenario is the first")
+    # The typical day took jam draw 4 within 10 % in every main interval and demo draw 2's PM
+    # from -3.6 to -25.0 %: which day the trip term replays moves where SPSA stops along flat
+    # headways more than it makes the fit typical (benchmarks.md, "How typical the reference day is").
     reference_day: Literal["most_trips", "typical"] = Field(
         "most_trips", description="the probe day whose trips replay as the tagged vehicles: the one with the most "
                                   "trips, or the typical one (its mean trip time in each main interval nearest "
