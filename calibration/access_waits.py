@@ -7,12 +7,14 @@ twin, one access edge's cars waited 74-88 s on two days and 290-590 s on eight, 
 50-80 probes a day showed 76-78 s and 300-660 s on the same days (docs/benchmarks.md, "One
 access queue and the probes' sample"). This table says where and how often, for the
 modeller and for a model that has to form those queues: `model_access_waits` reads the same
-from one simulated day and `compare_access_waits` puts the two side by side.
+from one simulated day and `compare_access_waits` puts the two side by side. SPSA's loss
+fits them through `access_targets` and `access_wait_error_s2` (``supply.access_wait_weight``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -22,7 +24,8 @@ from calibration._errors import InputError
 from calibration._validate import require_columns
 from calibration.network_update import time_at_limit_s
 
-__all__ = ["access_waits", "compare_access_waits", "model_access_waits"]
+__all__ = ["AccessTarget", "access_targets", "access_wait_error_s2", "access_waits", "compare_access_waits",
+           "model_access_waits"]
 
 COLUMNS = ["edge_id", "interval", "begin_s", "end_s", "probes", "days", "mean_wait_s", "p90_wait_s",
            "days_over", "daily_sd_wait_s", "probe_wait_h"]
@@ -178,3 +181,86 @@ def compare_access_waits(probes: pd.DataFrame, models: Mapping[str, pd.DataFrame
     table["probes_queued"] = table["days_over"] > table["days"] / 2
     table["model_queued"] = table["mean_wait_s"].fillna(0.0) > over_s
     return table[["scenario", *[c for c in table.columns if c != "scenario"]]]
+
+
+@dataclass(frozen=True)
+class AccessTarget:
+    """Every probe day's mean wait to get on at one access edge in one interval: what SPSA's access term fits.
+
+    Attributes
+    ----------
+    edge_id
+        The access edge (the trips' first edge).
+    begin_s, end_s
+        The interval of the scheduled departures, in seconds since midnight.
+    probes
+        How many probe departures over every probe day stand behind ``mean_wait_s``: the
+        target's weight.
+    mean_wait_s
+        Their mean wait (`access_waits`' ``mean_wait_s``).
+    free_flow_s
+        The edge's time at its limit, which a wait leaves out.
+    """
+
+    edge_id: str
+    begin_s: float
+    end_s: float
+    probes: int
+    mean_wait_s: float
+    free_flow_s: float
+
+
+def access_targets(table: pd.DataFrame, edges: pd.DataFrame,
+                   window_s: tuple[float, float]) -> tuple[AccessTarget, ...]:
+    """Return `access_waits`' rows of the intervals inside ``window_s`` as SPSA's access targets.
+
+    ``edges`` is the network's edge table (``length_m``, ``speed_limit_mps`` by edge id).
+    """
+    require_columns(table, ("edge_id", "begin_s", "end_s", "probes", "mean_wait_s"), "probe access waits",
+                    fix="give calibration.access_waits.access_waits' table (supply/access_waits.csv)")
+    inside = table[(table["begin_s"] >= window_s[0]) & (table["end_s"] <= window_s[1])]
+    free_flow_s = pd.Series(time_at_limit_s(edges), index=edges.index)
+    return tuple(AccessTarget(edge_id=str(row.edge_id), begin_s=float(row.begin_s), end_s=float(row.end_s),
+                              probes=int(row.probes), mean_wait_s=float(row.mean_wait_s),
+                              free_flow_s=float(free_flow_s[row.edge_id]))
+                 for row in inside.itertuples(index=False))
+
+
+def access_wait_error_s2(sim_trips: pd.DataFrame, targets: Sequence[AccessTarget]) -> tuple[float, int]:
+    """Return the probe-weighted mean of (model's − probes' mean wait to get on)² over ``targets``; how many count.
+
+    The model's wait is read as `model_access_waits` reads it, from one simulated day: a
+    vehicle departing (scheduled) at the target's edge in its interval that arrived, its
+    first-edge exit less its scheduled departure less the edge's free-flow time, at least
+    0 (one that has not left its first edge is not counted). A target where no such vehicle
+    departed is left out (a demand question, not one of supply); weighted by the probes
+    behind it, one queue the probes saw on every day weighs what its trips do. 0 and 0
+    when none counts.
+    """
+    require_columns(sim_trips, ("depart_s", "edges", "exit_times_s"), "simulated trips",
+                    fix="run SUMO with record_routes=True so that every vehicle's edges and exit times are recorded")
+    if not targets:
+        return 0.0, 0
+    driven = sim_trips[sim_trips["exit_times_s"].map(lambda x: isinstance(x, (list, tuple, np.ndarray)) and len(x) > 0)]
+    delay_s = (driven["depart_delay_s"].fillna(0.0).to_numpy(float) if "depart_delay_s" in driven.columns
+               else np.zeros(len(driven)))
+    scheduled_s = driven["depart_s"].to_numpy(float) - delay_s
+    first_edge = driven["edges"].map(lambda e: e[0]).to_numpy()
+    first_exit_s = driven["exit_times_s"].map(lambda x: float(x[0])).to_numpy(float)
+    # SUMO writes −1 for an edge not yet left: that vehicle's wait is not known
+    left = first_exit_s >= 0
+    by_edge: dict[str, np.ndarray] = {}
+    for edge in {t.edge_id for t in targets}:
+        by_edge[edge] = np.flatnonzero((first_edge == edge) & left)
+    squared, weights = [], []
+    for target in targets:
+        rows = by_edge[target.edge_id]
+        rows = rows[(scheduled_s[rows] >= target.begin_s) & (scheduled_s[rows] < target.end_s)]
+        if not rows.size:
+            continue
+        wait_s = np.maximum(first_exit_s[rows] - scheduled_s[rows] - target.free_flow_s, 0.0)
+        squared.append((float(wait_s.mean()) - target.mean_wait_s) ** 2)
+        weights.append(target.probes)
+    if not weights:
+        return 0.0, 0
+    return float(np.average(squared, weights=weights)), len(weights)

@@ -313,6 +313,13 @@ class SupplyConfig(_Section):
     # ten days 242 s (docs/method.md, "SPSA"). The MSE stays on the reference day's trips.
     # On six draws all_days lowered the MSE on three, raised it on two, and kept every
     # interval within 10 % on two draws against the defaults' three: off by default.
+    # The trip terms see a queue at the network's edge through the reference day's few tagged
+    # trips that met it; every probe day's probes show where and how long cars waited to get on
+    # (supply/access_waits.csv). Off until measured on the six draws (docs/method.md, "SPSA").
+    access_wait_weight: float = Field(
+        0.0, ge=0, description="μ of the loss term μ × the probe-weighted mean over access edges and main "
+                               "intervals of (the model's mean wait to get on − every probe day's)²; each "
+                               "SUMO run then records its routes; 0: off")
     interval_targets: Literal["reference_day", "all_days"] = Field(
         "reference_day", description="whose trip times the λ and ν terms fit in each interval: the tagged trips' "
                                      "own (reference_day) or every probe day's (all_days, the typical weekday)")

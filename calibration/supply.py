@@ -8,7 +8,10 @@ inside the full-scale demand, O_k its observed travel time. With an interval-mea
 error of each interval's mean travel time, and with a distribution weight ν > 0 it adds ν ×
 the mean over the main intervals of W₂²(S_i, O_i), the squared 2-Wasserstein distance between
 the interval's simulated and observed travel times: how far the model's spread of trip times
-(its queues) is from the probes', whichever trips met them (see `travel_time_loss`).
+(its queues) is from the probes', whichever trips met them (see `travel_time_loss`). With an
+access weight μ > 0 it adds μ × the probe-weighted mean over the access edges and main
+intervals of (W̄_e,i(θ) − W̄ᵖ_e,i)²: how far the model's mean wait to get on is from every
+probe day's (``calibration.access_waits``).
 
 SPSA (``calibration.spsa``) sees only a function of the normalised vector u ∈ [0, 1]^p;
 ``SupplyProblem`` maps u to SUMO parameters and back.
@@ -27,6 +30,7 @@ import pandas as pd
 
 from calibration import parameters as param_space
 from calibration._errors import InputError
+from calibration.access_waits import AccessTarget, access_wait_error_s2
 from calibration.simulation import SimulationResult, run_simulation, trip_time_s
 from calibration.spsa import Evaluation
 from calibration.units import MAIN_WINDOW_S
@@ -52,7 +56,7 @@ MAX_TELEPORTS = 1000
 #: tagged trips a run lost — so that a run that loses trips is visible in the history.
 HISTORY_INFO = {"throughput": "min", "teleports": "max", "gridlocked": "sum", "n_unfinished": "max",
                 "n_missing": "max", "mse_s2": "min", "interval_bias_s2": "min", "distribution_s2": "min",
-                "eval_s": "max"}
+                "access_wait_s2": "min", "eval_s": "max"}
 
 
 def history_table(result) -> pd.DataFrame:
@@ -304,6 +308,11 @@ class LossTerms:
         Every probe day's mean and spread of trip times per interval (`typical_day_targets`):
         the two terms fit them instead of the tagged trips' own, the reference day's. Empty:
         the reference day's.
+    access_weight
+        μ of the squared error of the mean wait to get on per access edge and interval.
+    access_targets
+        Every probe day's mean waits to get on (`calibration.access_waits.access_targets`);
+        with them and μ > 0 each run records its vehicles' routes to read the model's.
     """
 
     intervals_s: tuple[tuple[float, float], ...] = ()
@@ -311,14 +320,24 @@ class LossTerms:
     distribution_weight: float = 0.0
     score_slow: bool = True
     targets: tuple[IntervalTarget, ...] = ()
+    access_weight: float = 0.0
+    access_targets: tuple[AccessTarget, ...] = ()
+
+    @property
+    def needs_routes(self) -> bool:
+        """Whether the loss reads the vehicles' first-edge exits (the access term is on)."""
+        return self.access_weight > 0 and bool(self.access_targets)
 
     @classmethod
     def from_config(cls, config: SupplyConfig, intervals_s: Sequence[tuple[float, float]] | None,
-                    score_slow: bool, targets: Sequence[IntervalTarget] = ()) -> LossTerms:
+                    score_slow: bool, targets: Sequence[IntervalTarget] = (),
+                    access: Sequence[AccessTarget] = ()) -> LossTerms:
         """Return the terms a `SupplyConfig` asks for; without intervals the MSE alone.
 
         ``targets`` (every probe day's, `typical_day_targets`) are what the two interval
         terms fit when ``config.interval_targets`` is ``"all_days"``; else they are left out.
+        ``access`` (every probe day's waits to get on) are what the access term fits when
+        ``config.access_wait_weight`` > 0; else they are left out.
         """
         return cls(
             intervals_s=tuple((float(b), float(e)) for b, e in intervals_s or ()),
@@ -326,6 +345,8 @@ class LossTerms:
             distribution_weight=config.distribution_weight if intervals_s else 0.0,
             score_slow=score_slow,
             targets=tuple(targets) if intervals_s and config.interval_targets == "all_days" else (),
+            access_weight=config.access_wait_weight if access else 0.0,
+            access_targets=tuple(access) if config.access_wait_weight > 0 else (),
         )
 
 
@@ -348,6 +369,7 @@ class LossBreakdown:
     mean_observed_s: float
     interval_bias_s2: float = 0.0
     distribution_s2: float = 0.0
+    access_wait_s2: float = 0.0
     loss_s2: float = float("nan")
 
     def as_dict(self) -> dict[str, float]:
@@ -395,8 +417,15 @@ def travel_time_loss(
     With ``terms.targets`` (every probe day's, `typical_day_targets`) both terms take Ō_i and
     O_i from them instead: the tagged trips' simulated times against the typical weekday's.
 
+    ``access_wait_s2`` is the probe-weighted mean over ``terms.access_targets`` of the squared
+    error of the model's mean wait to get on (`calibration.access_waits.access_wait_error_s2`;
+    ``sim`` needs its routes). The trip terms see a queue at the network's edge only through
+    the few tagged trips that met it on the reference day; the probes of every day show it
+    (on jam draw 3 one access edge's probes waited 405 s in the PM on ten days of ten, the
+    calibrated model's vehicles 113 s). It asks for the queue where they saw it, whoever waited.
+
     ``loss_s2`` = ``mse_s2`` + ``terms.interval_mean_weight`` × ``interval_bias_s2`` +
-    ``terms.distribution_weight`` × ``distribution_s2``.
+    ``terms.distribution_weight`` × ``distribution_s2`` + ``terms.access_weight`` × ``access_wait_s2``.
     """
     obs = observed[(observed["depart_s"] >= window_s[0]) & (observed["depart_s"] < window_s[1])]
     if not terms.score_slow and "slow" in obs.columns:
@@ -433,6 +462,7 @@ def travel_time_loss(
             distances.append(wasserstein2_s2(sim_tt[inside], target.quantiles_at(int(inside.sum()))))
     bias_s2 = float(np.mean(biases)) if biases else 0.0
     distribution_s2 = float(np.mean(distances)) if distances else 0.0
+    access_s2 = access_wait_error_s2(sim.trips, terms.access_targets)[0] if terms.needs_routes else 0.0
     return LossBreakdown(
         mse_s2=mse_s2,
         n_trips=len(obs),
@@ -445,7 +475,9 @@ def travel_time_loss(
         mean_observed_s=float(obs["observed_s"].mean()),
         interval_bias_s2=bias_s2,
         distribution_s2=distribution_s2,
-        loss_s2=mse_s2 + terms.interval_mean_weight * bias_s2 + terms.distribution_weight * distribution_s2,
+        access_wait_s2=access_s2,
+        loss_s2=(mse_s2 + terms.interval_mean_weight * bias_s2 + terms.distribution_weight * distribution_s2
+                 + terms.access_weight * access_s2),
     )
 
 
@@ -475,7 +507,7 @@ def evaluate_parameters(
     start = time.perf_counter()
     sim = run_simulation(
         net_file, route_files, parameters=values, seed=seed, timeout_s=timeout_s,
-        time_to_teleport_s=time_to_teleport_s, max_teleports=max_teleports, record_routes=False,
+        time_to_teleport_s=time_to_teleport_s, max_teleports=max_teleports, record_routes=terms.needs_routes,
     )
     loss = travel_time_loss(sim, observed, window_s=window_s, terms=terms)
     info = {**loss.as_dict(), "gridlocked": sim.summary["gridlocked"], "wall_time_s": sim.summary["wall_time_s"],

@@ -73,6 +73,7 @@ def calibration_stages(config: RunConfig) -> RunManifest:
     waits = supply.probe_access_waits(demand.counted.trips, access_edges, config.intervals_s)
     access_waits_csv = supply.write_access_waits(waits, config.intervals_s, out / "supply" / "access_waits.csv")
     supply_config, measured = supply.plan_supply(config.supply, demand.speeds)
+    access = supply.access_loss_targets(waits, access_edges) if config.supply.access_wait_weight > 0 else ()
     screening = None
     screening_files: dict[str, Path] = {}
     if supply_config.screened:
@@ -80,13 +81,15 @@ def calibration_stages(config: RunConfig) -> RunManifest:
         with evaluations_on(_evaluation_runner(config)):
             screening = screen_supply.fn(sim_net, [routes], observed, supply_config, config.simulation, config.seed,
                                          fixed=measured, intervals_s=config.intervals_s,
-                                         score_slow=config.cleaning.score_slow_trips, targets=targets)
+                                         score_slow=config.cleaning.score_slow_trips, targets=targets,
+                                         access=access)
         supply_config, screening_files = supply.apply_screening(supply_config, screening, out / "supply")
     # SPSA's evaluations on the runner the configuration names, as task runs of this flow.
     with evaluations_on(_evaluation_runner(config)):
         spsa = calibrate_supply.fn(sim_net, [routes], observed, supply_config, config.simulation, config.seed,
                                    fixed=measured, intervals_s=config.intervals_s,
-                                   score_slow=config.cleaning.score_slow_trips, draws=draws, targets=targets)
+                                   score_slow=config.cleaning.score_slow_trips, draws=draws, targets=targets,
+                                   access=access)
     supply_files = {**screening_files, **supply.write_supply(spsa, out / "supply", measured),
                     "interval_targets_csv": out / "supply" / "interval_targets.csv",
                     "access_waits_csv": access_waits_csv}

@@ -7,6 +7,7 @@ from pathlib import Path
 from prefect import flow
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from calibration.access_waits import AccessTarget
 from calibration.config import SimulationConfig, SupplyConfig
 from calibration.parameters import DEFAULT_PARAMETERS, SCREENED_BY_DEFAULT, screening_contexts
 from calibration.screening import ScreeningResult, screen_parameters
@@ -24,6 +25,7 @@ def calibrate_supply(
     seed: int = 0, fixed: dict | None = None, resume_from: SPSAResult | None = None,
     intervals_s: list[tuple[float, float]] | None = None, score_slow: bool = True,
     draws: list[tuple[list[Path], Path]] | None = None, targets: tuple[IntervalTarget, ...] = (),
+    access: tuple[AccessTarget, ...] = (),
 ) -> SPSAResult:
     """Return the SPSA result of calibrating ``config.parameters`` against observed trip times.
 
@@ -32,14 +34,15 @@ def calibrate_supply(
     ``draws`` are the route files and observed file of each further draw of the weekday
     (``departures.draws``): the ± pairs and the final candidates' runs take the first
     (``route_files``, ``observed_file``) and them in turn. ``targets`` are every probe day's
-    trip times per interval, which the interval terms fit with ``config.interval_targets: all_days``.
-    With ``config.verify_replications`` > 0 the result's ``calibrated`` point is the final
-    candidate that re-simulated best (``calibration.spsa.final_candidates``).
+    trip times per interval, which the interval terms fit with ``config.interval_targets: all_days``;
+    ``access`` every probe day's waits to get on, which the access term fits with
+    ``config.access_wait_weight`` > 0. With ``config.verify_replications`` > 0 the result's
+    ``calibrated`` point is the final candidate that re-simulated best (``calibration.spsa.final_candidates``).
     """
     # The screening is a step of the calibration flow; called alone with none listed, the paper's seven.
     names = config.parameters if config.parameters is not None else DEFAULT_PARAMETERS
     problem = SupplyProblem(tuple(names), initial=config.initial, fixed=fixed or {})
-    terms = LossTerms.from_config(config, intervals_s, score_slow, targets)
+    terms = LossTerms.from_config(config, intervals_s, score_slow, targets, access)
     evaluate_batch = supply.batch_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file,
         seed=seed, simulation=simulation, first_k=len(resume_from.history) if resume_from is not None else 0,
@@ -70,12 +73,12 @@ def screen_supply(
     net_file: Path, route_files: list[Path], observed_file: Path,
     config: SupplyConfig = SupplyConfig(), simulation: SimulationConfig = SimulationConfig(),
     seed: int = 0, fixed: dict | None = None, intervals_s: list[tuple[float, float]] | None = None,
-    score_slow: bool = True, targets: tuple[IntervalTarget, ...] = (),
+    score_slow: bool = True, targets: tuple[IntervalTarget, ...] = (), access: tuple[AccessTarget, ...] = (),
 ) -> ScreeningResult:
     """Return the screening of ``config.screening.parameters`` (all when None) from SPSA's start point.
 
     Every run is SPSA's evaluation with SPSA's loss (the same ``intervals_s``, ``score_slow``
-    and ``targets`` as :func:`calibrate_supply`), all submitted at once; ``fixed`` are the
+    ``targets`` and ``access`` as :func:`calibrate_supply`), all submitted at once; ``fixed`` are the
     parameters fixed by measurement, held at their values. When the probes show queues the
     jam headways are kept whatever their effect (``config.screening.queue_share``).
     """
@@ -84,7 +87,7 @@ def screen_supply(
     problem = SupplyProblem(names, initial=config.initial, fixed=fixed or {})
     evaluate_batch = supply.screening_evaluator(
         problem, net_file=net_file, route_files=route_files, observed_file=observed_file, seed=seed,
-        simulation=simulation, terms=LossTerms.from_config(config, intervals_s, score_slow, targets))
+        simulation=simulation, terms=LossTerms.from_config(config, intervals_s, score_slow, targets, access))
     keep, keep_reason = supply.screening_keeps(config, names, observed_file)
     return screen_parameters(
         evaluate_batch, problem.x0, names=names, method=screening.method, step=screening.step,

@@ -18,7 +18,7 @@ from prefect.futures import PrefectFuture
 
 from calibration import io, profiling, report, supply
 from calibration import parameters as param_space
-from calibration.access_waits import access_waits
+from calibration.access_waits import AccessTarget, access_targets, access_waits
 from calibration.config import SimulationConfig, SupplyConfig
 from calibration.demand import Demand
 from calibration.evaluation import interval_label
@@ -26,6 +26,7 @@ from calibration.network_update import SpeedUpdate
 from calibration.screening import ScreeningResult, kept_for_queues
 from calibration.simulation import sumo_version
 from calibration.spsa import Evaluation, SPSAIteration, SPSAResult
+from calibration.units import MAIN_WINDOW_S
 from tasks.caching import CONTENT_INPUTS
 from tasks.profiling import record_remote
 from tasks.writing import writer
@@ -235,6 +236,12 @@ def probe_access_waits(trips: pd.DataFrame, edges: pd.DataFrame, intervals_s: Se
                        min_probes: int = 20) -> pd.DataFrame:
     """Return where every probe day's probes waited to get on (`calibration.access_waits`)."""
     return access_waits(trips, edges, intervals_s, min_probes=min_probes)
+
+
+@task(cache_policy=NO_CACHE)  # a pass over the table
+def access_loss_targets(waits: pd.DataFrame, edges: pd.DataFrame) -> tuple[AccessTarget, ...]:
+    """Return the probes' waits to get on in the main intervals as the targets of SPSA's access term."""
+    return access_targets(waits, edges, MAIN_WINDOW_S)
 
 
 @writer(outputs=("out_file",))

@@ -9,7 +9,14 @@ import pandas as pd
 import pytest
 
 from calibration._errors import InputError
-from calibration.access_waits import access_waits, compare_access_waits, model_access_waits
+from calibration.access_waits import (
+    AccessTarget,
+    access_targets,
+    access_wait_error_s2,
+    access_waits,
+    compare_access_waits,
+    model_access_waits,
+)
 
 INTERVALS = [(0.0, 3600.0), (3600.0, 7200.0)]
 # times at the limit a 10 s, b 20 s, c 5 s
@@ -104,3 +111,33 @@ def test_compare_sets_each_models_wait_beside_the_probes_and_says_who_queued():
     floor = table[table["scenario"] == "Floor"].set_index("edge_id")
     assert bool(floor.loc["a", "model_queued"]) and floor.loc["a", "mean_wait_s"] == pytest.approx(300.0)
     assert compare_access_waits(probes, {}).empty
+
+
+def test_access_targets_keep_the_main_window_and_each_edges_free_flow_time():
+    day1, day2 = _days(2)
+    trips = pd.DataFrame([_trip(day1, 100.0, 150.0), _trip(day2, 200.0, 210.0), _trip(day1, 4000.0, 4040.0, "b")])
+    table = access_waits(trips, EDGES, INTERVALS, min_probes=1)
+    # the first interval is outside the window: only b's second-interval row is a target
+    (target,) = access_targets(table, EDGES, (3600.0, 7200.0))
+    assert target == AccessTarget("b", 3600.0, 7200.0, probes=1, mean_wait_s=20.0, free_flow_s=20.0)
+    both = access_targets(table, EDGES, (0.0, 7200.0))
+    assert [(t.edge_id, t.probes, t.mean_wait_s) for t in both] == [("a", 2, 20.0), ("b", 1, 20.0)]
+    with pytest.raises(InputError, match="probes"):
+        access_targets(table.drop(columns="probes"), EDGES, (0.0, 7200.0))
+
+
+def test_access_error_weighs_each_targets_squared_wait_error_by_its_probes():
+    # the model: at a in the first hour v1 waits 90 s and v2 0 s (mean 45 s); at b in the second 10 s
+    sim = _sim([("v1", 190.0, 90.0, ["a", "c"], [200.0, 205.0]), ("v2", 300.0, 0.0, ["a"], [310.0]),
+                ("v3", 400.0, 50.0, [], []), ("v4", 4000.0, 0.0, ["b"], [4030.0])])
+    targets = [AccessTarget("a", 0.0, 3600.0, probes=30, mean_wait_s=105.0, free_flow_s=10.0),
+               AccessTarget("b", 3600.0, 7200.0, probes=10, mean_wait_s=30.0, free_flow_s=20.0),
+               # no model vehicle departs at c: a demand question, left out
+               AccessTarget("c", 0.0, 3600.0, probes=99, mean_wait_s=500.0, free_flow_s=5.0)]
+    error_s2, n = access_wait_error_s2(sim, targets)
+    assert n == 2
+    assert error_s2 == pytest.approx((30 * 60.0**2 + 10 * 20.0**2) / 40)
+    assert access_wait_error_s2(sim, []) == (0.0, 0)
+    assert access_wait_error_s2(sim, targets[2:]) == (0.0, 0)
+    with pytest.raises(InputError, match="record_routes"):
+        access_wait_error_s2(sim.drop(columns="edges"), targets)

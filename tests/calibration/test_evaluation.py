@@ -11,6 +11,7 @@ import pytest
 
 from calibration import supply
 from calibration._errors import InputError
+from calibration.access_waits import AccessTarget
 from calibration.evaluation import comparison_table, edge_errors, evaluate_scenario, interval_label, main_window
 from calibration.simulation import SimulationResult
 from calibration.spsa import Evaluation
@@ -343,6 +344,21 @@ def test_distribution_term_sees_the_size_of_a_queue_not_which_trip_met_it():
     assert missed.loss_s2 == pytest.approx(missed.mse_s2)  # weight 0: the paper's loss
 
 
+def test_access_term_adds_the_weighted_wait_error_to_the_loss():
+    window = (3600.0, 7200.0)
+    # p1 departs at a at 4000 and leaves it at 4050: 40 s beyond its 10 s; every probe day's 100 s.
+    # p3 has not left a (exit time −1): not counted
+    target = AccessTarget("a", 3600.0, 7200.0, probes=50, mean_wait_s=100.0, free_flow_s=10.0)
+    terms = LossTerms(access_weight=3.0, access_targets=(target,))
+    assert terms.needs_routes and not LossTerms(access_targets=(target,)).needs_routes
+    loss = travel_time_loss(_sim(), _observed(), window_s=window, unfinished_penalty_s=600.0, terms=terms)
+    assert loss.access_wait_s2 == pytest.approx(60.0**2)
+    assert loss.loss_s2 == pytest.approx(loss.mse_s2 + 3.0 * 60.0**2)
+    off = travel_time_loss(_sim(), _observed(), window_s=window, unfinished_penalty_s=600.0,
+                           terms=LossTerms(access_targets=(target,)))
+    assert off.access_wait_s2 == 0.0 and off.loss_s2 == off.mse_s2
+
+
 def test_typical_day_targets_take_every_probe_days_trips():
     # Two days: the 1-2 h interval's trips take 100 and 300 s on day 1, 200 s on day 2.
     trips = pd.DataFrame({"date": ["d1", "d1", "d2", "d2"], "depart_s": [3700.0, 4000.0, 5000.0, 9000.0],
@@ -386,6 +402,12 @@ def test_loss_terms_take_the_targets_only_when_the_configuration_asks():
     assert LossTerms.from_config(SupplyConfig(interval_targets="all_days"), hours, True, (target,)).targets == (
         target,)
     assert LossTerms.from_config(SupplyConfig(interval_targets="all_days"), None, True, (target,)).targets == ()
+    access = (AccessTarget("a", 3600.0, 7200.0, 10, 50.0, 5.0),)
+    off = LossTerms.from_config(SupplyConfig(), hours, True, access=access)
+    assert (off.access_weight, off.access_targets, off.needs_routes) == (0.0, (), False)
+    on = LossTerms.from_config(SupplyConfig(access_wait_weight=4.0), hours, True, access=access)
+    assert (on.access_weight, on.access_targets, on.needs_routes) == (4.0, access, True)
+    assert not LossTerms.from_config(SupplyConfig(access_wait_weight=4.0), hours, True).needs_routes
 
 
 def test_wasserstein2_is_the_mean_squared_gap_of_sorted_samples():

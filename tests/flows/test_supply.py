@@ -151,6 +151,33 @@ def test_distribution_term_from_sumo_runs_is_smaller_at_the_truth(adlershof_file
         assert info["loss_s2"] == pytest.approx(info["mse_s2"] + 2.0 * info["distribution_s2"])
 
 
+def test_access_term_from_sumo_runs_is_zero_on_the_runs_own_waits(adlershof_file, supply_case):
+    from calibration.access_waits import access_targets, model_access_waits
+    from calibration.network import read_network
+    from calibration.supply import LossTerms, evaluate_parameters
+
+    routes, obs_file = supply_case
+    edges = read_network(adlershof_file).edges
+    hours = [(h * 3600.0, (h + 1) * 3600.0) for h in range(8)]
+    # the truth's own waits to get on, read as the probes' are: the targets
+    truth = run_simulation(adlershof_file, [routes], parameters=TRUE, seed=11, record_routes=True)
+    waits = model_access_waits(truth.trips, edges, hours).rename(columns={"vehicles": "probes"})
+    waits = waits.assign(begin_s=[hours[k][0] for k in waits["interval"]],
+                         end_s=[hours[k][1] for k in waits["interval"]])
+    targets = access_targets(waits, edges, (7 * 3600.0, 8 * 3600.0))
+    assert targets and any(t.mean_wait_s > 0 for t in targets)
+    terms = LossTerms(access_weight=2.0, access_targets=targets)
+    runs = {factor: evaluate_parameters({"speed_factor": factor}, net_file=adlershof_file, route_files=[routes],
+                                        observed=pd.read_parquet(obs_file), seed=11, terms=terms,
+                                        window_s=(7 * 3600.0, 8 * 3600.0), max_teleports=None)
+            for factor in (0.8, 1.3)}
+    assert runs[0.8].info["access_wait_s2"] == pytest.approx(0.0, abs=1e-9)  # the same run: the same waits
+    assert runs[1.3].info["access_wait_s2"] > 0
+    for run in runs.values():
+        info = run.info
+        assert info["loss_s2"] == pytest.approx(info["mse_s2"] + 2.0 * info["access_wait_s2"])
+
+
 @pytest.mark.parametrize("seeds", ["shared", "own"])
 def test_replications_share_the_iterations_seed_or_have_their_own(prefect_harness, adlershof_file, supply_case,
                                                                   tmp_path, seeds):
