@@ -126,15 +126,21 @@ def model_access_waits(sim_trips: pd.DataFrame, edges: pd.DataFrame,
         ``edge_id``, ``interval``, ``vehicles``, ``mean_wait_s``, ``p90_wait_s``, ``wait_h``,
         the longest total first.
     """
+    driven, scheduled_s = _driven_from_schedule(sim_trips)
+    frame = pd.DataFrame({"date": 0, "depart_s": scheduled_s,
+                          "edges": driven["edges"].to_numpy(), "exit_times_s": driven["exit_times_s"].to_numpy()})
+    table = access_waits(frame, edges, intervals_s, min_probes=1)
+    return table.rename(columns={"probes": "vehicles", "probe_wait_h": "wait_h"})[MODEL_COLUMNS]
+
+
+def _driven_from_schedule(sim_trips: pd.DataFrame) -> tuple[pd.DataFrame, np.ndarray]:
+    """Return a SUMO run's vehicles with exit times recorded and their scheduled departures (depart − delay)."""
     require_columns(sim_trips, ("depart_s", "edges", "exit_times_s"), "simulated trips",
                     fix="run SUMO with record_routes=True so that every vehicle's edges and exit times are recorded")
     driven = sim_trips[sim_trips["exit_times_s"].map(lambda x: isinstance(x, (list, tuple, np.ndarray)) and len(x) > 0)]
     delay_s = (driven["depart_delay_s"].fillna(0.0).to_numpy(float) if "depart_delay_s" in driven.columns
                else np.zeros(len(driven)))
-    frame = pd.DataFrame({"date": 0, "depart_s": driven["depart_s"].to_numpy(float) - delay_s,
-                          "edges": driven["edges"].to_numpy(), "exit_times_s": driven["exit_times_s"].to_numpy()})
-    table = access_waits(frame, edges, intervals_s, min_probes=1)
-    return table.rename(columns={"probes": "vehicles", "probe_wait_h": "wait_h"})[MODEL_COLUMNS]
+    return driven, driven["depart_s"].to_numpy(float) - delay_s
 
 
 def compare_access_waits(probes: pd.DataFrame, models: Mapping[str, pd.DataFrame], *,
@@ -237,14 +243,9 @@ def access_wait_error_s2(sim_trips: pd.DataFrame, targets: Sequence[AccessTarget
     behind it, one queue the probes saw on every day weighs what its trips do. 0 and 0
     when none counts.
     """
-    require_columns(sim_trips, ("depart_s", "edges", "exit_times_s"), "simulated trips",
-                    fix="run SUMO with record_routes=True so that every vehicle's edges and exit times are recorded")
+    driven, scheduled_s = _driven_from_schedule(sim_trips)
     if not targets:
         return 0.0, 0
-    driven = sim_trips[sim_trips["exit_times_s"].map(lambda x: isinstance(x, (list, tuple, np.ndarray)) and len(x) > 0)]
-    delay_s = (driven["depart_delay_s"].fillna(0.0).to_numpy(float) if "depart_delay_s" in driven.columns
-               else np.zeros(len(driven)))
-    scheduled_s = driven["depart_s"].to_numpy(float) - delay_s
     first_edge = driven["edges"].map(lambda e: e[0]).to_numpy()
     first_exit_s = driven["exit_times_s"].map(lambda x: float(x[0])).to_numpy(float)
     # SUMO writes −1 for an edge not yet left: that vehicle's wait is not known

@@ -73,7 +73,7 @@ def calibration_stages(config: RunConfig) -> RunManifest:
     waits = supply.probe_access_waits(demand.counted.trips, access_edges, config.intervals_s)
     access_waits_csv = supply.write_access_waits(waits, config.intervals_s, out / "supply" / "access_waits.csv")
     supply_config, measured = supply.plan_supply(config.supply, demand.speeds)
-    access = supply.access_loss_targets(waits, access_edges) if config.supply.access_wait_weight > 0 else ()
+    access = supply.access_loss_targets(waits, access_edges)  # the loss takes them when μ > 0
     screening = None
     screening_files: dict[str, Path] = {}
     if supply_config.screened:
