@@ -109,7 +109,7 @@ def model_access_waits(sim_trips: pd.DataFrame, edges: pd.DataFrame,
     (SUMO's ``depart`` less its ``departDelay``) to leaving the first edge, less that
     edge's time at the limit. Only vehicles that arrived have their exit times recorded;
     one still waiting at the end of the day is not in the table (its trip is a
-    throughput loss, reported as such).
+    throughput loss, reported as such), nor one whose first exit reads −1 (not yet left).
 
     Parameters
     ----------
@@ -134,10 +134,12 @@ def model_access_waits(sim_trips: pd.DataFrame, edges: pd.DataFrame,
 
 
 def _driven_from_schedule(sim_trips: pd.DataFrame) -> tuple[pd.DataFrame, np.ndarray]:
-    """Return a SUMO run's vehicles with exit times recorded and their scheduled departures (depart − delay)."""
+    """Return a SUMO run's vehicles that left their first edge and their scheduled departures (depart − delay)."""
     require_columns(sim_trips, ("depart_s", "edges", "exit_times_s"), "simulated trips",
                     fix="run SUMO with record_routes=True so that every vehicle's edges and exit times are recorded")
-    driven = sim_trips[sim_trips["exit_times_s"].map(lambda x: isinstance(x, (list, tuple, np.ndarray)) and len(x) > 0)]
+    # SUMO writes −1 for an edge not yet left: that vehicle's wait is not known
+    driven = sim_trips[sim_trips["exit_times_s"].map(
+        lambda x: isinstance(x, (list, tuple, np.ndarray)) and len(x) > 0 and float(x[0]) >= 0)]
     delay_s = (driven["depart_delay_s"].fillna(0.0).to_numpy(float) if "depart_delay_s" in driven.columns
                else np.zeros(len(driven)))
     return driven, driven["depart_s"].to_numpy(float) - delay_s
@@ -248,11 +250,7 @@ def access_wait_error_s2(sim_trips: pd.DataFrame, targets: Sequence[AccessTarget
         return 0.0, 0
     first_edge = driven["edges"].map(lambda e: e[0]).to_numpy()
     first_exit_s = driven["exit_times_s"].map(lambda x: float(x[0])).to_numpy(float)
-    # SUMO writes −1 for an edge not yet left: that vehicle's wait is not known
-    left = first_exit_s >= 0
-    by_edge: dict[str, np.ndarray] = {}
-    for edge in {t.edge_id for t in targets}:
-        by_edge[edge] = np.flatnonzero((first_edge == edge) & left)
+    by_edge = {edge: np.flatnonzero(first_edge == edge) for edge in {t.edge_id for t in targets}}
     squared, weights = [], []
     for target in targets:
         rows = by_edge[target.edge_id]

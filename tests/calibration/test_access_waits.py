@@ -77,9 +77,11 @@ def _sim(rows: list[tuple[str, float, float, list[str], list[float]]]) -> pd.Dat
 
 def test_the_models_wait_is_read_from_the_scheduled_departure():
     # v1 scheduled 100 s, inserted at 190 (90 s delay), leaves a at 200: 100 s on a, 90 s beyond its 10 s
-    # v2 inserted on time at 300, leaves at 310: no wait; v3 never arrived (no exit times): not counted
+    # v2 inserted on time at 300, leaves at 310: no wait; v3 never arrived (no exit times) and v5 not
+    # yet off a (SUMO's −1): neither counted
     sim = _sim([("v1", 190.0, 90.0, ["a", "c"], [200.0, 205.0]), ("v2", 300.0, 0.0, ["a"], [310.0]),
-                ("v3", 400.0, 50.0, [], []), ("v4", 4000.0, 0.0, ["b"], [4030.0])])
+                ("v3", 400.0, 50.0, [], []), ("v4", 4000.0, 0.0, ["b"], [4030.0]),
+                ("v5", 500.0, 0.0, ["a", "c"], [-1.0, -1.0])])
     table = model_access_waits(sim, EDGES, INTERVALS).set_index(["edge_id", "interval"])
     assert table.loc[("a", 0), "vehicles"] == 2
     assert table.loc[("a", 0), "mean_wait_s"] == pytest.approx(45.0)
@@ -127,9 +129,10 @@ def test_access_targets_keep_the_main_window_and_each_edges_free_flow_time():
 
 
 def test_access_error_weighs_each_targets_squared_wait_error_by_its_probes():
-    # the model: at a in the first hour v1 waits 90 s and v2 0 s (mean 45 s); at b in the second 10 s
+    # the model: at a in the first hour v1 waits 90 s and v2 0 s (mean 45 s; v5 not yet off a); at b 10 s
     sim = _sim([("v1", 190.0, 90.0, ["a", "c"], [200.0, 205.0]), ("v2", 300.0, 0.0, ["a"], [310.0]),
-                ("v3", 400.0, 50.0, [], []), ("v4", 4000.0, 0.0, ["b"], [4030.0])])
+                ("v3", 400.0, 50.0, [], []), ("v4", 4000.0, 0.0, ["b"], [4030.0]),
+                ("v5", 500.0, 0.0, ["a", "c"], [-1.0, -1.0])])
     targets = [AccessTarget("a", 0.0, 3600.0, probes=30, mean_wait_s=105.0, free_flow_s=10.0),
                AccessTarget("b", 3600.0, 7200.0, probes=10, mean_wait_s=30.0, free_flow_s=20.0),
                # no model vehicle departs at c: a demand question, left out
