@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_congestion import _config, run_files  # noqa: E402
+from bench_congestion import _config, _write_json, run_files  # noqa: E402
 
 from calibration.simulation import run_simulation  # noqa: E402
 
@@ -72,9 +72,7 @@ def main() -> None:
     }
     previous = json.loads(args.output.read_text()) if args.output.exists() else {}
     previous[args.twin.parent.parent.name + "/" + args.twin.parent.name] = result
-    tmp = args.output.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(previous, indent=2) + "\n")
-    tmp.replace(args.output)
+    _write_json(args.output, previous)
     print(json.dumps({k: result[k] for k in ("median", "ratio_total", "ratio_sumo")}, indent=1))
 
 
