@@ -315,7 +315,8 @@ class SupplyConfig(_Section):
     # interval within 10 % on two draws against the defaults' three: off by default.
     # The trip terms see a queue at the network's edge through the reference day's few tagged
     # trips that met it; every probe day's probes show where and how long cars waited to get on
-    # (supply/access_waits.csv). Off until measured on the six draws (docs/method.md, "SPSA").
+    # (supply/access_waits.csv). Off: with μ = 10 the MSE fell on all six draws, but demo draw 4
+    # left the time-loss target (every interval short, PM -22 %; docs/method.md, "SPSA").
     access_wait_weight: float = Field(
         0.0, ge=0, description="μ of the loss term μ × the probe-weighted mean over access edges and main "
                                "intervals of (the model's mean wait to get on − every probe day's)²; each "
