@@ -208,6 +208,10 @@ class AccessTarget:
         Their mean wait (`access_waits`' ``mean_wait_s``).
     free_flow_s
         The edge's time at its limit, which a wait leaves out.
+    daily_sd_wait_s, days
+        The spread of the probe days' mean waits there and how many days had a departure
+        (`access_waits`' columns): how far one simulated day's wait may fall from
+        ``mean_wait_s`` with the model right.
     """
 
     edge_id: str
@@ -216,6 +220,20 @@ class AccessTarget:
     probes: int
     mean_wait_s: float
     free_flow_s: float
+    daily_sd_wait_s: float = 0.0
+    days: int = 1
+
+    def weight(self, spread_s: float | None = None) -> float:
+        """Return the target's weight in `access_wait_error_s2`: its probes, discounted for a queue that comes and goes.
+
+        One simulated day's mean wait differs from the probe days' mean by the day-to-day
+        spread s (and the days' mean by s/√days): sd² = s² (1 + 1/days). With ``spread_s``
+        σ₀, a target whose sd exceeds it counts as (σ₀/sd)² of its probes; None: its probes.
+        """
+        if spread_s is None:
+            return float(self.probes)
+        sd2 = self.daily_sd_wait_s**2 * (1.0 + 1.0 / max(self.days, 1))
+        return float(self.probes) * min(1.0, spread_s**2 / sd2) if sd2 > 0 else float(self.probes)
 
 
 def access_targets(table: pd.DataFrame, edges: pd.DataFrame,
@@ -224,18 +242,21 @@ def access_targets(table: pd.DataFrame, edges: pd.DataFrame,
 
     ``edges`` is the network's edge table (``length_m``, ``speed_limit_mps`` by edge id).
     """
-    require_columns(table, ("edge_id", "begin_s", "end_s", "probes", "mean_wait_s"), "probe access waits",
+    require_columns(table, ("edge_id", "begin_s", "end_s", "probes", "days", "mean_wait_s", "daily_sd_wait_s"),
+                    "probe access waits",
                     fix="give calibration.access_waits.access_waits' table (supply/access_waits.csv)")
     inside = table[(table["begin_s"] >= window_s[0]) & (table["end_s"] <= window_s[1])]
     free_flow_s = pd.Series(time_at_limit_s(edges), index=edges.index)
     return tuple(AccessTarget(edge_id=str(row.edge_id), begin_s=float(row.begin_s), end_s=float(row.end_s),
                               probes=int(row.probes), mean_wait_s=float(row.mean_wait_s),
-                              free_flow_s=float(free_flow_s[row.edge_id]))
+                              free_flow_s=float(free_flow_s[row.edge_id]),
+                              daily_sd_wait_s=float(row.daily_sd_wait_s), days=int(row.days))
                  for row in inside.itertuples(index=False))
 
 
-def access_wait_error_s2(sim_trips: pd.DataFrame, targets: Sequence[AccessTarget]) -> tuple[float, int]:
-    """Return the probe-weighted mean of (model's − probes' mean wait to get on)² over ``targets``; how many count.
+def access_wait_error_s2(sim_trips: pd.DataFrame, targets: Sequence[AccessTarget], *,
+                         spread_s: float | None = None) -> tuple[float, int]:
+    """Return the weighted mean of (model's − probes' mean wait to get on)² over ``targets``; how many count.
 
     The model's wait is read as `model_access_waits` reads it, from one simulated day: a
     vehicle departing (scheduled) at the target's edge in its interval that arrived, its
@@ -244,6 +265,11 @@ def access_wait_error_s2(sim_trips: pd.DataFrame, targets: Sequence[AccessTarget
     departed is left out (a demand question, not one of supply); weighted by the probes
     behind it, one queue the probes saw on every day weighs what its trips do. 0 and 0
     when none counts.
+
+    With ``spread_s`` σ₀ a target whose days' mean waits spread by more than σ₀ weighs less
+    (`AccessTarget.weight`): on demo draw 4 one queue's days spread by 140 s, and the truth
+    on another day missed its mean by 140 s (PM) and 124 s (AM), so one simulated day's
+    wait there is mostly that day's luck.
     """
     driven, scheduled_s = _driven_from_schedule(sim_trips)
     if not targets:
@@ -259,7 +285,7 @@ def access_wait_error_s2(sim_trips: pd.DataFrame, targets: Sequence[AccessTarget
             continue
         wait_s = np.maximum(first_exit_s[rows] - scheduled_s[rows] - target.free_flow_s, 0.0)
         squared.append((float(wait_s.mean()) - target.mean_wait_s) ** 2)
-        weights.append(target.probes)
+        weights.append(target.weight(spread_s))
     if not weights:
         return 0.0, 0
     return float(np.average(squared, weights=weights)), len(weights)

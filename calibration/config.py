@@ -321,6 +321,13 @@ class SupplyConfig(_Section):
         0.0, ge=0, description="μ of the loss term μ × the probe-weighted mean over access edges and main "
                                "intervals of (the model's mean wait to get on − every probe day's)²; each "
                                "SUMO run then records its routes; 0: off")
+    # On demo draw 4 one access edge's probe days waited 350 s ± 140 s (PM) and held 98 % of the
+    # term's Σ probes × wait²; the truth on another day missed that mean by 141 s. One simulated
+    # day cannot be held to it: a target spreading more than σ₀ from day to day weighs less.
+    access_wait_spread_s: float | None = Field(
+        None, gt=0, description="σ₀ of the access term's weights: an access edge and interval whose probe days' "
+                                "mean waits spread by sd > σ₀ (sd² = daily sd² × (1 + 1/days)) counts (σ₀/sd)² "
+                                "of its probes; null: each counts all its probes")
     interval_targets: Literal["reference_day", "all_days"] = Field(
         "reference_day", description="whose trip times the λ and ν terms fit in each interval: the tagged trips' "
                                      "own (reference_day) or every probe day's (all_days, the typical weekday)")

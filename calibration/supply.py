@@ -313,6 +313,9 @@ class LossTerms:
     access_targets
         Every probe day's mean waits to get on (`calibration.access_waits.access_targets`);
         with them and μ > 0 each run records its vehicles' routes to read the model's.
+    access_spread_s
+        σ₀ of `calibration.access_waits.AccessTarget.weight`: a target whose probe days'
+        waits spread by more weighs less; None: each weighs its probes.
     """
 
     intervals_s: tuple[tuple[float, float], ...] = ()
@@ -322,6 +325,7 @@ class LossTerms:
     targets: tuple[IntervalTarget, ...] = ()
     access_weight: float = 0.0
     access_targets: tuple[AccessTarget, ...] = ()
+    access_spread_s: float | None = None
 
     @property
     def needs_routes(self) -> bool:
@@ -347,6 +351,7 @@ class LossTerms:
             targets=tuple(targets) if intervals_s and config.interval_targets == "all_days" else (),
             access_weight=config.access_wait_weight if access else 0.0,
             access_targets=tuple(access) if config.access_wait_weight > 0 else (),
+            access_spread_s=config.access_wait_spread_s,
         )
 
 
@@ -417,9 +422,10 @@ def travel_time_loss(
     With ``terms.targets`` (every probe day's, `typical_day_targets`) both terms take Ō_i and
     O_i from them instead: the tagged trips' simulated times against the typical weekday's.
 
-    ``access_wait_s2`` is the probe-weighted mean over ``terms.access_targets`` of the squared
-    error of the model's mean wait to get on (`calibration.access_waits.access_wait_error_s2`;
-    ``sim`` needs its routes). The trip terms see a queue at the network's edge only through
+    ``access_wait_s2`` is the weighted mean over ``terms.access_targets`` of the squared
+    error of the model's mean wait to get on (`calibration.access_waits.access_wait_error_s2`,
+    each target weighing its probes, less for a queue that comes and goes with
+    ``terms.access_spread_s``; ``sim`` needs its routes). The trip terms see a queue at the network's edge only through
     the few tagged trips that met it on the reference day; the probes of every day show it
     (on jam draw 3 one access edge's probes waited 405 s in the PM on ten days of ten, the
     calibrated model's vehicles 113 s). It asks for the queue where they saw it, whoever waited.
@@ -462,7 +468,8 @@ def travel_time_loss(
             distances.append(wasserstein2_s2(sim_tt[inside], target.quantiles_at(int(inside.sum()))))
     bias_s2 = float(np.mean(biases)) if biases else 0.0
     distribution_s2 = float(np.mean(distances)) if distances else 0.0
-    access_s2 = access_wait_error_s2(sim.trips, terms.access_targets)[0] if terms.needs_routes else 0.0
+    access_s2 = (access_wait_error_s2(sim.trips, terms.access_targets, spread_s=terms.access_spread_s)[0]
+                 if terms.needs_routes else 0.0)
     return LossBreakdown(
         mse_s2=mse_s2,
         n_trips=len(obs),

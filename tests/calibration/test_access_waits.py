@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -124,6 +125,8 @@ def test_access_targets_keep_the_main_window_and_each_edges_free_flow_time():
     assert target == AccessTarget("b", 3600.0, 7200.0, probes=1, mean_wait_s=20.0, free_flow_s=20.0)
     both = access_targets(table, EDGES, (0.0, 7200.0))
     assert [(t.edge_id, t.probes, t.mean_wait_s) for t in both] == [("a", 2, 20.0), ("b", 1, 20.0)]
+    # a's two days waited 40 and 0 s beyond its 10 s: their spread comes with the target
+    assert (both[0].days, both[0].daily_sd_wait_s) == (2, pytest.approx(np.std([40.0, 0.0], ddof=1)))
     with pytest.raises(InputError, match="probes"):
         access_targets(table.drop(columns="probes"), EDGES, (0.0, 7200.0))
 
@@ -142,5 +145,13 @@ def test_access_error_weighs_each_targets_squared_wait_error_by_its_probes():
     assert error_s2 == pytest.approx((30 * 60.0**2 + 10 * 20.0**2) / 40)
     assert access_wait_error_s2(sim, []) == (0.0, 0)
     assert access_wait_error_s2(sim, targets[2:]) == (0.0, 0)
+    # a's probe days spread by 40 s over 4 days: sd² = 40² × 1.25 = 2000 s²; with σ₀ = 20 s its
+    # 30 probes count 30 × 400 / 2000 = 6; b's (no spread) count all 10
+    spread = [replace(targets[0], daily_sd_wait_s=40.0, days=4), targets[1]]
+    assert spread[0].weight(20.0) == pytest.approx(6.0) and spread[1].weight(20.0) == 10.0
+    assert spread[0].weight(None) == 30.0 and spread[0].weight(100.0) == 30.0  # within σ₀: every probe
+    error_s2, n = access_wait_error_s2(sim, spread, spread_s=20.0)
+    assert n == 2 and error_s2 == pytest.approx((6 * 60.0**2 + 10 * 20.0**2) / 16)
+    assert access_wait_error_s2(sim, spread)[0] == pytest.approx((30 * 60.0**2 + 10 * 20.0**2) / 40)
     with pytest.raises(InputError, match="record_routes"):
         access_wait_error_s2(sim.drop(columns="edges"), targets)

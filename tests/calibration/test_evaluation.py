@@ -407,6 +407,9 @@ def test_loss_terms_take_the_targets_only_when_the_configuration_asks():
     assert (off.access_weight, off.access_targets, off.needs_routes) == (0.0, (), False)
     on = LossTerms.from_config(SupplyConfig(access_wait_weight=4.0), hours, True, access=access)
     assert (on.access_weight, on.access_targets, on.needs_routes) == (4.0, access, True)
+    assert on.access_spread_s is None
+    assert LossTerms.from_config(SupplyConfig(access_wait_weight=4.0, access_wait_spread_s=30.0), hours, True,
+                                 access=access).access_spread_s == 30.0
     assert not LossTerms.from_config(SupplyConfig(access_wait_weight=4.0), hours, True).needs_routes
 
 

@@ -163,7 +163,7 @@ def test_access_term_from_sumo_runs_is_zero_on_the_runs_own_waits(adlershof_file
     truth = run_simulation(adlershof_file, [routes], parameters=TRUE, seed=11, record_routes=True)
     waits = model_access_waits(truth.trips, edges, hours).rename(columns={"vehicles": "probes"})
     waits = waits.assign(begin_s=[hours[k][0] for k in waits["interval"]],
-                         end_s=[hours[k][1] for k in waits["interval"]])
+                         end_s=[hours[k][1] for k in waits["interval"]], days=1, daily_sd_wait_s=0.0)
     targets = access_targets(waits, edges, (7 * 3600.0, 8 * 3600.0))
     assert targets and any(t.mean_wait_s > 0 for t in targets)
     terms = LossTerms(access_weight=2.0, access_targets=targets)
