@@ -1276,10 +1276,11 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=None, help="folder for the twins (default: a temp dir)")
     parser.add_argument("--output", type=Path, default=DEFAULT_OUTPUT)
     parser.add_argument("--resume", action="store_true", help="keep the draws already in --output")
-    parser.add_argument("--supply", nargs="*", default=[],
+    # extend: a repeated flag adds its settings (with the default, the last one alone counted)
+    parser.add_argument("--supply", nargs="*", action="extend", default=[],
                         help="supply settings key=value for every draw's calibration, e.g. distribution_weight=1 "
                              "(a variant: write it to its own --output)")
-    parser.add_argument("--departures", nargs="*", default=[],
+    parser.add_argument("--departures", nargs="*", action="extend", default=[],
                         help="departures settings key=value for every draw's run, e.g. draws=5 (a variant)")
     parser.add_argument("--runs", type=int, default=3,
                         help="SUMO runs (seeds) of the calibrated scenario for the time loss and GEH")
