@@ -268,7 +268,7 @@ def access_wait_error_s2(sim_trips: pd.DataFrame, targets: Sequence[AccessTarget
 
     With ``spread_s`` σ₀ a target whose days' mean waits spread by more than σ₀ weighs less
     (`AccessTarget.weight`): on demo draw 4 one queue's days spread by 140 s, and the truth
-    on another day missed its mean by 140 s (PM) and 124 s (AM), so one simulated day's
+    on another day missed its mean by 141 s (PM) and 124 s (AM), so one simulated day's
     wait there is mostly that day's luck.
     """
     driven, scheduled_s = _driven_from_schedule(sim_trips)

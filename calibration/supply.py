@@ -425,8 +425,9 @@ def travel_time_loss(
     ``access_wait_s2`` is the weighted mean over ``terms.access_targets`` of the squared
     error of the model's mean wait to get on (`calibration.access_waits.access_wait_error_s2`,
     each target weighing its probes, less for a queue that comes and goes with
-    ``terms.access_spread_s``; ``sim`` needs its routes). The trip terms see a queue at the network's edge only through
-    the few tagged trips that met it on the reference day; the probes of every day show it
+    ``terms.access_spread_s``; ``sim`` needs its routes). The trip terms see a queue at the
+    network's edge only through the few tagged trips that met it on the reference day; the
+    probes of every day show it
     (on jam draw 3 one access edge's probes waited 405 s in the PM on ten days of ten, the
     calibrated model's vehicles 113 s). It asks for the queue where they saw it, whoever waited.
 
